@@ -1,0 +1,172 @@
+"""Driving cycles of the paper (Sec. 5.1 training cycle, Sec. 5.4 generalization cycles).
+
+Paper map
+---------
+Sec. 5.1, Fig. 5   WHVC urban segment (t = 0..900 s, 901 samples): the training cycle.
+Sec. 5.4, Table 4  HD-UDDS, CHTC-LT, JE05, HHDDT (cruise mode): the generalization cycles.
+
+Symbols
+-------
+paper   code      unit
+t       time      s
+v       speed     m/s   (the CSV files hold km/h; converted at load, the only place km/h enters)
+a       accel     m/s^2 (forward difference a_k = (v_{k+1} - v_k) / dt, last sample 0)
+
+The traces live in ``data/cycles/`` with their provenance in ``data/PROVENANCE.md``.
+
+CLI: ``python cycles.py`` prints a statistics table, ``python cycles.py --json`` prints it as JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+DATA_DIR = Path(__file__).resolve().parent / "data" / "cycles"
+KMH = 1.0 / 3.6  # [m/s per km/h]
+
+# name -> (file, number of samples to keep or None for all). The paper trains on the WHVC urban part only.
+CYCLES: dict[str, tuple[str, int | None]] = {
+    "whvc": ("WHVC.csv", 901),
+    "whvc_full": ("WHVC.csv", None),
+    "hd_udds": ("HD_UDDS.csv", None),
+    "chtc_lt": ("CHTC_LT.csv", None),
+    "je05": ("JE05.csv", None),
+    "hhddt": ("HHDDT_cruise.csv", None),
+    "hhddt_transient": ("HHDDT_transient.csv", None),
+}
+#: The cycles of Table 3 (training) and Table 4 (generalization), in the paper's order.
+PAPER_CYCLES = ("whvc", "hd_udds", "chtc_lt", "je05", "hhddt")
+SYNTHETIC = "tiny"
+
+
+@dataclass(frozen=True)
+class Cycle:
+    """A driving cycle sampled at 1 Hz."""
+
+    name: str
+    time: np.ndarray  # [s], (N,)
+    speed: np.ndarray  # [m/s], (N,)
+    accel: np.ndarray  # [m/s^2], (N,) forward difference; accel[-1] = 0
+
+    @property
+    def dt(self) -> float:
+        """Sample period [s]."""
+        return float(self.time[1] - self.time[0])
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control intervals: N samples bound N - 1 intervals."""
+        return len(self.time) - 1
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+
+class CycleError(ValueError):
+    """A cycle file or name is not usable; the message names the file and the row."""
+
+
+def _from_speed(name: str, time: np.ndarray, speed: np.ndarray) -> Cycle:
+    accel = np.zeros_like(speed)
+    accel[:-1] = np.diff(speed) / np.diff(time)
+    return Cycle(name=name, time=time, speed=speed, accel=accel)
+
+
+def read_csv(path: str | Path, name: str | None = None) -> Cycle:
+    """Read a ``time_s,speed_kmh`` file, checking every row; errors name the file and the row."""
+    path = Path(path)
+    if not path.is_file():
+        raise CycleError(f"{path}: file not found")
+    with path.open(newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None or [h.strip() for h in header[:2]] != ["time_s", "speed_kmh"]:
+            raise CycleError(f"{path}: row 1: header must be 'time_s,speed_kmh', got {header}")
+        times, speeds = [], []
+        for row_no, row in enumerate(reader, start=2):
+            if len(row) < 2:
+                raise CycleError(f"{path}: row {row_no}: expected 2 columns (time_s, speed_kmh), got {row}")
+            try:
+                t, v = float(row[0]), float(row[1])
+            except ValueError:
+                raise CycleError(f"{path}: row {row_no}: not a number: {row}") from None
+            if not (math.isfinite(t) and math.isfinite(v)):
+                raise CycleError(f"{path}: row {row_no}: NaN or infinite value: {row}")
+            if v < 0:
+                raise CycleError(f"{path}: row {row_no}: negative speed {v} km/h")
+            times.append(t)
+            speeds.append(v)
+    if len(times) < 2:
+        raise CycleError(f"{path}: needs at least 2 samples, has {len(times)}")
+    time = np.asarray(times)
+    steps = np.diff(time)
+    bad = np.flatnonzero(np.abs(steps - 1.0) > 1e-9)
+    if bad.size:
+        row_no = int(bad[0]) + 3  # +1 header, +1 one-based, +1 the later sample of the pair
+        raise CycleError(f"{path}: row {row_no}: time step {steps[bad[0]]} s, expected uniform 1 s sampling")
+    return _from_speed(name or path.stem, time - time[0], np.asarray(speeds) * KMH)
+
+
+def synthetic(n_repeat: int = 1) -> Cycle:
+    """A tiny 41-sample cycle for tests: accelerate to 36 km/h, cruise, brake to a stop, idle."""
+    ramp_up = np.linspace(0.0, 10.0, 11)  # [m/s], 1 m/s^2
+    cruise = np.full(10, 10.0)
+    ramp_down = np.linspace(10.0, 0.0, 11)[1:]
+    idle = np.zeros(10)
+    speed = np.tile(np.concatenate([ramp_up, cruise, ramp_down, idle]), n_repeat)
+    speed = np.concatenate([speed, [0.0]])
+    return _from_speed(SYNTHETIC, np.arange(len(speed), dtype=float), speed)
+
+
+def load(name: str) -> Cycle:
+    """Load a cycle by name: one of ``CYCLES`` or ``'tiny'`` (synthetic, for tests)."""
+    key = name.lower().replace("-", "_")
+    if key == SYNTHETIC:
+        return synthetic()
+    if key not in CYCLES:
+        valid = ", ".join(list(CYCLES) + [SYNTHETIC])
+        raise CycleError(f"unknown cycle {name!r}; valid names: {valid}")
+    file, n_keep = CYCLES[key]
+    cycle = read_csv(DATA_DIR / file, name=key)
+    if n_keep is not None:
+        # the WHVC urban part: samples t = 0..900
+        cycle = _from_speed(key, cycle.time[:n_keep], cycle.speed[:n_keep])
+    return cycle
+
+
+def statistics(cycle: Cycle) -> dict:
+    """Duration, distance (trapezoidal), mean and max speed and idle share of a cycle."""
+    duration = float(cycle.time[-1] - cycle.time[0])  # [s]
+    distance = float(np.sum(0.5 * (cycle.speed[1:] + cycle.speed[:-1]) * np.diff(cycle.time)))  # [m]
+    return {
+        "samples": len(cycle),
+        "duration_s": duration,
+        "distance_km": round(distance / 1000.0, 4),
+        "mean_kmh": round(distance / duration * 3.6, 3),
+        "max_kmh": round(float(cycle.speed.max()) * 3.6, 3),
+        "idle_share": round(float(np.mean(cycle.speed == 0.0)), 4),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Statistics of the shipped driving cycles.")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    args = parser.parse_args(argv)
+    stats = {name: statistics(load(name)) for name in CYCLES}
+    if args.json:
+        print(json.dumps(stats, indent=2))
+        return
+    print(f"{'cycle':<16}{'samples':>8}{'dur [s]':>9}{'dist [km]':>11}{'mean [km/h]':>13}{'max [km/h]':>12}{'idle':>7}")
+    for name, s in stats.items():
+        print(f"{name:<16}{s['samples']:>8}{s['duration_s']:>9.0f}{s['distance_km']:>11.3f}"
+              f"{s['mean_kmh']:>13.2f}{s['max_kmh']:>12.2f}{s['idle_share']:>7.1%}")
+
+
+if __name__ == "__main__":
+    main()

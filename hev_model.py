@@ -1,0 +1,599 @@
+"""Parallel hybrid electric truck and its constrained MDP (paper Sec. 4.1-4.3, Eqs. 27-38, 40-43).
+
+Paper map
+---------
+Eq. (27)      wheel torque demand                      -> ``wheel_torque``
+Eq. (28)      shaft (motor / transmission) speed       -> ``drivetrain`` (``omega``)
+Eq. (29)      torque balance through clutch and gears  -> ``drivetrain`` (``t_m``, ``t_b``)
+Eq. (30)      engine speed, idling when declutched     -> ``drivetrain`` (``omega_e``)
+Fig. 3a/3b    fuel map, motor efficiency, limits       -> ``fuel_rate``, ``motor_efficiency``
+Eq. (31)      battery current and SOC                  -> ``battery``
+Eq. (33)      operating constraints                    -> the ``viol_*`` flags
+Eq. (34)      observation                              -> ``HEVEnv._obs``
+Eq. (35), Eqs. (19)-(20)  composite hybrid action      -> ``decode_action``
+Eq. (36)      reward                                   -> ``HEVEnv.step``
+Eqs. (37)-(38) cost indicators                         -> ``StepResult.cost``
+Eqs. (40)-(43) PASAC penalty reward                    -> ``penalty``
+
+Symbols (paper -> code, unit)
+-----------------------------
+v -> v [m/s]; a -> a [m/s^2]; T_w -> t_w [Nm]; omega -> omega [rad/s]; omega_e -> omega_e [rad/s];
+i_g -> i_g [-]; i_d -> i_d [-]; eta_f (eta_d in Eq. 29) -> eta_f; eta_g -> eta_g; rho (clutch) -> clutch {0,1};
+zeta (shift) -> shift {-1,0,+1}; T_e,d -> t_e [Nm] (engine driving torque); T_e,i -> t_e_idle [Nm];
+T_m -> t_m [Nm]; T_b -> t_b [Nm]; m_f dot -> fuel_rate [kg/s]; eta_m -> eta_m [-]; E -> ocv [V];
+R_b -> r_b [Ohm]; I_b -> i_b [A]; Q_max -> q_max [Ah]; SOC -> soc [-].
+
+Every function takes numpy arrays of any (broadcastable) batch shape, so the scalar environment, the
+vectorized environment and DP all run exactly this physics.
+
+Component maps: the numbers published by the paper's first author for this truck, repository
+``xujinming01/PAPPOLag`` (MIT licence, Copyright (c) 2025 Jinming Xu); see ``data/PROVENANCE.md``.
+Linear interpolation inside the maps; a point outside a map is evaluated at the map's edge and *flagged*
+(it is always also a constraint violation), never silently extrapolated.
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+import cycles as cycles_mod
+
+MAPS_DIR = Path(__file__).resolve().parent / "data" / "maps"
+N_GEARS = 6
+N_DISCRETE = 6  # (shift in {down, none, up}) x (clutch in {0, 1}), Eq. (19)
+ACTION_DIM = N_DISCRETE + 1  # + engine torque, Eq. (20)
+OBS_DIM = 6  # Eq. (34)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Parameters (Table 1 + component maps)
+# ----------------------------------------------------------------------------------------------------------
+
+def _read_table(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read a 2-D map CSV: first row = column axis, first column = row axis. Returns (rows, cols, values)."""
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    cols = np.array([float(x) for x in rows[0][1:]])
+    axis = np.array([float(r[0]) for r in rows[1:]])
+    values = np.array([[float(x) for x in r[1:]] for r in rows[1:]])
+    return axis, cols, values
+
+
+def _read_columns(path: Path) -> dict[str, np.ndarray]:
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+def _read_driveline(path: Path) -> dict[str, float]:
+    with path.open(newline="") as f:
+        return {r["name"]: float(r["value"]) for r in csv.DictReader(f)}
+
+
+def _maps(maps_dir: Path = MAPS_DIR) -> dict:
+    te_axis, we_axis, fuel = _read_table(maps_dir / "engine_fuel_rate_kg_s.csv")
+    tm_axis, wm_axis, eff = _read_table(maps_dir / "motor_efficiency.csv")
+    te_max = _read_columns(maps_dir / "engine_max_torque.csv")
+    tm_max = _read_columns(maps_dir / "motor_max_torque.csv")
+    batt = _read_columns(maps_dir / "battery_cell_ocv_r.csv")
+    line = _read_driveline(maps_dir / "driveline_params.csv")
+    return dict(
+        fuel_te=te_axis, fuel_we=we_axis, fuel_map=fuel,
+        te_max_w=te_max["w_rad_s"], te_max=te_max["Te_max_Nm"],
+        eff_tm=tm_axis, eff_wm=wm_axis, eff_map=eff,
+        tm_max_w=tm_max["w_rad_s"], tm_max=tm_max["Tm_max_Nm"], tm_min=tm_max["Tm_min_Nm"],
+        batt_soc=batt["SOC"], batt_ocv=batt["OCV_cell_V"], batt_r=batt["R_cell_mOhm"] * 1e-3,
+        gear_ratios=np.array([line[f"gear_{k}"] for k in range(1, N_GEARS + 1)]),
+        t_e_idle=line["Te_idle"], omega_e_idle=line["w_e_idle"],
+        n_cells=int(line["N_cells_series"]), q_max=line["Q_cell"],
+    )
+
+
+@dataclass(frozen=True)
+class HEVParams:
+    """Truck parameters: Table 1 scalars plus the component maps of Figs. 3-4 (loaded from ``data/maps``)."""
+
+    omega_max: float = 250.0
+    """Maximum motor/engine angular velocity [rad/s] (Table 1)."""
+    t_b_max: float = 6000.0
+    """Maximum mechanical brake torque [Nm] (Table 1)."""
+    i_d: float = 4.11
+    """Final drive ratio [-] (Table 1)."""
+    eta_f: float = 0.931
+    """Final drive efficiency [-] (Table 1; written eta_d in Eq. 29)."""
+    eta_g: float = 0.931
+    """Transmission efficiency [-] (Table 1)."""
+    mass: float = 5000.0
+    """Vehicle mass m [kg] (Table 1)."""
+    area: float = 6.73
+    """Frontal area A [m^2] (Table 1)."""
+    r_wheel: float = 0.5715
+    """Tyre radius r [m] (Table 1)."""
+    mu_roll: float = 0.01
+    """Rolling resistance coefficient mu [-] (Table 1)."""
+    rho_air: float = 1.1985
+    """Air density rho [kg/m^3] (Table 1)."""
+    c_d: float = 0.65
+    """Air drag coefficient C_d [-] (Table 1)."""
+    grade: float = 0.0
+    """Road grade theta [rad] (Table 1)."""
+    g: float = 9.81
+    """Gravitational acceleration [m/s^2]."""
+    soc_min: float = 0.4
+    """Lower SOC bound [-] (Sec. 5.1: the DP SOC grid spans 0.4..0.8)."""
+    soc_max: float = 0.8
+    """Upper SOC bound [-] (Sec. 5.1)."""
+    soc0: float = 0.6
+    """Nominal initial SOC for evaluation [-] (Table 3 caption)."""
+    loss_on_regen: bool = True
+    """Our choice: driveline losses act in the direction of power flow (Eq. 29 divides by eta_f*eta_g when
+    driving, multiplies when braking); the paper's Eq. (29) as printed divides in both directions."""
+    maps: dict = field(default_factory=_maps, repr=False, compare=False)
+    """Component maps (Figs. 3-4) and driveline data (gear ratios, idle point, cell count, capacity)."""
+
+    # derived conveniences
+    @property
+    def gear_ratios(self) -> np.ndarray:
+        return self.maps["gear_ratios"]
+
+    @property
+    def t_e_idle(self) -> float:
+        """Engine idle torque T_e,i [Nm]: always produced, it powers the auxiliaries (Sec. 4.1)."""
+        return self.maps["t_e_idle"]
+
+    @property
+    def omega_e_idle(self) -> float:
+        """Engine idle speed omega_e,i [rad/s] (Eq. 30)."""
+        return self.maps["omega_e_idle"]
+
+    @property
+    def q_max(self) -> float:
+        """Battery capacity Q_max [Ah] (Table 1)."""
+        return self.maps["q_max"]
+
+    @property
+    def n_cells(self) -> int:
+        return self.maps["n_cells"]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Map look-ups on regular grids (vectorized, clamped at the edges; callers flag out-of-range points)
+# ----------------------------------------------------------------------------------------------------------
+
+def _interp2(x: np.ndarray, y: np.ndarray, xs: np.ndarray, ys: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of ``table[i, j]`` at (x along xs, y along ys); xs, ys regular grids."""
+    fx = np.clip((x - xs[0]) / (xs[1] - xs[0]), 0.0, len(xs) - 1.0)
+    fy = np.clip((y - ys[0]) / (ys[1] - ys[0]), 0.0, len(ys) - 1.0)
+    ix = np.minimum(fx.astype(np.intp), len(xs) - 2)
+    iy = np.minimum(fy.astype(np.intp), len(ys) - 2)
+    wx = fx - ix
+    wy = fy - iy
+    v00 = table[ix, iy]
+    v01 = table[ix, iy + 1]
+    v10 = table[ix + 1, iy]
+    v11 = table[ix + 1, iy + 1]
+    return (v00 * (1 - wy) + v01 * wy) * (1 - wx) + (v10 * (1 - wy) + v11 * wy) * wx
+
+
+def engine_max_torque(p: HEVParams, omega_e: np.ndarray) -> np.ndarray:
+    """T_e,max(omega_e) [Nm] (Fig. 3a, blue line); clamped outside 100..250 rad/s."""
+    return np.interp(omega_e, p.maps["te_max_w"], p.maps["te_max"])
+
+
+def motor_limits(p: HEVParams, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T_m,min, T_m,max)(omega) [Nm] (Fig. 3b, blue lines)."""
+    m = p.maps
+    return np.interp(omega, m["tm_max_w"], m["tm_min"]), np.interp(omega, m["tm_max_w"], m["tm_max"])
+
+
+def fuel_rate(p: HEVParams, omega_e: np.ndarray, t_e_total: np.ndarray) -> np.ndarray:
+    """m_f dot = f_f(omega_e, T_e) [kg/s] (Fig. 3a), T_e the engine's whole brake torque incl. idle torque."""
+    m = p.maps
+    return _interp2(t_e_total, omega_e, m["fuel_te"], m["fuel_we"], m["fuel_map"])
+
+
+def motor_efficiency(p: HEVParams, omega: np.ndarray, t_m: np.ndarray) -> np.ndarray:
+    """eta_m = f_eta(omega, T_m) [-] (Fig. 3b)."""
+    m = p.maps
+    return _interp2(t_m, omega, m["eff_tm"], m["eff_wm"], m["eff_map"])
+
+
+def battery_ocv_r(p: HEVParams, soc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pack open-circuit voltage E [V] and resistance R_b [Ohm] vs SOC (Fig. 4, 112 cells in series)."""
+    m = p.maps
+    n = p.n_cells
+    return n * np.interp(soc, m["batt_soc"], m["batt_ocv"]), n * np.interp(soc, m["batt_soc"], m["batt_r"])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Physics of one control interval
+# ----------------------------------------------------------------------------------------------------------
+
+def wheel_torque(p: HEVParams, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Eq. (27): wheel torque demand T_w [Nm] at interval-mean speed v [m/s] and acceleration a [m/s^2]."""
+    moving = v > 0.0  # our choice: rolling resistance acts only while the truck moves (none at standstill)
+    f_aero = 0.5 * p.rho_air * p.c_d * p.area * v * v  # [N]
+    f_roll = np.where(moving, p.mu_roll * p.mass * p.g * np.cos(p.grade), 0.0)  # [N]
+    f_grade = p.mass * p.g * np.sin(p.grade)  # [N]
+    return (f_aero + f_roll + f_grade + p.mass * a) * p.r_wheel
+
+
+class Drive(NamedTuple):
+    """SOC-independent outputs of one interval (what DP precomputes once per gear x input)."""
+
+    t_w: np.ndarray  # [Nm] wheel torque demand, Eq. (27)
+    omega: np.ndarray  # [rad/s] shaft = motor speed, Eq. (28)
+    omega_e: np.ndarray  # [rad/s] engine speed, Eq. (30)
+    t_e: np.ndarray  # [Nm] engine driving torque delivered to the shaft (0 when declutched)
+    t_m: np.ndarray  # [Nm] motor torque, Eq. (29)
+    t_b: np.ndarray  # [Nm] mechanical brake torque at the wheel, >= 0
+    fuel_rate: np.ndarray  # [kg/s]
+    eta_m: np.ndarray  # [-] motor efficiency at (omega, t_m)
+    p_batt: np.ndarray  # [W] battery terminal power, > 0 discharging
+    viol_omega: np.ndarray  # bool: omega outside [0, omega_max] (Eq. 33)
+    viol_tm: np.ndarray  # bool: t_m outside [T_m,min, T_m,max](omega) (Eq. 33)
+    viol_te: np.ndarray  # bool: t_e + idle torque above T_e,max(omega_e) (excluded by the action space)
+
+
+def drivetrain(p: HEVParams, v: np.ndarray, a: np.ndarray, gear: np.ndarray, clutch: np.ndarray,
+               t_e: np.ndarray) -> Drive:
+    """Eqs. (27)-(30) and the motor map for one interval: everything that does not depend on SOC.
+
+    v: interval-mean speed [m/s]; a: acceleration [m/s^2]; gear: index 0..5; clutch: 0/1;
+    t_e: requested engine driving torque T_e,d [Nm] (>= 0; ignored while declutched).
+    """
+    i_g = p.gear_ratios[gear]
+    ratio = p.i_d * i_g
+    eta = p.eta_f * p.eta_g
+    engaged = clutch > 0
+    t_w = wheel_torque(p, v, a)
+    omega = v / p.r_wheel * ratio  # Eq. (28)
+    # Eq. (30). Our choice: with the clutch engaged below idle speed the clutch slips and the engine stays at
+    # omega_e,i (a launch through a slipping clutch): the slip power is lost, the fuel map stays in range.
+    omega_e = np.where(engaged, np.maximum(omega, p.omega_e_idle), p.omega_e_idle)
+    t_e = np.where(engaged, t_e, 0.0)  # our choice: a declutched engine only idles, T_e,d = 0
+    t_e_total = t_e + p.t_e_idle  # the idle torque T_e,i always runs the auxiliaries
+    viol_te = t_e_total > engine_max_torque(p, omega_e) + 1e-9
+
+    # Eq. (29), shaft torque the engine and motor must supply, losses in the direction of power flow
+    if p.loss_on_regen:
+        t_shaft = np.where(t_w >= 0.0, t_w / (ratio * eta), t_w * eta / ratio)
+        shaft_to_wheel = np.where(t_w >= 0.0, ratio * eta, ratio / eta)  # [Nm wheel per Nm shaft]
+    else:
+        t_shaft = t_w / (ratio * eta)
+        shaft_to_wheel = ratio * eta + 0.0 * t_w
+    t_m_min, t_m_max = motor_limits(p, omega)
+    t_m = t_shaft - t_e
+    # Braking split (Sec. 4.3): regeneration first within the motor's limit, the rest by the mechanical brake
+    # up to T_b,max; whatever the brake cannot take stays on the motor (and is a T_m violation).
+    braking = t_w < 0.0
+    brake_shaft = np.where(braking, np.maximum(t_m_min - t_m, 0.0), 0.0)  # [Nm at the shaft]
+    t_b = np.minimum(brake_shaft * shaft_to_wheel, p.t_b_max)  # [Nm at the wheel]
+    t_m = t_m + t_b / shaft_to_wheel
+    eta_m = motor_efficiency(p, omega, t_m)
+    p_mech = t_m * omega  # [W]
+    p_batt = np.where(t_m >= 0.0, p_mech / eta_m, p_mech * eta_m)  # Eq. (31): eta_m^sgn(-T_m)
+    viol_omega = (omega > p.omega_max) | (omega < 0.0)
+    viol_tm = (t_m > t_m_max + 1e-9) | (t_m < t_m_min - 1e-9)
+    return Drive(t_w, omega, omega_e, t_e, t_m, t_b, fuel_rate(p, omega_e, t_e_total), eta_m, p_batt,
+                 viol_omega, viol_tm, viol_te)
+
+
+def battery(p: HEVParams, soc: np.ndarray, p_batt: np.ndarray, dt: float = 1.0
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. (31): battery current I_b [A] and the next SOC after dt [s]. Returns (soc_next, i_b, over_power).
+
+    ``over_power`` flags a demand above the pack's maximum power E^2 / (4 R_b); there the current is held at the
+    maximum-power current E / (2 R_b) (the flag is counted as a T_m violation).
+    """
+    ocv, r_b = battery_ocv_r(p, soc)
+    disc = ocv * ocv - 4.0 * r_b * p_batt
+    over_power = disc < 0.0
+    i_b = (ocv - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * r_b)  # [A], > 0 discharging
+    soc_next = soc - i_b * dt / (p.q_max * 3600.0)  # Eq. (31), Q_max in As
+    return soc_next, i_b, over_power
+
+
+class StepResult(NamedTuple):
+    """All outputs of one interval: the drivetrain plus battery, SOC and the cost indicators of Eq. (38)."""
+
+    drive: Drive
+    soc_next: np.ndarray
+    i_b: np.ndarray
+    cost_omega: np.ndarray  # I(omega), Eq. (38)
+    cost_tm: np.ndarray  # I(T_m), Eq. (38); includes a battery over-power demand
+    cost_soc: np.ndarray  # I(SOC) of the SOC reached at the end of the interval, Eq. (38)
+
+    @property
+    def cost(self) -> np.ndarray:
+        """Eq. (37): c = I(omega) + I(SOC) + I(T_m)."""
+        return self.cost_omega + self.cost_tm + self.cost_soc
+
+
+def step_physics(p: HEVParams, v: np.ndarray, a: np.ndarray, gear: np.ndarray, clutch: np.ndarray,
+                 t_e: np.ndarray, soc: np.ndarray, dt: float = 1.0) -> StepResult:
+    """One interval of the powertrain: ``drivetrain`` then ``battery``, with the indicators of Eq. (38)."""
+    d = drivetrain(p, v, a, gear, clutch, t_e)
+    soc_next, i_b, over_power = battery(p, soc, d.p_batt, dt)
+    cost_soc = (soc_next < p.soc_min) | (soc_next > p.soc_max)
+    return StepResult(d, soc_next, i_b, d.viol_omega.astype(float), (d.viol_tm | over_power).astype(float),
+                      cost_soc.astype(float))
+
+
+def penalty(p: HEVParams, res: StepResult, p_ref: float) -> np.ndarray:
+    """Eqs. (40)-(43): p_omega + p_Tm + p_SOC [kg/s], to be subtracted from -m_f dot for PASAC.
+
+    Our choices: Eqs. (41)-(42) are applied to the same two-sided indicators as the cost (Eq. 38), and the
+    SOC term uses the SOC reached at the end of the interval.
+    """
+    soc = res.soc_next
+    p_soc = np.where(soc > p.soc_max, 10.0 * p_ref * np.abs(soc - p.soc_max) / (1.0 - p.soc_max),
+                     np.where(soc < p.soc_min, 10.0 * p_ref * np.abs(soc - p.soc_min) / p.soc_min, 0.0))
+    return 10.0 * p_ref * res.cost_omega + 10.0 * p_ref * res.cost_tm + p_soc
+
+
+def reference_penalty(p: HEVParams) -> float:
+    """p~ of Eq. (43), "the intermediate value of the fuel consumption rate" [kg/s].
+
+    Our choice: the midpoint of the fuel map's range, (min + max) / 2 = 0.0047 kg/s.
+    """
+    fuel = p.maps["fuel_map"]
+    return float(0.5 * (fuel.min() + fuel.max()))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Composite hybrid action (Eqs. 19-20, 35)
+# ----------------------------------------------------------------------------------------------------------
+
+#: discrete index k -> (shift, clutch); k = 2 * (shift + 1) + clutch
+SHIFTS = np.array([-1, -1, 0, 0, 1, 1])
+CLUTCHES = np.array([0, 1, 0, 1, 0, 1])
+
+
+def engine_speed(p: HEVParams, v: np.ndarray, gear: np.ndarray, clutch: np.ndarray) -> np.ndarray:
+    """omega_e [rad/s] for a gear and clutch state (Eq. 30 with the slipping-clutch choice of ``drivetrain``)."""
+    omega = v / p.r_wheel * p.i_d * p.gear_ratios[gear]
+    return np.where(clutch > 0, np.maximum(omega, p.omega_e_idle), p.omega_e_idle)
+
+
+def max_driving_torque(p: HEVParams, omega_e: np.ndarray) -> np.ndarray:
+    """Upper bound of T_e,d [Nm]: T_e,max(omega_e) minus the idle torque that the auxiliaries take."""
+    return engine_max_torque(p, omega_e) - p.t_e_idle
+
+
+def decode_action(p: HEVParams, action: np.ndarray, gear: np.ndarray, v: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Composite action (..., 7) -> (new gear index, clutch, shift, T_e,d [Nm]).
+
+    ``action[..., :6]`` are scores of the joint (shift, clutch) choice, k = 2 * (shift + 1) + clutch, taken by
+    argmax (Sec. 3.2.3); ``action[..., 6]`` in [-1, 1] maps linearly to T_e,d in [0, T_e,max(omega_e) - T_e,i]
+    (Eq. 35). Values outside [-1, 1] are clipped. Our choice: a shift beyond the first or sixth gear is ignored.
+    """
+    k = np.argmax(action[..., :N_DISCRETE], axis=-1)
+    shift = SHIFTS[k]
+    clutch = CLUTCHES[k]
+    new_gear = np.clip(gear + shift, 0, N_GEARS - 1)
+    u = np.clip(action[..., N_DISCRETE], -1.0, 1.0)
+    t_e = 0.5 * (u + 1.0) * max_driving_torque(p, engine_speed(p, v, new_gear, clutch))
+    return new_gear, clutch, shift, t_e
+
+
+def encode_action(p: HEVParams, shift: np.ndarray, clutch: np.ndarray, t_e_frac: np.ndarray) -> np.ndarray:
+    """Inverse of ``decode_action`` for rule-based policies: (shift, clutch, T_e,d / max) -> action (..., 7)."""
+    shift, clutch, t_e_frac = np.broadcast_arrays(np.asarray(shift), np.asarray(clutch), np.asarray(t_e_frac))
+    action = np.full(shift.shape + (ACTION_DIM,), -1.0)
+    k = 2 * (shift + 1) + clutch
+    np.put_along_axis(action[..., :N_DISCRETE], k[..., None].astype(np.intp), 1.0, axis=-1)
+    action[..., N_DISCRETE] = 2.0 * np.clip(t_e_frac, 0.0, 1.0) - 1.0
+    return action
+
+
+def check_action(action: np.ndarray, batch_shape: tuple) -> np.ndarray:
+    """Validate an action array: shape ``batch_shape + (7,)``, finite. Raises ValueError naming the problem."""
+    action = np.asarray(action, dtype=float)
+    expected = tuple(batch_shape) + (ACTION_DIM,)
+    if action.shape != expected:
+        raise ValueError(f"action: expected shape {expected}, got {action.shape}")
+    if not np.all(np.isfinite(action)):
+        bad = np.argwhere(~np.isfinite(action))[0]
+        raise ValueError(f"action: NaN or infinite entry at index {tuple(int(i) for i in bad)}")
+    return action
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Constrained MDP: Safety-Gymnasium-style environment (Sec. 4.3) and its vectorized twin
+# ----------------------------------------------------------------------------------------------------------
+
+@dataclass
+class EnvConfig:
+    """Settings of the environment."""
+
+    cycle: str = "whvc"
+    """Driving cycle name (``cycles.load``); Sec. 5.1 trains on the WHVC urban part."""
+    reward_scale: float = 1000.0
+    """Our choice: reward = -m_f dot * reward_scale, i.e. grams of fuel per 1 s step (Eq. 36 is in kg/s)."""
+    random_reset: bool = True
+    """Sec. 5.1: initial SOC ~ U[SOC_min, SOC_max] and start time ~ U over the cycle at each reset."""
+
+
+class Cursor:
+    """The cycle as a periodic sequence of N - 1 intervals (sample N - 1 equals sample 0: both standstill)."""
+
+    def __init__(self, cycle: cycles_mod.Cycle):
+        n = cycle.n_steps
+        self.n_steps = n
+        self.dt = cycle.dt
+        self.v0 = cycle.speed[:n]  # [m/s] speed at the interval start
+        self.a = cycle.accel[:n]  # [m/s^2]
+        self.v = 0.5 * (cycle.speed[:n] + cycle.speed[1:n + 1])  # [m/s] interval-mean speed: exact energy
+
+
+def initial_gear(p: HEVParams, v: np.ndarray) -> np.ndarray:
+    """Our choice for a reset mid-cycle: the lowest gear that keeps omega <= omega_max at speed v."""
+    omega = v[..., None] / p.r_wheel * p.i_d * p.gear_ratios  # (..., 6)
+    return np.argmax(omega <= p.omega_max, axis=-1)
+
+
+class HEVVecEnv:
+    """N independent episodes in lockstep on numpy arrays (same physics calls as the scalar env).
+
+    ``step`` returns ``(obs, reward, cost, terminated, truncated, info)`` with leading dimension N. All episodes
+    have the cycle's length, so all end together; the next ``step`` after the end needs a ``reset`` unless
+    ``autoreset`` is set, in which case the ended episodes restart at once and ``info["final_obs"]`` holds the
+    last observation of the old ones.
+    """
+
+    def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None,
+                 autoreset: bool = False):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = num_envs
+        self.config = config or EnvConfig()
+        self.params = params or HEVParams()
+        self.cycle = cycles_mod.load(self.config.cycle)
+        self.cursor = Cursor(self.cycle)
+        self.autoreset = autoreset
+        self._rngs = [np.random.default_rng() for _ in range(num_envs)]
+        self._needs_reset = True
+
+    # --- state -------------------------------------------------------------------------------------------
+    def _obs(self) -> np.ndarray:
+        """Eq. (34): s = [v, a, T_w, SOC, i_g, clutch] with v, a, T_w of the interval about to be driven."""
+        c, p = self.cursor, self.params
+        j = self.idx
+        v_mean = c.v[j]
+        a = c.a[j]
+        return np.stack([c.v0[j], a, wheel_torque(p, v_mean, a), self.soc, p.gear_ratios[self.gear],
+                         self.clutch.astype(float)], axis=-1)
+
+    def reset(self, seed: int | list | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """Start N episodes. ``seed``: int (env i gets seed + i) or a list of N seeds.
+
+        ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index.
+        """
+        n = self.num_envs
+        if seed is not None:
+            seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(n)]
+            if len(seeds) != n:
+                raise ValueError(f"seed: expected {n} seeds, got {len(seeds)}")
+            self._rngs = [np.random.default_rng(s) for s in seeds]
+        p, c = self.params, self.cursor
+        soc0 = np.empty(n)
+        start = np.empty(n, dtype=np.intp)
+        for i, rng in enumerate(self._rngs):  # same draws, same order as N scalar environments
+            if self.config.random_reset:
+                soc0[i] = rng.uniform(p.soc_min, p.soc_max)
+                start[i] = rng.integers(0, c.n_steps)
+            else:
+                soc0[i], start[i] = p.soc0, 0
+        options = options or {}
+        if "soc0" in options:
+            soc0[:] = options["soc0"]
+            if not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
+                raise ValueError(f"options['soc0'] must lie in [0, 1], got {options['soc0']}")
+        if "start" in options:
+            start[:] = options["start"]
+            if not np.all((start >= 0) & (start < c.n_steps)):
+                raise ValueError(f"options['start'] must lie in [0, {c.n_steps}), got {options['start']}")
+        self.start = start
+        self.t = 0
+        self.idx = start.copy()
+        self.soc = soc0
+        self.gear = initial_gear(p, c.v[start])
+        self.clutch = np.zeros(n, dtype=np.intp)
+        self._needs_reset = False
+        return self._obs(), {"soc": self.soc.copy(), "start": start.copy()}
+
+    def step(self, action: np.ndarray):
+        if self._needs_reset:
+            raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
+        action = check_action(action, (self.num_envs,))
+        p, c, cfg = self.params, self.cursor, self.config
+        j = self.idx
+        v, a = c.v[j], c.a[j]
+        gear, clutch, shift, t_e = decode_action(p, action, self.gear, v)
+        res = step_physics(p, v, a, gear, clutch, t_e, self.soc, c.dt)
+        d = res.drive
+        info = {
+            "t_w": d.t_w, "t_e": d.t_e, "t_m": d.t_m, "t_b": d.t_b, "omega": d.omega, "omega_e": d.omega_e,
+            "gear": gear + 1, "clutch": clutch, "shift": shift, "fuel_rate": d.fuel_rate, "i_b": res.i_b,
+            "p_batt": d.p_batt, "soc": res.soc_next, "soc_prev": self.soc, "v": v, "a": a,
+            "cost_omega": res.cost_omega, "cost_tm": res.cost_tm, "cost_soc": res.cost_soc,
+        }
+        reward = -d.fuel_rate * cfg.reward_scale  # Eq. (36), scaled
+        cost = res.cost  # Eq. (37)
+        # the physical state stays bounded; a SOC outside [0, 1] would leave the battery map
+        self.soc = np.clip(res.soc_next, 0.0, 1.0)
+        self.gear, self.clutch = gear, clutch
+        self.t += 1
+        self.idx = (self.start + self.t) % c.n_steps
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = np.full(self.num_envs, self.t >= c.n_steps)
+        obs = self._obs()
+        if self.t >= c.n_steps:
+            self._needs_reset = True
+            if self.autoreset:
+                info["final_obs"] = obs
+                obs, _ = self.reset()
+        return obs, reward, cost, terminated, truncated, info
+
+
+class HEVEnv:
+    """One episode: the Safety-Gymnasium API ``step -> (obs, reward, cost, terminated, truncated, info)``.
+
+    A thin view on ``HEVVecEnv`` with N = 1, so scalar and vectorized runs share every line of physics.
+    """
+
+    def __init__(self, config: EnvConfig | None = None, params: HEVParams | None = None):
+        self._vec = HEVVecEnv(1, config, params)
+        self.config, self.params, self.cycle = self._vec.config, self._vec.params, self._vec.cycle
+        self.n_steps = self._vec.cursor.n_steps
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        obs, info = self._vec.reset(seed=None if seed is None else [seed], options=options)
+        return obs[0], {k: v[0] for k, v in info.items()}
+
+    def step(self, action: np.ndarray):
+        action = check_action(action, ())
+        obs, reward, cost, term, trunc, info = self._vec.step(action[None])
+        return (obs[0], float(reward[0]), float(cost[0]), bool(term[0]), bool(trunc[0]),
+                {k: v[0] for k, v in info.items()})
+
+
+def observation_bounds(p: HEVParams) -> tuple[np.ndarray, np.ndarray]:
+    """Loose physical bounds of the Eq. (34) observation, for ``gymnasium.spaces.Box``."""
+    t_w_max = 1e5  # [Nm] well above any cycle's demand
+    low = np.array([0.0, -10.0, -t_w_max, 0.0, p.gear_ratios.min(), 0.0])
+    high = np.array([60.0, 10.0, t_w_max, 1.0, p.gear_ratios.max(), 1.0])
+    return low, high
+
+
+def make_gymnasium_env(config: EnvConfig | None = None, params: HEVParams | None = None):
+    """A ``gymnasium.Env`` view of ``HEVEnv``: the 5-tuple step API, the cost moved to ``info["cost"]``."""
+    import gymnasium as gym
+
+    class GymHEVEnv(gym.Env):
+        metadata = {"render_modes": []}
+
+        def __init__(self):
+            self.env = HEVEnv(config, params)
+            low, high = observation_bounds(self.env.params)
+            self.observation_space = gym.spaces.Box(low, high, dtype=np.float64)
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float64)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            if seed is None:  # draw the episode from gymnasium's np_random so reset() stays reproducible
+                seed = int(self.np_random.integers(2**31))
+            return self.env.reset(seed=seed, options=options)
+
+        def step(self, action):
+            obs, reward, cost, terminated, truncated, info = self.env.step(action)
+            info["cost"] = cost
+            return obs, reward, terminated, truncated, info
+
+    return GymHEVEnv()
