@@ -508,6 +508,22 @@ class HEVVecEnv:
         self._needs_reset = False
         return self._obs(), {"soc": self.soc.copy(), "start": start.copy()}
 
+    def snapshot(self) -> dict:
+        """The episode state (for resumable training): start index, step, SOC, gear, clutch."""
+        return {"start": self.start.copy(), "t": np.array(self.t), "soc": self.soc.copy(),
+                "gear": self.gear.copy(), "clutch": self.clutch.copy()}
+
+    def restore(self, state: dict) -> np.ndarray:
+        """Continue from a ``snapshot``; returns the observation."""
+        self.start = np.asarray(state["start"], dtype=np.intp)
+        self.t = int(state["t"])
+        self.soc = np.asarray(state["soc"], dtype=float)
+        self.gear = np.asarray(state["gear"], dtype=np.intp)
+        self.clutch = np.asarray(state["clutch"], dtype=np.intp)
+        self.idx = (self.start + self.t) % self.cursor.n_steps
+        self._needs_reset = False
+        return self._obs()
+
     def step(self, action: np.ndarray):
         if self._needs_reset:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")

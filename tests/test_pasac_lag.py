@@ -1,0 +1,196 @@
+"""PASAC / PASAC-Lag: oracles for the pieces of Alg. 1 and real (tiny) training runs."""
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import Normal, TransformedDistribution
+from torch.distributions.transforms import TanhTransform
+
+import hev_model as hm
+import pasac_lag as pl
+
+
+def tiny_args(tmp_path, **kw):
+    base = dict(algo="pasac-lag", cycle="tiny", total_episodes=16, num_envs=8, learning_starts=200,
+                batch_size=64, checkpoint_every=1, run_dir=str(tmp_path / "run"), progress=False)
+    base.update(kw)
+    return pl.Args(**base)
+
+
+def filled_buffer(n=512, cost=1.0, seed=0):
+    rng = np.random.default_rng(seed)
+    buf = pl.Replay(n)
+    buf.add(obs=rng.normal(size=(n, 6)) * [10, 1, 1000, 0.1, 2, 0.5] + [10, 0, 0, 0.6, 2, 0.5],
+            act=rng.uniform(-1, 1, (n, 7)), rew=-rng.uniform(0, 3, n), cost=np.full(n, cost),
+            obs_next=rng.normal(size=(n, 6)) * [10, 1, 1000, 0.1, 2, 0.5] + [10, 0, 0, 0.6, 2, 0.5])
+    return buf
+
+
+def test_squashed_log_prob_matches_torch_tanh_transform():
+    torch.manual_seed(0)
+    mu = torch.randn(64, 7, dtype=torch.float64)
+    log_std = torch.randn(64, 7, dtype=torch.float64).clamp(-2, 1)
+    u = (mu + log_std.exp() * torch.randn(64, 7, dtype=torch.float64)).clamp(-3, 3)
+    dist = TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform()])
+    expected = dist.log_prob(torch.tanh(u)).sum(-1)
+    got = pl.squashed_log_prob(mu, log_std, u)
+    torch.testing.assert_close(got, expected, rtol=1e-7, atol=1e-7)
+
+
+def test_actor_sample_is_reparameterized_and_bounded():
+    actor = pl.Actor(6, 7, 16, pl.Args().obs_offset, pl.Args().obs_scale)
+    obs = torch.randn(32, 6)
+    a, logp = actor.sample(obs, torch.Generator().manual_seed(1))
+    assert a.shape == (32, 7) and logp.shape == (32,)
+    assert torch.all(a.abs() < 1)
+    a.sum().backward()  # gradient flows through the sample (Eq. 17)
+    assert actor.mu.weight.grad is not None and actor.mu.weight.grad.abs().sum() > 0
+
+
+def test_composite_action_reaches_all_six_discrete_choices():
+    p = hm.HEVParams()
+    seen = set()
+    for k in range(hm.N_DISCRETE):
+        action = -np.ones(hm.ACTION_DIM)
+        action[k] = 0.9  # the actor's tanh output: the argmax picks k
+        gear, clutch, shift, _ = hm.decode_action(p, action, np.array(2), np.array(5.0))
+        seen.add((int(shift), int(clutch)))
+        assert int(gear) == 2 + int(shift)
+    assert seen == {(s, c) for s in (-1, 0, 1) for c in (0, 1)}
+
+
+def test_critics_members_are_independent_networks():
+    torch.manual_seed(0)
+    crit = pl.Critics(3, 13, 8)
+    x = torch.randn(5, 13)
+    out = crit(x)
+    for m in range(3):  # member m equals a plain MLP with that member's weights
+        h = x
+        for k, (w, b) in enumerate(zip(crit.weights, crit.biases)):
+            h = h @ w[m] + b[m]
+            if k < 2:
+                h = torch.relu(h)
+        torch.testing.assert_close(out[m], h.squeeze(-1))
+
+
+def test_lambda_rises_with_cost_and_never_goes_negative():
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    agent = pl.Agent(pl.Args(lam_lr=0.01, batch_size=64))
+    buf = filled_buffer(cost=1.0)
+    for _ in range(30):  # cost critic learns Q_phi > 0 = eps, so lam must rise (Eq. 26)
+        agent.update(*buf.sample(64, gen), gen)
+    lam_before = float(agent.lam)
+    out = agent.update(*buf.sample(64, gen), gen)
+    assert out["qc"] > 0 and float(agent.lam) > lam_before > 0
+    # with a cost limit far above Q_phi, Eq. (26) lowers lam, and the projection stops it at 0
+    agent.args.cost_limit = 1e6
+    agent.update(*buf.sample(64, gen), gen)
+    assert float(agent.lam) == 0.0
+
+
+def test_actor_gradient_is_lagrangian_rescaled_by_one_plus_lambda():
+    torch.manual_seed(0)
+    agent = pl.Agent(pl.Args(cost_limit=0.5))
+    agent.lam = torch.tensor(3.0)
+    obs = filled_buffer().sample(32, torch.Generator().manual_seed(2))[0]
+    loss, _ = agent.actor_loss(obs, torch.Generator().manual_seed(5))
+    loss.backward()
+    got = agent.actor.mu.weight.grad.clone()
+    agent.actor.zero_grad()
+    # the Lagrangian of Eq. (23), written out independently, unscaled
+    a, logp = agent.actor.sample(obs, torch.Generator().manual_seed(5))
+    q = agent.critics(agent.critic_input(obs, a))
+    alpha = agent.alpha
+    lagrangian = (torch.min(q[0], q[1]) - alpha * logp - 3.0 * (q[2] - 0.5)).mean()
+    (-lagrangian).backward()
+    torch.testing.assert_close(got, agent.actor.mu.weight.grad / (1 + 3.0))
+
+
+def test_pasac_has_no_cost_critic_and_no_multiplier():
+    agent = pl.Agent(pl.Args(algo="pasac"))
+    assert agent.critics.weights[0].shape[0] == 2
+    gen = torch.Generator().manual_seed(0)
+    buf = filled_buffer(cost=1.0)
+    agent.update(*buf.sample(64, gen), gen)
+    assert float(agent.lam) == 0.0
+
+
+def test_soft_target_update():
+    torch.manual_seed(0)
+    agent = pl.Agent(pl.Args(tau=0.1))
+    with torch.no_grad():
+        for w in agent.critics_target.parameters():
+            w.add_(1.0)  # make targets differ from the online nets
+    old_target = [w.clone() for w in agent.critics_target.parameters()]
+    gen = torch.Generator().manual_seed(0)
+    buf = filled_buffer()
+    agent.update(*buf.sample(64, gen), gen)
+    for w_t, w_old, w in zip(agent.critics_target.parameters(), old_target, agent.critics.parameters()):
+        torch.testing.assert_close(w_t, 0.1 * w + 0.9 * w_old)  # Alg. 1, l.13
+
+
+def _rows(path):
+    with open(path) as f:
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
+
+
+def test_same_seed_same_results(tmp_path):
+    pl.train(tiny_args(tmp_path / "a"))
+    pl.train(tiny_args(tmp_path / "b"))
+    assert _rows(tmp_path / "a" / "run" / "log.csv") == _rows(tmp_path / "b" / "run" / "log.csv")
+    other = tiny_args(tmp_path / "c", seed=1)
+    pl.train(other)
+    assert _rows(tmp_path / "c" / "run" / "log.csv") != _rows(tmp_path / "a" / "run" / "log.csv")
+
+
+def test_resume_continues_exactly_and_never_overwrites(tmp_path):
+    full = tiny_args(tmp_path / "full", total_episodes=32)
+    pl.train(full)
+    part = tiny_args(tmp_path / "part", total_episodes=16)
+    pl.train(part)
+    with pytest.raises(FileExistsError):
+        pl.train(part)  # a run folder with a log is never overwritten
+    part.total_episodes = 32
+    pl.train(part, resume=True)
+    assert _rows(tmp_path / "part" / "run" / "log.csv") == _rows(tmp_path / "full" / "run" / "log.csv")
+
+
+def test_bad_checkpoint_is_a_clear_error_and_keeps_results(tmp_path):
+    args = tiny_args(tmp_path, total_episodes=8)
+    pl.train(args)
+    run = tmp_path / "run"
+    log_before = (run / "log.csv").read_text()
+    (run / "state.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(pl.CheckpointError, match="state.pt"):
+        pl.train(args, resume=True)
+    assert (run / "log.csv").read_text() == log_before
+    with pytest.raises(pl.CheckpointError, match="not found"):
+        pl.load_policy(tmp_path / "missing.pt")
+    with pytest.raises(pl.CheckpointError, match="state.pt"):
+        pl.train(tiny_args(tmp_path / "other", total_episodes=8), resume=True)
+
+
+def test_policy_checkpoint_round_trip(tmp_path):
+    result = pl.train(tiny_args(tmp_path, total_episodes=8))
+    ckpt = torch.load(result["policy"], weights_only=True)
+    assert set(ckpt) >= {"args", "actor", "meta"}
+    policy, meta = pl.load_policy(result["policy"])
+    assert meta["algo"] == "pasac-lag" and meta["seed"] == 0
+    obs = np.tile([5.0, 0.3, 800.0, 0.6, 3.583, 1.0], (4, 1))
+    a = policy(obs)
+    assert a.shape == (4, 7) and np.all(np.abs(a) <= 1)
+    np.testing.assert_array_equal(a, policy(obs))  # deterministic
+
+
+def test_short_run_on_tiny_cycle_learns(tmp_path):
+    """PASAC-Lag on the 40 s synthetic cycle: the greedy policy's cost + fuel must improve clearly."""
+    args = tiny_args(tmp_path, total_episodes=192, num_envs=16, updates_per_step=4, learning_starts=640,
+                     batch_size=128, checkpoint_every=100)
+    rows = pl.train(args)["log"]
+    first = rows[0]
+    last = rows[-1]
+    score = lambda r: float(r["eval_cost"]) + 100 * float(r["eval_fuel_kg"])  # violations first, then fuel
+    assert score(last) < 0.7 * score(first), (first, last)
