@@ -1,0 +1,100 @@
+"""Throughput of the environment: scalar ``HEVEnv`` and vectorized ``HEVVecEnv`` steps per second.
+
+Not a paper result: the paper reports 0.94 ms per agent step (Table 2) including the networks. This measures the
+environment alone, so the training loops can budget for it. Targets: scalar >= 5,000 steps/s, vectorized >=
+1,000,000 env-steps/s at 1024 environments.
+
+Each measurement runs whole episodes with fixed seeded random actions drawn before the clock starts, is repeated
+``repeats`` times and reported as the median.
+
+CLI: ``python benchmarks/bench_env.py [--json] [--num-envs 1024] [--repeats 5]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+import hev_model as hm  # noqa: E402
+
+
+@dataclass
+class Args:
+    """Benchmark settings."""
+
+    cycle: str = "whvc"
+    """Driving cycle (Sec. 5.1 trains on the WHVC urban part, 900 steps per episode)."""
+    num_envs: int = 1024
+    """Our choice: environments in the vectorized measurement."""
+    scalar_steps: int = 3000
+    """Our choice: scalar steps per repeat (crosses episode ends, so resets are included)."""
+    vector_steps: int = 900
+    """Our choice: vectorized steps per repeat (one WHVC episode; the autoreset at its end is included)."""
+    repeats: int = 5
+    """Our choice: repeats per measurement; the median is reported."""
+    seed: int = 0
+    """Seed of the environments and of the random actions."""
+
+
+def bench_scalar(args: Args) -> list[float]:
+    """Steps per second of ``HEVEnv``, one value per repeat."""
+    env = hm.HEVEnv(hm.EnvConfig(cycle=args.cycle))
+    actions = np.random.default_rng(args.seed).uniform(-1.0, 1.0, (args.scalar_steps, hm.ACTION_DIM))
+    rates = []
+    for _ in range(args.repeats):
+        env.reset(seed=args.seed)
+        start = time.perf_counter()
+        for action in actions:
+            _, _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+        rates.append(args.scalar_steps / (time.perf_counter() - start))
+    return rates
+
+
+def bench_vector(args: Args) -> list[float]:
+    """Env-steps per second of ``HEVVecEnv(num_envs, autoreset=True)``, one value per repeat."""
+    env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle), autoreset=True)
+    rng = np.random.default_rng(args.seed)
+    actions = [rng.uniform(-1.0, 1.0, (args.num_envs, hm.ACTION_DIM)) for _ in range(8)]  # cycled through
+    rates = []
+    for _ in range(args.repeats):
+        env.reset(seed=args.seed)
+        start = time.perf_counter()
+        for k in range(args.vector_steps):
+            env.step(actions[k % len(actions)])
+        rates.append(args.vector_steps * args.num_envs / (time.perf_counter() - start))
+    return rates
+
+
+def run(args: Args) -> dict:
+    """Median scalar and vectorized throughput."""
+    return {
+        "scalar_steps_per_s": round(statistics.median(bench_scalar(args))),
+        "vector_steps_per_s": round(statistics.median(bench_vector(args))),
+        "num_envs": args.num_envs,
+    }
+
+
+if __name__ == "__main__":
+    defaults = Args()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print JSON only")
+    for name, value in vars(defaults).items():
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+    ns = parser.parse_args()
+    result = run(Args(**{k: v for k, v in vars(ns).items() if k != "json"}))
+    if ns.json:
+        print(json.dumps(result))
+    else:
+        print(f"scalar:     {result['scalar_steps_per_s']:>12,d} steps/s     (target >= 5,000)")
+        print(f"vectorized: {result['vector_steps_per_s']:>12,d} env-steps/s (target >= 1,000,000, "
+              f"{result['num_envs']} envs)")
