@@ -1,0 +1,354 @@
+"""Real-time baselines for the parallel hybrid truck: adaptive ECMS and a rule-based electric-assist strategy.
+
+The paper compares PASAC-Lag with DP (offline optimum) and PASAC only. These two controllers are the causal,
+real-time references an engineer would ask for next: an adaptive equivalent consumption minimization strategy
+(A-ECMS) and the kind of rule-based controller a production truck ships with. Both run through
+``evaluation.rollout`` / ``evaluation.evaluate`` as policies ``policy(obs (N, 6), env) -> action (N, 7)`` on
+exactly the physics of ``hev_model`` (the candidate physics of ECMS are DP's stage tables, ``dp.stage_tables``).
+
+Paper map
+---------
+Eq. (32)           minimize sum of m_f dot                        -> the fuel term of the ECMS Hamiltonian
+Eq. (33)           operating constraints                          -> candidates excluded by ECMS / kept by rules
+Eq. (31)           battery current and SOC                        -> ``hev_model.battery`` (SOC window, I_b)
+Eq. (35)           composite action [T_e, zeta, rho]              -> ``hev_model.encode_action``
+Sec. 4.3           regeneration first when braking                -> ``hev_model.drivetrain`` (both policies)
+Sec. 5.1           DP input grid: (shift, clutch, T_e in 5 Nm)     -> ``dp.stage_tables`` (reused by ECMS)
+
+Symbols (code, unit)
+--------------------
+ECMS Hamiltonian per step H = m_f dot * dt + s * P_ch * dt / Q_lhv  [kg]; m_f dot -> fuel [kg/s];
+P_ch = E(SOC) * I_b -> p_chem [W] (battery chemical power, > 0 discharging); Q_lhv -> lhv [J/kg];
+s -> s [-] equivalence factor, s = s0 + k_p * (soc_target - SOC) (A-ECMS, proportional SOC feedback);
+omega -> omega [rad/s] shaft speed; T_e,d -> t_e [Nm]; T_m -> t_m [Nm]; SOC -> soc [-].
+
+Decisions (also listed in the README)
+-------------------------------------
+- ECMS weighs the battery's chemical power E * I_b, not its terminal power: E * I_b * dt / (Q_max E) is the
+  SOC change exactly, so s is a pure price of SOC and the battery's resistive loss is charged to the candidate
+  that causes it.
+- Q_lhv = 42.5 MJ/kg, the diesel (C14.4H24.9) lower heating value of Ferguson & Kirkpatrick, *Internal
+  Combustion Engines: Applied Thermosciences*, fuel property table. It only fixes the unit of s (the product
+  s / Q_lhv is what is calibrated).
+- ECMS candidate set = DP's input grid for the three gears reachable in one step; infeasible candidates (DP's
+  ``feasible`` False, battery over-power, or a SOC after the step outside [SOC_min, SOC_max]) are excluded; if
+  none is left, the candidate with the fewest Eq. (37) violations (``hev_model.step_physics``), then the SOC
+  after the step closest to the window, then the lowest H is taken. Ties go to "no shift", then to the lower input index.
+- ECMS computes DP's stage tables online for the interval about to be driven only, from the current demand
+  (v0, a) of the observation (a one-interval cycle for ``dp.stage_tables``): causal, and the per-step execution
+  time includes the candidate physics.
+- Calibration of (s0, k_p) on WHVC only (``calibrate_ecms``); the four generalization cycles stay unseen.
+
+CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``python evaluation.py --baseline ecms``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+import cycles as cycles_mod
+import dp as dp_mod
+import hev_model as hm
+
+#: the shift commands ECMS tries, in tie-break order (our choice: ties go to "no shift")
+SHIFT_ORDER = np.array([0, -1, 1])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Adaptive ECMS
+# ----------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ECMSParams:
+    """Settings of the adaptive ECMS (s = s0 + k_p * (soc_target - SOC))."""
+
+    s0: float = 1.9
+    """Equivalence factor at the target SOC [-] (calibrated on WHVC by ``calibrate_ecms``)."""
+    k_p: float = 5.0
+    """Proportional SOC feedback gain [1 per unit SOC] (calibrated on WHVC by ``calibrate_ecms``)."""
+    soc_target: float = 0.6
+    """Target SOC [-] (our choice: the nominal SOC_0 of Table 3, so a charge-sustaining run ends near it)."""
+    lhv: float = 42.5e6
+    """Diesel lower heating value Q_lhv [J/kg] (Ferguson & Kirkpatrick fuel table; only sets the unit of s)."""
+    te_step: float = 5.0
+    """Engine torque grid step [Nm] (Sec. 5.1, DP's discretization, so ECMS chooses from DP's input grid)."""
+
+
+class ECMS:
+    """Adaptive ECMS policy: at every step the DP-grid candidate of least H = fuel + s * P_ch * dt / Q_lhv.
+
+    ``ECMS(params)(obs, env) -> action (N, 7)``; ``choose(obs, env)`` returns the decision itself. It reads the
+    current demand (v, a) from the observation and the gear and SOC from the env, nothing of the future.
+    """
+
+    def __init__(self, params: ECMSParams | None = None):
+        self.params = params or ECMSParams()
+
+    def stage(self, obs: np.ndarray, env: hm.HEVVecEnv) -> dp_mod.StageTables:
+        """DP's stage tables of the interval about to be driven, one row per env: (N, 6, U) arrays.
+
+        Computed online from the current demand (v0, a of the observation) as a one-interval cycle, so the
+        per-step execution time includes the candidate physics; equal demands in a batch are computed once.
+        """
+        p, dt = env.params, env.cursor.dt
+        demand, inverse = np.unique(np.asarray(obs, dtype=float)[:, :2], axis=0, return_inverse=True)
+        rows = []
+        for v0, a in demand:
+            speed = np.array([v0, v0 + a * dt])  # [m/s] interval start and end
+            interval = cycles_mod.Cycle("ecms_step", np.array([0.0, dt]), speed, np.array([a, 0.0]))
+            rows.append(dp_mod.stage_tables(p, interval, self.params.te_step))
+        inverse = inverse.reshape(-1)  # env i has demand row inverse[i]
+
+        def per_env(name: str) -> np.ndarray:
+            return np.concatenate([getattr(t, name) for t in rows])[inverse]
+
+        return rows[0]._replace(fuel=per_env("fuel"), p_batt=per_env("p_batt"), feasible=per_env("feasible"),
+                                v=per_env("v"), a=per_env("a"), cycle=env.cycle.name)
+
+    def equivalence_factor(self, soc: np.ndarray) -> np.ndarray:
+        """s(SOC) [-]: the A-ECMS proportional feedback around the target SOC."""
+        q = self.params
+        return q.s0 + q.k_p * (q.soc_target - soc)
+
+    def hamiltonian(self, obs: np.ndarray, env: hm.HEVVecEnv, tab: dp_mod.StageTables | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """H [kg] over the candidates (N, 3 shifts in SHIFT_ORDER, U inputs), admissible mask, new gears (N, 3)."""
+        p = env.params
+        tab = self.stage(obs, env) if tab is None else tab
+        rows = np.arange(len(env.gear))[:, None]
+        gears = np.clip(env.gear[:, None] + SHIFT_ORDER[None, :], 0, hm.N_GEARS - 1)  # (N, 3)
+        fuel = tab.fuel[rows, gears]  # (N, 3, U) [kg per step]
+        p_batt = tab.p_batt[rows, gears]  # (N, 3, U) [W] terminal power
+        soc = env.soc[:, None, None]
+        soc_next, i_b, over_power = hm.battery(p, soc, p_batt, tab.dt)  # Eq. (31)
+        ocv, _ = hm.battery_ocv_r(p, soc)
+        p_chem = ocv * i_b  # [W] chemical power E * I_b
+        s = self.equivalence_factor(soc)
+        h = fuel + s * p_chem * tab.dt / self.params.lhv  # [kg] fuel + equivalent fuel of the SOC change
+        admissible = tab.feasible[rows, gears] & ~over_power & (soc_next >= p.soc_min) & (soc_next <= p.soc_max)
+        return h, admissible, gears
+
+    def choose(self, obs: np.ndarray, env: hm.HEVVecEnv
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The ECMS decision: (new gear index, shift, clutch, t_e [Nm]), each (N,)."""
+        tab = self.stage(obs, env)
+        h, admissible, gears = self.hamiltonian(obs, env, tab)
+        n, _, n_u = h.shape
+        score = np.where(admissible, h, np.inf).reshape(n, -1)
+        best = np.argmin(score, axis=1)  # first minimum: no shift before down/up, lower input first
+        for i in np.flatnonzero(~admissible.reshape(n, -1).any(axis=1)):
+            best[i] = self._least_violating(env, tab, i, h[i], gears[i])
+        j, u = np.divmod(best, n_u)
+        return gears[np.arange(n), j], SHIFT_ORDER[j], tab.clutch[u], tab.t_e[u]
+
+    @staticmethod
+    def _least_violating(env: hm.HEVVecEnv, tab: dp_mod.StageTables, i: int, h: np.ndarray,
+                         gears: np.ndarray) -> int:
+        """No admissible candidate for env i: fewest Eq. (37) violations, then the SOC closest to the window,
+        then least H (flat index). The middle rule keeps a SOC outside the window from drifting further."""
+        p = env.params
+        res = hm.step_physics(p, tab.v[i], tab.a[i], gears[:, None], tab.clutch[None, :], tab.t_e[None, :],
+                              env.soc[i], tab.dt)
+        cost = np.where(res.drive.viol_te, np.inf, res.cost)  # (3, U); T_e beyond its maximum cannot be encoded
+        outside = np.abs(res.soc_next - np.clip(res.soc_next, p.soc_min, p.soc_max))  # [-] distance to the window
+        order = np.lexsort((h.ravel(), outside.ravel(), cost.ravel()))  # last key first: cost, outside, H
+        return int(order[0])
+
+    def __call__(self, obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
+        gear, shift, clutch, t_e = self.choose(obs, env)
+        obs = np.asarray(obs, dtype=float)
+        v = obs[:, 0] + 0.5 * obs[:, 1] * env.cursor.dt  # [m/s] interval-mean speed of the current demand
+        t_max = hm.max_driving_torque(env.params, hm.engine_speed(env.params, v, gear, clutch))
+        return hm.encode_action(env.params, shift, clutch, np.where(clutch > 0, t_e / t_max, 0.0))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Rule-based electric-assist strategy
+# ----------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RuleParams:
+    """Thresholds of the rule-based electric-assist strategy (our choice throughout: no rule set in the paper).
+
+    Hand-set from the maps; a look at 36 settings of (t_e_min, omega_up, omega_down, p_ev) on WHVC only moved
+    t_e_min from 175 to 100 Nm and omega_up from 190 to 160 rad/s (WHVC gap to DP 7.5 % -> 5.2 %).
+    """
+
+    dt: float = 1.0
+    """Control period [s] (the cycles are sampled at 1 Hz); recovers the interval-mean speed v0 + a * dt / 2."""
+    omega_up: float = 160.0
+    """Upshift above this shaft speed [rad/s] (our choice: near the engine's best-BSFC speed of 150 rad/s, and
+    90 rad/s of margin to omega_max = 250 for the one second until the next shift)."""
+    omega_down: float = 110.0
+    """Downshift below this shaft speed [rad/s], if the lower gear stays below omega_up (hysteresis)."""
+    v_ev: float = 30.0 / 3.6
+    """Motor alone below this speed [m/s] (our choice: 30 km/h, urban launch and creep)."""
+    p_ev: float = 25e3
+    """Motor alone below this shaft power [W] in the normal SOC band (our choice)."""
+    p_ev_high: float = 50e3
+    """Motor alone below this shaft power [W] when SOC is above soc_high (our choice: spend surplus charge)."""
+    soc_low: float = 0.55
+    """Below this SOC the engine charges and the motor drives alone only where the engine cannot engage [-]."""
+    soc_high: float = 0.65
+    """Above this SOC the engine never charges and the motor assists [-] (band around SOC_0 = 0.6)."""
+    t_e_min: float = 100.0
+    """Lower edge of the engine's efficient region, driving torque [Nm] (125 Nm brake torque: BSFC about
+    230-250 g/kWh on the map; below it the motor charges instead of the engine running at part load)."""
+    t_e_opt: float = 375.0
+    """Engine driving torque on the efficient line [Nm] (400 Nm brake torque: the map's best BSFC, 186 g/kWh)."""
+    tm_margin: float = 0.95
+    """Fraction of the motor torque limits the rules plan with [-] (our choice: keeps T_m off its limits)."""
+
+
+class RuleBased:
+    """Rule-based electric-assist policy: acts on the observation and the env's gear and SOC only.
+
+    Rules, in order: (1) shift schedule by shaft speed with hysteresis, one gear per step;
+    (2) braking or standstill: clutch open, regeneration first (``hev_model.drivetrain`` splits the brake);
+    (3) motor alone at low speed and low power (or below idle speed) when SOC allows;
+    (4) otherwise the engine engages on its efficient region: load following between t_e_min and t_e_opt, the
+    motor charging below and assisting above; low SOC band: engine at t_e_opt (charging); high SOC band:
+    engine at most the demand (no charging). The engine torque always leaves the motor within its limits.
+    """
+
+    def __init__(self, params: RuleParams | None = None):
+        self.params = params or RuleParams()
+
+    def __call__(self, obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
+        q, p = self.params, env.params
+        obs = np.asarray(obs, dtype=float)
+        v0, a, t_w, soc = obs[:, 0], obs[:, 1], obs[:, 2], obs[:, 3]
+        v = v0 + 0.5 * a * q.dt  # [m/s] interval-mean speed of the current demand
+        gear = env.gear
+        n = len(v0)
+        rows = np.arange(n)
+        all_gears = np.arange(hm.N_GEARS)
+        # the controller's model of the driveline: the motor-alone operating point in every gear
+        ev = hm.drivetrain(p, v[:, None], a[:, None], all_gears[None, :], np.zeros((1, 1), int), np.zeros((1, 1)))
+        omega_all = np.broadcast_to(ev.omega, (n, hm.N_GEARS))  # (N, 6) [rad/s]
+
+        # (1) shift schedule by shaft speed
+        omega_now = omega_all[rows, gear]
+        omega_lower = omega_all[rows, np.maximum(gear - 1, 0)]
+        up = (omega_now > q.omega_up) & (gear < hm.N_GEARS - 1)
+        down = (omega_now < q.omega_down) & (gear > 0) & (omega_lower <= q.omega_up)
+        shift = up.astype(int) - down.astype(int)
+        new_gear = gear + shift
+        t_shaft = np.broadcast_to(ev.t_m, (n, hm.N_GEARS))[rows, new_gear]  # [Nm] shaft torque demand (motor alone)
+        omega = omega_all[rows, new_gear]
+        t_m_min, t_m_max = hm.motor_limits(p, omega)
+        p_shaft = t_shaft * omega  # [W]
+
+        # (2) braking / standstill, (3) motor alone
+        low_soc, high_soc = soc < q.soc_low, soc > q.soc_high
+        p_ev = np.where(high_soc, q.p_ev_high, q.p_ev)
+        motor_can = t_shaft <= q.tm_margin * t_m_max
+        below_idle = omega < p.omega_e_idle  # engaging here would slip the clutch
+        ev_mode = (t_w <= 0.0) | (motor_can & below_idle) | (
+            motor_can & ~low_soc & (v < q.v_ev) & (p_shaft < p_ev))
+
+        # (4) engine on its efficient region
+        omega_e = hm.engine_speed(p, v, new_gear, np.ones(n, int))
+        t_e_max = hm.max_driving_torque(p, omega_e)
+        t_e = np.clip(t_shaft, q.t_e_min, q.t_e_opt)  # normal band: load following, motor charges / assists
+        t_e = np.where(low_soc, np.maximum(t_shaft, q.t_e_opt), t_e)  # low band: efficient line, charging
+        t_e = np.where(high_soc, np.clip(t_shaft, 0.0, q.t_e_opt), t_e)  # high band: no charging
+        # keep the motor inside its limits: T_m = t_shaft - t_e in [margin * T_m,min, margin * T_m,max]
+        t_e = np.maximum(t_e, t_shaft - q.tm_margin * t_m_max)
+        t_e = np.minimum(t_e, t_shaft - q.tm_margin * t_m_min)
+        t_e = np.clip(t_e, 0.0, t_e_max)
+        clutch = np.where(ev_mode, 0, 1)
+        frac = np.where(ev_mode, 0.0, t_e / t_e_max)
+        return hm.encode_action(p, shift, clutch, frac)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Calibration of ECMS on WHVC (the generalization cycles stay unseen)
+# ----------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CalibrationGrid:
+    """The WHVC grid search of ECMS (s0, k_p); soc_target fixed at SOC_0."""
+
+    s0: tuple = (1.4, 1.5, 1.6, 1.7, 1.8, 1.9, 2.0)
+    """Equivalence factors tried [-] (our choice: around the break-even s of WHVC, where a run with k_p = 0
+    turns from depleting to charging, between 1.8 and 2.0)."""
+    k_p: tuple = (0.0, 5.0, 10.0, 20.0, 40.0)
+    """Feedback gains tried [1 per unit SOC] (our choice)."""
+    cycle: str = "whvc"
+    """Calibration cycle: the training cycle of Sec. 5.1 only."""
+    cs_tol: float = 0.03
+    """Charge-sustaining: every one of the 7 runs (initial SOC 0.45..0.75) ends within this of soc_target [-]
+    (our choice: what the SOC feedback is for; it rules out k_p = 0, which only works for one cycle)."""
+
+
+def calibrate_ecms(dp_result, grid: CalibrationGrid | None = None, base: ECMSParams | None = None,
+                   params: hm.HEVParams | None = None) -> tuple[ECMSParams, list[dict]]:
+    """Grid search of (s0, k_p) on WHVC: the least gap to DP among charge-sustaining runs without violations.
+
+    Each grid point is evaluated like any policy (``evaluation.evaluate``: 7 runs from SOC 0.45..0.75, SOC
+    correction to DP's final SOC). Admissible: no violation in any of the 7 runs, and each ends within
+    ``cs_tol`` of soc_target. Returns the best parameters and one row per grid point.
+    """
+    import evaluation
+
+    grid = grid or CalibrationGrid()
+    base = base or ECMSParams()
+    rows = []
+    for s0 in grid.s0:
+        for k_p in grid.k_p:
+            cand = replace(base, s0=float(s0), k_p=float(k_p))
+            r, traj = evaluation.evaluate(ECMS(cand), grid.cycle, dp_result, algo="ecms", params=params,
+                                          time_policy=False, return_trajectory=True)
+            spread = float(np.max(np.abs(traj.soc_final - cand.soc_target)))  # [-] worst of the 7 runs
+            ok = int(traj.psi.sum()) == 0 and spread <= grid.cs_tol
+            rows.append({"s0": cand.s0, "k_p": cand.k_p, "soc_o": r["soc_o"], "fuel_o_kg": r["fuel_o_kg"],
+                         "fuel_e_kg": r["fuel_e_kg"], "gap": r["gap"], "psi_all_runs": int(traj.psi.sum()),
+                         "max_final_soc_error": spread, "admissible": bool(ok)})
+    admissible = [r for r in rows if r["admissible"]]
+    if not admissible:
+        raise RuntimeError(f"calibrate_ecms: no grid point is charge-sustaining without violations on {grid.cycle}")
+    best = min(admissible, key=lambda r: r["gap"])
+    return replace(base, s0=best["s0"], k_p=best["k_p"]), rows
+
+
+def make(name: str):
+    """A baseline policy by name: 'ecms' (calibrated defaults) or 'rule'."""
+    if name == "ecms":
+        return ECMS()
+    if name == "rule":
+        return RuleBased()
+    raise ValueError(f"unknown baseline {name!r}; valid: ecms, rule")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Real-time baselines: calibrate ECMS on WHVC.")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    cal = sub.add_parser("calibrate", help="grid search of ECMS (s0, k_p) on WHVC against DP")
+    cal.add_argument("--out", default="results/baselines_ecms_calibration.json", help="JSON written here")
+    args = parser.parse_args(argv)
+    import evaluation
+
+    try:
+        dp_result = evaluation.load_dp("whvc")
+    except FileNotFoundError as exc:
+        parser.error(str(exc))
+    t0 = time.perf_counter()
+    best, rows = calibrate_ecms(dp_result)
+    for r in rows:
+        print(f"s0={r['s0']:5.2f} k_p={r['k_p']:5.1f} SOC_o={r['soc_o']:.4f} Fuel_o={r['fuel_o_kg']:.4f} "
+              f"Fuel_e={r['fuel_e_kg']:.4f} gap={r['gap']:+.2%} psi={r['psi']} {'ok' if r['admissible'] else '-'}")
+    print(f"best: s0={best.s0} k_p={best.k_p} ({time.perf_counter() - t0:.0f} s)")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"best": asdict(best), "grid": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

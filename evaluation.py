@@ -1,0 +1,362 @@
+"""Evaluation of an energy management policy: rollouts, GB/T 19754 SOC correction, Tables 2-4 (paper Sec. 5.2-5.4).
+
+Paper map
+---------
+Sec. 5.2, Table 2   execution time per step                       -> ``Trajectory.exec_ms_per_step``
+Sec. 5.3, Fig. 7    SOC trajectory of a deterministic run          -> ``rollout`` (``Trajectory.soc``)
+Sec. 5.3, Fig. 8    least-squares line of fuel against Delta SOC   -> ``soc_correction`` (``SOCCorrection``)
+Sec. 5.3, Table 3   SOC_o, Fuel_o, SOC_e, Fuel_e, Gap, psi         -> ``evaluate``
+Sec. 5.4, Table 4   Fuel_e, Gap, psi_Tm, psi_omega, psi_soc        -> ``evaluate`` (``"violations"``)
+Eqs. (37)-(38)      violation indicators I(T_m), I(omega), I(SOC)  -> ``hev_model.StepResult`` (counted here)
+
+Symbols (paper -> code, unit)
+-----------------------------
+SOC_0 -> soc0 [-] (0.6, Table 3 caption); SOC_o -> soc_o [-] (final SOC of the run from SOC_0);
+Fuel_o -> fuel_o_kg [kg] = sum_k m_f dot_k * dt; Delta SOC -> dsoc = SOC_final - SOC_initial [-];
+equivalent coefficient (slope of Fig. 8) -> k_eq [kg per unit SOC]; SOC_e -> soc_e [-] = DP's final SOC;
+Fuel_e -> fuel_e_kg [kg] = Fuel_o + k_eq * (SOC_e - SOC_o); Gap -> gap [-] = Fuel_e / Fuel_DP - 1;
+psi_Tm, psi_omega, psi_soc -> psi_tm, psi_omega, psi_soc [steps with the indicator = 1]; psi = their sum.
+
+The policy interface
+--------------------
+A policy is ``policy(obs (N, 6), env: hev_model.HEVVecEnv) -> action (N, 7)`` (Eq. 34 in, Eq. 35 out as the
+composite action of ``hev_model.decode_action``). RL actors ignore ``env`` (wrap them with ``rl_policy``);
+real-time baselines may read ``env.idx`` (the interval about to be driven, i.e. only the current demand),
+``env.gear``, ``env.soc``, ``env.clutch``, ``env.params`` and ``env.cursor`` at that index.
+
+The SOC correction (Sec. 5.3, GB/T 19754, as the paper describes it)
+---------------------------------------------------------------------
+Seven deterministic runs from the cycle start, all in one vectorized environment: the nominal run from
+SOC_0 = 0.6 and three runs each from inside [SOC_0, SOC_max] and [SOC_min, SOC_0]. A least-squares line
+Fuel = k_eq * Delta SOC + b through the seven points gives k_eq; the nominal run's fuel is then moved to DP's
+final SOC along that slope. The paper's check (Table 3, PASAC-Lag seed 0): SOC_o 0.6394, Fuel_o 0.7526 kg,
+Fuel_e 0.7292 kg at SOC_e 0.5858, i.e. k_eq = 0.44 kg per unit SOC.
+
+CLI: ``python evaluation.py --checkpoint PATH --cycle whvc --json`` or ``--baseline {ecms,rule}``; DP results
+are read from ``results/dp_<cycle>.npz`` (``python dp.py`` writes them).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+import cycles as cycles_mod
+import hev_model as hm
+
+REPO = Path(__file__).resolve().parent
+RESULTS_DIR = REPO / "results"
+BASELINES = ("ecms", "rule")
+Policy = Callable[[np.ndarray, hm.HEVVecEnv], np.ndarray]
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Settings of the Sec. 5.3 evaluation."""
+
+    soc0: float = 0.6
+    """Nominal initial SOC SOC_0 [-] (Table 3 caption)."""
+    n_side: int = 3
+    """Runs per side of SOC_0 for the correction (Sec. 5.3: three from [SOC_0, SOC_max], three from [SOC_min, SOC_0])."""
+    fit_nominal: bool = True
+    """Our choice: the nominal run is the seventh point of the least-squares fit (the paper fits "the data")."""
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Rollout
+# ----------------------------------------------------------------------------------------------------------
+
+def rl_policy(actor: Callable[[np.ndarray], np.ndarray]) -> Policy:
+    """Wrap an RL actor ``actor(obs (N, 6)) -> action (N, 7)`` into the policy interface (it ignores env)."""
+
+    def policy(obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
+        return actor(obs)
+
+    return policy
+
+
+@dataclass
+class Trajectory:
+    """N deterministic runs over one cycle (one per initial SOC). Per-step arrays are (N, K), K = intervals."""
+
+    cycle: str
+    soc0: np.ndarray  # (N,) [-] initial SOC of each run
+    dt: float  # [s] control interval
+    steps: dict[str, np.ndarray]  # every key of the environment's info dict -> (N, K); "gear" is 1..6
+    soc: np.ndarray  # (N, K + 1) [-] SOC trajectory including the initial value
+    fuel_kg: np.ndarray  # (N,) [kg] sum(fuel_rate * dt)
+    psi_tm: np.ndarray  # (N,) steps with I(T_m) = 1 (Eq. 38; includes a battery over-power demand)
+    psi_omega: np.ndarray  # (N,) steps with I(omega) = 1
+    psi_soc: np.ndarray  # (N,) steps with I(SOC) = 1
+    step_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) [ms] policy time, one observation
+    """Wall time of each policy call for a single observation (N = 1), the basis of Table 2."""
+
+    @property
+    def soc_final(self) -> np.ndarray:
+        """(N,) [-] SOC at the end of the cycle."""
+        return self.soc[:, -1]
+
+    @property
+    def psi(self) -> np.ndarray:
+        """(N,) total violations psi = psi_tm + psi_omega + psi_soc (Table 3)."""
+        return self.psi_tm + self.psi_omega + self.psi_soc
+
+    @property
+    def exec_ms_per_step(self) -> float:
+        """Median policy time per step for one observation [ms] (Table 2); NaN when not timed."""
+        return float(np.median(self.step_ms)) if self.step_ms.size else float("nan")
+
+
+def _check_soc0(soc0, params: hm.HEVParams) -> np.ndarray:
+    values = np.atleast_1d(np.asarray(soc0, dtype=float))
+    if values.ndim != 1 or values.size == 0:
+        raise ValueError(f"soc0: expected a float or a non-empty 1-D sequence, got shape {values.shape}")
+    if not np.all(np.isfinite(values)) or np.any((values < 0.0) | (values > 1.0)):
+        raise ValueError(f"soc0: every initial SOC must lie in [0, 1], got {values.tolist()}")
+    return values
+
+
+def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None = None,
+            time_policy: bool = True) -> Trajectory:
+    """Drive ``cycle_name`` once from its start for each initial SOC in ``soc0``, all in one ``HEVVecEnv``.
+
+    policy: ``policy(obs (N, 6), env) -> action (N, 7)``. soc0: a float or a sequence of N initial SOCs.
+    time_policy: also time the policy on a single observation at every step (Table 2). With N = 1 the real
+    calls are timed; with N > 1 a one-environment copy of the first run is driven alongside (same policy,
+    same physics) and only its calls are timed, so the batch does not flatter the per-step time.
+    """
+    params = params or hm.HEVParams()
+    cycles_mod.load(cycle_name)  # raises CycleError naming the valid cycles
+    soc0 = _check_soc0(soc0, params)
+    config = hm.EnvConfig(cycle=cycle_name, random_reset=False)
+    env = hm.HEVVecEnv(len(soc0), config, params)
+    obs, _ = env.reset(options={"soc0": soc0, "start": 0})
+    shadow = None
+    if time_policy and len(soc0) > 1:
+        shadow = hm.HEVVecEnv(1, config, params)
+        obs1, _ = shadow.reset(options={"soc0": soc0[:1], "start": 0})
+    n_steps = env.cursor.n_steps
+    step_ms = np.zeros(n_steps if time_policy else 0)
+    records: dict[str, list[np.ndarray]] = {}
+    for k in range(n_steps):
+        if shadow is None:
+            t0 = time.perf_counter()
+            action = policy(obs, env)
+            if time_policy:
+                step_ms[k] = (time.perf_counter() - t0) * 1e3
+        else:
+            action = policy(obs, env)
+            t0 = time.perf_counter()
+            action1 = policy(obs1, shadow)
+            step_ms[k] = (time.perf_counter() - t0) * 1e3
+            obs1, *_ = shadow.step(action1)
+        obs, _, _, _, _, info = env.step(action)
+        for key, value in info.items():
+            records.setdefault(key, []).append(np.asarray(value))
+    steps = {key: np.stack(values, axis=1) for key, values in records.items()}  # (N, K)
+    soc = np.concatenate([soc0[:, None], steps["soc"]], axis=1)
+    dt = env.cursor.dt
+    return Trajectory(
+        cycle=cycle_name, soc0=soc0, dt=dt, steps=steps, soc=soc,
+        fuel_kg=np.sum(steps["fuel_rate"] * dt, axis=1),  # [kg]
+        psi_tm=steps["cost_tm"].sum(axis=1).astype(int),
+        psi_omega=steps["cost_omega"].sum(axis=1).astype(int),
+        psi_soc=steps["cost_soc"].sum(axis=1).astype(int),
+        step_ms=step_ms,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# SOC correction (Sec. 5.3, GB/T 19754 as described in the paper)
+# ----------------------------------------------------------------------------------------------------------
+
+def correction_soc0s(params: hm.HEVParams | None = None, config: EvalConfig | None = None) -> np.ndarray:
+    """The initial SOCs of the correction: SOC_0 first, then n_side points inside each side.
+
+    Our choice: evenly spaced strictly inside the intervals, SOC_0 + (SOC_max - SOC_0) * j / (n_side + 1) and
+    SOC_0 - (SOC_0 - SOC_min) * j / (n_side + 1), j = 1..n_side; for 0.4 / 0.6 / 0.8 that is
+    0.65, 0.70, 0.75 and 0.55, 0.50, 0.45.
+    """
+    params = params or hm.HEVParams()
+    config = config or EvalConfig()
+    if not params.soc_min < config.soc0 < params.soc_max:
+        raise ValueError(f"soc0 {config.soc0} must lie strictly inside [{params.soc_min}, {params.soc_max}]")
+    if config.n_side < 1:
+        raise ValueError(f"n_side must be >= 1, got {config.n_side}")
+    j = np.arange(1, config.n_side + 1) / (config.n_side + 1)
+    upper = config.soc0 + (params.soc_max - config.soc0) * j
+    lower = config.soc0 - (config.soc0 - params.soc_min) * j
+    return np.concatenate([[config.soc0], upper, lower])
+
+
+@dataclass
+class SOCCorrection:
+    """Result of the SOC correction: the fitted line (Fig. 8) and the corrected nominal run (Table 3)."""
+
+    k_eq: float  # [kg per unit SOC] slope of the least-squares line fuel = k_eq * dsoc + intercept
+    intercept: float  # [kg] fuel of a charge-neutral run on that line
+    soc_o: float  # [-] final SOC of the nominal run
+    fuel_o: float  # [kg] fuel of the nominal run
+    soc_e: float  # [-] the reference final SOC (DP's)
+    fuel_e: float  # [kg] equivalent fuel at soc_e
+    dsoc: np.ndarray  # (M,) [-] SOC_final - SOC_initial of the fitted runs (Fig. 8 points)
+    fuel: np.ndarray  # (M,) [kg] fuel of the fitted runs
+    r2: float  # [-] coefficient of determination of the line
+
+    def line(self, dsoc: np.ndarray) -> np.ndarray:
+        """The fitted line [kg] at ``dsoc`` (Fig. 8)."""
+        return self.k_eq * np.asarray(dsoc) + self.intercept
+
+
+def soc_correction(soc_initial, soc_final, fuel_kg, soc_ref: float, nominal: int = 0,
+                   fit_nominal: bool = True) -> SOCCorrection:
+    """Fit fuel [kg] against dSOC = SOC_final - SOC_initial by least squares and correct the nominal run.
+
+    soc_initial, soc_final, fuel_kg: (M,) runs of one policy on one cycle from different initial SOCs;
+    soc_ref: the reference final SOC (DP's); nominal: index of the run from SOC_0 whose fuel is corrected.
+    Returns k_eq (positive for any sensible policy: charging costs fuel) and
+    fuel_e = fuel_o + k_eq * (soc_ref - soc_o).
+    """
+    soc_initial, soc_final, fuel_kg = (np.asarray(x, dtype=float) for x in (soc_initial, soc_final, fuel_kg))
+    if not soc_initial.shape == soc_final.shape == fuel_kg.shape or soc_initial.ndim != 1:
+        raise ValueError(f"soc_initial, soc_final, fuel_kg: expected equal 1-D shapes, got "
+                         f"{soc_initial.shape}, {soc_final.shape}, {fuel_kg.shape}")
+    if not 0 <= nominal < len(fuel_kg):
+        raise ValueError(f"nominal: index {nominal} outside the {len(fuel_kg)} runs")
+    dsoc = soc_final - soc_initial
+    keep = np.ones(len(dsoc), bool)
+    if not fit_nominal:
+        keep[nominal] = False
+    x, y = dsoc[keep], fuel_kg[keep]
+    if len(x) < 2 or np.ptp(x) < 1e-9:
+        raise ValueError(f"soc_correction: need at least two runs with different dSOC, got dsoc={x.tolist()}")
+    k_eq, intercept = np.polyfit(x, y, 1)  # least squares, Fig. 8
+    residual = y - (k_eq * x + intercept)
+    r2 = 1.0 - float(np.sum(residual ** 2) / max(np.sum((y - y.mean()) ** 2), 1e-300))
+    soc_o, fuel_o = float(soc_final[nominal]), float(fuel_kg[nominal])
+    fuel_e = fuel_o + k_eq * (soc_ref - soc_o)  # move along the slope to the reference final SOC
+    return SOCCorrection(float(k_eq), float(intercept), soc_o, fuel_o, float(soc_ref), float(fuel_e),
+                         x, y, r2)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Tables 3 and 4
+# ----------------------------------------------------------------------------------------------------------
+
+def dp_path(cycle_name: str, results_dir: str | Path = RESULTS_DIR) -> Path:
+    """Where DP's result for a cycle lives: ``results/dp_<cycle>.npz``."""
+    return Path(results_dir) / f"dp_{cycle_name}.npz"
+
+
+def load_dp(cycle_name: str, results_dir: str | Path = RESULTS_DIR):
+    """Load DP's result for ``cycle_name``; a missing file is a FileNotFoundError that says how to make it."""
+    path = dp_path(cycle_name, results_dir)
+    if not path.is_file():
+        raise FileNotFoundError(f"DP result {path} not found: solve it first with `python dp.py --cycle "
+                                f"{cycle_name} --save {path}` (the gap to DP needs DP's fuel and final SOC)")
+    import dp  # imported here: evaluating a policy needs dp only for its stored result
+
+    return dp.DPResult.load(path)
+
+
+def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=None,
+             params: hm.HEVParams | None = None, config: EvalConfig | None = None,
+             time_policy: bool = True, return_trajectory: bool = False):
+    """Sec. 5.3 evaluation of one policy on one cycle: the 7 runs, the SOC correction, the Table 3/4 row.
+
+    dp_result: anything with ``fuel_kg`` [kg] and ``soc_final`` [-] (``dp.DPResult``): the reference.
+    Returns a dict with cycle, algo, seed, soc_o, fuel_o_kg, soc_e, fuel_e_kg, gap, violations {tm, omega,
+    soc} and psi of the nominal run, exec_ms_per_step (NaN unless ``time_policy``), k_eq_kg_per_soc, r2 and
+    the fit points (fit_soc0, fit_dsoc, fit_fuel_kg); with ``return_trajectory`` also the 7-run Trajectory.
+    """
+    params = params or hm.HEVParams()
+    config = config or EvalConfig()
+    for name in ("fuel_kg", "soc_final"):
+        if not hasattr(dp_result, name):
+            raise TypeError(f"dp_result: needs attribute {name!r} (a dp.DPResult), got {type(dp_result).__name__}")
+    soc0s = correction_soc0s(params, config)
+    traj = rollout(policy, cycle_name, soc0s, params, time_policy=time_policy)
+    corr = soc_correction(traj.soc0, traj.soc_final, traj.fuel_kg, float(dp_result.soc_final), nominal=0,
+                          fit_nominal=config.fit_nominal)
+    row = {
+        "cycle": cycle_name,
+        "algo": algo,
+        "seed": seed,
+        "soc_o": corr.soc_o,
+        "fuel_o_kg": corr.fuel_o,
+        "soc_e": corr.soc_e,
+        "fuel_e_kg": corr.fuel_e,
+        "gap": corr.fuel_e / float(dp_result.fuel_kg) - 1.0,
+        "violations": {"tm": int(traj.psi_tm[0]), "omega": int(traj.psi_omega[0]), "soc": int(traj.psi_soc[0])},
+        "psi": int(traj.psi[0]),
+        "exec_ms_per_step": traj.exec_ms_per_step,
+        "k_eq_kg_per_soc": corr.k_eq,
+        "r2": corr.r2,
+        "fit_soc0": traj.soc0.tolist(),
+        "fit_dsoc": (traj.soc_final - traj.soc0).tolist(),
+        "fit_fuel_kg": traj.fuel_kg.tolist(),
+        "fuel_dp_kg": float(dp_result.fuel_kg),
+    }
+    return (row, traj) if return_trajectory else row
+
+
+def format_row(row: dict) -> str:
+    """One human-readable Table 3/4 line."""
+    v = row["violations"]
+    return (f"{row['cycle']:<8} {row['algo']:<10} seed={row['seed']!s:<5} SOC_o={row['soc_o']:.4f} "
+            f"Fuel_o={row['fuel_o_kg']:.4f} kg SOC_e={row['soc_e']:.4f} Fuel_e={row['fuel_e_kg']:.4f} kg "
+            f"gap={row['gap']:+.2%} psi_Tm={v['tm']} psi_omega={v['omega']} psi_soc={v['soc']} "
+            f"k_eq={row['k_eq_kg_per_soc']:.3f} kg/SOC exec={row['exec_ms_per_step']:.3f} ms/step")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------------------
+
+def _load_policy(args, parser) -> tuple[Policy, str, object]:
+    if args.baseline is not None:
+        import baselines
+
+        return baselines.make(args.baseline), args.baseline, None
+    path = Path(args.checkpoint)
+    if not path.is_file():
+        parser.error(f"--checkpoint {path}: file not found")
+    import pasac_lag
+
+    try:
+        actor, meta = pasac_lag.load_policy(path)
+    except Exception as exc:  # CheckpointError and friends: report, do not trace back
+        parser.error(f"--checkpoint {path}: {exc}")
+    return rl_policy(actor), str(meta.get("algo", "")), meta.get("seed")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Sec. 5.3 evaluation of a policy: SOC correction, gap to DP.")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="policy checkpoint (pasac_lag.load_policy)")
+    source.add_argument("--baseline", choices=BASELINES, help="a real-time baseline of baselines.py instead")
+    parser.add_argument("--cycle", default="whvc", help=f"cycle name, one of {', '.join(cycles_mod.PAPER_CYCLES)}")
+    parser.add_argument("--results-dir", default=str(RESULTS_DIR), help="folder holding dp_<cycle>.npz")
+    parser.add_argument("--json", action="store_true", help="print the result dict as JSON")
+    args = parser.parse_args(argv)
+    try:
+        cycles_mod.load(args.cycle)
+    except cycles_mod.CycleError as exc:
+        parser.error(f"--cycle: {exc}")
+    try:
+        dp_result = load_dp(args.cycle, args.results_dir)
+    except FileNotFoundError as exc:
+        parser.error(str(exc))
+    policy, algo, seed = _load_policy(args, parser)
+    row = evaluate(policy, args.cycle, dp_result, algo=algo, seed=seed)
+    print(json.dumps(row, indent=2) if args.json else format_row(row))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

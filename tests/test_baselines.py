@@ -1,0 +1,122 @@
+"""Tests of baselines.py: ECMS against a brute-force scan of its Hamiltonian with hev_model.step_physics, the
+least-violating fallback, the rule-based policy's constraint record on WHVC, and the calibration's selection."""
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import baselines
+import evaluation as ev
+import hev_model as hm
+
+P = hm.HEVParams()
+LHV = 42.5e6  # [J/kg]
+TE_GRID = np.arange(0.0, 575.0 + 1e-9, 5.0)  # [Nm] 0..T_e,max - T_e,i of the map, 5 Nm (Sec. 5.1)
+
+
+def brute_force(env, i: int, s: float):
+    """Independent scan of all (shift, clutch, t_e) for env i: argmin of m_f dt + s E I_b dt / Q_lhv among the
+    candidates without any Eq. (37) violation. Returns (new gear, clutch, t_e, H)."""
+    c, k = env.cursor, env.idx[i]
+    best = None
+    for shift in (-1, 0, 1):
+        gear = int(np.clip(env.gear[i] + shift, 0, hm.N_GEARS - 1))
+        for clutch, t_e in [(0, 0.0)] + [(1, t) for t in TE_GRID]:
+            res = hm.step_physics(P, c.v[k], c.a[k], np.array(gear), np.array(clutch), np.array(t_e),
+                                  np.array(env.soc[i]), c.dt)
+            if res.cost > 0 or res.drive.viol_te:
+                continue
+            ocv, _ = hm.battery_ocv_r(P, env.soc[i])
+            h = float(res.drive.fuel_rate * c.dt + s * ocv * res.i_b * c.dt / LHV)
+            if best is None or h < best[3] - 1e-15:
+                best = (gear, clutch, float(t_e), h)
+    return best
+
+
+def test_ecms_without_feedback_matches_brute_force_hamiltonian():
+    s = 2.1
+    ecms = baselines.ECMS(baselines.ECMSParams(s0=s, k_p=0.0))
+    env = hm.HEVVecEnv(3, hm.EnvConfig(cycle="whvc", random_reset=False), P)
+    # three diverse states: different SOCs, and starts that put the truck at speed in different gears
+    obs, _ = env.reset(options={"soc0": np.array([0.45, 0.6, 0.78]), "start": np.array([60, 215, 480])})
+    rule = baselines.RuleBased()
+    checked = engine_on = 0
+    for step in range(24):
+        if step % 3 == 0:
+            gear, shift, clutch, t_e = ecms.choose(obs, env)
+            h, admissible, _ = ecms.hamiltonian(obs, env)
+            for i in range(env.num_envs):
+                g_ref, c_ref, te_ref, h_ref = brute_force(env, i, s)
+                assert (gear[i], clutch[i]) == (g_ref, c_ref), f"step {step}, env {i}"
+                assert t_e[i] == pytest.approx(te_ref, abs=1e-9)
+                assert np.min(np.where(admissible[i], h[i], np.inf)) == pytest.approx(h_ref, rel=1e-9)
+                # the encoded action decodes to the same decision in the environment
+                g_dec, c_dec, _, te_dec = hm.decode_action(P, ecms(obs, env)[i], env.gear[i], env.cursor.v[env.idx[i]])
+                assert (g_dec, c_dec) == (g_ref, c_ref) and te_dec == pytest.approx(te_ref, abs=1e-9)
+                checked += 1
+                engine_on += int(c_ref == 1 and te_ref > 0)
+        obs, *_ = env.step(rule(obs, env))  # move on with another policy to reach varied states
+    assert checked == 24 and engine_on >= 3  # the comparison covers non-trivial engine torques
+
+
+def test_ecms_falls_back_to_the_least_violating_candidate():
+    """At SOC_max during braking every candidate charges past SOC_max: take the smallest overshoot."""
+    env = hm.HEVVecEnv(1, hm.EnvConfig(cycle="whvc", random_reset=False), P)
+    c = env.cursor
+    k = int(np.argmin(hm.wheel_torque(P, c.v, c.a)))  # hardest braking of the cycle
+    obs, _ = env.reset(options={"soc0": P.soc_max, "start": k})
+    ecms = baselines.ECMS()
+    _, admissible, _ = ecms.hamiltonian(obs, env)
+    assert not admissible.any()
+    gear, _, clutch, t_e = ecms.choose(obs, env)
+    res = hm.step_physics(P, c.v[k], c.a[k], gear, clutch, t_e, env.soc, c.dt)
+    gears = np.clip(env.gear[0] + np.array([-1, 0, 1]), 0, 5)[:, None]
+    clutches = np.r_[0, np.ones(len(TE_GRID), int)][None, :]
+    all_res = hm.step_physics(P, c.v[k], c.a[k], gears, clutches, np.r_[0.0, TE_GRID][None, :], env.soc, c.dt)
+    cost = np.where(all_res.drive.viol_te, np.inf, all_res.cost)
+    assert res.cost[0] == cost.min()
+    overshoot = np.where(cost == cost.min(), all_res.soc_next - P.soc_max, np.inf)
+    assert res.soc_next[0] - P.soc_max == pytest.approx(overshoot.min(), abs=1e-15)
+
+
+def test_calibrated_ecms_is_charge_sustaining_on_whvc_without_violations():
+    traj = ev.rollout(baselines.ECMS(), "whvc", 0.6, time_policy=False)
+    assert traj.psi[0] == 0
+    assert abs(traj.soc_final[0] - 0.6) < 0.03
+    assert traj.soc[0].min() >= P.soc_min and traj.soc[0].max() <= P.soc_max
+
+
+def test_rule_based_has_no_violations_on_whvc():
+    traj = ev.rollout(baselines.RuleBased(), "whvc", ev.correction_soc0s(P), time_policy=False)
+    assert traj.psi.tolist() == [0] * 7  # nominal run and all six correction runs
+    steps = traj.steps
+    assert np.all(steps["clutch"][steps["t_w"] < 0] == 0)  # braking: clutch open, regeneration first
+    assert np.any(steps["clutch"] == 1) and np.any((steps["clutch"] == 0) & (steps["t_w"] > 0))  # both modes used
+    assert abs(traj.soc_final[0] - 0.6) < 0.05
+
+
+def test_rule_based_reads_only_obs_gear_and_soc():
+    env = hm.HEVVecEnv(4, hm.EnvConfig(cycle="whvc", random_reset=True), P)
+    obs, _ = env.reset(seed=3)
+    rule = baselines.RuleBased()
+    bare = SimpleNamespace(gear=env.gear.copy(), soc=env.soc.copy(), params=P)
+    np.testing.assert_array_equal(rule(obs, env), rule(obs, bare))
+
+
+def test_calibration_picks_the_least_gap_among_admissible_points():
+    dp_result = SimpleNamespace(fuel_kg=0.05, soc_final=0.59)
+    grid = baselines.CalibrationGrid(s0=(1.8, 2.0), k_p=(10.0, 20.0), cycle="tiny", cs_tol=0.2)
+    best, rows = baselines.calibrate_ecms(dp_result, grid)
+    assert len(rows) == 4
+    admissible = [r for r in rows if r["admissible"]]
+    assert admissible and (best.s0, best.k_p) == min(((r["gap"], r["s0"], r["k_p"]) for r in admissible))[1:]
+    with pytest.raises(RuntimeError, match="no grid point"):
+        baselines.calibrate_ecms(dp_result, replace(grid, cs_tol=0.0))
+
+
+def test_make_rejects_unknown_names():
+    assert isinstance(baselines.make("ecms"), baselines.ECMS)
+    assert isinstance(baselines.make("rule"), baselines.RuleBased)
+    with pytest.raises(ValueError, match="unknown baseline"):
+        baselines.make("mpc")

@@ -1,0 +1,178 @@
+"""Tests of evaluation.py: rollouts against the scalar environment, the SOC correction against closed-form least
+squares and the paper's Table 3 numbers, Table 2 timing, the Table 3/4 row and the CLI's error messages."""
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import baselines
+import dp
+import evaluation as ev
+import hev_model as hm
+
+P = hm.HEVParams()
+
+
+def downshift_policy(obs, env):
+    """Always 'downshift, clutch open': first gear at every speed, so omega exceeds omega_max at speed."""
+    return hm.encode_action(P, np.full(len(obs), -1), np.zeros(len(obs), int), np.zeros(len(obs)))
+
+
+def linear_policy(obs, env):
+    """A fixed smooth map obs -> action (stands in for an RL actor; ignores env)."""
+    w = np.linspace(-1.0, 1.0, hm.OBS_DIM * hm.ACTION_DIM).reshape(hm.OBS_DIM, hm.ACTION_DIM)
+    scaled = obs / np.array([10.0, 1.0, 5000.0, 1.0, 3.0, 1.0])
+    return np.tanh(scaled @ w)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# rollout
+# ---------------------------------------------------------------------------------------------------------
+
+def test_rollout_matches_scalar_env_and_counts_violations():
+    traj = ev.rollout(downshift_policy, "tiny", 0.6)
+    env = hm.HEVEnv(hm.EnvConfig(cycle="tiny", random_reset=False), P)
+    obs, _ = env.reset(options={"soc0": 0.6, "start": 0})
+    fuel, psi, socs = 0.0, np.zeros(3, int), [0.6]
+    for _ in range(env.n_steps):
+        obs, _, _, _, _, info = env.step(downshift_policy(obs[None], None)[0])
+        fuel += info["fuel_rate"] * env.cycle.dt
+        psi += [int(info["cost_tm"]), int(info["cost_omega"]), int(info["cost_soc"])]
+        socs.append(info["soc"])
+    assert traj.fuel_kg[0] == pytest.approx(fuel, rel=1e-12)
+    assert [traj.psi_tm[0], traj.psi_omega[0], traj.psi_soc[0]] == psi.tolist()
+    assert traj.psi_omega[0] > 0  # the oracle case does violate: first gear at 10 m/s is 449 rad/s
+    assert traj.psi[0] == psi.sum()
+    np.testing.assert_allclose(traj.soc[0], socs, rtol=0, atol=1e-15)
+    assert traj.soc.shape == (1, env.n_steps + 1) and traj.steps["t_e"].shape == (1, env.n_steps)
+    for key in ("t_w", "t_e", "t_m", "t_b", "omega", "omega_e", "gear", "clutch", "fuel_rate", "soc",
+                "cost_omega", "cost_tm", "cost_soc"):
+        assert key in traj.steps
+
+
+@pytest.mark.parametrize("make", [lambda: linear_policy, baselines.RuleBased, baselines.ECMS])
+def test_rollout_batch_equals_separate_rollouts(make):
+    soc0s = [0.45, 0.6, 0.75]
+    batch = ev.rollout(make(), "tiny", soc0s, time_policy=False)
+    for i, s in enumerate(soc0s):
+        one = ev.rollout(make(), "tiny", s, time_policy=False)
+        for key in ("gear", "clutch", "shift"):
+            np.testing.assert_array_equal(batch.steps[key][i], one.steps[key][0])
+        for key in ("t_e", "t_m", "fuel_rate", "soc"):
+            np.testing.assert_allclose(batch.steps[key][i], one.steps[key][0], rtol=1e-12, atol=1e-12)
+        assert batch.fuel_kg[i] == pytest.approx(one.fuel_kg[0], rel=1e-12)
+        assert batch.psi[i] == one.psi[0]
+
+
+def test_rollout_times_single_observations():
+    sizes = []
+
+    def recording(obs, env):
+        sizes.append(len(obs))
+        return linear_policy(obs, env)
+
+    traj = ev.rollout(recording, "tiny", [0.5, 0.6, 0.7])
+    n_steps = traj.steps["t_e"].shape[1]
+    assert sizes.count(3) == n_steps and sizes.count(1) == n_steps  # the batch and its one-env timing copy
+    assert traj.step_ms.shape == (n_steps,) and np.all(traj.step_ms > 0)
+    assert traj.exec_ms_per_step == pytest.approx(float(np.median(traj.step_ms)))
+    untimed = ev.rollout(linear_policy, "tiny", 0.6, time_policy=False)
+    assert np.isnan(untimed.exec_ms_per_step)
+
+
+def test_rollout_rejects_bad_input():
+    with pytest.raises(ValueError, match="soc0"):
+        ev.rollout(linear_policy, "tiny", [0.5, 1.5])
+    with pytest.raises(ValueError, match="unknown cycle"):
+        ev.rollout(linear_policy, "no_such_cycle", 0.6)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# SOC correction
+# ---------------------------------------------------------------------------------------------------------
+
+def test_correction_soc0s_are_strictly_inside_each_side():
+    s = ev.correction_soc0s(P)
+    np.testing.assert_allclose(s, [0.6, 0.65, 0.70, 0.75, 0.55, 0.50, 0.45], atol=1e-12)
+    assert np.all((s[1:4] > 0.6) & (s[1:4] < P.soc_max)) and np.all((s[4:] > P.soc_min) & (s[4:] < 0.6))
+
+
+def test_soc_correction_recovers_a_known_line():
+    rng = np.random.default_rng(0)
+    soc_initial = ev.correction_soc0s(P)
+    soc_final = 0.62 + rng.normal(0.0, 0.01, 7)
+    k_true, b_true = 0.45, 0.71  # [kg per unit SOC], [kg]
+    fuel = k_true * (soc_final - soc_initial) + b_true
+    corr = ev.soc_correction(soc_initial, soc_final, fuel, soc_ref=0.5858)
+    assert corr.k_eq == pytest.approx(k_true, rel=1e-9) and corr.intercept == pytest.approx(b_true, rel=1e-9)
+    assert corr.r2 == pytest.approx(1.0, abs=1e-12)
+    assert corr.fuel_e == pytest.approx(fuel[0] + k_true * (0.5858 - soc_final[0]), rel=1e-12)
+    # with scatter the slope is the closed-form least-squares slope cov(x, y) / var(x)
+    noisy = fuel + rng.normal(0.0, 0.002, 7)
+    corr = ev.soc_correction(soc_initial, soc_final, noisy, soc_ref=0.5858)
+    x = soc_final - soc_initial
+    slope = np.sum((x - x.mean()) * (noisy - noisy.mean())) / np.sum((x - x.mean()) ** 2)
+    assert corr.k_eq == pytest.approx(slope, rel=1e-9)
+    np.testing.assert_allclose(corr.line(x), slope * x + (noisy.mean() - slope * x.mean()), rtol=1e-9)
+
+
+def test_soc_correction_reproduces_paper_table3_pasac_lag_seed0():
+    # Table 3: SOC_o 0.6394, Fuel_o 0.7526 kg -> Fuel_e 0.7292 kg at DP's SOC 0.5858
+    k_eq = (0.7526 - 0.7292) / (0.6394 - 0.5858)  # 0.437 kg per unit SOC
+    soc_initial = ev.correction_soc0s(P)
+    soc_final = np.array([0.6394, 0.66, 0.68, 0.70, 0.62, 0.61, 0.60])
+    fuel = 0.7526 + k_eq * ((soc_final - soc_initial) - (0.6394 - 0.6))
+    corr = ev.soc_correction(soc_initial, soc_final, fuel, soc_ref=0.5858)
+    assert corr.k_eq == pytest.approx(0.4366, abs=1e-3)
+    assert corr.fuel_e == pytest.approx(0.7292, abs=1e-4)
+    assert corr.soc_o == 0.6394 and corr.fuel_o == 0.7526 and corr.soc_e == 0.5858
+
+
+def test_soc_correction_rejects_bad_input():
+    with pytest.raises(ValueError, match="equal 1-D shapes"):
+        ev.soc_correction([0.6, 0.7], [0.6], [0.7, 0.8], 0.58)
+    with pytest.raises(ValueError, match="different dSOC"):
+        ev.soc_correction([0.6, 0.7], [0.61, 0.71], [0.7, 0.8], 0.58)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# evaluate and CLI
+# ---------------------------------------------------------------------------------------------------------
+
+def test_evaluate_row_is_consistent():
+    dp_result = SimpleNamespace(fuel_kg=0.05, soc_final=0.59)
+    row, traj = ev.evaluate(baselines.RuleBased(), "tiny", dp_result, algo="rule", seed=None,
+                            return_trajectory=True)
+    assert {"cycle", "algo", "seed", "soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "violations",
+            "exec_ms_per_step", "k_eq_kg_per_soc"} <= set(row)
+    assert set(row["violations"]) == {"tm", "omega", "soc"}
+    assert row["soc_o"] == traj.soc_final[0] and row["fuel_o_kg"] == traj.fuel_kg[0]
+    assert row["soc_e"] == 0.59
+    assert row["fuel_e_kg"] == pytest.approx(row["fuel_o_kg"] + row["k_eq_kg_per_soc"] * (0.59 - row["soc_o"]))
+    assert row["gap"] == pytest.approx(row["fuel_e_kg"] / 0.05 - 1.0)
+    np.testing.assert_allclose(row["fit_soc0"], ev.correction_soc0s(P))
+    assert row["exec_ms_per_step"] > 0
+    json.dumps(row)  # the CLI prints it: plain types only
+
+
+def test_cli_errors_are_clear(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        ev.main(["--baseline", "rule", "--cycle", "no_such_cycle"])
+    assert "unknown cycle" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        ev.main(["--baseline", "rule", "--cycle", "tiny", "--results-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert "dp_tiny.npz not found" in err and "dp.py" in err
+    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
+    with pytest.raises(SystemExit):
+        ev.main(["--checkpoint", str(tmp_path / "missing.pt"), "--cycle", "tiny", "--results-dir", str(tmp_path)])
+    assert "missing.pt: file not found" in capsys.readouterr().err
+
+
+def test_cli_prints_the_row_as_json(tmp_path, capsys):
+    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
+    ev.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json"])
+    row = json.loads(capsys.readouterr().out)
+    assert row["algo"] == "ecms" and row["cycle"] == "tiny"
+    assert row["fuel_e_kg"] > 0 and row["violations"] == {"tm": 0, "omega": 0, "soc": 0}
