@@ -114,7 +114,7 @@ def read_csv(path: str | Path, name: str | None = None) -> Cycle:
 
 
 def synthetic(n_repeat: int = 1) -> Cycle:
-    """A tiny 41-sample cycle for tests: accelerate to 36 km/h, cruise, brake to a stop, idle."""
+    """A tiny 42-sample cycle for tests: accelerate to 36 km/h, cruise, brake to a stop, idle (41 intervals)."""
     ramp_up = np.linspace(0.0, 10.0, 11)  # [m/s], 1 m/s^2
     cruise = np.full(10, 10.0)
     ramp_down = np.linspace(10.0, 0.0, 11)[1:]

@@ -166,8 +166,9 @@ class HEVParams:
 
 def _interp2(x: np.ndarray, y: np.ndarray, xs: np.ndarray, ys: np.ndarray, table: np.ndarray) -> np.ndarray:
     """Bilinear interpolation of ``table[i, j]`` at (x along xs, y along ys); xs, ys regular grids."""
-    fx = np.clip((x - xs[0]) / (xs[1] - xs[0]), 0.0, len(xs) - 1.0)
-    fy = np.clip((y - ys[0]) / (ys[1] - ys[0]), 0.0, len(ys) - 1.0)
+    # np.minimum(np.maximum()) rather than np.clip: the same result, less overhead on small arrays
+    fx = np.minimum(np.maximum((x - xs[0]) / (xs[1] - xs[0]), 0.0), len(xs) - 1.0)
+    fy = np.minimum(np.maximum((y - ys[0]) / (ys[1] - ys[0]), 0.0), len(ys) - 1.0)
     ix = np.minimum(fx.astype(np.intp), len(xs) - 2)
     iy = np.minimum(fy.astype(np.intp), len(ys) - 2)
     wx = fx - ix
@@ -376,8 +377,8 @@ def decode_action(p: HEVParams, action: np.ndarray, gear: np.ndarray, v: np.ndar
     k = np.argmax(action[..., :N_DISCRETE], axis=-1)
     shift = SHIFTS[k]
     clutch = CLUTCHES[k]
-    new_gear = np.clip(gear + shift, 0, N_GEARS - 1)
-    u = np.clip(action[..., N_DISCRETE], -1.0, 1.0)
+    new_gear = np.minimum(np.maximum(gear + shift, 0), N_GEARS - 1)
+    u = np.minimum(np.maximum(action[..., N_DISCRETE], -1.0), 1.0)
     t_e = 0.5 * (u + 1.0) * max_driving_torque(p, engine_speed(p, v, new_gear, clutch))
     return new_gear, clutch, shift, t_e
 
@@ -524,10 +525,11 @@ class HEVVecEnv:
         self._needs_reset = False
         return self._obs()
 
-    def step(self, action: np.ndarray):
+    def step(self, action: np.ndarray, _checked: bool = False):
         if self._needs_reset:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
-        action = check_action(action, (self.num_envs,))
+        if not _checked:
+            action = check_action(action, (self.num_envs,))
         p, c, cfg = self.params, self.cursor, self.config
         j = self.idx
         v, a = c.v[j], c.a[j]
@@ -543,7 +545,9 @@ class HEVVecEnv:
         reward = -d.fuel_rate * cfg.reward_scale  # Eq. (36), scaled
         cost = res.cost  # Eq. (37)
         # the physical state stays bounded; a SOC outside [0, 1] would leave the battery map
-        self.soc = np.clip(res.soc_next, 0.0, 1.0)
+        # our choice: SOC is held in [0, 1] (the battery map's range); leaving [SOC_min, SOC_max] is already a
+        # violation, and at the physical bounds the energy balance of the pack no longer holds
+        self.soc = np.minimum(np.maximum(res.soc_next, 0.0), 1.0)
         self.gear, self.clutch = gear, clutch
         self.t += 1
         self.idx = (self.start + self.t) % c.n_steps
@@ -575,7 +579,7 @@ class HEVEnv:
 
     def step(self, action: np.ndarray):
         action = check_action(action, ())
-        obs, reward, cost, term, trunc, info = self._vec.step(action[None])
+        obs, reward, cost, term, trunc, info = self._vec.step(action[None], _checked=True)
         return (obs[0], float(reward[0]), float(cost[0]), bool(term[0]), bool(trunc[0]),
                 {k: v[0] for k, v in info.items()})
 

@@ -1,0 +1,139 @@
+"""Training throughput: the project's loop (pasac_lag.train) against a straightforward reference loop.
+
+The reference is what a first implementation of Alg. 1 looks like: one scalar environment, separate nn.Sequential
+critics Q_w1, Q_w2, Q_phi with their own targets and Adam optimizers, one gradient update per env step.
+Both run in this process, one torch thread, repeated; medians are reported.
+
+    python benchmarks/bench_train.py --json
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+
+import hev_model as hm  # noqa: E402
+import pasac_lag as pl  # noqa: E402
+
+
+def mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                         nn.Linear(hidden, n_out))
+
+
+def reference_loop(n_steps: int, args: pl.Args) -> float:
+    """Alg. 1 written plainly: 1 env, separate critics, 1 update per env step. Returns env steps per second."""
+    torch.manual_seed(args.seed)
+    gen = torch.Generator().manual_seed(args.seed)
+    hidden = args.resolved_hidden()
+    actor = pl.Actor(hm.OBS_DIM, hm.ACTION_DIM, hidden, args.obs_offset, args.obs_scale)
+    critics = [mlp(hm.OBS_DIM + hm.ACTION_DIM, hidden, 1) for _ in range(3)]
+    targets = [copy.deepcopy(c) for c in critics]
+    opts = [torch.optim.Adam(c.parameters(), lr=args.lr) for c in critics]
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.lr)
+    lam, alpha = 0.0, args.alpha_init
+    env = hm.HEVEnv(hm.EnvConfig(cycle=args.cycle))
+    obs, _ = env.reset(seed=args.seed)
+    buf = pl.Replay(100_000)
+    rng = np.random.default_rng(args.seed)
+    warm = args.batch_size * 4
+    for _ in range(warm):  # fill the buffer first (not timed)
+        a = rng.uniform(-1, 1, hm.ACTION_DIM)
+        nxt, r, c, _, trunc, _ = env.step(a)
+        buf.add(obs=obs[None], act=a[None], rew=np.array([r]), cost=np.array([c]), obs_next=nxt[None])
+        obs = env.reset()[0] if trunc else nxt
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        with torch.no_grad():
+            a_t, _ = actor.sample(torch.as_tensor(obs[None], dtype=torch.float32), gen)
+        a = a_t[0].numpy().astype(float)
+        nxt, r, c, _, trunc, _ = env.step(a)
+        buf.add(obs=obs[None], act=a[None], rew=np.array([r]), cost=np.array([c]), obs_next=nxt[None])
+        obs = env.reset()[0] if trunc else nxt
+        s, act, rew, cost, s2 = buf.sample(args.batch_size, gen)
+        x = torch.cat([actor.normalize(s), act], -1)
+        with torch.no_grad():
+            a2, logp2 = actor.sample(s2, gen)
+            x2 = torch.cat([actor.normalize(s2), a2], -1)
+            y = rew + args.gamma * (torch.min(targets[0](x2), targets[1](x2)).squeeze(-1) - alpha * logp2)
+            yc = cost + args.gamma * targets[2](x2).squeeze(-1)
+        for critic, opt, tgt in zip(critics, opts, (y, y, yc)):
+            loss = ((critic(x).squeeze(-1) - tgt) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        a_new, logp = actor.sample(s, gen)
+        xn = torch.cat([actor.normalize(s), a_new], -1)
+        obj = torch.min(critics[0](xn), critics[1](xn)).squeeze(-1) - alpha * logp
+        obj = obj - lam * (critics[2](xn).squeeze(-1) - args.cost_limit)
+        actor_opt.zero_grad()
+        (-obj.mean() / (1 + lam)).backward()
+        actor_opt.step()
+        with torch.no_grad():
+            for critic, tgt in zip(critics, targets):
+                for w, wt in zip(critic.parameters(), tgt.parameters()):
+                    wt.mul_(1 - args.tau).add_(args.tau * w)
+            qc = float(critics[2](x).mean())
+        lam = max(0.0, lam - args.lam_lr * (args.cost_limit - qc))
+    return n_steps / (time.perf_counter() - t0)
+
+
+def project_loop(args: pl.Args) -> tuple[float, float]:
+    """One round of pasac_lag.train after a warm-up round. Returns (env steps / s, updates / s)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        args.run_dir = str(Path(tmp) / "run")
+        t0 = time.perf_counter()
+        rows = pl.train(args)["log"]
+        wall = time.perf_counter() - t0
+    first, last = rows[0], rows[-1]
+    # time only the rounds after the first (which holds the random warm-up)
+    t_learn = float(last["wall_s"]) - float(first["wall_s"])
+    steps = int(last["env_steps"]) - int(first["env_steps"])
+    updates = int(last["updates"]) - int(first["updates"])
+    assert t_learn > 0 and wall > 0
+    return steps / t_learn, updates / t_learn
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--reference-steps", type=int, default=500)
+    parser.add_argument("--num-envs", type=int, default=pl.Args.num_envs)
+    parser.add_argument("--updates-per-step", type=float, default=pl.Args.updates_per_step)
+    ns = parser.parse_args()
+    torch.set_num_threads(1)
+    env_rates, upd_rates, ref_rates = [], [], []
+    for rep in range(ns.repeats):
+        args = pl.Args(algo="pasac-lag", cycle="whvc", num_envs=ns.num_envs, updates_per_step=ns.updates_per_step,
+                       total_episodes=2 * ns.num_envs, learning_starts=0, progress=False, seed=rep,
+                       checkpoint_every=1000)
+        e, u = project_loop(args)
+        env_rates.append(e)
+        upd_rates.append(u)
+        ref_rates.append(reference_loop(ns.reference_steps, pl.Args(algo="pasac-lag", seed=rep)))
+    out = {
+        "env_steps_per_s": round(statistics.median(env_rates), 1),
+        "updates_per_s": round(statistics.median(upd_rates), 1),
+        "reference_env_steps_per_s": round(statistics.median(ref_rates), 1),
+        "ratio": round(statistics.median(env_rates) / statistics.median(ref_rates), 2),
+        "update_speed_ratio": round(statistics.median(upd_rates) / statistics.median(ref_rates), 2),
+        "num_envs": ns.num_envs, "updates_per_step": ns.updates_per_step,
+    }
+    print(json.dumps(out) if ns.json else json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
