@@ -1,0 +1,267 @@
+"""Tests of dp.py: the DP against independent oracles on tiny problems, and its trajectory against the env.
+
+Which comparisons are exact, and why:
+- ``test_backward_equals_loop_oracle``: a plain-loop Bellman recursion (one scalar ``step_physics`` call per
+  node, previous gear, shift and input; inf for infeasible; its own interpolation rule) has the same grid
+  semantics as ``dp.backward``, so the cost-to-go tables must agree to rounding, infeasible nodes included.
+- ``test_dp_equals_exhaustive_search_loose_end``: exhaustive enumeration of every input sequence on the
+  continuous SOC is the exact optimum of the discretised-input problem. The stage cost (fuel) does not depend
+  on SOC, so where no SOC constraint binds the true cost-to-go is constant in SOC and linear interpolation of
+  it is exact: DP must equal the enumeration.
+- ``test_dp_never_below_exhaustive_search``: with a binding final-SOC constraint the cost-to-go is a step
+  function of SOC that interpolation smears over one grid cell, so DP may lose a little, never gain: its
+  trajectory is one of the enumerated feasible sequences (exhaustive <= DP).
+"""
+import json
+import math
+
+import numpy as np
+import pytest
+
+import cycles
+import dp
+import hev_model as hm
+
+P = hm.HEVParams()
+
+
+def _slice(first: int, n_steps: int) -> cycles.Cycle:
+    """Intervals first .. first + n_steps - 1 of the 'tiny' cycle as a cycle of its own."""
+    c = cycles.load("tiny")
+    sl = slice(first, first + n_steps + 1)
+    return cycles.Cycle("slice", c.time[: n_steps + 1], c.speed[sl], c.accel[sl])
+
+
+# ------------------------------------------------------------------------------------------------------------
+# oracles
+# ------------------------------------------------------------------------------------------------------------
+
+def _loop_oracle(p, cycle, te_step, n_soc, soc_final):
+    """J[k, g_prev, i] by explicit loops over nodes, previous gear, shift and input; inf = infeasible."""
+    cur = hm.Cursor(cycle)
+    t_e, clutch = dp.input_grid(p, te_step)
+    grid = np.linspace(p.soc_min, p.soc_max, n_soc)
+    n = cur.n_steps
+    j = np.full((n + 1, 6, n_soc), math.inf)
+    j[n][:, grid >= soc_final] = 0.0
+
+    def interp(row, soc):  # row: J_{k+1}(., g) on the grid
+        x = (soc - grid[0]) / (grid[1] - grid[0])
+        i = min(int(math.floor(x + 1e-9)), n_soc - 1)  # a point within 1e-9 cells of a node is on it
+        w = x - i
+        if abs(w) < 1e-9:
+            return row[i]
+        if i + 1 >= n_soc or math.isinf(row[i]) or math.isinf(row[i + 1]):
+            return math.inf
+        return row[i] + w * (row[i + 1] - row[i])
+
+    for k in range(n - 1, -1, -1):
+        for g_prev in range(6):
+            for i, soc in enumerate(grid):
+                best = math.inf
+                for shift in (-1, 0, 1):
+                    g = min(max(g_prev + shift, 0), 5)
+                    for u in range(len(t_e)):
+                        r = hm.step_physics(p, cur.v[k], cur.a[k], np.array(g), np.array(clutch[u]),
+                                            np.array(t_e[u]), np.array(soc), cur.dt)
+                        if float(r.cost) > 0 or bool(r.drive.viol_te):
+                            continue
+                        soc_next = float(r.soc_next)
+                        if k == n - 1:
+                            ctg = 0.0 if soc_next >= soc_final else math.inf
+                        else:
+                            ctg = interp(j[k + 1, g], soc_next)
+                        best = min(best, float(r.drive.fuel_rate) * cur.dt + ctg)
+                j[k, g_prev, i] = best
+    return j
+
+
+def _exhaustive(p, cycle, te_step, soc0, gear0, soc_final):
+    """Minimum fuel over every input sequence (3 shifts x U inputs per step) on the continuous SOC."""
+    cur = hm.Cursor(cycle)
+    t_e, clutch = dp.input_grid(p, te_step)
+    n_u = len(t_e)
+    soc, gear, fuel = np.array([soc0]), np.array([gear0]), np.zeros(1)
+    for k in range(cur.n_steps):
+        g = np.clip(gear[:, None, None] + np.array([-1, 0, 1])[None, :, None], 0, 5)
+        g = np.broadcast_to(g, (len(soc), 3, n_u))
+        u = np.broadcast_to(np.arange(n_u), g.shape)
+        r = hm.step_physics(p, cur.v[k], cur.a[k], g, clutch[u], t_e[u], soc[:, None, None], cur.dt)
+        ok = (r.cost == 0) & ~r.drive.viol_te
+        fuel = (fuel[:, None, None] + r.drive.fuel_rate * cur.dt)[ok]
+        soc, gear = r.soc_next[ok], g[ok]
+    return float(np.min(np.where(soc >= soc_final, fuel, np.inf)))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# DP against the oracles
+# ------------------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("first, soc_final", [(0, 0.6), (17, 0.6)])
+def test_backward_equals_loop_oracle(first, soc_final):
+    # a narrow SOC window so that the steps cross grid cells and the window and final bound bind:
+    # first = 0 accelerates from rest (the final bound binds), first = 17 cruises and brakes (regeneration
+    # runs into soc_max)
+    p = hm.HEVParams(soc_min=0.595, soc_max=0.605)
+    cycle = _slice(first, 5)
+    args = dp.DPArgs(n_soc=11, te_step=100.0, soc0=0.6, soc_final_min=soc_final)
+    j_dp = dp.backward(dp.stage_tables(p, cycle, args.te_step), args, p)
+    j_dp = np.where(j_dp >= dp.INFEASIBLE, np.inf, j_dp)
+    j_ref = _loop_oracle(p, cycle, args.te_step, args.n_soc, soc_final)
+    assert np.array_equal(np.isinf(j_dp), np.isinf(j_ref))
+    finite = np.isfinite(j_ref)
+    assert finite[0].any() and (~finite[0]).any()  # both feasible and infeasible start states occur
+    np.testing.assert_allclose(j_dp[finite], j_ref[finite], rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("first, n_steps", [(0, 4), (8, 4), (18, 4)])
+def test_dp_equals_exhaustive_search_loose_end(first, n_steps):
+    cycle = _slice(first, n_steps)
+    gear0 = int(hm.initial_gear(P, hm.Cursor(cycle).v[:1])[0])  # moving starts need a higher gear
+    args = dp.DPArgs(n_soc=50, te_step=100.0, gear0=gear0, soc_final_min=P.soc_min)
+    best = _exhaustive(P, cycle, args.te_step, args.soc0, args.gear0, P.soc_min)
+    tables = dp.stage_tables(P, cycle, args.te_step)
+    pol = dp.forward(tables, dp.backward(tables, args, P), args, P)
+    fuel = float(np.sum(tables.fuel[np.arange(n_steps), pol.gear, pol.u]))
+    assert fuel == pytest.approx(best, rel=1e-12)
+
+
+def test_dp_never_below_exhaustive_search():
+    cycle = _slice(0, 4)
+    for soc_final in (0.6, 0.5995):
+        args = dp.DPArgs(n_soc=400, te_step=100.0, soc_final_min=soc_final)
+        best = _exhaustive(P, cycle, args.te_step, args.soc0, args.gear0, soc_final)
+        tables = dp.stage_tables(P, cycle, args.te_step)
+        pol = dp.forward(tables, dp.backward(tables, args, P), args, P)
+        fuel = float(np.sum(tables.fuel[np.arange(4), pol.gear, pol.u]))
+        assert pol.soc[-1] >= soc_final
+        assert best <= fuel + 1e-15
+        assert fuel <= 1.2 * best  # a coarse torque grid makes big steps in J; still within one step's fuel
+
+
+def test_dp_beats_random_feasible_sequences():
+    # random policies that pick, at every step, uniformly among the inputs that are feasible at their SOC
+    args = dp.DPArgs(cycle="tiny", charge_sustaining=True)
+    res = dp.solve(args, P)
+    tables = dp.stage_tables(P, "tiny", args.te_step)
+    rng = np.random.default_rng(0)
+    n_env = 300
+    env = hm.HEVVecEnv(n_env, hm.EnvConfig(cycle="tiny", random_reset=False), P)
+    env.reset(options={"soc0": args.soc0, "start": 0})
+    fuel = np.zeros(n_env)
+    viol = np.zeros(n_env, dtype=bool)
+    for k in range(tables.n_steps):
+        soc, gear = env.soc, env.gear
+        new_gear = np.clip(gear[:, None] + np.array([-1, 0, 1]), 0, 5)  # (N, 3)
+        pb = tables.p_batt[k][new_gear]  # (N, 3, U)
+        soc_next, _, over = hm.battery(P, soc[:, None, None], pb, tables.dt)
+        ok = tables.feasible[k][new_gear] & ~over & (soc_next >= P.soc_min) & (soc_next <= P.soc_max)
+        ok = ok.reshape(n_env, -1)
+        scores = np.where(ok, rng.random(ok.shape), -1.0)
+        pick = np.argmax(scores, axis=1)
+        s, u = np.divmod(pick, len(tables.t_e))
+        omega_e = hm.engine_speed(P, tables.v[k], new_gear[np.arange(n_env), s], tables.clutch[u])
+        action = hm.encode_action(P, s - 1, tables.clutch[u], tables.t_e[u] / hm.max_driving_torque(P, omega_e))
+        _, _, cost, _, _, info = env.step(action)
+        fuel += info["fuel_rate"] * tables.dt
+        viol |= cost > 0
+    keep = ~viol & (info["soc"] >= args.soc0)
+    assert keep.sum() >= 50
+    assert res.fuel_kg <= fuel[keep].min()
+    assert res.soc_final >= args.soc0
+
+
+# ------------------------------------------------------------------------------------------------------------
+# trajectory, replay, results
+# ------------------------------------------------------------------------------------------------------------
+
+def test_replay_through_env_agrees():
+    res = dp.solve(dp.DPArgs(cycle="whvc", n_steps=240), P)
+    check = dp.replay(res, P)
+    assert check["violations"] == 0
+    assert check["fuel_kg"] == pytest.approx(res.fuel_kg, rel=5e-3)
+    assert abs(check["fuel_kg"] - res.fuel_kg) < 1e-9  # same physics: far tighter than the 0.5 % asked
+    assert check["max_soc_error"] < 1e-9
+    assert res.soc_final >= dp.PAPER_SOC_FINAL
+    assert res.value_kg == pytest.approx(res.fuel_kg, rel=1e-2)  # interpolated estimate vs trajectory
+
+
+def test_paper_eq29_replay_and_trajectory_fields():
+    p = hm.HEVParams(loss_on_regen=False)
+    res = dp.solve(dp.DPArgs(cycle="tiny", n_soc=200), p)
+    k = len(res.gear)
+    assert res.soc.shape == (k + 1,) and res.soc[0] == 0.6
+    assert set(np.unique(res.gear)) <= set(range(1, 7)) and set(np.unique(res.shift)) <= {-1, 0, 1}
+    assert np.all(np.abs(np.diff(np.concatenate([[1], res.gear]))) <= 1)
+    assert np.all(res.t_e[res.clutch == 0] == 0.0)
+    assert res.fuel_kg == pytest.approx(float(np.sum(res.fuel_rate)), rel=1e-12)
+    with pytest.raises(ValueError, match="loss_on_regen"):
+        dp.replay(res, P)
+    check = dp.replay(res, p)
+    assert check["violations"] == 0 and abs(check["fuel_kg"] - res.fuel_kg) < 1e-9
+
+
+def test_save_load_roundtrip(tmp_path):
+    res = dp.solve(dp.DPArgs(cycle="tiny", n_soc=100, te_step=25.0), P)
+    path = tmp_path / "dp_tiny.npz"
+    res.save(path)
+    back = dp.DPResult.load(path)
+    for name in ("soc", "gear", "clutch", "shift", "t_e", "t_m", "t_b", "fuel_rate"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(res, name))
+    assert back.fuel_kg == res.fuel_kg and back.cycle == "tiny" and back.n_soc == 100 and back.te_step == 25.0
+    assert back.args == res.args
+    with pytest.raises(FileNotFoundError, match="no such DP result"):
+        dp.DPResult.load(tmp_path / "missing.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="missing arrays"):
+        dp.DPResult.load(tmp_path / "other.npz")
+
+
+def test_shipped_results_replay_on_current_physics():
+    # results/dp_whvc.npz must still be the optimum of today's hev_model: replaying it must give its fuel
+    from pathlib import Path
+    root = Path(dp.__file__).resolve().parent / "results"
+    res = dp.DPResult.load(root / "dp_whvc.npz")
+    assert res.n_soc == 400 and res.te_step == 5.0 and len(res.gear) == 900
+    check = dp.replay(res, hm.HEVParams(loss_on_regen=res.loss_on_regen))
+    assert check["violations"] == 0 and abs(check["fuel_kg"] - res.fuel_kg) < 1e-9
+    summary = json.loads((root / "dp_summary.json").read_text())
+    assert summary["cycles"]["whvc"]["loss_on_regen"]["fuel_kg"] == pytest.approx(res.fuel_kg, abs=1e-6)
+
+
+def test_stage_tables_layout():
+    t = dp.stage_tables(P, "tiny", 5.0)
+    c = cycles.load("tiny")
+    assert t.fuel.shape == t.p_batt.shape == t.feasible.shape == (c.n_steps, 6, 117)
+    assert t.clutch[0] == 0 and np.all(t.clutch[1:] == 1) and t.t_e[0] == 0.0 and t.t_e[-1] == 575.0
+    np.testing.assert_allclose(np.diff(t.t_e[1:]), 5.0)
+    k, g, u = 5, 1, 40
+    d = hm.drivetrain(P, hm.Cursor(c).v[k], c.accel[k], np.array(g), np.array(1), np.array(t.t_e[u]))
+    assert t.fuel[k, g, u] == d.fuel_rate * c.dt and t.p_batt[k, g, u] == d.p_batt
+    assert t.feasible[k, g, u] == (not (d.viol_omega or d.viol_tm or d.viol_te))
+    assert not t.feasible.all() and t.feasible.any(axis=(1, 2)).all()
+
+
+def test_initial_gear_matches_env():
+    assert dp.DPArgs().gear0 == int(hm.initial_gear(P, np.asarray(0.0)))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("n_soc", 1, "n_soc"), ("te_step", 0.0, "te_step"), ("te_step", float("nan"), "te_step"),
+    ("soc0", 0.9, "soc0"), ("gear0", 6, "gear0"), ("soc_final_min", 0.3, "soc_final_min"),
+    ("n_steps", 0, "n_steps"), ("n_steps", 10_000, "n_steps"),
+])
+def test_bad_arguments_raise(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        dp.solve(dp.DPArgs(**{"cycle": "tiny", field: value}), P)
+
+
+def test_unknown_cycle_raises():
+    with pytest.raises(cycles.CycleError, match="unknown cycle"):
+        dp.solve(dp.DPArgs(cycle="nope"), P)
+
+
+def test_infeasible_final_constraint_raises():
+    # 0.8 cannot be reached from 0.6 in 5 s: the forward pass must say so, not return a violating trajectory
+    with pytest.raises(RuntimeError, match="no input keeps the problem feasible"):
+        dp.solve(dp.DPArgs(cycle="tiny", n_steps=5, soc_final_min=0.8), P)
