@@ -74,11 +74,11 @@ class Args:
     """Training cycle (Sec. 5.1: WHVC urban)."""
     seed: int = 0
     """Seed of torch, the replay sampler and the environments (Sec. 5.2: seeds 0, 1, 2)."""
-    total_episodes: int = 480
-    """Training episodes of one cycle length each (paper: 3000; our choice: fewer, see README for why)."""
+    total_episodes: int = 2000
+    """Training episodes of one cycle length each (paper: 3000; our choice: 2000, to fit ~25 min on this CPU)."""
     num_envs: int = 16
     """Parallel environments in lockstep (our choice, by measurement: benchmarks/bench_train.py)."""
-    updates_per_step: float = 1.0
+    updates_per_step: float = 2.0
     """Gradient steps per vectorized env step, i.e. per num_envs transitions (our choice, by measurement)."""
     batch_size: int = 256
     """Minibatch size B (our choice: SAC default)."""
@@ -86,6 +86,9 @@ class Args:
     """Hidden units of both layers; 0 = the paper's size (Sec. 5.1: 64 for PASAC-Lag, 128 for PASAC)."""
     lr: float = 3e-4
     """Adam learning rate of actor and critics (Sec. 5.1)."""
+    lr_final_frac: float = 0.1
+    """Our choice: actor and critic learning rates decay linearly to lr * lr_final_frac over the run, so the
+    final policy is a settled one rather than a snapshot of a late oscillation."""
     gamma: float = 0.99
     """Discount factor (our choice: horizon ~100 s, longer than a full battery swing of the SOC window)."""
     tau: float = 0.005
@@ -133,6 +136,8 @@ class Args:
         for name in ("total_episodes", "num_envs", "batch_size", "buffer_size", "checkpoint_every", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.lr_final_frac <= 1.0:
+            raise ValueError(f"lr_final_frac: must lie in (0, 1], got {self.lr_final_frac}")
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma: must lie in (0, 1), got {self.gamma}")
         if self.updates_per_step <= 0:
@@ -410,12 +415,13 @@ def evaluate_greedy(actor: Actor, cycle: str, params: hm.HEVParams, soc0: float 
             "psi_omega": int(psi[1]), "psi_soc": int(psi[2])}
 
 
-def train(args: Args, resume: bool = False) -> dict:
+def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> dict:
     """Train PASAC-Lag (Alg. 1) or PASAC and return {"log": rows, "checkpoint": path, "policy": path}.
 
     Writes ``<run_dir>/log.csv`` (one row per episode), ``<run_dir>/state.pt`` (resumable, every
     ``checkpoint_every`` rounds) and ``<run_dir>/policy.pt`` (the final actor for ``load_policy``).
     A run folder that already holds a log is never overwritten: pass ``resume=True`` or a new ``run_dir``.
+    ``max_rounds`` stops this call after that many rounds (checkpointed, resumable) as an interruption would.
     """
     args.validate()
     torch.set_num_threads(args.threads)
@@ -466,7 +472,12 @@ def train(args: Args, resume: bool = False) -> dict:
         obs = env.restore({k: v.numpy() for k, v in env_state.items()})
     else:
         obs, _ = env.reset(seed=args.seed * 1000)
-    for rnd in range(start_round, rounds):
+    end_round = rounds if max_rounds is None else min(rounds, start_round + max_rounds)
+    for rnd in range(start_round, end_round):
+        lr = args.lr * (1.0 - (1.0 - args.lr_final_frac) * rnd / max(rounds - 1, 1))
+        for opt in (agent.actor_opt, agent.critic_opt):
+            for group in opt.param_groups:
+                group["lr"] = lr
         ep_ret = np.zeros(args.num_envs)
         ep_cost = np.zeros(args.num_envs)
         ep_fuel = np.zeros(args.num_envs)
@@ -524,7 +535,7 @@ def train(args: Args, resume: bool = False) -> dict:
                   f"cost {ep_cost.mean():.1f} lam {float(agent.lam):.3f} alpha {agent.alpha:.4f}"
                   f" | greedy fuel {ev['fuel_kg']:.4f} soc {ev['soc_final']:.3f} "
                   f"psi {ev['psi_tm']}/{ev['psi_omega']}/{ev['psi_soc']}", file=sys.stderr, flush=True)
-        if (rnd + 1) % args.checkpoint_every == 0 or rnd + 1 == rounds:
+        if (rnd + 1) % args.checkpoint_every == 0 or rnd + 1 == end_round:
             _save_atomic({
                 "args": asdict(args), "agent": agent.state_dict(), "buffer": buffer.state_dict(),
                 "torch_gen": gen.get_state(), "torch_rng": torch.get_rng_state(),
@@ -534,6 +545,8 @@ def train(args: Args, resume: bool = False) -> dict:
                 "round": rnd + 1, "env_steps": env_steps, "updates": updates,
                 "update_credit": update_credit, "wall_s": wall, "actor": agent.actor.state_dict(),
             }, state_path)
+    if end_round < rounds:
+        return {"log": rows, "checkpoint": str(state_path), "policy": None}
     export_policy(agent, args, policy_path, {"wall_s": round(time.perf_counter() - t0, 1), "env_steps": env_steps,
                                              "updates": updates})
     return {"log": rows, "checkpoint": str(state_path), "policy": str(policy_path)}

@@ -149,11 +149,10 @@ def test_same_seed_same_results(tmp_path):
 def test_resume_continues_exactly_and_never_overwrites(tmp_path):
     full = tiny_args(tmp_path / "full", total_episodes=32)
     pl.train(full)
-    part = tiny_args(tmp_path / "part", total_episodes=16)
-    pl.train(part)
+    part = tiny_args(tmp_path / "part", total_episodes=32)
+    assert pl.train(part, max_rounds=1)["policy"] is None  # interrupted after one of two rounds
     with pytest.raises(FileExistsError):
         pl.train(part)  # a run folder with a log is never overwritten
-    part.total_episodes = 32
     pl.train(part, resume=True)
     assert _rows(tmp_path / "part" / "run" / "log.csv") == _rows(tmp_path / "full" / "run" / "log.csv")
 
