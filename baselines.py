@@ -177,7 +177,7 @@ class RuleParams:
     """Thresholds of the rule-based electric-assist strategy (our choice throughout: no rule set in the paper).
 
     Hand-set from the maps; a look at 36 settings of (t_e_min, omega_up, omega_down, p_ev) on WHVC only moved
-    t_e_min from 175 to 100 Nm and omega_up from 190 to 160 rad/s (WHVC gap to DP 7.5 % -> 5.2 %).
+    t_e_min from 175 to 100 Nm and omega_up from 190 to 160 rad/s (WHVC gap to DP 8.4 % -> 5.2 %).
     """
 
     dt: float = 1.0
@@ -331,23 +331,27 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Real-time baselines: calibrate ECMS on WHVC.")
     sub = parser.add_subparsers(dest="cmd", required=True)
     cal = sub.add_parser("calibrate", help="grid search of ECMS (s0, k_p) on WHVC against DP")
+    cal.add_argument("--results-dir", default="results", help="folder holding dp_whvc.npz")
     cal.add_argument("--out", default="results/baselines_ecms_calibration.json", help="JSON written here")
     args = parser.parse_args(argv)
     import evaluation
 
     try:
-        dp_result = evaluation.load_dp("whvc")
+        dp_result = evaluation.load_dp("whvc", args.results_dir)
     except FileNotFoundError as exc:
         parser.error(str(exc))
     t0 = time.perf_counter()
     best, rows = calibrate_ecms(dp_result)
     for r in rows:
         print(f"s0={r['s0']:5.2f} k_p={r['k_p']:5.1f} SOC_o={r['soc_o']:.4f} Fuel_o={r['fuel_o_kg']:.4f} "
-              f"Fuel_e={r['fuel_e_kg']:.4f} gap={r['gap']:+.2%} psi={r['psi']} {'ok' if r['admissible'] else '-'}")
+              f"Fuel_e={r['fuel_e_kg']:.4f} gap={r['gap']:+.2%} psi(7 runs)={r['psi_all_runs']} "
+              f"max|SOC_f-target|={r['max_final_soc_error']:.4f} {'ok' if r['admissible'] else '-'}")
     print(f"best: s0={best.s0} k_p={best.k_p} ({time.perf_counter() - t0:.0f} s)")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"best": asdict(best), "grid": rows}, indent=2) + "\n")
+    record = {"best": asdict(best), "search": asdict(CalibrationGrid()),
+              "dp": {"fuel_kg": float(dp_result.fuel_kg), "soc_final": float(dp_result.soc_final)}, "grid": rows}
+    out.write_text(json.dumps(record, indent=2) + "\n")
 
 
 if __name__ == "__main__":
