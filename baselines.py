@@ -338,7 +338,7 @@ def main(argv: list[str] | None = None) -> None:
 
     try:
         dp_result = evaluation.load_dp("whvc", args.results_dir)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ValueError) as exc:
         parser.error(str(exc))
     t0 = time.perf_counter()
     best, rows = calibrate_ecms(dp_result)

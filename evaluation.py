@@ -255,14 +255,19 @@ def dp_path(cycle_name: str, results_dir: str | Path = RESULTS_DIR) -> Path:
 
 
 def load_dp(cycle_name: str, results_dir: str | Path = RESULTS_DIR):
-    """Load DP's result for ``cycle_name``; a missing file is a FileNotFoundError that says how to make it."""
+    """Load DP's result for ``cycle_name``. A missing file is a FileNotFoundError, an unreadable one a
+    ValueError; both say how to make it."""
     path = dp_path(cycle_name, results_dir)
     if not path.is_file():
         raise FileNotFoundError(f"DP result {path} not found: solve it first with `python dp.py --cycle "
                                 f"{cycle_name} --save {path}` (the gap to DP needs DP's fuel and final SOC)")
     import dp  # imported here: evaluating a policy needs dp only for its stored result
 
-    return dp.DPResult.load(path)
+    try:
+        return dp.DPResult.load(path)
+    except (ValueError, TypeError, KeyError, OSError) as exc:  # corrupt, or written by an older dp.py
+        raise ValueError(f"DP result {path} cannot be read ({type(exc).__name__}: {exc}); re-solve it with "
+                         f"`python dp.py --cycle {cycle_name} --save {path}`") from None
 
 
 def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=None,
@@ -351,7 +356,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--cycle: {exc}")
     try:
         dp_result = load_dp(args.cycle, args.results_dir)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ValueError) as exc:
         parser.error(str(exc))
     policy, algo, seed = _load_policy(args, parser)
     row = evaluate(policy, args.cycle, dp_result, algo=algo, seed=seed)

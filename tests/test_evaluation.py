@@ -164,6 +164,10 @@ def test_cli_errors_are_clear(tmp_path, capsys):
         ev.main(["--baseline", "rule", "--cycle", "tiny", "--results-dir", str(tmp_path)])
     err = capsys.readouterr().err
     assert "dp_tiny.npz not found" in err and "dp.py" in err
+    (tmp_path / "dp_tiny.npz").write_bytes(b"not an npz file")
+    with pytest.raises(SystemExit):
+        ev.main(["--baseline", "rule", "--cycle", "tiny", "--results-dir", str(tmp_path)])
+    assert "dp_tiny.npz cannot be read" in capsys.readouterr().err
     dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
     with pytest.raises(SystemExit):
         ev.main(["--checkpoint", str(tmp_path / "missing.pt"), "--cycle", "tiny", "--results-dir", str(tmp_path)])
