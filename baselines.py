@@ -24,20 +24,24 @@ omega -> omega [rad/s] shaft speed; T_e,d -> t_e [Nm]; T_m -> t_m [Nm]; SOC -> s
 
 Decisions (also listed in the README)
 -------------------------------------
-- ECMS weighs the battery's chemical power E * I_b, not its terminal power: E * I_b * dt / (Q_max E) is the
-  SOC change exactly, so s is a pure price of SOC and the battery's resistive loss is charged to the candidate
-  that causes it.
+- ECMS weighs the battery's chemical power E * I_b, not its terminal power: E * I_b * dt = -E * Q_max * dSOC
+  exactly (Eq. 31), so s prices the SOC change itself and the battery's resistive loss is charged to the
+  candidate that causes it.
 - Q_lhv = 42.5 MJ/kg, the diesel (C14.4H24.9) lower heating value of Ferguson & Kirkpatrick, *Internal
   Combustion Engines: Applied Thermosciences*, fuel property table. It only fixes the unit of s (the product
   s / Q_lhv is what is calibrated).
 - ECMS candidate set = DP's input grid for the three gears reachable in one step; infeasible candidates (DP's
   ``feasible`` False, battery over-power, or a SOC after the step outside [SOC_min, SOC_max]) are excluded; if
   none is left, the candidate with the fewest Eq. (37) violations (``hev_model.step_physics``), then the SOC
-  after the step closest to the window, then the lowest H is taken. Ties go to "no shift", then to the lower input index.
+  after the step closest to the window, then the lowest H is taken. Ties go to "no shift", then to the lower
+  input index.
 - ECMS computes DP's stage tables online for the interval about to be driven only, from the current demand
   (v0, a) of the observation (a one-interval cycle for ``dp.stage_tables``): causal, and the per-step execution
   time includes the candidate physics.
-- Calibration of (s0, k_p) on WHVC only (``calibrate_ecms``); the four generalization cycles stay unseen.
+- Calibration of (s0, k_p) on WHVC only (``calibrate_ecms``): 7 x 5 grid, admissible = no violation and every
+  one of the 7 correction runs ends within 0.03 of soc_target; least WHVC gap to DP wins. Result shipped as the
+  ``ECMSParams`` defaults (s0 = 1.9, k_p = 5; ``results/baselines_ecms_calibration.json``). The four
+  generalization cycles stay unseen.
 
 CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``python evaluation.py --baseline ecms``.
 """

@@ -63,7 +63,7 @@ class EvalConfig:
     soc0: float = 0.6
     """Nominal initial SOC SOC_0 [-] (Table 3 caption)."""
     n_side: int = 3
-    """Runs per side of SOC_0 for the correction (Sec. 5.3: three from [SOC_0, SOC_max], three from [SOC_min, SOC_0])."""
+    """Runs per side of SOC_0 for the correction (Sec. 5.3: three in [SOC_0, SOC_max], three in [SOC_min, SOC_0])."""
     fit_nominal: bool = True
     """Our choice: the nominal run is the seventh point of the least-squares fit (the paper fits "the data")."""
 
@@ -113,7 +113,7 @@ class Trajectory:
         return float(np.median(self.step_ms)) if self.step_ms.size else float("nan")
 
 
-def _check_soc0(soc0, params: hm.HEVParams) -> np.ndarray:
+def _check_soc0(soc0) -> np.ndarray:
     values = np.atleast_1d(np.asarray(soc0, dtype=float))
     if values.ndim != 1 or values.size == 0:
         raise ValueError(f"soc0: expected a float or a non-empty 1-D sequence, got shape {values.shape}")
@@ -133,7 +133,7 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
     """
     params = params or hm.HEVParams()
     cycles_mod.load(cycle_name)  # raises CycleError naming the valid cycles
-    soc0 = _check_soc0(soc0, params)
+    soc0 = _check_soc0(soc0)
     config = hm.EnvConfig(cycle=cycle_name, random_reset=False)
     env = hm.HEVVecEnv(len(soc0), config, params)
     obs, _ = env.reset(options={"soc0": soc0, "start": 0})
