@@ -617,8 +617,12 @@ def main(argv: list[str] | None = None) -> None:
     if ns.export:
         ckpt = load_checkpoint(result["policy"])
         ckpt["meta"]["command"] = "python pasac_lag.py " + " ".join(argv if argv is not None else sys.argv[1:])
-        Path(ns.export).parent.mkdir(parents=True, exist_ok=True)
-        _save_atomic(ckpt, Path(ns.export))
+        export = Path(ns.export)
+        export.parent.mkdir(parents=True, exist_ok=True)
+        _save_atomic(ckpt, export)
+        # the training log travels with the shipped policy: <name>_log.csv beside <name>.pt
+        log_copy = export.with_name(export.stem + "_log.csv")
+        log_copy.write_text((args.resolved_run_dir() / "log.csv").read_text())
     print(json.dumps({"policy": result["policy"], "episodes": len(result["log"]),
                       "final": result["log"][-1] if result["log"] else None}))
 
