@@ -74,8 +74,9 @@ class Args:
     """Training cycle (Sec. 5.1: WHVC urban)."""
     seed: int = 0
     """Seed of torch, the replay sampler and the environments (Sec. 5.2: seeds 0, 1, 2)."""
-    total_episodes: int = 2000
-    """Training episodes of one cycle length each (paper: 3000; our choice: 2000, to fit ~25 min on this CPU)."""
+    total_episodes: int = 1280
+    """Training episodes of one cycle length each (paper: 3000; our choice: 1280 = 80 rounds of 16, 144k
+    gradient steps, so that the six runs of Tables 3-4 train within one session on this 2-core CPU)."""
     num_envs: int = 16
     """Parallel environments in lockstep (our choice, by measurement: benchmarks/bench_train.py)."""
     updates_per_step: float = 2.0
