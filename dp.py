@@ -22,7 +22,7 @@ a state because a shift moves it by at most one step (Eq. 35: zeta in {down, non
 state is not, because no physics depends on it. Input at step k: (zeta_k, rho_k, T_e,k), giving the new gear
 g_k = clip(g_{k-1} + zeta_k, 0, 5) used during interval k. The Bellman recursion is
 
-    J_N(SOC, g)     = 0 if SOC >= SOC_final,min else +inf                       (final-SOC constraint)
+    J_N(SOC, g)     = 0 if SOC_final,min <= SOC <= SOC_max else +inf             (final-SOC constraint)
     Q_k(SOC, g)     = min_{rho, T_e} [ m_f(k, g, rho, T_e) * dt + J_{k+1}(SOC'(SOC, P_b(k, g, rho, T_e)), g) ]
     J_k(SOC, g_prev) = min_{g in {g_prev - 1, g_prev, g_prev + 1} and 0..5} Q_k(SOC, g)
 
@@ -30,12 +30,20 @@ with +inf for every (rho, T_e) that the environment would count as a violation (
 battery over-power, I(SOC) of SOC') or that exceeds T_e,max. Splitting the minimisation into Q_k (per new
 gear) and the 3-way min over the shift is exact and makes the shift cost nothing.
 
+J_k is stored on the SOC grid nodes and linearly interpolated in SOC. Plain interpolation next to an
+infeasible node must either call the whole cell infeasible (then the feasible region shrinks by up to one cell
+per stage: with 100 SOC points the start state of WHVC becomes "infeasible") or extrapolate (then plans run
+into dead ends). So, like the DPM toolbox the paper used (Sundstrom et al.), we also carry the boundary lines:
+the exact lowest and highest feasible SOC per (k, g_prev), found by inverting Eq. (31) for every input, and J
+there; a cell that holds a boundary interpolates between the boundary point and its feasible node.
+
 Why it is fast: fuel m_f, battery power P_b and the drivetrain constraints do not depend on SOC (Eqs. 27-30),
 so ``stage_tables`` evaluates ``hev_model.drivetrain`` once on a (step, gear, input) grid. Per stage only
-the SOC-dependent part is left: ``hev_model.battery`` for the surviving inputs on the SOC grid and a linear
-interpolation of J_{k+1}. Inputs infeasible for every SOC are dropped before that, and of inputs with equal
-P_b in the same gear only the cheapest is kept (they reach the same SOC', e.g. all engine torques at
-standstill, where the motor absorbs them at zero speed).
+the SOC-dependent part is left: ``hev_model.battery`` for the surviving inputs on the SOC grid and the
+interpolation of J_{k+1}, float64 on (inputs x SOC) arrays of about 300 x 400 that stay in cache. Inputs that
+violate a drivetrain limit are dropped before that, and of inputs with equal P_b in the same gear only the
+cheapest is kept (they reach the same SOC', e.g. all engine torques at standstill, which the motor absorbs at
+zero speed): about 310 of 702 (gear, input) pairs per WHVC step remain.
 
 Only fuel is a stage cost; SOC enters through the constraints and the final-SOC rule. The DP's actions are
 replayed through ``hev_model.HEVEnv`` by ``replay``.
@@ -64,14 +72,11 @@ PAPER_SOC_FINAL = 0.5858
 PAPER_SOLVE_S = 592.077
 
 # Our choice: "+inf" is a large finite number, so that linear interpolation with weight exactly 0 on an
-# infeasible node stays exact (0 * BIG = 0, where 0 * inf would be NaN) and any positive weight
-# (>= 1e-14 in float64 on a 400-point grid) still gives a value above INFEASIBLE.
+# infeasible node stays exact (0 * BIG = 0, where 0 * inf would be NaN) and any positive weight (>= ~5e-14
+# in float64, SOC values near 0.4..0.8 being 1e-16 apart) still gives a value above INFEASIBLE; such points
+# are then resolved by the boundary lines (``interp_cost_to_go``).
 BIG = 1e40  # [kg]
 INFEASIBLE = 1e20  # [kg] values at or above this are infeasible
-# Our choice: a SOC' within SNAP grid cells of a node counts as on the node. Without it, rounding in
-# (soc - soc_min) / dSOC (e.g. 186.99999999999997 for a node reached exactly at standstill, where SOC' = SOC)
-# gives a weight 1e-13 on an infeasible neighbour, and the feasible region would shrink by one node per stage.
-SNAP = 1e-9  # [grid cells]
 
 
 @dataclass
@@ -90,8 +95,8 @@ class DPArgs:
     """Initial gear index 0..5; 0 is what ``HEVEnv.reset`` puts at standstill (``hev_model.initial_gear``)."""
     soc_final_min: float = PAPER_SOC_FINAL
     """Final-SOC constraint SOC_N >= soc_final_min [-]; default the final SOC of the paper's DP (Table 3).
-    Our choice: an inequality, checked exactly on the continuous final SOC (not on the grid); DP spends all
-    charge above it, so SOC_N ends just above the bound. soc_final_min = soc_min leaves the end free."""
+    Our choice: an inequality, exact on the continuous final SOC (it is the last boundary line), not an
+    equality band; soc_final_min = soc_min leaves the end free."""
     charge_sustaining: bool = False
     """Our choice (option): if True the final constraint is SOC_N >= soc0 instead of soc_final_min."""
     n_steps: int | None = None
@@ -225,43 +230,103 @@ def soc_grid(params: hm.HEVParams, n_soc: int) -> np.ndarray:
     return np.linspace(params.soc_min, params.soc_max, n_soc)
 
 
-def interp_cost_to_go(j_next: np.ndarray, gear: np.ndarray, soc_next: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """J_{k+1}(soc_next, gear) by linear interpolation in SOC on the uniform grid.
+class Stage(NamedTuple):
+    """The cost-to-go J_k at one step: values on the grid nodes plus the exact boundary lines.
 
-    j_next: (6, S) [kg]; gear: integer array broadcastable to soc_next; soc_next inside [grid[0], grid[-1]]
-    (points outside are infeasible and masked by the caller; here they are clamped to the edge nodes).
-    Computed as J_i + w (J_{i+1} - J_i) with BIG for infeasible nodes, so a point strictly between a
-    feasible and an infeasible node is infeasible and a point on a feasible node (to within SNAP) is not.
+    Boundary lines (the method of the DPM toolbox the paper used): [lo, hi] is the exact set of SOC from
+    which a feasible continuation exists, per previous gear, and j_lo, j_hi are J there. Interpolation in a
+    grid cell that holds a boundary uses the boundary point instead of the infeasible node, so the feasible
+    region neither shrinks by a cell per stage (conservative interpolation) nor grows (optimistic).
     """
+
+    j: np.ndarray  # (6, S) [kg] at the grid nodes, BIG where infeasible
+    lo: np.ndarray  # (6,) [-] lowest feasible SOC (+inf if none)
+    hi: np.ndarray  # (6,) [-] highest feasible SOC (-inf if none)
+    j_lo: np.ndarray  # (6,) [kg] J at lo (BIG if none)
+    j_hi: np.ndarray  # (6,) [kg] J at hi (BIG if none)
+
+
+class CostToGo(NamedTuple):
+    """J_k for k = 0..K stacked: ``Stage`` fields with a leading step axis."""
+
+    j: np.ndarray  # (K + 1, 6, S) [kg]
+    lo: np.ndarray  # (K + 1, 6) [-]
+    hi: np.ndarray  # (K + 1, 6) [-]
+    j_lo: np.ndarray  # (K + 1, 6) [kg]
+    j_hi: np.ndarray  # (K + 1, 6) [kg]
+
+    def at(self, k: int) -> Stage:
+        return Stage(self.j[k], self.lo[k], self.hi[k], self.j_lo[k], self.j_hi[k])
+
+
+def final_stage(params: hm.HEVParams, grid: np.ndarray, soc_final: float) -> Stage:
+    """J_N: 0 for SOC_N in [soc_final, soc_max], infeasible below (the final-SOC constraint)."""
+    n_g = hm.N_GEARS
+    j = np.repeat(np.where(grid >= soc_final, 0.0, BIG)[None, :], n_g, axis=0)
+    return Stage(j, np.full(n_g, soc_final), np.full(n_g, params.soc_max), np.zeros(n_g), np.zeros(n_g))
+
+
+def _cell(x: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cell index i (int32) and weight w in [0, 1] of x on the uniform grid; x is clamped to the grid."""
     n_soc = grid.shape[0]
-    j_flat = j_next.reshape(-1)  # (6 S,) node (g, i) at g * S + i
-    dj = np.diff(j_flat, append=j_flat[-1])  # J_{i+1} - J_i; only ever taken with w = 0 at i = S - 1
-    f = soc_next - grid[0]
+    f = x - grid[0]
     f *= (n_soc - 1) / (grid[-1] - grid[0])  # fractional grid index
     np.clip(f, 0.0, n_soc - 1.0, out=f)
-    f += SNAP
-    idx = f.astype(np.int32)  # floor(f + SNAP) (f >= 0); int32 halves the index traffic
+    idx = f.astype(np.int32)  # floor (f >= 0); int32 halves the index traffic
     f -= idx
-    f -= SNAP  # interpolation weight w in [-SNAP, 1 - SNAP)
-    np.putmask(f, f < SNAP, 0.0)  # within SNAP of a node: on the node
+    return idx, f
+
+
+def interp_cost_to_go(nxt: Stage, gear: np.ndarray, soc_next: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """J_{k+1}(soc_next, gear) by linear interpolation in SOC [kg]; BIG where infeasible.
+
+    nxt: J_{k+1}; gear: integer array broadcastable to soc_next. Between two feasible nodes: linear
+    interpolation (J_i + w (J_{i+1} - J_i)). In a cell that holds a boundary line: linear interpolation
+    between the boundary point (lo, j_lo) or (hi, j_hi) and the feasible node. Outside [lo, hi]: infeasible.
+    Points outside [soc_min, soc_max] are masked by the caller (here they are clamped to the edge nodes).
+    """
+    n_soc = grid.shape[0]
+    j_flat = nxt.j.reshape(-1)  # (6 S,) node (g, i) at g * S + i
+    dj = np.diff(j_flat, append=j_flat[-1])  # J_{i+1} - J_i; at i = S - 1 only ever taken with w = 0
+    idx, w = _cell(soc_next, grid)
     idx += np.asarray(gear * n_soc, dtype=np.int32)
     out = dj[idx]
-    out *= f
+    out *= w  # BIG * 0 = 0 on a feasible node; BIG * w >= 1e26 next to an infeasible one
     out += j_flat[idx]
+    # cells with an infeasible node but soc_next inside [lo, hi]: a boundary line runs through them
+    where = np.nonzero(out >= INFEASIBLE)
+    x = soc_next[where]
+    g = np.broadcast_to(gear, soc_next.shape)[where]
+    inside = (x >= nxt.lo[g]) & (x <= nxt.hi[g])
+    if inside.any():
+        out[tuple(w[inside] for w in where)] = _interp_boundary_cell(nxt, g[inside], x[inside], grid)
     return out
 
 
-def _stage_values(params: hm.HEVParams, c: _Candidates, soc: np.ndarray, j_next: np.ndarray | None,
-                  grid: np.ndarray, soc_final: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """fuel + J_{k+1}(SOC') for candidates (P, 1) x SOC (S,) -> ((P, S) [kg], soc_next); BIG where infeasible.
+def _interp_boundary_cell(nxt: Stage, gear: np.ndarray, x: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Interpolation in cells crossed by a boundary line (1-D arrays gear, x) [kg]."""
+    idx, _ = _cell(x.copy(), grid)
+    idx = np.minimum(idx, grid.shape[0] - 2)
+    a, b = grid[idx], grid[idx + 1]
+    j_a, j_b = nxt.j[gear, idx], nxt.j[gear, idx + 1]
+    lo, hi = nxt.lo[gear], nxt.hi[gear]
+    left_ok, right_ok = j_a < INFEASIBLE, j_b < INFEASIBLE
+    x_l = np.where(left_ok, a, lo)
+    v_l = np.where(left_ok, j_a, nxt.j_lo[gear])
+    x_r = np.where(right_ok, b, hi)
+    v_r = np.where(right_ok, j_b, nxt.j_hi[gear])
+    # the boundary must lie inside this cell; an infeasible node inside (lo, hi) stays infeasible
+    valid = (left_ok | (lo > a)) & (right_ok | (hi < b))
+    span = x_r - x_l
+    w = np.where(span > 0.0, (x - x_l) / np.where(span > 0.0, span, 1.0), 0.0)
+    return np.where(valid, v_l + w * (v_r - v_l), BIG)
 
-    j_next None marks the last stage: there the final rule SOC_N >= soc_final is checked on the exact SOC'.
-    """
+
+def _stage_values(params: hm.HEVParams, c: _Candidates, soc: np.ndarray, nxt: Stage, grid: np.ndarray,
+                  dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """fuel + J_{k+1}(SOC', g) for candidates (P, 1) x SOC -> ((P, S) [kg], soc_next); BIG where infeasible."""
     soc_next, _, over_power = hm.battery(params, soc, c.p_batt[:, None], dt)  # Eq. (31)
-    if j_next is None:
-        value = np.where(soc_next >= soc_final, 0.0, BIG)
-    else:
-        value = interp_cost_to_go(j_next, c.gear[:, None], soc_next, grid)
+    value = interp_cost_to_go(nxt, c.gear[:, None], soc_next, grid)
     value += c.fuel[:, None]
     # Eq. (33) on the exact SOC': the env's I(SOC) and the over-power part of I(T_m)
     bad = np.less(soc_next, params.soc_min)
@@ -272,37 +337,102 @@ def _stage_values(params: hm.HEVParams, c: _Candidates, soc: np.ndarray, j_next:
 
 
 def _min_over_shift(q: np.ndarray) -> np.ndarray:
-    """J_k(., g_prev) = min over g in {g_prev - 1, g_prev, g_prev + 1} of Q_k(., g); q: (6, S) -> (6, S)."""
+    """J_k(., g_prev) = min over g in {g_prev - 1, g_prev, g_prev + 1} of Q_k(., g); q: (6, ...) -> (6, ...)."""
     padded = np.full((q.shape[0] + 2,) + q.shape[1:], BIG)
     padded[1:-1] = q
     return np.minimum(np.minimum(padded[:-2], padded[1:-1]), padded[2:])
 
 
-def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
-             candidates: list[_Candidates] | None = None) -> np.ndarray:
-    """Backward pass: cost-to-go J (K + 1, 6, S) [kg] on the SOC grid, J[k][g_prev, i]; BIG = infeasible.
+def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, dt: float,
+                 side: np.ndarray) -> np.ndarray:
+    """SOC s with SOC'(s, P_b) = target (Eq. 31 inverted by Newton steps, dSOC'/dSOC = 1 - O(1e-3)), then moved
+    by ulps to the safe side: SOC'(s) >= target where side = +1, SOC'(s) <= target where side = -1."""
+    s = target.copy()
+    for _ in range(3):
+        s += target - hm.battery(params, s, p_batt, dt)[0]
+    for i in range(40):
+        soc_next = hm.battery(params, s, p_batt, dt)[0]
+        bad = (soc_next - target) * side < 0.0
+        if not bad.any():
+            return s
+        step = np.abs(target - soc_next) + np.spacing(s) * 2.0**i  # Newton step plus a growing ulp margin
+        s = np.where(bad, s + side * step, s)
+    raise RuntimeError("DP boundary line: SOC inversion did not reach the safe side")
 
-    J[K] is the final rule on the grid nodes (for plots); the last stage itself uses the exact rule.
+
+def _boundary_lines(params: hm.HEVParams, c: _Candidates, nxt: Stage, grid: np.ndarray, dt: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(lo, hi, j_lo, j_hi) of stage k per previous gear, from the candidates and J_{k+1}.
+
+    Each input keeps the state feasible for SOC in [a, b] with SOC'(a) = lo_{k+1}, SOC'(b) = hi_{k+1} (SOC' is
+    increasing in SOC); lo_k = min a and hi_k = max b over the inputs of the reachable gears. This assumes
+    the union of these intervals has no gap; a gap shows up as an infeasible node inside (lo, hi), which is
+    counted by ``interior_holes`` and treated as infeasible.
     """
+    p = params
+    n_g = hm.N_GEARS
+    n_c = len(c.gear)
+    lo_next, hi_next = nxt.lo[c.gear], nxt.hi[c.gear]
+    ok = lo_next <= hi_next
+    side = np.r_[np.ones(n_c), -np.ones(n_c)]
+    ends = _inverse_soc(p, np.r_[c.p_batt, c.p_batt], np.r_[np.where(ok, lo_next, p.soc_min),
+                                                            np.where(ok, hi_next, p.soc_max)], dt, side)
+    ends = np.clip(ends, p.soc_min, p.soc_max)
+    soc_next, _, over = hm.battery(p, ends, np.r_[c.p_batt, c.p_batt], dt)
+    a, b = ends[:n_c], ends[n_c:]
+    # a clipped end must still reach the target interval, and neither end may ask for over-power
+    ok &= (a <= b) & (soc_next[:n_c] >= lo_next) & (soc_next[n_c:] <= hi_next) & ~over[:n_c] & ~over[n_c:]
+    lo_g, hi_g = np.full(n_g, np.inf), np.full(n_g, -np.inf)
+    np.minimum.at(lo_g, c.gear[ok], a[ok])
+    np.maximum.at(hi_g, c.gear[ok], b[ok])
+    lo = np.minimum(np.minimum(np.r_[np.inf, lo_g[:-1]], lo_g), np.r_[lo_g[1:], np.inf])  # reachable gears
+    hi = np.maximum(np.maximum(np.r_[-np.inf, hi_g[:-1]], hi_g), np.r_[hi_g[1:], -np.inf])
+    # J at the boundary points: the Bellman step at SOC = lo(g_prev), hi(g_prev)
+    points = np.concatenate([lo, hi])
+    has = np.isfinite(points)
+    value, _ = _stage_values(p, c, np.where(has, points, p.soc_min)[None, :], nxt, grid, dt)  # (P, 12)
+    g_prev = np.tile(np.arange(n_g), 2)
+    value[np.abs(c.gear[:, None] - g_prev[None, :]) > 1] = BIG
+    j_b = value.min(axis=0) if len(c.gear) else np.full(2 * n_g, BIG)
+    j_b[~has] = BIG
+    empty = j_b >= INFEASIBLE  # rounding at the very edge: treat as no boundary
+    points[empty] = np.r_[np.full(n_g, np.inf), np.full(n_g, -np.inf)][empty]
+    j_b[empty] = BIG
+    return points[:n_g], points[n_g:], j_b[:n_g], j_b[n_g:]
+
+
+def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
+             candidates: list[_Candidates] | None = None) -> CostToGo:
+    """Backward pass: cost-to-go J_k(SOC, g_prev) [kg] for k = N..0 on the SOC grid plus boundary lines."""
     p = params
     grid = soc_grid(p, args.n_soc)
     n_steps = tables.n_steps
     if candidates is None:
         candidates = [_candidates(tables, k) for k in range(n_steps)]
-    j = np.empty((n_steps + 1, hm.N_GEARS, args.n_soc))
-    j[n_steps] = np.where(grid >= args.soc_final_bound, 0.0, BIG)
+    n_g = hm.N_GEARS
+    ctg = CostToGo(np.empty((n_steps + 1, n_g, args.n_soc)), np.empty((n_steps + 1, n_g)),
+                   np.empty((n_steps + 1, n_g)), np.empty((n_steps + 1, n_g)), np.empty((n_steps + 1, n_g)))
+    for field_, value in zip(ctg, final_stage(p, grid, args.soc_final_bound)):
+        field_[n_steps] = value
     soc = grid[None, :]
     for k in range(n_steps - 1, -1, -1):
-        c = candidates[k]
-        q = np.full((hm.N_GEARS, args.n_soc), BIG)
+        c, nxt = candidates[k], ctg.at(k + 1)
+        q = np.full((n_g, args.n_soc), BIG)
         if len(c.gear):
-            value, _ = _stage_values(p, c, soc, None if k == n_steps - 1 else j[k + 1], grid,
-                                     args.soc_final_bound, tables.dt)
+            value, _ = _stage_values(p, c, soc, nxt, grid, tables.dt)
             q[c.gears] = np.minimum.reduceat(value, c.starts, axis=0)  # min over inputs, per new gear
         jk = _min_over_shift(q)
         np.putmask(jk, jk >= INFEASIBLE, BIG)
-        j[k] = jk
-    return j
+        ctg.j[k] = jk
+        ctg.lo[k], ctg.hi[k], ctg.j_lo[k], ctg.j_hi[k] = _boundary_lines(p, c, nxt, grid, tables.dt)
+    return ctg
+
+
+def interior_holes(ctg: CostToGo, grid: np.ndarray) -> int:
+    """Number of infeasible grid nodes strictly inside a boundary interval (0 when the interval assumption of
+    ``_boundary_lines`` holds)."""
+    inside = (grid[None, None, :] > ctg.lo[:, :, None]) & (grid[None, None, :] < ctg.hi[:, :, None])
+    return int(np.sum(inside & (ctg.j >= INFEASIBLE)))
 
 
 class Policy(NamedTuple):
@@ -313,10 +443,10 @@ class Policy(NamedTuple):
     soc: np.ndarray  # (K + 1,) [-]
 
 
-def forward(tables: StageTables, j: np.ndarray, args: DPArgs, params: hm.HEVParams,
+def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVParams,
             candidates: list[_Candidates] | None = None) -> Policy:
     """Forward pass from (soc0, gear0) on the continuous SOC: at each step the input minimising
-    fuel + J_{k+1}(SOC', g) (interpolated, exact final rule at the last step). Raises if none is feasible."""
+    fuel + J_{k+1}(SOC', g) (interpolated as in the backward pass). Raises if none is feasible."""
     p = params
     n_steps = tables.n_steps
     if candidates is None:
@@ -331,14 +461,15 @@ def forward(tables: StageTables, j: np.ndarray, args: DPArgs, params: hm.HEVPara
         c = candidates[k]
         near = np.abs(c.gear - g_prev) <= 1  # reachable by one shift command
         sub = _Candidates(c.gear[near], c.u[near], c.fuel[near], c.p_batt[near], c.gears, c.starts)
-        if not len(sub.gear):
-            raise RuntimeError(f"DP forward pass: no feasible input at step {k} (cycle {tables.cycle!r})")
-        value, soc_next = _stage_values(p, sub, np.array([soc[k]]), None if k == n_steps - 1 else j[k + 1],
-                                        grid, args.soc_final_bound, tables.dt)
-        best = int(np.argmin(value[:, 0]))
-        if value[best, 0] >= INFEASIBLE:
+        best_value = BIG
+        if len(sub.gear):
+            value, soc_next = _stage_values(p, sub, np.array([soc[k]]), ctg.at(k + 1), grid, tables.dt)
+            best = int(np.argmin(value[:, 0]))
+            best_value = value[best, 0]
+        if best_value >= INFEASIBLE:
             raise RuntimeError(f"DP forward pass: no input keeps the problem feasible at step {k} from SOC "
-                               f"{soc[k]:.4f}, gear {g_prev + 1} (cycle {tables.cycle!r}); try a finer SOC grid")
+                               f"{soc[k]:.4f}, gear {g_prev + 1} (cycle {tables.cycle!r}); is the final-SOC "
+                               f"constraint reachable?")
         gear[k], u[k], soc[k + 1] = sub.gear[best], sub.u[best], soc_next[best, 0]
         g_prev = gear[k]
     return Policy(gear, u, soc)
@@ -349,7 +480,8 @@ def forward(tables: StageTables, j: np.ndarray, args: DPArgs, params: hm.HEVPara
 # ----------------------------------------------------------------------------------------------------------
 
 _ARRAYS = ("soc", "gear", "clutch", "shift", "t_e", "t_m", "t_b", "fuel_rate", "omega_e", "v")
-_META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen")
+_META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen",
+         "holes")
 
 
 @dataclass
@@ -375,6 +507,7 @@ class DPResult:
     cycle: str
     args: dict  # the DPArgs used
     loss_on_regen: bool  # HEVParams.loss_on_regen used
+    holes: int  # infeasible grid nodes inside the boundary lines (0: the interval assumption held)
 
     def save(self, path: str | Path) -> None:
         """Write a .npz of plain arrays plus a small JSON meta (atomic: a failed write leaves no file)."""
@@ -415,11 +548,11 @@ def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
     t0 = time.perf_counter()
     tables = stage_tables(p, cycle, args.te_step)
     candidates = [_candidates(tables, k) for k in range(tables.n_steps)]
-    j = backward(tables, args, p, candidates)
-    pol = forward(tables, j, args, p, candidates)
+    ctg = backward(tables, args, p, candidates)
+    pol = forward(tables, ctg, args, p, candidates)
     solve_s = time.perf_counter() - t0
     grid = soc_grid(p, args.n_soc)
-    value = float(interp_cost_to_go(j[0], np.array([args.gear0]), np.array([args.soc0]), grid)[0])
+    value = float(interp_cost_to_go(ctg.at(0), np.array([args.gear0]), np.array([args.soc0]), grid)[0])
     gear_prev = np.concatenate([[args.gear0], pol.gear[:-1]])
     clutch = tables.clutch[pol.u]
     d = hm.drivetrain(p, tables.v, tables.a, pol.gear, clutch, tables.t_e[pol.u])
@@ -427,7 +560,8 @@ def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
                     t_m=d.t_m, t_b=d.t_b, fuel_rate=d.fuel_rate, omega_e=d.omega_e, v=tables.v,
                     fuel_kg=float(np.sum(d.fuel_rate) * tables.dt), soc_final=float(pol.soc[-1]),
                     value_kg=value, solve_s=solve_s, n_soc=args.n_soc, te_step=float(args.te_step),
-                    cycle=tables.cycle, args=asdict(args), loss_on_regen=p.loss_on_regen)
+                    cycle=tables.cycle, args=asdict(args), loss_on_regen=p.loss_on_regen,
+                    holes=interior_holes(ctg, grid))
 
 
 def replay(result: DPResult, params: hm.HEVParams | None = None) -> dict:
@@ -487,7 +621,8 @@ def solve_paper_cycles(out_dir: str | Path, args: DPArgs | None = None) -> dict:
             key = "loss_on_regen" if loss_on_regen else "paper_eq29"
             row[key] = {**summary(res), "value_kg": round(res.value_kg, 6),
                         "diff_vs_paper_pct": round(100.0 * (res.fuel_kg / PAPER_FUEL_KG[name] - 1.0), 2),
-                        "replay_fuel_kg": round(check["fuel_kg"], 6), "replay_violations": check["violations"]}
+                        "replay_fuel_kg": round(check["fuel_kg"], 6), "replay_violations": check["violations"],
+                        "holes": res.holes}
             if loss_on_regen:
                 results[name] = res
         rows[name] = row

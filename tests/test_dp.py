@@ -37,43 +37,96 @@ def _slice(first: int, n_steps: int) -> cycles.Cycle:
 # ------------------------------------------------------------------------------------------------------------
 
 def _loop_oracle(p, cycle, te_step, n_soc, soc_final):
-    """J[k, g_prev, i] by explicit loops over nodes, previous gear, shift and input; inf = infeasible."""
+    """J_k on the grid nodes and the boundary lines (lo, hi, J(lo), J(hi)) by explicit loops: one scalar
+    ``step_physics`` call per node, previous gear, shift and input; bisection for the boundary lines;
+    inf = infeasible."""
     cur = hm.Cursor(cycle)
     t_e, clutch = dp.input_grid(p, te_step)
     grid = np.linspace(p.soc_min, p.soc_max, n_soc)
+    h = grid[1] - grid[0]
     n = cur.n_steps
     j = np.full((n + 1, 6, n_soc), math.inf)
+    lo, hi = np.full((n + 1, 6), math.inf), np.full((n + 1, 6), -math.inf)
+    j_lo, j_hi = np.full((n + 1, 6), math.inf), np.full((n + 1, 6), math.inf)
     j[n][:, grid >= soc_final] = 0.0
+    lo[n], hi[n], j_lo[n], j_hi[n] = soc_final, p.soc_max, 0.0, 0.0
 
-    def interp(row, soc):  # row: J_{k+1}(., g) on the grid
-        x = (soc - grid[0]) / (grid[1] - grid[0])
-        i = min(int(math.floor(x + 1e-9)), n_soc - 1)  # a point within 1e-9 cells of a node is on it
-        w = x - i
-        if abs(w) < 1e-9:
-            return row[i]
-        if i + 1 >= n_soc or math.isinf(row[i]) or math.isinf(row[i + 1]):
+    def cost_to_go(k, g, x):  # J_k(x, g): linear between nodes, between boundary point and node at the edges
+        if not lo[k, g] <= x <= hi[k, g]:
             return math.inf
-        return row[i] + w * (row[i + 1] - row[i])
+        i = min(int(math.floor((x - grid[0]) / h)), n_soc - 2)
+        a, b, ja, jb = grid[i], grid[i + 1], j[k, g, i], j[k, g, i + 1]
+        if math.isinf(ja):
+            if not lo[k, g] > a:
+                return math.inf
+            a, ja = lo[k, g], j_lo[k, g]
+        if math.isinf(jb):
+            if not hi[k, g] < b:
+                return math.inf
+            b, jb = hi[k, g], j_hi[k, g]
+        return ja if b <= a else ja + (x - a) / (b - a) * (jb - ja)
+
+    def step(k, g, u, soc):
+        return hm.step_physics(p, cur.v[k], cur.a[k], np.array(g), np.array(clutch[u]), np.array(t_e[u]),
+                               np.array(soc), cur.dt)
+
+    def bellman(k, g_prev, soc):
+        best = math.inf
+        for g in {min(max(g_prev + s, 0), 5) for s in (-1, 0, 1)}:
+            for u in range(len(t_e)):
+                r = step(k, g, u, soc)
+                if float(r.cost) == 0 and not bool(r.drive.viol_te):
+                    best = min(best, float(r.drive.fuel_rate) * cur.dt + cost_to_go(k + 1, g, float(r.soc_next)))
+        return best
+
+    def invert(k, g, u, target, lowest):  # extreme SOC in [soc_min, soc_max] with SOC' >= / <= target
+        def f(s):
+            return float(step(k, g, u, s).soc_next) - target
+        left, right = p.soc_min, p.soc_max
+        if lowest:
+            if f(left) >= 0:
+                return left
+            if f(right) < 0:
+                return None
+        else:
+            if f(right) <= 0:
+                return right
+            if f(left) > 0:
+                return None
+        for _ in range(60):
+            mid = 0.5 * (left + right)
+            if f(mid) >= 0 if lowest else f(mid) > 0:
+                right = mid
+            else:
+                left = mid
+        return right if lowest else left
 
     for k in range(n - 1, -1, -1):
         for g_prev in range(6):
             for i, soc in enumerate(grid):
-                best = math.inf
-                for shift in (-1, 0, 1):
-                    g = min(max(g_prev + shift, 0), 5)
-                    for u in range(len(t_e)):
-                        r = hm.step_physics(p, cur.v[k], cur.a[k], np.array(g), np.array(clutch[u]),
-                                            np.array(t_e[u]), np.array(soc), cur.dt)
-                        if float(r.cost) > 0 or bool(r.drive.viol_te):
-                            continue
-                        soc_next = float(r.soc_next)
-                        if k == n - 1:
-                            ctg = 0.0 if soc_next >= soc_final else math.inf
-                        else:
-                            ctg = interp(j[k + 1, g], soc_next)
-                        best = min(best, float(r.drive.fuel_rate) * cur.dt + ctg)
-                j[k, g_prev, i] = best
-    return j
+                j[k, g_prev, i] = bellman(k, g_prev, soc)
+        lo_g, hi_g = np.full(6, math.inf), np.full(6, -math.inf)
+        for g in range(6):
+            if lo[k + 1, g] > hi[k + 1, g]:
+                continue
+            for u in range(len(t_e)):
+                d = step(k, g, u, 0.6).drive
+                if d.viol_omega or d.viol_tm or d.viol_te:
+                    continue
+                a = invert(k, g, u, lo[k + 1, g], True)
+                b = invert(k, g, u, hi[k + 1, g], False)
+                if a is None or b is None or a > b:
+                    continue
+                if step(k, g, u, a).cost_tm or step(k, g, u, b).cost_tm:  # over-power at an end
+                    continue
+                lo_g[g], hi_g[g] = min(lo_g[g], a), max(hi_g[g], b)
+        for g_prev in range(6):
+            near = [min(max(g_prev + s, 0), 5) for s in (-1, 0, 1)]
+            lo[k, g_prev], hi[k, g_prev] = min(lo_g[near]), max(hi_g[near])
+            if lo[k, g_prev] <= hi[k, g_prev]:
+                j_lo[k, g_prev] = bellman(k, g_prev, lo[k, g_prev])
+                j_hi[k, g_prev] = bellman(k, g_prev, hi[k, g_prev])
+    return j, lo, hi, j_lo, j_hi
 
 
 def _exhaustive(p, cycle, te_step, soc0, gear0, soc_final):
@@ -97,21 +150,28 @@ def _exhaustive(p, cycle, te_step, soc0, gear0, soc_final):
 # DP against the oracles
 # ------------------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("first, soc_final", [(0, 0.6), (17, 0.6)])
-def test_backward_equals_loop_oracle(first, soc_final):
+@pytest.mark.parametrize("first", [0, 17])
+def test_backward_equals_loop_oracle(first):
     # a narrow SOC window so that the steps cross grid cells and the window and final bound bind:
     # first = 0 accelerates from rest (the final bound binds), first = 17 cruises and brakes (regeneration
     # runs into soc_max)
     p = hm.HEVParams(soc_min=0.595, soc_max=0.605)
     cycle = _slice(first, 5)
-    args = dp.DPArgs(n_soc=11, te_step=100.0, soc0=0.6, soc_final_min=soc_final)
-    j_dp = dp.backward(dp.stage_tables(p, cycle, args.te_step), args, p)
-    j_dp = np.where(j_dp >= dp.INFEASIBLE, np.inf, j_dp)
-    j_ref = _loop_oracle(p, cycle, args.te_step, args.n_soc, soc_final)
-    assert np.array_equal(np.isinf(j_dp), np.isinf(j_ref))
-    finite = np.isfinite(j_ref)
-    assert finite[0].any() and (~finite[0]).any()  # both feasible and infeasible start states occur
-    np.testing.assert_allclose(j_dp[finite], j_ref[finite], rtol=1e-12, atol=1e-15)
+    args = dp.DPArgs(n_soc=11, te_step=100.0, soc0=0.6, soc_final_min=0.6)
+    ctg = dp.backward(dp.stage_tables(p, cycle, args.te_step), args, p)
+    ref = _loop_oracle(p, cycle, args.te_step, args.n_soc, args.soc_final_min)
+    for name, got, want in zip(("j", "lo", "hi", "j_lo", "j_hi"), ctg, ref):
+        if name.startswith("j"):
+            got = np.where(got >= dp.INFEASIBLE, np.inf, got)
+        assert np.array_equal(np.isinf(got), np.isinf(want)), name
+        finite = np.isfinite(want)
+        np.testing.assert_allclose(got[finite], want[finite], rtol=1e-9, atol=1e-13, err_msg=name)
+    finite = np.isfinite(ref[0][0])
+    assert finite.any() and (~finite).any()  # both feasible and infeasible start states occur
+    if first == 0:
+        assert np.any(ref[1][:-1] > p.soc_min)  # the lower boundary line binds
+    else:
+        assert np.any(ref[2][:-1] < p.soc_max)  # the upper boundary line binds
 
 
 @pytest.mark.parametrize("first, n_steps", [(0, 4), (8, 4), (18, 4)])
