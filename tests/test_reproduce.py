@@ -1,0 +1,218 @@
+"""Tests of reproduce.py: the paper's numbers as typed in, the Sec. 5.3 check, the table builders on a tiny
+trained checkpoint and a coarse DP in tmp_path (never the shipped checkpoints), missing and corrupt inputs."""
+import csv
+import json
+import shutil
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import dp
+import evaluation as ev
+import pasac_lag
+import reproduce as rp
+
+
+@pytest.fixture(scope="module")
+def shipped(tmp_path_factory):
+    """A checkpoints folder holding one tiny PASAC-Lag policy (seed 0) with its log, and a results folder with a
+    coarse WHVC DP and the stored baselines. ~4 s."""
+    root = tmp_path_factory.mktemp("shipped")
+    ckpt, results = root / "checkpoints", root / "results"
+    ckpt.mkdir()
+    results.mkdir()
+    out = pasac_lag.train(pasac_lag.Args(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
+                                         run_dir=str(root / "run"), progress=False))
+    shutil.copy(out["policy"], ckpt / "pasac-lag_seed0.pt")
+    shutil.copy(root / "run" / "log.csv", ckpt / "pasac-lag_seed0_log.csv")
+    coarse = dp.solve(dp.DPArgs(cycle="whvc", n_soc=41, te_step=25.0))  # fast; the tables only need a reference
+    coarse.save(ev.dp_path("whvc", results))
+    shutil.copy(rp.RESULTS / "baselines_whvc.json", results / "baselines_whvc.json")
+    return SimpleNamespace(ckpt=ckpt, results=results, dp=coarse)
+
+
+@pytest.fixture(scope="module")
+def report(shipped, tmp_path_factory):
+    figures = tmp_path_factory.mktemp("figures")
+    config = rp.ReproduceConfig(checkpoints=shipped.ckpt, results=shipped.results, figures=figures,
+                                cycles=("whvc",), solve_missing_dp=False)
+    return rp.reproduce(config)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The paper's numbers
+# ---------------------------------------------------------------------------------------------------------
+
+def test_paper_tables_are_self_consistent():
+    """The typed-in gaps must follow from the typed-in fuels (a transcription check): Gap = Fuel_e / DP - 1."""
+    fuel_dp = rp.PAPER_TABLE3["dp"]["fuel_e_kg"]
+    for algo in rp.ALGOS:
+        for seed, row in rp.PAPER_TABLE3[algo].items():
+            assert row["fuel_e_kg"] / fuel_dp - 1.0 == pytest.approx(row["gap"], abs=6e-4), (algo, seed)
+    for name, table in rp.PAPER_TABLE4.items():
+        assert table["dp"] == dp.PAPER_FUEL_KG[name]
+        for algo in rp.ALGOS:
+            assert table[algo]["fuel_e_kg"] / table["dp"] - 1.0 == pytest.approx(table[algo]["gap"], abs=6e-4)
+
+
+def test_sec53_check_finds_the_swapped_averages():
+    check = rp.sec53_check()
+    assert round(100 * check["table_mean_gap"]["pasac-lag"], 2) == 11.11
+    assert round(100 * check["table_mean_gap"]["pasac"], 2) == 9.32
+    assert round(100 * check["table_mean_gap_from_fuel"]["pasac-lag"], 2) == 11.11
+    assert round(100 * check["table_mean_gap_from_fuel"]["pasac"], 2) == 9.32
+    assert check["text_swaps_them"] is True
+    unswapped = rp.sec53_check(text_gap={"pasac-lag": 0.1111, "pasac": 0.0932})
+    assert unswapped["text_swaps_them"] is False
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Inputs: missing and malformed
+# ---------------------------------------------------------------------------------------------------------
+
+def test_missing_checkpoints_are_listed(tmp_path):
+    found, missing = rp.find_checkpoints(tmp_path)
+    assert found == {} and len(missing) == 6
+    (tmp_path / "pasac_seed2.pt").write_bytes(b"x")
+    found, missing = rp.find_checkpoints(tmp_path)
+    assert list(found) == [("pasac", 2)] and len(missing) == 5
+    assert not any(m.endswith("pasac_seed2.pt") for m in missing)
+
+
+def test_corrupt_checkpoint_is_reported_not_raised(shipped, tmp_path):
+    shutil.copy(shipped.ckpt / "pasac-lag_seed0.pt", tmp_path / "pasac-lag_seed0.pt")
+    (tmp_path / "pasac_seed1.pt").write_bytes(b"not a checkpoint")
+    shutil.copy(shipped.ckpt / "pasac-lag_seed0.pt", tmp_path / "pasac_seed2.pt")  # a Lag policy under PASAC's name
+    found, _ = rp.find_checkpoints(tmp_path)
+    rows, _, problems = rp.evaluate_checkpoints(found, {"tiny": shipped.dp}, cycle_names=("tiny",),
+                                                time_cycles=())
+    assert [(r["algo"], r["seed"]) for r in rows] == [("pasac-lag", 0)]
+    assert len(problems) == 2
+    assert any("pasac_seed1.pt" in p and "cannot be read" in p for p in problems)
+    assert any("pasac_seed2.pt" in p and "not what its name says" in p for p in problems)
+
+
+def test_read_log_names_the_bad_column_and_row(shipped, tmp_path):
+    good = shipped.ckpt / "pasac-lag_seed0_log.csv"
+    log = rp.read_log(good)
+    assert set(log) == set(pasac_lag.LOG_FIELDS) and len(log["episode"]) == 8
+    rows = list(csv.DictReader(good.open()))
+    rows[3]["cost"] = "oops"
+    bad = tmp_path / "bad.csv"
+    with bad.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(ValueError, match=r"bad.csv: row 5, column 'cost'"):
+        rp.read_log(bad)
+    (tmp_path / "short.csv").write_text("episode,wall_s\n1,2\n")
+    with pytest.raises(ValueError, match="missing columns"):
+        rp.read_log(tmp_path / "short.csv")
+
+
+def test_missing_dp_is_reported_or_solved(tmp_path):
+    dps, source = rp.dp_references(("tiny",), tmp_path, solve_missing=False)
+    assert dps == {} and "missing" in source["tiny"]
+    dps, source = rp.dp_references(("tiny",), tmp_path, solve_missing=True)
+    assert dps["tiny"].fuel_kg > 0 and source["tiny"].startswith("solved now")
+    assert not (tmp_path / "dp_tiny.npz").exists()  # solved in memory, never written
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Tables on a real (tiny) policy
+# ---------------------------------------------------------------------------------------------------------
+
+def test_report_has_the_tables_and_lists_what_is_missing(report, shipped):
+    assert {"checkpoints", "logs", "dp", "table2", "table3", "table4", "means", "sec53_check", "rows",
+            "figures", "wall_s"} <= set(report)
+    assert len(report["checkpoints"]["found"]) == 1 and len(report["checkpoints"]["missing"]) == 5
+    assert len(report["logs"]["missing"]) == 5
+    t3 = report["table3"]
+    assert [(r["strategy"], r["seed"]) for r in t3] == [("dp", None), ("pasac-lag", 0), ("pasac-lag", "mean"),
+                                                        ("ecms", None), ("rule", None)]
+    for r in t3:
+        assert {"soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "psi", "violations"} <= set(r)
+        assert r["soc_e"] == pytest.approx(shipped.dp.soc_final)  # every row corrected to OUR DP's final SOC
+        assert r["gap"] == pytest.approx(r["fuel_e_kg"] / shipped.dp.fuel_kg - 1.0, rel=1e-12)
+    assert t3[1]["paper"] == rp.PAPER_TABLE3["pasac-lag"][0]
+    assert t3[3]["paper"] is None  # baselines are not in the paper
+    assert report["table4"] == {}  # no generalization cycle asked for
+    text = rp.format_report(report)
+    assert "MISSING" in text and "swaps the two averages" in text and "0.7292" in text
+
+
+def test_table3_row_equals_a_direct_evaluation(report, shipped):
+    actor, _ = pasac_lag.load_policy(shipped.ckpt / "pasac-lag_seed0.pt")
+    direct = ev.evaluate(ev.rl_policy(actor), "whvc", shipped.dp, time_policy=False)
+    row = report["table3"][1]
+    for key in ("soc_o", "fuel_o_kg", "fuel_e_kg", "gap"):
+        assert row[key] == pytest.approx(direct[key], rel=1e-12), key
+    assert row["violations"] == direct["violations"] and row["psi"] == direct["psi"]
+    mean = report["table3"][2]
+    assert mean["fuel_e_kg"] == pytest.approx(row["fuel_e_kg"]) and mean["seeds"] == [0]
+
+
+def test_baselines_are_recorrected_to_the_current_dp(shipped):
+    stored = json.loads((rp.RESULTS / "baselines_whvc.json").read_text())["ecms"]
+    shifted = SimpleNamespace(fuel_kg=1.0, soc_final=stored["soc_e"] + 0.01)
+    rows, missing = rp.baseline_rows({"whvc": shifted}, rp.RESULTS, ("whvc",))
+    ecms = next(r for r in rows if r["algo"] == "ecms")
+    assert missing == []
+    assert ecms["fuel_e_kg"] == pytest.approx(stored["fuel_e_kg"] + 0.01 * stored["k_eq_kg_per_soc"], rel=1e-9)
+    assert ecms["gap"] == pytest.approx(ecms["fuel_e_kg"] - 1.0, rel=1e-12)
+
+
+def test_table2_times_come_from_the_log_and_the_rollout(report, shipped):
+    t2 = {r["strategy"]: r for r in report["table2"]}
+    log = rp.read_log(shipped.ckpt / "pasac-lag_seed0_log.csv")
+    assert t2["pasac-lag"]["train_h"] == pytest.approx(log["wall_s"][-1] / 3600.0)
+    assert 0.0 < t2["pasac-lag"]["exec_ms"] < 50.0
+    assert t2["pasac"]["train_h"] is None and t2["pasac"]["exec_ms"] is None  # nothing shipped
+    assert t2["dp"]["exec_ms"] == pytest.approx(shipped.dp.solve_s * 1e3)
+
+
+def test_means_and_json(report):
+    m = report["means"]["table3"]["pasac-lag"]
+    assert m["gap"] == pytest.approx(report["table3"][1]["gap"]) and m["paper_gap"] == pytest.approx(0.0919)
+    parsed = json.loads(rp.to_json(report))  # strict JSON: NaN would not parse back as a number
+    assert parsed["sec53_check"]["text_swaps_them"] is True and "trajectories" not in parsed
+
+
+def test_figures_are_written(report):
+    assert set(report["figures"]) == {"fig6", "fig7", "fig8", "fig9"}
+    for path in report["figures"].values():
+        with open(path, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    assert report["figure_seed"] == {"pasac-lag": 0}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Fig. 6 helpers
+# ---------------------------------------------------------------------------------------------------------
+
+def test_trailing_mean_against_a_loop():
+    x = np.random.default_rng(0).normal(size=37)
+    expected = [x[max(0, i - 4):i + 1].mean() for i in range(len(x))]
+    np.testing.assert_allclose(rp.trailing_mean(x, 5), expected, rtol=1e-12)
+    with pytest.raises(ValueError, match="window"):
+        rp.trailing_mean(x, 0)
+
+
+def test_seed_band_is_mean_and_std_over_seeds():
+    ep = np.arange(1, 11, dtype=float)
+    logs = {("pasac", 0): {"episode": ep, "return": np.full(10, 1.0)},
+            ("pasac", 1): {"episode": ep, "return": np.full(10, 3.0)},
+            ("pasac", 2): {"episode": ep[:6], "return": np.full(6, 5.0)}}
+    episodes, mean, std, seeds = rp.seed_band(logs, "pasac", "return", window=3)
+    assert seeds == [0, 1, 2] and len(episodes) == 6  # cut to the episodes every seed has
+    np.testing.assert_allclose(mean, 3.0)
+    np.testing.assert_allclose(std, np.std([1.0, 3.0, 5.0]))
+
+
+def test_cli_json_without_figures(shipped, capsys):
+    rp.main(["--json", "--no-figures", "--checkpoints", str(shipped.ckpt), "--results", str(shipped.results),
+             "--cycles", "whvc"])
+    parsed = json.loads(capsys.readouterr().out)
+    assert len(parsed["checkpoints"]["missing"]) == 5
+    assert "figures" not in parsed
