@@ -196,7 +196,7 @@ def stage_tables(params: hm.HEVParams, cycle: cycles_mod.Cycle | str, te_step: f
                        v=cursor.v, a=cursor.a, dt=cursor.dt, te_step=float(te_step), cycle=cycle.name)
 
 
-class _Candidates(NamedTuple):
+class Candidates(NamedTuple):
     """The inputs of one stage that survive pruning, sorted by gear (flattened over gear x input)."""
 
     gear: np.ndarray  # (P,) new gear index
@@ -207,7 +207,7 @@ class _Candidates(NamedTuple):
     starts: np.ndarray  # (G,) first row of each gear's block
 
 
-def _candidates(tables: StageTables, k: int) -> _Candidates:
+def stage_candidates(tables: StageTables, k: int) -> Candidates:
     """Feasible inputs of stage k; of equal (gear, P_b) only the cheapest is kept (same SOC', more fuel)."""
     g, u = np.nonzero(tables.feasible[k])
     fuel = tables.fuel[k, g, u]
@@ -218,7 +218,7 @@ def _candidates(tables: StageTables, k: int) -> _Candidates:
     first[1:] = (g[1:] != g[:-1]) | (p_batt[1:] != p_batt[:-1])
     g, u, fuel, p_batt = g[first], u[first], fuel[first], p_batt[first]
     gears, starts = np.unique(g, return_index=True)
-    return _Candidates(g, u, fuel, p_batt, gears, starts)
+    return Candidates(g, u, fuel, p_batt, gears, starts)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -289,18 +289,33 @@ def interp_cost_to_go(nxt: Stage, gear: np.ndarray, soc_next: np.ndarray, grid: 
     j_flat = nxt.j.reshape(-1)  # (6 S,) node (g, i) at g * S + i
     dj = np.diff(j_flat, append=j_flat[-1])  # J_{i+1} - J_i; at i = S - 1 only ever taken with w = 0
     idx, w = _cell(soc_next, grid)
-    idx += np.asarray(gear * n_soc, dtype=np.int32)
+    offset = np.asarray(gear * n_soc, dtype=np.int32)
+    idx += offset
     out = dj[idx]
     out *= w  # BIG * 0 = 0 on a feasible node; BIG * w >= 1e26 next to an infeasible one
     out += j_flat[idx]
-    # cells with an infeasible node but soc_next inside [lo, hi]: a boundary line runs through them
-    where = np.nonzero(out >= INFEASIBLE)
-    x = soc_next[where]
-    g = np.broadcast_to(gear, soc_next.shape)[where]
-    inside = (x >= nxt.lo[g]) & (x <= nxt.hi[g])
-    if inside.any():
-        out[tuple(w[inside] for w in where)] = _interp_boundary_cell(nxt, g[inside], x[inside], grid)
+    # the (at most two) cells per gear that a boundary line runs through: fix the points that fell infeasible
+    cell_lo, cell_hi = _boundary_cells(nxt, grid)
+    in_cell = idx == cell_lo[gear] + offset
+    in_cell |= idx == cell_hi[gear] + offset
+    where = np.flatnonzero(in_cell)
+    out_flat = out.reshape(-1)
+    x = soc_next.reshape(-1)[where]
+    g = np.broadcast_to(gear, soc_next.shape).reshape(-1)[where]
+    fix = (out_flat[where] >= INFEASIBLE) & (x >= nxt.lo[g]) & (x <= nxt.hi[g])
+    if fix.any():
+        out_flat[where[fix]] = _interp_boundary_cell(nxt, g[fix], x[fix], grid)
     return out
+
+
+def _boundary_cells(nxt: Stage, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per gear, the index of the grid cell holding lo and the one holding hi (-1 where there is none)."""
+    n_soc = grid.shape[0]
+    scale = (n_soc - 1) / (grid[-1] - grid[0])
+    has = nxt.lo <= nxt.hi
+    cell_lo = np.where(has, np.floor((np.where(has, nxt.lo, grid[0]) - grid[0]) * scale), -1)
+    cell_hi = np.where(has, np.floor((np.where(has, nxt.hi, grid[0]) - grid[0]) * scale), -1)
+    return (np.minimum(cell_lo, n_soc - 2).astype(np.int32), np.minimum(cell_hi, n_soc - 2).astype(np.int32))
 
 
 def _interp_boundary_cell(nxt: Stage, gear: np.ndarray, x: np.ndarray, grid: np.ndarray) -> np.ndarray:
@@ -322,7 +337,7 @@ def _interp_boundary_cell(nxt: Stage, gear: np.ndarray, x: np.ndarray, grid: np.
     return np.where(valid, v_l + w * (v_r - v_l), BIG)
 
 
-def _stage_values(params: hm.HEVParams, c: _Candidates, soc: np.ndarray, nxt: Stage, grid: np.ndarray,
+def _stage_values(params: hm.HEVParams, c: Candidates, soc: np.ndarray, nxt: Stage, grid: np.ndarray,
                   dt: float) -> tuple[np.ndarray, np.ndarray]:
     """fuel + J_{k+1}(SOC', g) for candidates (P, 1) x SOC -> ((P, S) [kg], soc_next); BIG where infeasible."""
     soc_next, _, over_power = hm.battery(params, soc, c.p_batt[:, None], dt)  # Eq. (31)
@@ -360,7 +375,7 @@ def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, d
     raise RuntimeError("DP boundary line: SOC inversion did not reach the safe side")
 
 
-def _boundary_lines(params: hm.HEVParams, c: _Candidates, nxt: Stage, grid: np.ndarray, dt: float
+def _boundary_lines(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(lo, hi, j_lo, j_hi) of stage k per previous gear, from the candidates and J_{k+1}.
 
@@ -402,13 +417,13 @@ def _boundary_lines(params: hm.HEVParams, c: _Candidates, nxt: Stage, grid: np.n
 
 
 def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
-             candidates: list[_Candidates] | None = None) -> CostToGo:
+             candidates: list[Candidates] | None = None) -> CostToGo:
     """Backward pass: cost-to-go J_k(SOC, g_prev) [kg] for k = N..0 on the SOC grid plus boundary lines."""
     p = params
     grid = soc_grid(p, args.n_soc)
     n_steps = tables.n_steps
     if candidates is None:
-        candidates = [_candidates(tables, k) for k in range(n_steps)]
+        candidates = [stage_candidates(tables, k) for k in range(n_steps)]
     n_g = hm.N_GEARS
     ctg = CostToGo(np.empty((n_steps + 1, n_g, args.n_soc)), np.empty((n_steps + 1, n_g)),
                    np.empty((n_steps + 1, n_g)), np.empty((n_steps + 1, n_g)), np.empty((n_steps + 1, n_g)))
@@ -444,13 +459,13 @@ class Policy(NamedTuple):
 
 
 def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVParams,
-            candidates: list[_Candidates] | None = None) -> Policy:
+            candidates: list[Candidates] | None = None) -> Policy:
     """Forward pass from (soc0, gear0) on the continuous SOC: at each step the input minimising
     fuel + J_{k+1}(SOC', g) (interpolated as in the backward pass). Raises if none is feasible."""
     p = params
     n_steps = tables.n_steps
     if candidates is None:
-        candidates = [_candidates(tables, k) for k in range(n_steps)]
+        candidates = [stage_candidates(tables, k) for k in range(n_steps)]
     grid = soc_grid(p, args.n_soc)
     soc = np.empty(n_steps + 1)
     soc[0] = args.soc0
@@ -460,7 +475,7 @@ def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVPara
     for k in range(n_steps):
         c = candidates[k]
         near = np.abs(c.gear - g_prev) <= 1  # reachable by one shift command
-        sub = _Candidates(c.gear[near], c.u[near], c.fuel[near], c.p_batt[near], c.gears, c.starts)
+        sub = Candidates(c.gear[near], c.u[near], c.fuel[near], c.p_batt[near], c.gears, c.starts)
         best_value = BIG
         if len(sub.gear):
             value, soc_next = _stage_values(p, sub, np.array([soc[k]]), ctg.at(k + 1), grid, tables.dt)
@@ -547,7 +562,7 @@ def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
     cycle = _prefix(cycles_mod.load(args.cycle), args.n_steps)
     t0 = time.perf_counter()
     tables = stage_tables(p, cycle, args.te_step)
-    candidates = [_candidates(tables, k) for k in range(tables.n_steps)]
+    candidates = [stage_candidates(tables, k) for k in range(tables.n_steps)]
     ctg = backward(tables, args, p, candidates)
     pol = forward(tables, ctg, args, p, candidates)
     solve_s = time.perf_counter() - t0

@@ -63,7 +63,7 @@ def reference_backward(args: dp.DPArgs, params: hm.HEVParams) -> tuple[dp.CostTo
         feas = ~(d.viol_omega | d.viol_tm | d.viol_te)[0]
         g_idx, u_idx = np.nonzero(feas)
         gears, starts = np.unique(g_idx, return_index=True)
-        cand = dp._Candidates(g_idx, u_idx, d.fuel_rate[0][feas] * cur.dt, d.p_batt[0][feas], gears, starts)
+        cand = dp.Candidates(g_idx, u_idx, d.fuel_rate[0][feas] * cur.dt, d.p_batt[0][feas], gears, starts)
         ctg.lo[k], ctg.hi[k], ctg.j_lo[k], ctg.j_hi[k] = dp._boundary_lines(p, cand, nxt, grid, cur.dt)
     return ctg, time.perf_counter() - t0
 
@@ -96,7 +96,7 @@ def time_solve(args: dp.DPArgs, params: hm.HEVParams) -> dict:
     t0 = time.perf_counter()
     tables = dp.stage_tables(params, cycle, args.te_step)
     t1 = time.perf_counter()
-    cand = [dp._candidates(tables, k) for k in range(tables.n_steps)]
+    cand = [dp.stage_candidates(tables, k) for k in range(tables.n_steps)]
     t2 = time.perf_counter()
     ctg = dp.backward(tables, args, params, cand)
     t3 = time.perf_counter()
