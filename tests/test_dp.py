@@ -2,15 +2,16 @@
 
 Which comparisons are exact, and why:
 - ``test_backward_equals_loop_oracle``: a plain-loop Bellman recursion (one scalar ``step_physics`` call per
-  node, previous gear, shift and input; inf for infeasible; its own interpolation rule) has the same grid
-  semantics as ``dp.backward``, so the cost-to-go tables must agree to rounding, infeasible nodes included.
+  node, previous gear, shift and input; inf for infeasible; bisection for the boundary lines; its own
+  interpolation code) has the same grid semantics as ``dp.backward``, so the cost-to-go on the nodes and the
+  boundary lines must agree to rounding, infeasible nodes included. A narrow SOC window makes the bounds bind.
 - ``test_dp_equals_exhaustive_search_loose_end``: exhaustive enumeration of every input sequence on the
   continuous SOC is the exact optimum of the discretised-input problem. The stage cost (fuel) does not depend
   on SOC, so where no SOC constraint binds the true cost-to-go is constant in SOC and linear interpolation of
   it is exact: DP must equal the enumeration.
-- ``test_dp_never_below_exhaustive_search``: with a binding final-SOC constraint the cost-to-go is a step
-  function of SOC that interpolation smears over one grid cell, so DP may lose a little, never gain: its
-  trajectory is one of the enumerated feasible sequences (exhaustive <= DP).
+- ``test_dp_never_below_exhaustive_search``: with a binding final-SOC constraint the true cost-to-go is a step
+  function of SOC (finitely many inputs) that interpolation smears over a grid cell, so DP may lose a little,
+  never gain: its trajectory is one of the enumerated feasible sequences (exhaustive <= DP).
 """
 import json
 import math
@@ -172,6 +173,24 @@ def test_backward_equals_loop_oracle(first):
         assert np.any(ref[1][:-1] > p.soc_min)  # the lower boundary line binds
     else:
         assert np.any(ref[2][:-1] < p.soc_max)  # the upper boundary line binds
+
+
+def test_boundary_lines_ignore_inputs_that_cannot_reach():
+    # J_{k+1} feasible only on [0.600, 0.601]: an input discharging 0.008 per second cannot get there from
+    # anywhere in the window [0.595, 0.605]; it must not widen [lo, hi], which come from the charging input alone
+    p = hm.HEVParams(soc_min=0.595, soc_max=0.605)
+    grid = dp.soc_grid(p, 11)
+    j = np.where((grid >= 0.6) & (grid <= 0.601), 0.0, dp.BIG)[None, :].repeat(6, axis=0)
+    nxt = dp.Stage(j, np.full(6, 0.6), np.full(6, 0.601), np.zeros(6), np.zeros(6))
+    p_batt = np.array([80e3, -5e3])  # [W] discharging 0.008 SOC/s, charging
+    cand = dp.Candidates(np.array([0, 0]), np.array([1, 2]), np.array([1e-3, 2e-3]), p_batt, np.array([0]),
+                         np.array([0]))
+    lo, hi, j_lo, j_hi = dp._boundary_lines(p, cand, nxt, grid, 1.0)
+    soc_lo, _, _ = hm.battery(p, lo[0], p_batt[1], 1.0)
+    soc_hi, _, _ = hm.battery(p, hi[0], p_batt[1], 1.0)
+    assert 0.6 <= soc_lo < 0.6 + 1e-12 and 0.601 - 1e-12 < soc_hi <= 0.601
+    assert j_lo[0] == pytest.approx(2e-3) and j_hi[0] == pytest.approx(2e-3)
+    assert lo[1] == lo[0] and np.isinf(lo[2]) and np.isinf(-hi[5])  # gear 0 is reachable from gear 1 only
 
 
 @pytest.mark.parametrize("first, n_steps", [(0, 4), (8, 4), (18, 4)])
