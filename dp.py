@@ -40,7 +40,9 @@ there; a cell that holds a boundary interpolates between the boundary point and 
 Why it is fast: fuel m_f, battery power P_b and the drivetrain constraints do not depend on SOC (Eqs. 27-30),
 so ``stage_tables`` evaluates ``hev_model.drivetrain`` once on a (step, gear, input) grid. Per stage only
 the SOC-dependent part is left: ``hev_model.battery`` for the surviving inputs on the SOC grid and the
-interpolation of J_{k+1}, float64 on (inputs x SOC) arrays of about 300 x 400 that stay in cache. Inputs that
+interpolation of J_{k+1}, on (inputs x SOC) arrays of about 300 x 400 (1 MB) that stay in cache; float64,
+since ``hev_model.battery`` computes in float64 anyway and float32 saved only about a quarter of the
+interpolation time in a trial while breaking bit-equality with the reference DP. Inputs that
 violate a drivetrain limit are dropped before that, and of inputs with equal P_b in the same gear only the
 cheapest is kept (they reach the same SOC', e.g. all engine torques at standstill, which the motor absorbs at
 zero speed): about 310 of 702 (gear, input) pairs per WHVC step remain.
