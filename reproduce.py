@@ -141,9 +141,10 @@ def retrain(parallel: int = 2) -> None:
     train_all(parallel)
 
 
-def train_all(parallel: int = 2) -> None:
-    """Train every (algo, seed) whose checkpoint is not yet exported, `parallel` processes at a time."""
-    queue = [(a, s) for s in SEEDS for a in ALGOS if not (CHECKPOINTS / f"{a}_seed{s}.pt").exists()]
+def train_all(parallel: int = 2, exclude: tuple = ()) -> None:
+    """Train every (algo, seed) whose checkpoint is not yet exported (and not in ``exclude``), `parallel` at a time."""
+    queue = [(a, s) for s in SEEDS for a in ALGOS
+             if not (CHECKPOINTS / f"{a}_seed{s}.pt").exists() and (a, s) not in exclude]
     running: list[tuple[subprocess.Popen, str]] = []
     RUNS.mkdir(exist_ok=True)
     while queue or running:
@@ -686,23 +687,11 @@ def _seed_label(row: dict) -> str:
     return "-" if row["seed"] is None else str(row["seed"])
 
 
-def format_report(report: dict) -> str:
-    """The tables in the paper's layout, every cell 'ours (paper)', plus the notes of what is missing."""
-    L = []
-    ck = report["checkpoints"]
-    L.append(f"Checkpoints: {len(ck['found'])} of {len(ck['found']) + len(ck['missing'])} found"
-             + (f"; MISSING: {', '.join(ck['missing'])}" if ck["missing"] else ""))
-    L += [f"  problem: {p}" for p in ck["problems"]]
-    lg = report["logs"]
-    L.append(f"Training logs: {len(lg['found'])} found" + (f"; MISSING: {', '.join(lg['missing'])}" if lg["missing"] else ""))
-    L.append("DP references (gaps are against OUR DP; the paper's DP fuel in parentheses for reference): "
-             + "; ".join(f"{n} {d['source']}" for n, d in report["dp"].items()))
-    L += [f"  DP missing for {n}: {s}" for n, s in report["dp_missing"].items()]
-    L += [f"  baseline missing: {m}" for m in report["baselines_missing"]]
-
-    L += ["", "Table 2. Training time and execution time; cells: ours (paper)",
-          f"{'Strategy':<12}{'Training time [h]':<20}{'Execution time [ms]':<22}note"]
-    for r in report["table2"]:
+def format_table2(t2: list[dict]) -> str:
+    """Table 2 in the paper's layout, cells 'ours (paper)'."""
+    L = ["Table 2. Training time and execution time; cells: ours (paper)",
+         f"{'Strategy':<12}{'Training time [h]':<20}{'Execution time [ms]':<22}note"]
+    for r in t2:
         name = LABELS[r["strategy"]]
         if r["strategy"] == "dp":
             ex = _pair(r["exec_ms"], r["paper"]["exec_ms"], ",.0f", 22)
@@ -714,11 +703,15 @@ def format_report(report: dict) -> str:
                     f"exec: {r['what']}, seeds {_seeds(sorted(r['exec_ms_per_seed']))}") if r["train_h"] else r["what"]
             L.append(f"{name:<12}{_pair(r['train_h'], r['paper']['train_h'], '.2f', 20)}"
                      f"{_pair(r['exec_ms'], r['paper']['exec_ms'], '.3f', 22)}{note}")
+    return "\n".join(L)
 
-    L += ["", "Table 3. WHVC (SOC_0 = 0.6); cells: ours (paper); Gap = Fuel_e / Fuel_DP(ours) - 1",
-          f"{'Strategy':<12}{'Seed':<6}{'SOC_o':<18}{'Fuel_o [kg]':<18}{'SOC_e':<18}{'Fuel_e [kg]':<18}"
-          f"{'Gap':<18}psi (Tm/omega/soc)"]
-    for r in report["table3"]:
+
+def format_table3(t3: list[dict]) -> str:
+    """Table 3 in the paper's layout, cells 'ours (paper)', psi split as [Tm/omega/soc]."""
+    L = ["Table 3. WHVC (SOC_0 = 0.6); cells: ours (paper); Gap = Fuel_e / Fuel_DP(ours) - 1",
+         f"{'Strategy':<12}{'Seed':<6}{'SOC_o':<18}{'Fuel_o [kg]':<18}{'SOC_e':<18}{'Fuel_e [kg]':<18}"
+         f"{'Gap':<18}psi [Tm/omega/soc]"]
+    for r in t3:
         p = r["paper"] or {}
         v = r["violations"]
         vs = "/".join(_num(v[k]) for k in ("tm", "omega", "soc"))
@@ -726,11 +719,15 @@ def format_report(report: dict) -> str:
                  f"{_pair(r['fuel_o_kg'], p.get('fuel_o_kg'), '.4f')}{_pair(r['soc_e'], p.get('soc_e'), '.4f')}"
                  f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}{_pair(r['gap'], p.get('gap'), '.2%')}"
                  f"{_num(r['psi'])}{'' if p.get('psi') is None else ' (' + _num(p['psi']) + ')'}  [{vs}]")
+    return "\n".join(L)
 
-    L += ["", "Table 4. Generalization (trained on WHVC); cells: ours (paper); the paper's row is beside our seed "
-              "mean", f"{'Cycle':<9}{'Strategy':<12}{'Seed':<6}{'Fuel_e [kg]':<18}{'Gap':<18}"
-                     f"{'psi_Tm':<13}{'psi_omega':<13}{'psi_soc':<15}"]
-    for name, table in report["table4"].items():
+
+def format_table4(t4: dict[str, list[dict]]) -> str:
+    """Table 4 in the paper's layout, cells 'ours (paper)'; the paper's row stands beside our seed mean."""
+    L = ["Table 4. Generalization (trained on WHVC); cells: ours (paper); the paper's row is beside our seed mean",
+         f"{'Cycle':<9}{'Strategy':<12}{'Seed':<6}{'Fuel_e [kg]':<18}{'Gap':<18}"
+         f"{'psi_Tm':<13}{'psi_omega':<13}psi_soc"]
+    for name, table in t4.items():
         for i, r in enumerate(table):
             p = r["paper"] or {}
             pv = p.get("violations") or {}
@@ -743,9 +740,12 @@ def format_report(report: dict) -> str:
             L.append(f"{(name if i == 0 else ''):<9}{LABELS[r['strategy']]:<12}{_seed_label(r):<6}"
                      f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}"
                      f"{_pair(r['gap'], p.get('gap'), '.2%')}{cells}".rstrip())
+    return "\n".join(L)
 
-    m = report["means"]
-    L += ["", "Per-algorithm means; ours (paper)"]
+
+def format_means(m: dict) -> str:
+    """The per-algorithm means of gap and violations, ours (paper)."""
+    L = ["Per-algorithm means; ours (paper)"]
     for algo, e in m["table3"].items():
         L.append(f"  Table 3 {LABELS[algo]:<12} gap {_pair(e['gap'], e['paper_gap'], '.2%', 18)}"
                  f"psi {_pair(e['psi'], e['paper_psi'], '.2f', 12)} over {e['n_rows']} seed(s)")
@@ -754,20 +754,46 @@ def format_report(report: dict) -> str:
         vs = ", ".join(f"{k} {_pair(e['violations'][k], pv.get(k), '.1f', 0)}" for k in ("tm", "omega", "soc"))
         L.append(f"  Table 4 {LABELS[algo]:<12} gap {_pair(e['gap'], e.get('paper_gap'), '.2%', 18)}"
                  f"violations per cycle: {vs}; over {e['n_rows']} (cycle, seed) rows")
+    return "\n".join(L)
 
-    c = report["sec53_check"]
-    tm, tf, tt = c["table_mean_gap"], c["table_mean_gap_from_fuel"], c["text_gap"]
-    L += ["", "Sec. 5.3 text vs the paper's own Table 3:",
-          f"  text: PASAC-Lag {tt['pasac-lag']:.2%}, PASAC {tt['pasac']:.2%} above DP",
-          f"  Table 3 seed means of the printed gaps: PASAC-Lag {tm['pasac-lag']:.2%}, PASAC {tm['pasac']:.2%} "
-          f"(from mean Fuel_e / 0.6678 - 1: {tf['pasac-lag']:.2%}, {tf['pasac']:.2%})",
-          "  -> the text swaps the two averages: by its own table PASAC-Lag is further from DP on WHVC than PASAC"
-          if c["text_swaps_them"] else "  -> the text agrees with the table"]
-    ours = m["table3"]
-    if "pasac-lag" in ours and "pasac" in ours:
-        better = "PASAC-Lag" if ours["pasac-lag"]["gap"] < ours["pasac"]["gap"] else "PASAC"
-        L.append(f"  ours (WHVC): PASAC-Lag {ours['pasac-lag']['gap']:.2%} (psi {ours['pasac-lag']['psi']:.2f}), "
-                 f"PASAC {ours['pasac']['gap']:.2%} (psi {ours['pasac']['psi']:.2f}): {better} has the lower mean gap")
+
+def format_sec53(check: dict, ours: dict | None = None) -> str:
+    """The Sec. 5.3 text against the paper's Table 3 (``sec53_check``), and our Table 3 means if given."""
+    tm, tf, tt = check["table_mean_gap"], check["table_mean_gap_from_fuel"], check["text_gap"]
+    L = ["Sec. 5.3 text vs the paper's own Table 3:",
+         f"  text: PASAC-Lag {tt['pasac-lag']:.2%}, PASAC {tt['pasac']:.2%} above DP",
+         f"  Table 3 seed means of the printed gaps: PASAC-Lag {tm['pasac-lag']:.2%}, PASAC {tm['pasac']:.2%} "
+         f"(from mean Fuel_e / 0.6678 - 1: {tf['pasac-lag']:.2%}, {tf['pasac']:.2%})",
+         "  -> the text swaps the two averages: by its own table PASAC-Lag is further from DP on WHVC than PASAC"
+         if check["text_swaps_them"] else "  -> the text agrees with the table"]
+    if ours and "pasac-lag" in ours and "pasac" in ours:
+        lag, pasac = ours["pasac-lag"], ours["pasac"]
+        better = "PASAC-Lag" if lag["gap"] < pasac["gap"] else "PASAC"
+        L.append(f"  ours (WHVC, {lag['n_rows']} and {pasac['n_rows']} seeds): PASAC-Lag {lag['gap']:.2%} "
+                 f"(psi {lag['psi']:.2f}), PASAC {pasac['gap']:.2%} (psi {pasac['psi']:.2f}): "
+                 f"{better} has the lower mean gap")
+    return "\n".join(L)
+
+
+def format_report(report: dict) -> str:
+    """The tables in the paper's layout, every cell 'ours (paper)', plus the notes of what is missing."""
+    L = []
+    ck = report["checkpoints"]
+    L.append(f"Checkpoints: {len(ck['found'])} of {len(ck['found']) + len(ck['missing'])} found"
+             + (f"; MISSING: {', '.join(ck['missing'])}" if ck["missing"] else ""))
+    L += [f"  problem: {p}" for p in ck["problems"]]
+    lg = report["logs"]
+    L.append(f"Training logs: {len(lg['found'])} found" + (f"; MISSING: {', '.join(lg['missing'])}" if lg["missing"] else ""))
+    L.append("DP references (every gap is against OUR DP; the paper's numbers stand in parentheses): "
+             + "; ".join(f"{n} {d['source']}" for n, d in report["dp"].items()))
+    L += [f"  DP missing for {n}: {s}" for n, s in report["dp_missing"].items()]
+    L += [f"  baseline missing: {m}" for m in report["baselines_missing"]]
+    L += ["", format_table2(report["table2"])]
+    if report["table3"]:
+        L += ["", format_table3(report["table3"])]
+    if report["table4"]:
+        L += ["", format_table4(report["table4"])]
+    L += ["", format_means(report["means"]), "", format_sec53(report["sec53_check"], report["means"]["table3"])]
     L += ["", "* extra rows, not in the paper: stored runs of results/baselines_<cycle>.json, re-corrected to our DP."]
     if "figures" in report:
         seeds = ", ".join(f"{LABELS[a]} seed {s}" for a, s in report["figure_seed"].items())
