@@ -106,6 +106,9 @@ class Args:
     """Initial Lagrange multiplier (Alg. 1 input; our choice: 0)."""
     lam_lr: float = 1e-4
     """Multiplier step size eta of Eq. (26) (our choice)."""
+    lam_on_policy: bool = True
+    """Our choice: the multiplier step (Alg. 1, l.14) evaluates Q_phi at the current policy's actions; False =
+    at the replay buffer's actions a_i, as Alg. 1 prints it."""
     reward_scale: float = 1000.0
     """Reward = -(fuel rate [kg/s]) * reward_scale, i.e. grams per 1 s step (our choice)."""
     buffer_size: int = 1_000_000
@@ -264,8 +267,11 @@ class Agent:
         act_new, logp = self.actor.sample(obs, gen)
         q_pi = self.critics(self.critic_input(obs, act_new), detach=True)
         objective = torch.min(q_pi[0], q_pi[1]) - self.log_alpha.detach().exp() * logp  # Eq. (17)
+        qc_pi = torch.zeros(())
         if self.lagrangian:
             objective = objective - self.lam * (q_pi[2] - self.args.cost_limit)  # Eq. (23)
+            qc_pi = q_pi[2].detach().mean()
+        self._qc_pi = qc_pi  # the current policy's cost estimate, for the multiplier step
         return -objective.mean() / (1.0 + self.lam), logp  # Eq. (25)
 
     def update(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
@@ -303,10 +309,13 @@ class Agent:
         # Alg. 1, l.13: soft target update of w1-, w2- (and phi-)
         with torch.no_grad():
             torch._foreach_lerp_(self._target, self._online, a.tau)
-        # Alg. 1, l.14: lam <- max(0, lam - eta * mean(eps - Q_phi(s_i, a_i))), projected to lam >= 0 (Eq. 26)
+        # Alg. 1, l.14: lam <- max(0, lam - eta * mean(eps - Q_phi(s_i, a_i))), projected to lam >= 0 (Eq. 26).
+        # Our choice (lam_on_policy=True): Q_phi at the current policy's actions a~_i, i.e. the cost of the
+        # policy being trained; the buffer's a_i (Alg. 1 as printed) measure old behaviour, and with eps = 0
+        # they keep lam rising for as long as the buffer remembers early violations.
         qc_mean = 0.0
         if self.lagrangian:
-            qc_mean = float(q[2].detach().mean())
+            qc_mean = float(self._qc_pi) if a.lam_on_policy else float(q[2].detach().mean())
             self.lam = torch.clamp(lam - a.lam_lr * (a.cost_limit - qc_mean), min=0.0)
         return {"critic_loss": float(critic_loss.detach()), "qc": qc_mean}
 
