@@ -582,6 +582,9 @@ def load_policy(path: str | Path):
     """Load a policy checkpoint -> (policy, meta); ``policy(obs (N, 6)) -> action (N, 7)`` is deterministic."""
     ckpt = load_checkpoint(path)
     args = _args_from_dict(ckpt["args"])
+    # one torch thread (process-wide): a single-observation forward of these small nets is fastest on one thread,
+    # and more threads on a busy 2-core machine inflate the per-step execution time of Table 2
+    torch.set_num_threads(args.threads)
     actor = Actor(hm.OBS_DIM, hm.ACTION_DIM, args.resolved_hidden(), args.obs_offset, args.obs_scale)
     try:
         actor.load_state_dict(ckpt["actor"])
