@@ -183,7 +183,10 @@ def find_checkpoints(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict
     for algo in ALGOS:
         for seed in seeds:
             path = checkpoint_path(algo, seed, checkpoints)
-            (found.__setitem__((algo, seed), path) if path.is_file() else missing.append(_show(path)))
+            if path.is_file():
+                found[algo, seed] = path
+            else:
+                missing.append(_show(path))
     return found, missing
 
 
@@ -206,7 +209,7 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
             out[k] = np.array([float(r[k]) for r in rows])
         except ValueError:
             bad = next(i for i, r in enumerate(rows) if not _is_float(r[k]))
-            raise ValueError(f"training log {path}: row {bad + 2}, column {k!r}: {rows[bad][k]!r} is not a number")
+            raise ValueError(f"training log {path}: row {bad + 2}, column {k!r}: {rows[bad][k]!r} is not a number") from None
     return out
 
 
@@ -306,7 +309,7 @@ def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) 
             if algo not in stored:
                 missing.append(f"{_show(path)}: no {algo!r} entry")
                 continue
-            r = dict(stored[algo])
+            r = dict(stored[algo])  # our choice: reuse the stored runs (ECMS is slow to re-run), re-correct them
             soc0 = np.asarray(r["fit_soc0"], float)
             corr = ev.soc_correction(soc0, soc0 + np.asarray(r["fit_dsoc"], float), r["fit_fuel_kg"],
                                      float(dps[name].soc_final), nominal=0)
@@ -321,12 +324,25 @@ def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) 
 # Tables 2-4
 # ----------------------------------------------------------------------------------------------------------
 
+def correction_flag(r: dict) -> str | None:
+    """Why a row's Fuel_e cannot be trusted, or None: the linear SOC correction needs a positive slope, and a
+    nominal run that ends outside the SOC window [0.4, 0.8] is moved along a line fitted to broken runs."""
+    import hev_model as hm
+
+    p = hm.HEVParams()
+    if r.get("k_eq_kg_per_soc") is not None and r["k_eq_kg_per_soc"] <= 0.0:
+        return f"k_eq {r['k_eq_kg_per_soc']:.2f} <= 0 (SOC_o {r['soc_o']:.3f}, Fuel_o {r['fuel_o_kg']:.4f} kg)"
+    if not p.soc_min <= r["soc_o"] <= p.soc_max:
+        return f"SOC_o {r['soc_o']:.3f} outside the window (Fuel_o {r['fuel_o_kg']:.4f} kg)"
+    return None
+
+
 def _table_row(r: dict, paper: dict | None) -> dict:
     v = r["violations"]
     return {"strategy": r["algo"], "seed": r["seed"], "cycle": r["cycle"], "soc_o": r["soc_o"],
             "fuel_o_kg": r["fuel_o_kg"], "soc_e": r["soc_e"], "fuel_e_kg": r["fuel_e_kg"], "gap": r["gap"],
             "violations": {k: v[k] for k in ("tm", "omega", "soc")}, "psi": v["tm"] + v["omega"] + v["soc"],
-            "k_eq_kg_per_soc": r.get("k_eq_kg_per_soc"), "paper": paper}
+            "k_eq_kg_per_soc": r.get("k_eq_kg_per_soc"), "flag": correction_flag(r), "paper": paper}
 
 
 def _mean_row(rows: list[dict], paper: dict | None) -> dict:
@@ -336,12 +352,14 @@ def _mean_row(rows: list[dict], paper: dict | None) -> dict:
     for k in ("soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "psi", "k_eq_kg_per_soc"):
         out[k] = float(np.mean([r[k] for r in rows]))
     out["violations"] = {k: float(np.mean([r["violations"][k] for r in rows])) for k in ("tm", "omega", "soc")}
+    flagged = [str(r["seed"]) for r in rows if r.get("flag")]
+    out["flag"] = f"includes flagged seed(s) {','.join(flagged)}" if flagged else None
     return out
 
 
 def _dp_row(name: str, dp_result, paper: dict | None) -> dict:
     """DP as a table row: its own final SOC is the reference, so SOC_o = SOC_e and Fuel_o = Fuel_e."""
-    return {"strategy": "dp", "seed": None, "cycle": name, "soc_o": float(dp_result.soc_final),
+    return {"strategy": "dp", "seed": None, "cycle": name, "flag": None, "soc_o": float(dp_result.soc_final),
             "fuel_o_kg": float(dp_result.fuel_kg), "soc_e": float(dp_result.soc_final),
             "fuel_e_kg": float(dp_result.fuel_kg), "gap": 0.0, "psi": 0,
             "violations": {"tm": 0, "omega": 0, "soc": 0}, "paper": paper}
@@ -380,7 +398,7 @@ def table4(rows: list[dict], dps: dict, cycle_names=GENERALIZATION_CYCLES) -> di
         for algo in ALGOS:
             per_seed = [_table_row(r, None) for r in _algo_rows(rows, name, algo)]
             table += per_seed
-            if per_seed:
+            if per_seed:  # our choice: the paper names no seed for Table 4, so its row stands beside our mean
                 table.append(_mean_row(per_seed, paper[algo]))
         table += [_table_row(r, None) for algo in BASELINES for r in _algo_rows(rows, name, algo)]
         out[name] = table
@@ -432,12 +450,14 @@ def means(t3: list[dict], t4: dict[str, list[dict]]) -> dict:
             paper = _paper_mean3(algo, [r["seed"] for r in rows3]) if algo in ALGOS else None
             out["table3"][algo] = {"gap": float(np.mean([r["gap"] for r in rows3])),
                                    "psi": float(np.mean([r["psi"] for r in rows3])), "n_rows": len(rows3),
+                                   "n_flagged": sum(bool(r.get("flag")) for r in rows3),
                                    "paper_gap": paper["gap"] if paper else None,
                                    "paper_psi": paper["psi"] if paper else None}
         rows4 = [r for name, table in t4.items() for r in table if r["strategy"] == algo and r["seed"] != "mean"]
         if rows4:
             names = sorted({r["cycle"] for r in rows4})
             entry = {"gap": float(np.mean([r["gap"] for r in rows4])), "n_rows": len(rows4), "cycles": names,
+                     "n_flagged": sum(bool(r.get("flag")) for r in rows4),
                      "violations": {k: float(np.mean([r["violations"][k] for r in rows4]))
                                     for k in ("tm", "omega", "soc")}}
             if algo in ALGOS:
@@ -718,8 +738,16 @@ def format_table3(t3: list[dict]) -> str:
         L.append(f"{LABELS[r['strategy']]:<12}{_seed_label(r):<6}{_pair(r['soc_o'], p.get('soc_o'), '.4f')}"
                  f"{_pair(r['fuel_o_kg'], p.get('fuel_o_kg'), '.4f')}{_pair(r['soc_e'], p.get('soc_e'), '.4f')}"
                  f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}{_pair(r['gap'], p.get('gap'), '.2%')}"
-                 f"{_num(r['psi'])}{'' if p.get('psi') is None else ' (' + _num(p['psi']) + ')'}  [{vs}]")
-    return "\n".join(L)
+                 f"{_num(r['psi'])}{'' if p.get('psi') is None else ' (' + _num(p['psi']) + ')'}  [{vs}]"
+                 f"{'  ! ' + r['flag'] if r.get('flag') else ''}")
+    return "\n".join(L + _flag_note(t3))
+
+
+def _flag_note(rows: list[dict]) -> list[str]:
+    if not any(r.get("flag") for r in rows):
+        return []
+    return ["! Fuel_e of this row is not a valid SOC correction (a non-positive slope, or a run that ended outside "
+            "the SOC window): read its Fuel_o and psi, not its gap"]
 
 
 def format_table4(t4: dict[str, list[dict]]) -> str:
@@ -739,8 +767,9 @@ def format_table4(t4: dict[str, list[dict]]) -> str:
                 cells = f"{'-':<13}{'-':<13}{'-':<15}"
             L.append(f"{(name if i == 0 else ''):<9}{LABELS[r['strategy']]:<12}{_seed_label(r):<6}"
                      f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}"
-                     f"{_pair(r['gap'], p.get('gap'), '.2%')}{cells}".rstrip())
-    return "\n".join(L)
+                     f"{_pair(r['gap'], p.get('gap'), '.2%')}{cells}{'  ! ' + r['flag'] if r.get('flag') else ''}"
+                     .rstrip())
+    return "\n".join(L + _flag_note([r for table in t4.values() for r in table]))
 
 
 def format_means(m: dict) -> str:
@@ -748,13 +777,19 @@ def format_means(m: dict) -> str:
     L = ["Per-algorithm means; ours (paper)"]
     for algo, e in m["table3"].items():
         L.append(f"  Table 3 {LABELS[algo]:<12} gap {_pair(e['gap'], e['paper_gap'], '.2%', 18)}"
-                 f"psi {_pair(e['psi'], e['paper_psi'], '.2f', 12)} over {e['n_rows']} seed(s)")
+                 f"psi {_pair(e['psi'], e['paper_psi'], '.2f', 12)} over {e['n_rows']} seed(s)"
+                 f"{_flagged(e)}")
     for algo, e in m["table4"].items():
         pv = e.get("paper_violations") or {}
         vs = ", ".join(f"{k} {_pair(e['violations'][k], pv.get(k), '.1f', 0)}" for k in ("tm", "omega", "soc"))
         L.append(f"  Table 4 {LABELS[algo]:<12} gap {_pair(e['gap'], e.get('paper_gap'), '.2%', 18)}"
-                 f"violations per cycle: {vs}; over {e['n_rows']} (cycle, seed) rows")
+                 f"violations per cycle: {vs}; over {e['n_rows']} (cycle, seed) rows"
+                 f"{_flagged(e)}")
     return "\n".join(L)
+
+
+def _flagged(entry: dict) -> str:
+    return f" ({entry['n_flagged']} flagged !)" if entry.get("n_flagged") else ""
 
 
 def format_sec53(check: dict, ours: dict | None = None) -> str:

@@ -216,3 +216,11 @@ def test_cli_json_without_figures(shipped, capsys):
     parsed = json.loads(capsys.readouterr().out)
     assert len(parsed["checkpoints"]["missing"]) == 5
     assert "figures" not in parsed
+
+
+def test_correction_flag_marks_rows_whose_fuel_e_is_not_a_correction():
+    ok = {"k_eq_kg_per_soc": 0.45, "soc_o": 0.6, "fuel_o_kg": 0.7}
+    assert rp.correction_flag(ok) is None
+    assert "k_eq" in rp.correction_flag({**ok, "k_eq_kg_per_soc": -0.1})
+    assert "outside the window" in rp.correction_flag({**ok, "soc_o": 0.05})
+    assert "outside the window" in rp.correction_flag({**ok, "soc_o": 0.85})
