@@ -74,8 +74,8 @@ class Args:
     """Training cycle (Sec. 5.1: WHVC urban)."""
     seed: int = 0
     """Seed of torch, the replay sampler and the environments (Sec. 5.2: seeds 0, 1, 2)."""
-    total_episodes: int = 1280
-    """Training episodes of one cycle length each (paper: 3000; our choice: 1280 = 80 rounds of 16, 144k
+    total_episodes: int = 1024
+    """Training episodes of one cycle length each (paper: 3000; our choice: 1024 = 64 rounds of 16, 115k
     gradient steps, so that the six runs of Tables 3-4 train within one session on this 2-core CPU)."""
     num_envs: int = 16
     """Parallel environments in lockstep (our choice, by measurement: benchmarks/bench_train.py)."""
@@ -87,9 +87,12 @@ class Args:
     """Hidden units of both layers; 0 = the paper's size (Sec. 5.1: 64 for PASAC-Lag, 128 for PASAC)."""
     lr: float = 3e-4
     """Adam learning rate of actor and critics (Sec. 5.1)."""
-    lr_final_frac: float = 0.1
-    """Our choice: actor and critic learning rates decay linearly to lr * lr_final_frac over the run, so the
-    final policy is a settled one rather than a snapshot of a late oscillation."""
+    lr_final_frac: float = 1.0
+    """Actor and critic learning rates decay linearly to lr * lr_final_frac over the run (1.0 = constant;
+    our choice: constant, a trial with decay to 0.1 ended worse than its mid-run policies)."""
+    select_best: bool = True
+    """Our choice: the exported policy is the round's greedy policy with the best training-cycle score
+    (``greedy_score``: violations first, then SOC-corrected fuel); False = the last round's policy."""
     gamma: float = 0.99
     """Discount factor (our choice: horizon ~100 s, longer than a full battery swing of the SOC window)."""
     tau: float = 0.005
@@ -412,6 +415,15 @@ def _args_from_dict(d: dict) -> Args:
     return Args(**kw)
 
 
+#: Our choice: the SOC-to-fuel rate of the selection score [kg per unit SOC] (the paper's Table 3 implies ~0.44).
+SELECT_K_EQ = 0.45
+
+
+def greedy_score(ev: dict, soc0: float = 0.6) -> float:
+    """Model-selection score of a greedy run [kg]: 1 kg per violation step, plus fuel moved to SOC_final = SOC0."""
+    return ev["psi_tm"] + ev["psi_omega"] + ev["psi_soc"] + ev["fuel_kg"] + SELECT_K_EQ * (soc0 - ev["soc_final"])
+
+
 def evaluate_greedy(actor: Actor, cycle: str, params: hm.HEVParams, soc0: float = 0.6) -> dict:
     """Deterministic rollout from SOC0 at the cycle start: fuel [kg], final SOC, violations per constraint."""
     env = hm.HEVVecEnv(1, hm.EnvConfig(cycle=cycle, random_reset=False), params)
@@ -454,6 +466,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> di
     n_steps = env.cursor.n_steps
     rounds = math.ceil(args.total_episodes / args.num_envs)
     start_round, env_steps, updates, rows, wall0 = 0, 0, 0, [], 0.0
+    best_path, best_score, best_round = run_dir / "policy_best.pt", math.inf, 0
     update_credit = 0.0
 
     if resume:
@@ -473,6 +486,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> di
         env_state = ckpt["env_state"]
         start_round, env_steps, updates = ckpt["round"], ckpt["env_steps"], ckpt["updates"]
         update_credit, wall0 = ckpt["update_credit"], ckpt["wall_s"]
+        best_score, best_round = ckpt["best_score"], ckpt["best_round"]
         with log_path.open() as f:
             rows = [r for r in csv.DictReader(f)][: start_round * args.num_envs]
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -527,6 +541,9 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> di
                     update_credit -= 1.0
         soc_final = info["soc"]
         ev = evaluate_greedy(agent.actor, args.cycle, params)
+        if greedy_score(ev) < best_score:  # keep the best round's actor (Args.select_best)
+            best_score, best_round = greedy_score(ev), rnd + 1
+            export_policy(agent, args, best_path, {"round": best_round, "score": round(best_score, 5)})
         wall = time.perf_counter() - t0
         for i in range(args.num_envs):
             rows.append({
@@ -554,12 +571,19 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> di
                 "env_state": {k: torch.as_tensor(v) for k, v in env.snapshot().items()},
                 "round": rnd + 1, "env_steps": env_steps, "updates": updates,
                 "update_credit": update_credit, "wall_s": wall, "actor": agent.actor.state_dict(),
+                "best_score": best_score, "best_round": best_round,
             }, state_path)
     if end_round < rounds:
         return {"log": rows, "checkpoint": str(state_path), "policy": None}
-    export_policy(agent, args, policy_path, {"wall_s": round(time.perf_counter() - t0, 1), "env_steps": env_steps,
-                                             "updates": updates})
-    return {"log": rows, "checkpoint": str(state_path), "policy": str(policy_path)}
+    meta = {"wall_s": round(time.perf_counter() - t0, 1), "env_steps": env_steps, "updates": updates,
+            "round": rounds}
+    export_policy(agent, args, policy_path, meta)
+    if args.select_best:  # the shipped policy: the best round's actor, with the whole run's statistics
+        best = load_checkpoint(best_path)
+        best["meta"].update({k: v for k, v in meta.items() if k != "round"}, final_round=rounds)
+        _save_atomic(best, best_path)
+    return {"log": rows, "checkpoint": str(state_path), "policy": str(policy_path),
+            "selected": str(best_path if args.select_best else policy_path)}
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
@@ -628,7 +652,7 @@ def main(argv: list[str] | None = None) -> None:
     args = Args(**kw)
     result = train(args, resume=ns.resume)
     if ns.export:
-        ckpt = load_checkpoint(result["policy"])
+        ckpt = load_checkpoint(result["selected"])
         ckpt["meta"]["command"] = "python pasac_lag.py " + " ".join(argv if argv is not None else sys.argv[1:])
         export = Path(ns.export)
         export.parent.mkdir(parents=True, exist_ok=True)

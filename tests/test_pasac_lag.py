@@ -193,3 +193,13 @@ def test_short_run_on_tiny_cycle_learns(tmp_path):
     last = rows[-1]
     score = lambda r: float(r["eval_cost"]) + 100 * float(r["eval_fuel_kg"])  # violations first, then fuel
     assert score(last) < 0.7 * score(first), (first, last)
+
+
+def test_select_best_ships_the_best_round(tmp_path):
+    result = pl.train(tiny_args(tmp_path, total_episodes=32, num_envs=8))
+    rows = result["log"][7::8]  # one row per round carries that round's greedy evaluation
+    scores = [pl.greedy_score({"psi_tm": int(r["eval_cost"]), "psi_omega": 0, "psi_soc": 0,
+                               "fuel_kg": r["eval_fuel_kg"], "soc_final": r["eval_soc_final"]}) for r in rows]
+    best = torch.load(result["selected"], weights_only=True)
+    assert best["meta"]["round"] == int(np.argmin(scores)) + 1
+    assert best["meta"]["final_round"] == len(rows)
