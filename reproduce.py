@@ -282,6 +282,7 @@ def evaluate_checkpoints(found: dict, dps: dict, cycle_names=TABLE_CYCLES, time_
             row, traj = ev.evaluate(ev.rl_policy(actor), name, dps[name], algo=algo, seed=seed,
                                     time_policy=name in time_cycles, return_trajectory=True)
             row["train_cycle"] = meta.get("cycle")
+            row["policy_meta"] = {k: meta[k] for k in ("round", "final_round", "score", "wall_s") if k in meta}
             rows.append(row)
             if name in keep_trajectories:
                 trajs[algo, seed, name] = traj
@@ -497,9 +498,21 @@ def seed_band(logs: dict, algo: str, column: str, window: int) -> tuple[np.ndarr
     return logs[algo, seeds[0]]["episode"][:n], curves.mean(axis=0), curves.std(axis=0), seeds
 
 
-def plot_fig6(logs: dict, window: int = 50):
+def selected_episodes(logs: dict, rows: list[dict]) -> dict:
+    """{(algo, seed): last episode of the round whose actor was shipped} (``pasac_lag.Args.select_best``)."""
+    out = {}
+    for r in rows:
+        key, rnd = (r["algo"], r["seed"]), r.get("policy_meta", {}).get("round")
+        if key in logs and rnd is not None:
+            per_round = int(np.sum(logs[key]["env_steps"] == logs[key]["env_steps"][0]))  # episodes per round
+            out[key] = int(rnd) * per_round
+    return out
+
+
+def plot_fig6(logs: dict, window: int = 50, selected: dict | None = None):
     """Fig. 6: reward (PASAC's without its penalty: the log's ``return``) and cost over episodes, mean +- std
-    over seeds, plus the Lagrange multiplier lambda of PASAC-Lag. Returns the matplotlib Figure."""
+    over seeds, plus the Lagrange multiplier lambda of PASAC-Lag. ``selected`` {(algo, seed): episode} marks
+    where the shipped actor was taken (triangles on the reward panel). Returns the matplotlib Figure."""
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
@@ -513,6 +526,8 @@ def plot_fig6(logs: dict, window: int = 50):
             ax.fill_between(ep, mean - std, mean + std, color=COLORS[algo], alpha=0.25, lw=0)
         ax.set(xlabel="episode", title=title)
         ax.legend(fontsize=8)
+    for (algo, seed), episode in sorted((selected or {}).items()):
+        axes[0].plot([episode], [axes[0].get_ylim()[0]], "^", color=COLORS[algo], ms=7, clip_on=False)
     axes[1].set_yscale("symlog", linthresh=10.0)
     ax = axes[2]
     for (algo, seed), log in sorted(logs.items()):
@@ -521,7 +536,8 @@ def plot_fig6(logs: dict, window: int = 50):
     ax.set(xlabel="episode", ylabel="lambda", title="PASAC-Lag multiplier (Eq. 26)")
     if ax.lines:
         ax.legend(fontsize=8)
-    fig.suptitle(f"Fig. 6: training on WHVC, {window}-episode moving average, mean +- std over seeds", fontsize=10)
+    fig.suptitle(f"Fig. 6: training on WHVC, {window}-episode moving average, mean +- std over seeds"
+                 + ("; triangles: round of the shipped actor" if selected else ""), fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -627,7 +643,7 @@ def write_figures(out_dir: Path, logs: dict, rows: list[dict], trajs: dict, dps:
         written[name.split("_")[0]] = _show(path)
 
     if logs:
-        save("fig6_training", plot_fig6(logs, window))
+        save("fig6_training", plot_fig6(logs, window, selected_episodes(logs, rows)))
     else:
         skipped.append("fig6: no training log in the checkpoints folder")
     if "whvc" in dps:
@@ -669,7 +685,9 @@ def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)
     t3 = table3(rows + extra, dps["whvc"]) if "whvc" in dps else []
     t4 = table4(rows + extra, dps, [c for c in GENERALIZATION_CYCLES if c in config.cycles])
     report = {
-        "checkpoints": {"found": [_show(p) for p in found.values()], "missing": missing, "problems": problems},
+        "checkpoints": {"found": [_show(p) for p in found.values()], "missing": missing, "problems": problems,
+                        "policy_meta": {f"{r['algo']}_seed{r['seed']}": r["policy_meta"] for r in rows
+                                        if r["cycle"] == config.cycles[0]}},
         "logs": {"found": [_show(log_path(a, s, config.checkpoints)) for a, s in logs], "missing": missing_logs},
         "dp": {name: {"fuel_kg": float(d.fuel_kg), "soc_final": float(d.soc_final), "solve_s": float(d.solve_s),
                       "source": dp_source[name], "paper_fuel_kg": _paper_dp_fuel(name)} for name, d in dps.items()},
@@ -817,6 +835,10 @@ def format_report(report: dict) -> str:
     L.append(f"Checkpoints: {len(ck['found'])} of {len(ck['found']) + len(ck['missing'])} found"
              + (f"; MISSING: {', '.join(ck['missing'])}" if ck["missing"] else ""))
     L += [f"  problem: {p}" for p in ck["problems"]]
+    for name, meta in ck.get("policy_meta", {}).items():
+        if "round" in meta and "final_round" in meta:
+            L.append(f"  {name}: the shipped actor is round {meta['round']} of {meta['final_round']} "
+                     f"(best greedy WHVC score {meta.get('score', float('nan')):.4f})")
     lg = report["logs"]
     L.append(f"Training logs: {len(lg['found'])} found" + (f"; MISSING: {', '.join(lg['missing'])}" if lg["missing"] else ""))
     L.append("DP references (every gap is against OUR DP; the paper's numbers stand in parentheses): "

@@ -224,3 +224,10 @@ def test_correction_flag_marks_rows_whose_fuel_e_is_not_a_correction():
     assert "k_eq" in rp.correction_flag({**ok, "k_eq_kg_per_soc": -0.1})
     assert "outside the window" in rp.correction_flag({**ok, "soc_o": 0.05})
     assert "outside the window" in rp.correction_flag({**ok, "soc_o": 0.85})
+
+
+def test_selected_episode_is_the_end_of_the_shipped_round():
+    logs = {("pasac", 1): {"env_steps": np.repeat([100.0, 200.0, 300.0], 8)}}
+    rows = [{"algo": "pasac", "seed": 1, "policy_meta": {"round": 2}},
+            {"algo": "pasac", "seed": 2, "policy_meta": {"round": 1}}]  # no log: no mark
+    assert rp.selected_episodes(logs, rows) == {("pasac", 1): 16}
