@@ -40,7 +40,7 @@ import math
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -209,7 +209,8 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
             out[k] = np.array([float(r[k]) for r in rows])
         except ValueError:
             bad = next(i for i, r in enumerate(rows) if not _is_float(r[k]))
-            raise ValueError(f"training log {path}: row {bad + 2}, column {k!r}: {rows[bad][k]!r} is not a number") from None
+            raise ValueError(f"training log {path}: row {bad + 2}, column {k!r}: {rows[bad][k]!r} "
+                             "is not a number") from None
     return out
 
 
@@ -246,7 +247,8 @@ def dp_references(cycle_names, results: Path = RESULTS, solve_missing: bool = Tr
                 source[name] = f"missing ({exc})"
                 continue
             out[name] = dp.solve(dp.DPArgs(cycle=name))
-            source[name] = f"solved now, {_show(path)} {'missing' if isinstance(exc, FileNotFoundError) else 'unreadable'}"
+            why = "missing" if isinstance(exc, FileNotFoundError) else "unreadable"
+            source[name] = f"solved now, {_show(path)} {why}"
     return out, source
 
 
@@ -559,7 +561,9 @@ def plot_fig7(trajs: dict, dp_result, seeds: dict, cycle: str = "whvc"):
 
     p = hm.HEVParams()
     fig, ax = plt.subplots(figsize=(8, 3.6))
-    t = np.arange(len(dp_result.soc)) * 1.0  # [s] control interval 1 s
+    import cycles as cycles_mod
+
+    t = np.arange(len(dp_result.soc)) * cycles_mod.load(cycle).dt  # [s]
     ax.plot(t, dp_result.soc, color=COLORS["dp"], lw=1.5, label="DP")
     for algo, seed in seeds.items():
         traj = trajs[algo, seed, cycle]
@@ -606,7 +610,7 @@ def plot_fig9(traj, dp_result, label: str):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(4, 1, figsize=(10, 8), sharex=True)
-    t = np.arange(len(dp_result.gear)) * 1.0  # [s]
+    t = np.arange(len(dp_result.gear)) * traj.dt  # [s]
     rl = {k: traj.steps[k][0] for k in ("t_e", "t_m", "gear", "clutch")}
     dpv = {"t_e": dp_result.t_e, "t_m": dp_result.t_m, "gear": dp_result.gear, "clutch": dp_result.clutch}
     panels = (("t_e", "(a) engine torque T_e,d [Nm]", False), ("t_m", "(b) motor torque T_m [Nm]", False),
@@ -840,7 +844,8 @@ def format_report(report: dict) -> str:
             L.append(f"  {name}: the shipped actor is round {meta['round']} of {meta['final_round']} "
                      f"(best greedy WHVC score {meta.get('score', float('nan')):.4f})")
     lg = report["logs"]
-    L.append(f"Training logs: {len(lg['found'])} found" + (f"; MISSING: {', '.join(lg['missing'])}" if lg["missing"] else ""))
+    L.append(f"Training logs: {len(lg['found'])} found"
+             + (f"; MISSING: {', '.join(lg['missing'])}" if lg["missing"] else ""))
     L.append("DP references (every gap is against OUR DP; the paper's numbers stand in parentheses): "
              + "; ".join(f"{n} {d['source']}" for n, d in report["dp"].items()))
     L += [f"  DP missing for {n}: {s}" for n, s in report["dp_missing"].items()]
