@@ -529,7 +529,8 @@ def plot_fig6(logs: dict, window: int = 50, selected: dict | None = None):
         ax.set(xlabel="episode", title=title)
         ax.legend(fontsize=8)
     for (algo, seed), episode in sorted((selected or {}).items()):
-        axes[0].plot([episode], [axes[0].get_ylim()[0]], "^", color=COLORS[algo], ms=7, clip_on=False)
+        axes[0].plot([episode], [0.0], "^", color=COLORS[algo], ms=7, clip_on=False,
+                     transform=axes[0].get_xaxis_transform())  # at the bottom edge of the axes
     axes[1].set_yscale("symlog", linthresh=10.0)
     ax = axes[2]
     for (algo, seed), log in sorted(logs.items()):
