@@ -459,8 +459,10 @@ def means(t3: list[dict], t4: dict[str, list[dict]]) -> dict:
         rows4 = [r for name, table in t4.items() for r in table if r["strategy"] == algo and r["seed"] != "mean"]
         if rows4:
             names = sorted({r["cycle"] for r in rows4})
+            valid = [r["gap"] for r in rows4 if not r.get("flag")]
             entry = {"gap": float(np.mean([r["gap"] for r in rows4])), "n_rows": len(rows4), "cycles": names,
                      "n_flagged": sum(bool(r.get("flag")) for r in rows4),
+                     "gap_valid": float(np.mean(valid)) if valid else None,
                      "violations": {k: float(np.mean([r["violations"][k] for r in rows4]))
                                     for k in ("tm", "omega", "soc")}}
             if algo in ALGOS:
@@ -525,13 +527,15 @@ def plot_fig6(logs: dict, window: int = 50, selected: dict | None = None):
             if not seeds:
                 continue
             ax.plot(ep, mean, color=COLORS[algo], lw=1.2, label=f"{LABELS[algo]} (seeds {_seeds(seeds)})")
-            ax.fill_between(ep, mean - std, mean + std, color=COLORS[algo], alpha=0.25, lw=0)
+            low = np.maximum(mean - std, 0.0) if column == "cost" else mean - std  # a cost is never negative
+            ax.fill_between(ep, low, mean + std, color=COLORS[algo], alpha=0.25, lw=0)
         ax.set(xlabel="episode", title=title)
         ax.legend(fontsize=8)
     for (algo, seed), episode in sorted((selected or {}).items()):
         axes[0].plot([episode], [0.0], "^", color=COLORS[algo], ms=7, clip_on=False,
                      transform=axes[0].get_xaxis_transform())  # at the bottom edge of the axes
     axes[1].set_yscale("symlog", linthresh=10.0)
+    axes[1].set_ylim(bottom=0.0)
     ax = axes[2]
     for (algo, seed), log in sorted(logs.items()):
         if algo == "pasac-lag":
@@ -812,7 +816,10 @@ def format_means(m: dict) -> str:
 
 
 def _flagged(entry: dict) -> str:
-    return f" ({entry['n_flagged']} flagged !)" if entry.get("n_flagged") else ""
+    if not entry.get("n_flagged"):
+        return ""
+    valid = entry.get("gap_valid")
+    return (f" ({entry['n_flagged']} flagged !" + ("" if valid is None else f"; gap without them {valid:.2%}") + ")")
 
 
 def format_sec53(check: dict, ours: dict | None = None) -> str:
