@@ -544,7 +544,6 @@ class HEVVecEnv:
         }
         reward = -d.fuel_rate * cfg.reward_scale  # Eq. (36), scaled
         cost = res.cost  # Eq. (37)
-        # the physical state stays bounded; a SOC outside [0, 1] would leave the battery map
         # our choice: SOC is held in [0, 1] (the battery map's range); leaving [SOC_min, SOC_max] is already a
         # violation, and at the physical bounds the energy balance of the pack no longer holds
         self.soc = np.minimum(np.maximum(res.soc_next, 0.0), 1.0)

@@ -25,7 +25,8 @@ Algorithm 1 (PASAC-Lag), as implemented in ``train`` / ``update``
 12      theta <- theta + lr/(1+lam) * grad mean (min_j Q_wj(s_i, a~_i) - alpha log pi(a~_i|s_i)
                                                   - lam (Q_phi(s_i, a~_i) - eps))          Eqs. (23), (25)
 13      w_j- <- tau w_j + (1 - tau) w_j-;  phi- <- tau phi + (1 - tau) phi-
-14      lam <- max(0, lam - eta * mean(eps - Q_phi(s_i, a_i)))                              Eq. (26)
+14      lam <- max(0, lam - eta * mean(eps - Q_phi(s_i, a~_i)))                             Eq. (26)
+        (Alg. 1 prints the buffer's a_i; we use the current policy's a~_i: Args.lam_on_policy)
 PASAC is the same loop without lines 11 and 14 (no cost critic, lam = 0) on the penalty reward of Eq. (40).
 
 Symbols (paper -> code)
@@ -104,7 +105,8 @@ class Args:
     target_entropy: float = -7.0
     """Target entropy of the 7-dim composite action (our choice: -dim(A), the SAC convention)."""
     cost_limit: float = 0.0
-    """Cost limit eps (Eq. 39: zero). With eps = 0 and costs >= 0, Eq. (26) can only raise lam."""
+    """Cost limit eps (Eq. 39: zero). With eps = 0 and costs >= 0 (so a learned Q_phi >= 0), Eq. (26) can only
+    raise lam; only approximation error (Q_phi < 0) lowers it."""
     lam_init: float = 0.0
     """Initial Lagrange multiplier (Alg. 1 input; our choice: 0)."""
     lam_lr: float = 1e-4
