@@ -59,6 +59,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import evaluation
 import hev_model as hm
 
 ALGOS = ("pasac", "pasac-lag")
@@ -428,15 +429,9 @@ def greedy_score(ev: dict, soc0: float = 0.6) -> float:
 
 def evaluate_greedy(actor: Actor, cycle: str, params: hm.HEVParams, soc0: float = 0.6) -> dict:
     """Deterministic rollout from SOC0 at the cycle start: fuel [kg], final SOC, violations per constraint."""
-    env = hm.HEVVecEnv(1, hm.EnvConfig(cycle=cycle, random_reset=False), params)
-    obs, _ = env.reset(options={"soc0": soc0, "start": 0})
-    fuel, psi = 0.0, np.zeros(3)
-    for _ in range(env.cursor.n_steps):
-        obs, _, _, _, _, info = env.step(actor.act(obs))
-        fuel += float(info["fuel_rate"][0]) * env.cursor.dt
-        psi += [info["cost_tm"][0], info["cost_omega"][0], info["cost_soc"][0]]
-    return {"fuel_kg": fuel, "soc_final": float(info["soc"][0]), "psi_tm": int(psi[0]),
-            "psi_omega": int(psi[1]), "psi_soc": int(psi[2])}
+    traj = evaluation.rollout(evaluation.rl_policy(actor.act), cycle, soc0, params, time_policy=False)
+    return {"fuel_kg": float(traj.fuel_kg[0]), "soc_final": float(traj.soc[0, -1]), "psi_tm": int(traj.psi_tm[0]),
+            "psi_omega": int(traj.psi_omega[0]), "psi_soc": int(traj.psi_soc[0])}
 
 
 def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> dict:
