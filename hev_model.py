@@ -192,9 +192,15 @@ def motor_limits(p: HEVParams, omega: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def fuel_rate(p: HEVParams, omega_e: np.ndarray, t_e_total: np.ndarray) -> np.ndarray:
-    """m_f dot = f_f(omega_e, T_e) [kg/s] (Fig. 3a), T_e the engine's whole brake torque incl. idle torque."""
+    """m_f dot = f_f(omega_e, T_e) [kg/s] (Fig. 3a), T_e the engine's whole brake torque incl. idle torque.
+
+    Our choice: above the map's top speed (an overspeed, always an omega violation) the edge's rate is scaled by
+    omega_e / omega_top, i.e. the fuel per revolution of the edge: an overspeed never makes engine work cheaper
+    (read at the edge alone, a first gear at 600 rad/s would deliver 2.4 times the power the fuel pays for).
+    """
     m = p.maps
-    return _interp2(t_e_total, omega_e, m["fuel_te"], m["fuel_we"], m["fuel_map"])
+    overspeed = np.maximum(omega_e / m["fuel_we"][-1], 1.0)
+    return _interp2(t_e_total, omega_e, m["fuel_te"], m["fuel_we"], m["fuel_map"]) * overspeed
 
 
 def motor_efficiency(p: HEVParams, omega: np.ndarray, t_m: np.ndarray) -> np.ndarray:

@@ -28,6 +28,8 @@ Algorithm 1 (PASAC-Lag), as implemented in ``train`` / ``update``
 14      lam <- max(0, lam - eta * mean(eps - Q_phi(s_i, a~_i)))                             Eq. (26)
         (Alg. 1 prints the buffer's a_i; we use the current policy's a~_i: Args.lam_on_policy)
 PASAC is the same loop without lines 11 and 14 (no cost critic, lam = 0) on the penalty reward of Eq. (40).
+r_i in D (both algorithms) is Eq. (36) less the fuel value of the SOC drawn (``training_reward``, ``Args.soc_value``):
+our departure from the paper, README decision 15; ``--soc-value 0`` trains on Eq. (36) as printed.
 
 Symbols (paper -> code)
 -----------------------
@@ -66,6 +68,12 @@ ALGOS = ("pasac", "pasac-lag")
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
 
 
+#: Our choice: the fuel value of one unit of SOC [kg] for the training reward's SOC price (``Args.soc_value``) and
+#: the selection score (``greedy_score``). The paper's Table 3 implies ~0.44 (PASAC-Lag seed 0: Fuel_o - Fuel_e over
+#: SOC_o - SOC_e); the same energy priced like the ECMS baseline's s0 = 1.9 is 0.45.
+K_EQ = 0.45
+
+
 @dataclass
 class Args:
     """Settings of one training run (defaults: Sec. 5.1 where the paper gives them, else our choice)."""
@@ -95,8 +103,10 @@ class Args:
     select_best: bool = True
     """Our choice: the exported policy is the round's greedy policy with the best training-cycle score
     (``greedy_score``: violations first, then SOC-corrected fuel); False = the last round's policy."""
-    gamma: float = 0.99
-    """Discount factor (our choice: horizon ~100 s, longer than a full battery swing of the SOC window)."""
+    gamma: float = 0.5
+    """Discount factor (our choice, by a sweep on WHVC, README decision 17): with the SOC price of ``soc_value`` in
+    the reward, the step reward already carries the battery's future value, and what remains (gear, clutch) is
+    short-horizon; a short horizon keeps the critics' targets low-variance. 0.99 ~ the paper's silence."""
     tau: float = 0.005
     """Soft target update rate (our choice: SAC default)."""
     alpha_init: float = 0.1
@@ -117,6 +127,14 @@ class Args:
     at the replay buffer's actions a_i, as Alg. 1 prints it."""
     reward_scale: float = 1000.0
     """Reward = -(fuel rate [kg/s]) * reward_scale, i.e. grams per 1 s step (our choice)."""
+    soc_value: float = K_EQ
+    """Our choice, a departure from Eq. (36): the training reward also charges the SOC drawn at a price in kg fuel
+    per unit SOC, -(m_f dot + (Phi(SOC_t) - Phi(SOC_{t+1})) / dt) * reward_scale with Phi' = price(SOC)
+    = soc_value * (1 - soc_slope * (SOC - 0.6) / 0.2) (``soc_potential``). 0 = Eq. (36) as printed, under which
+    discounting leaves the stored charge all but worthless until SOC_min is near (README decision 15)."""
+    soc_slope: float = 1.0
+    """How the SOC price grows as SOC falls (A-ECMS-like feedback): the price is soc_value * (1 + soc_slope) at
+    SOC_min = 0.4 and soc_value * (1 - soc_slope) at SOC_max = 0.8 (our choice)."""
     buffer_size: int = 1_000_000
     """Replay buffer capacity in transitions (our choice)."""
     learning_starts: int = 10_000
@@ -152,6 +170,8 @@ class Args:
             raise ValueError(f"gamma: must lie in (0, 1), got {self.gamma}")
         if self.updates_per_step <= 0:
             raise ValueError(f"updates_per_step: must be > 0, got {self.updates_per_step}")
+        if self.soc_value < 0 or not 0 <= self.soc_slope <= 1:
+            raise ValueError(f"soc_value must be >= 0 and soc_slope in [0, 1], got {self.soc_value}, {self.soc_slope}")
         if self.cost_limit < 0 or self.lam_init < 0 or self.lam_lr < 0:
             raise ValueError("cost_limit, lam_init and lam_lr must be >= 0")
 
@@ -418,13 +438,9 @@ def _args_from_dict(d: dict) -> Args:
     return Args(**kw)
 
 
-#: Our choice: the SOC-to-fuel rate of the selection score [kg per unit SOC] (the paper's Table 3 implies ~0.44).
-SELECT_K_EQ = 0.45
-
-
 def greedy_score(ev: dict, soc0: float = 0.6) -> float:
     """Model-selection score of a greedy run [kg]: 1 kg per violation step, plus fuel moved to SOC_final = SOC0."""
-    return ev["psi_tm"] + ev["psi_omega"] + ev["psi_soc"] + ev["fuel_kg"] + SELECT_K_EQ * (soc0 - ev["soc_final"])
+    return ev["psi_tm"] + ev["psi_omega"] + ev["psi_soc"] + ev["fuel_kg"] + K_EQ * (soc0 - ev["soc_final"])
 
 
 def evaluate_greedy(actor: Actor, cycle: str, params: hm.HEVParams, soc0: float = 0.6) -> dict:
@@ -432,6 +448,24 @@ def evaluate_greedy(actor: Actor, cycle: str, params: hm.HEVParams, soc0: float 
     traj = evaluation.rollout(evaluation.rl_policy(actor.act), cycle, soc0, params, time_policy=False)
     return {"fuel_kg": float(traj.fuel_kg[0]), "soc_final": float(traj.soc[0, -1]), "psi_tm": int(traj.psi_tm[0]),
             "psi_omega": int(traj.psi_omega[0]), "psi_soc": int(traj.psi_soc[0])}
+
+
+def soc_potential(args: Args, soc: np.ndarray) -> np.ndarray:
+    """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of price(SOC) (Args.soc_value)."""
+    x = np.asarray(soc) - 0.6
+    return args.soc_value * (x - args.soc_slope * x * x / (2.0 * 0.2))
+
+
+def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParams, p_ref: float,
+                    dt: float) -> np.ndarray:
+    """The reward stored in D: Eq. (36) (the env's ``rew``), less the fuel value of the SOC drawn (``soc_value``;
+    it telescopes: an episode's sum is Phi(SOC_start) - Phi(SOC_end)), less (PASAC) the penalty of Eqs. (40)-(43)."""
+    drawn = soc_potential(args, info["soc_prev"]) - soc_potential(args, info["soc"])  # [kg fuel equivalent]
+    train_rew = rew - drawn / dt * args.reward_scale
+    if args.algo == "pasac":  # Eq. (40): the penalty enters PASAC's reward
+        res = hm.StepResult(None, info["soc"], None, info["cost_omega"], info["cost_tm"], info["cost_soc"])
+        train_rew = train_rew - hm.penalty(params, res, p_ref) * args.reward_scale
+    return train_rew
 
 
 def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> dict:
@@ -514,11 +548,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> di
             # Alg. 1, l.5: execute a_t, observe r_t, c_t, s_{t+1}
             obs_next, rew, cost, _, trunc, info = env.step(act)
             fuel = info["fuel_rate"]
-            if args.algo == "pasac":  # Eq. (40): the penalty enters PASAC's reward
-                res = hm.StepResult(None, info["soc"], None, info["cost_omega"], info["cost_tm"], info["cost_soc"])
-                train_rew = rew - hm.penalty(params, res, p_ref) * args.reward_scale
-            else:
-                train_rew = rew
+            train_rew = training_reward(args, rew, info, params, p_ref, env.cursor.dt)
             # Alg. 1, l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
             real_next = info["final_obs"] if trunc[0] else obs_next
             buffer.add(obs=obs, act=act, rew=train_rew, cost=cost, obs_next=real_next)

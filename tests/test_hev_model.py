@@ -596,6 +596,19 @@ def test_first_gear_at_speed_violates_omega():
     assert info["cost_omega"] == 1.0 and info["omega"] > 250.0 and cost >= 1.0
 
 
+def test_overspeed_costs_fuel_per_revolution_of_the_map_edge():
+    # 1st gear at 20 m/s engaged: omega_e = 898.95 rad/s, 3.5958 times the map's 250 rad/s top speed;
+    # the edge's rate f_f(250, 125 Nm) is scaled by that ratio, so the overspeed buys no cheap power
+    r = physics(20.0, 0.0, 0, 1, 100.0, 0.6)
+    edge = hm.fuel_rate(P, np.array(250.0), np.array(100.0 + P.t_e_idle))
+    close(r.drive.fuel_rate, edge * (20.0 / 0.5715 * 4.11 * 6.25) / 250.0)
+    assert r.cost_omega == 1.0
+    inside = np.array([120.0, 180.0, 250.0])
+    np.testing.assert_array_equal(  # inside the map: the plain bilinear table
+        hm.fuel_rate(P, inside, np.full(3, 200.0)),
+        hm._interp2(np.full(3, 200.0), inside, P.maps["fuel_te"], P.maps["fuel_we"], P.maps["fuel_map"]))
+
+
 def test_motor_torque_demand_beyond_limit_with_clutch_open():
     # v = 10 m/s, a = 2 m/s^2, 3rd gear: T_w = (262.14 + 490.5 + 10000) * 0.5715 = 6145.1 Nm;
     # shaft demand 6145.1 / 7.9085 = 777.0 Nm > 600 Nm with the clutch open -> violation

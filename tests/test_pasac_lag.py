@@ -203,3 +203,20 @@ def test_select_best_ships_the_best_round(tmp_path):
     best = torch.load(result["selected"], weights_only=True)
     assert best["meta"]["round"] == int(np.argmin(scores)) + 1
     assert best["meta"]["final_round"] == len(rows)
+
+
+def test_training_reward_charges_soc_drawn_and_pasac_penalty():
+    params = hm.HEVParams()
+    info = {"soc_prev": np.array([0.60, 0.60]), "soc": np.array([0.59, 0.61]),
+            "cost_omega": np.array([0.0, 1.0]), "cost_tm": np.array([0.0, 0.0]), "cost_soc": np.array([0.0, 0.0])}
+    rew = np.array([-2.0, -3.0])  # Eq. (36) scaled: grams of fuel in 1 s
+    paper = pl.training_reward(pl.Args(soc_value=0.0), rew, info, params, 1e-3, 1.0)
+    np.testing.assert_array_equal(paper, rew)  # soc_value = 0 is Eq. (36) as printed
+    shaped = pl.training_reward(pl.Args(soc_value=0.45, soc_slope=0.0), rew, info, params, 1e-3, 1.0)
+    # 0.01 SOC drawn costs 0.45 kg * 0.01 = 4.5 g; 0.01 SOC gained earns 4.5 g
+    np.testing.assert_allclose(shaped, [-2.0 - 4.5, -3.0 + 4.5])
+    # with the A-ECMS-like slope the price is 0.45 * (1 - (SOC - 0.6) / 0.2): Phi(0.59) = 0.45 * (-0.01 - 1e-4 / 0.4)
+    sloped = pl.training_reward(pl.Args(soc_value=0.45, soc_slope=1.0), rew, info, params, 1e-3, 1.0)
+    np.testing.assert_allclose(sloped, [-2.0 - 4.6125, -3.0 + 4.3875])
+    pasac = pl.training_reward(pl.Args(algo="pasac", soc_value=0.45, soc_slope=0.0), rew, info, params, 1e-3, 1.0)
+    np.testing.assert_allclose(pasac, [-6.5, 1.5 - 10.0])  # Eq. (41): 10 * p_ref = 0.01 kg/s = 10 g
