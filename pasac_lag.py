@@ -106,7 +106,7 @@ class Args:
     gamma: float = 0.5
     """Discount factor (our choice, by a sweep on WHVC, README decision 17): with the SOC price of ``soc_value`` in
     the reward, the step reward already carries the battery's future value, and what remains (gear, clutch) is
-    short-horizon; a short horizon keeps the critics' targets low-variance. 0.99 ~ the paper's silence."""
+    short-horizon; a short horizon keeps the critics' targets low-variance (the paper gives no gamma)."""
     tau: float = 0.005
     """Soft target update rate (our choice: SAC default)."""
     alpha_init: float = 0.1
