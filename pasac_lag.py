@@ -72,6 +72,7 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SA
 #: the selection score (``greedy_score``). The paper's Table 3 implies ~0.44 (PASAC-Lag seed 0: Fuel_o - Fuel_e over
 #: SOC_o - SOC_e); the same energy priced like the ECMS baseline's s0 = 1.9 is 0.45.
 K_EQ = 0.45
+SOC_MID, SOC_HALF = 0.6, 0.2  # centre (SOC_0, Table 3) and half-width of the SOC window [0.4, 0.8] of the price
 
 
 @dataclass
@@ -452,8 +453,8 @@ def evaluate_greedy(actor: Actor, cycle: str, params: hm.HEVParams, soc0: float 
 
 def soc_potential(args: Args, soc: np.ndarray) -> np.ndarray:
     """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of price(SOC) (Args.soc_value)."""
-    x = np.asarray(soc) - 0.6
-    return args.soc_value * (x - args.soc_slope * x * x / (2.0 * 0.2))
+    x = np.asarray(soc) - SOC_MID
+    return args.soc_value * (x - args.soc_slope * x * x / (2.0 * SOC_HALF))
 
 
 def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParams, p_ref: float,
