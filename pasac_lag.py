@@ -72,7 +72,6 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SA
 #: the selection score (``greedy_score``). The paper's Table 3 implies ~0.44 (PASAC-Lag seed 0: Fuel_o - Fuel_e over
 #: SOC_o - SOC_e); the same energy priced like the ECMS baseline's s0 = 1.9 is 0.45.
 K_EQ = 0.45
-SOC_MID, SOC_HALF = 0.6, 0.2  # centre (SOC_0, Table 3) and half-width of the SOC window [0.4, 0.8] of the price
 
 
 @dataclass
@@ -451,17 +450,19 @@ def evaluate_greedy(actor: Actor, cycle: str, params: hm.HEVParams, soc0: float 
             "psi_omega": int(traj.psi_omega[0]), "psi_soc": int(traj.psi_soc[0])}
 
 
-def soc_potential(args: Args, soc: np.ndarray) -> np.ndarray:
-    """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of price(SOC) (Args.soc_value)."""
-    x = np.asarray(soc) - SOC_MID
-    return args.soc_value * (x - args.soc_slope * x * x / (2.0 * SOC_HALF))
+def soc_potential(args: Args, params: hm.HEVParams, soc: np.ndarray) -> np.ndarray:
+    """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of price(SOC) (Args.soc_value);
+    the price is centred on the SOC window [soc_min, soc_max] (0.6 for [0.4, 0.8]) and slopes over its half-width."""
+    mid, half = 0.5 * (params.soc_min + params.soc_max), 0.5 * (params.soc_max - params.soc_min)
+    x = np.asarray(soc) - mid
+    return args.soc_value * (x - args.soc_slope * x * x / (2.0 * half))
 
 
 def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParams, p_ref: float,
                     dt: float) -> np.ndarray:
     """The reward stored in D: Eq. (36) (the env's ``rew``), less the fuel value of the SOC drawn (``soc_value``;
     it telescopes: an episode's sum is Phi(SOC_start) - Phi(SOC_end)), less (PASAC) the penalty of Eqs. (40)-(43)."""
-    drawn = soc_potential(args, info["soc_prev"]) - soc_potential(args, info["soc"])  # [kg fuel equivalent]
+    drawn = soc_potential(args, params, info["soc_prev"]) - soc_potential(args, params, info["soc"])  # [kg]
     train_rew = rew - drawn / dt * args.reward_scale
     if args.algo == "pasac":  # Eq. (40): the penalty enters PASAC's reward
         res = hm.StepResult(None, info["soc"], None, info["cost_omega"], info["cost_tm"], info["cost_soc"])

@@ -177,17 +177,22 @@ def log_path(algo: str, seed: int, checkpoints: Path = CHECKPOINTS) -> Path:
     return Path(checkpoints) / f"{algo}_seed{seed}_log.csv"
 
 
-def find_checkpoints(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict, list[str]]:
-    """The shipped policies that exist -> ({(algo, seed): path}, [missing paths, as strings])."""
+def _find(path_of, load, checkpoints: Path, seeds) -> tuple[dict, list[str]]:
+    """{(algo, seed): load(path)} for every path_of(algo, seed, checkpoints) that exists, and the missing ones."""
     found, missing = {}, []
     for algo in ALGOS:
         for seed in seeds:
-            path = checkpoint_path(algo, seed, checkpoints)
+            path = path_of(algo, seed, checkpoints)
             if path.is_file():
-                found[algo, seed] = path
+                found[algo, seed] = load(path)
             else:
                 missing.append(_show(path))
     return found, missing
+
+
+def find_checkpoints(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict, list[str]]:
+    """The shipped policies that exist -> ({(algo, seed): path}, [missing paths, as strings])."""
+    return _find(checkpoint_path, lambda path: path, checkpoints, seeds)
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:
@@ -216,15 +221,7 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
 
 def find_logs(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict, list[str]]:
     """The exported training logs that exist -> ({(algo, seed): log arrays}, [missing paths])."""
-    found, missing = {}, []
-    for algo in ALGOS:
-        for seed in seeds:
-            path = log_path(algo, seed, checkpoints)
-            if path.is_file():
-                found[algo, seed] = read_log(path)
-            else:
-                missing.append(_show(path))
-    return found, missing
+    return _find(log_path, read_log, checkpoints, seeds)
 
 
 def dp_references(cycle_names, results: Path = RESULTS, solve_missing: bool = True) -> tuple[dict, dict]:
