@@ -1,0 +1,106 @@
+"""The command line of every tool here: a settings dataclass becomes argparse flags whose help is the field's docstring.
+
+``Parser`` is an ``ArgumentParser`` whose errors are one line; ``add_fields(parser, Settings)`` adds one ``--flag`` per field (help = the field's docstring and its default;
+booleans take exactly true/false/1/0/yes/no), ``build(Settings, namespace)`` makes the dataclass back from the
+parsed flags, and ``guard(main)`` turns a user error raised anywhere below (a ``ValueError`` such as a bad range,
+a missing file) into one line ``prog: error: ...`` on stderr and exit status 2, with no traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import functools
+import inspect
+import sys
+import textwrap
+from typing import Callable
+
+TRUE, FALSE = ("true", "1", "yes"), ("false", "0", "no")
+
+
+class Parser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose errors are one line (``prog: error: ...``, exit 2), usage left to --help."""
+
+    def error(self, message: str):
+        fail(f"{message} (see --help)", self.prog)
+
+
+def strict_bool(text: str) -> bool:
+    """'true'/'1'/'yes' -> True, 'false'/'0'/'no' -> False (any case); anything else is an error."""
+    if text.lower() in TRUE:
+        return True
+    if text.lower() in FALSE:
+        return False
+    raise argparse.ArgumentTypeError(f"expected one of {'/'.join(TRUE + FALSE)}, got {text!r}")
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """{field name: its docstring}: the string literal right below each annotated field of a dataclass."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_fields(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    """One flag per field of dataclass ``cls`` (except ``skip``), typed by its default, documented by its docstring."""
+    docs = field_docs(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        kw = {"default": default, "help": f"{docs.get(f.name, '')} (default: {default})".strip()}
+        if isinstance(default, bool):
+            kw.update(type=strict_bool, metavar="BOOL")
+        elif isinstance(default, tuple):
+            kw.update(type=type(default[0]) if default else float, nargs="+")
+        elif default is None:
+            kw.update(type=int if "int" in str(f.type) else str)
+        else:
+            kw.update(type=type(default))
+        parser.add_argument(flag(f.name), **kw)
+
+
+def build(cls: type, ns: argparse.Namespace, **overrides):
+    """The dataclass ``cls`` from parsed flags (tuples restored), with ``overrides`` on top."""
+    kw = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)}
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in kw.items()}
+    return cls(**{**kw, **overrides})
+
+
+def explicit(argv: list[str], cls: type) -> set[str]:
+    """The field names of ``cls`` whose flags appear in ``argv`` (given by the user, not defaulted)."""
+    given = {a.split("=")[0] for a in argv if a.startswith("--")}
+    return {f.name for f in dataclasses.fields(cls) if flag(f.name) in given}
+
+
+def fail(message: str, prog: str | None = None) -> None:
+    """Print ``prog: error: message`` on one line and exit with status 2 (a user error)."""
+    print(f"{prog or sys.argv[0]}: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def guard(main: Callable, errors: tuple[type[BaseException], ...] = (ValueError, OSError)) -> Callable:
+    """Wrap a CLI ``main``: ``errors`` raised inside it (user errors: bad values, missing or corrupt files) exit 2
+    with one line; a KeyboardInterrupt exits 130 with one line (the run's checkpoint says where to resume)."""
+
+    @functools.wraps(main)
+    def wrapped(*args, **kwargs):
+        try:
+            return main(*args, **kwargs)
+        except errors as exc:
+            fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        except KeyboardInterrupt:
+            print(f"{sys.argv[0]}: interrupted", file=sys.stderr)
+            sys.exit(130)
+
+    return wrapped
