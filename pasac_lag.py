@@ -61,10 +61,25 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import cli
 import evaluation
 import hev_model as hm
 
 ALGOS = ("pasac", "pasac-lag")
+#: The paper track: Alg. 1, Eq. 36 / Eq. 40 and Eq. 29 as printed. Where the paper is silent the value is the SAC
+#: convention or forced by compute, one line each (README, "The two tracks").
+PRESETS = {
+    "project": {},
+    "paper": {
+        "soc_value": 0.0,  # Eq. (36) (PASAC: Eq. 40) as printed: no SOC price
+        "lam_on_policy": False,  # Alg. 1, l.14: Q_phi at the buffer's actions a_i
+        "learning_starts": 0,  # Alg. 1, l.4: a_t ~ pi_theta from the first step, no uniform warm-up
+        "total_episodes": 3000, "num_envs": 20,  # Sec. 5.1: 3000 episodes (150 rounds of 20)
+        "select_best": False,  # the last policy, no selection
+        "loss_on_regen": False,  # Eq. (29) as printed
+        "gamma": 0.99,  # silent: the SAC convention
+    },
+}
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
 
 
@@ -78,6 +93,8 @@ K_EQ = 0.45
 class Args:
     """Settings of one training run (defaults: Sec. 5.1 where the paper gives them, else our choice)."""
 
+    preset: str = "project"
+    """Which track: 'project' (our defaults, every departure named) or 'paper' (Alg. 1 as printed, ``PRESETS``)."""
     algo: str = "pasac-lag"
     """'pasac-lag' (Alg. 1) or 'pasac' (penalty baseline, Eqs. 40-43)."""
     cycle: str = "whvc"
@@ -89,8 +106,8 @@ class Args:
     gradient steps, so that the six runs of Tables 3-4 train within one session on this 2-core CPU)."""
     num_envs: int = 16
     """Parallel environments in lockstep (our choice, by measurement: benchmarks/bench_train.py)."""
-    updates_per_step: float = 2.0
-    """Gradient steps per vectorized env step, i.e. per num_envs transitions (our choice, by measurement)."""
+    updates_per_transition: float = 0.125
+    """Gradient steps per environment transition (Alg. 1: 1; our choice 1/8 for compute, README decision 21)."""
     batch_size: int = 256
     """Minibatch size B (our choice: SAC default)."""
     hidden: int = 0
@@ -100,6 +117,8 @@ class Args:
     lr_final_frac: float = 1.0
     """Actor and critic learning rates decay linearly to lr * lr_final_frac over the run (1.0 = constant;
     our choice: constant, a trial with decay to 0.1 ended worse than its mid-run policies)."""
+    loss_on_regen: bool = True
+    """Driveline losses in the direction of power flow (README decision 3); False = Eq. (29) as printed."""
     select_best: bool = True
     """Our choice: the exported policy is the round's greedy policy with the best training-cycle score
     (``greedy_score``: violations first, then SOC-corrected fuel); False = the last round's policy."""
@@ -168,8 +187,8 @@ class Args:
             raise ValueError(f"lr_final_frac: must lie in (0, 1], got {self.lr_final_frac}")
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"gamma: must lie in (0, 1), got {self.gamma}")
-        if self.updates_per_step <= 0:
-            raise ValueError(f"updates_per_step: must be > 0, got {self.updates_per_step}")
+        if self.updates_per_transition <= 0:
+            raise ValueError(f"updates_per_transition: must be > 0, got {self.updates_per_transition}")
         if self.soc_value < 0 or not 0 <= self.soc_slope <= 1:
             raise ValueError(f"soc_value must be >= 0 and soc_slope in [0, 1], got {self.soc_value}, {self.soc_slope}")
         if self.cost_limit < 0 or self.lam_init < 0 or self.lam_lr < 0:
@@ -405,7 +424,7 @@ class Replay:
 # ----------------------------------------------------------------------------------------------------------
 
 LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fuel_kg", "soc_final",
-              "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "eval_fuel_kg", "eval_soc_final", "eval_cost")
+              "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "eval_fuel_kg", "eval_soc_final", "eval_cost", "val_score")
 
 
 class CheckpointError(RuntimeError):
@@ -450,6 +469,25 @@ def evaluate_greedy(actor: Actor, cycle: str, params: hm.HEVParams, soc0: float 
             "psi_omega": int(traj.psi_omega[0]), "psi_soc": int(traj.psi_soc[0])}
 
 
+VALIDATION_SEED = 20_240_501  # our choice: a seed no training run uses (training envs draw from seed * 1000 + i)
+N_VALIDATION = 8  # our choice: greedy validation episodes per score
+
+
+def validation_score(actor, cycle: str, params: hm.HEVParams, n: int = N_VALIDATION,
+                     seed: int = VALIDATION_SEED) -> float:
+    """Model-selection score [kg]: mean over ``n`` greedy episodes from random start times and SOCs (the reset
+    distribution of Sec. 5.1, drawn from ``seed``) of 1 kg per violation step + fuel + K_EQ x (SOC_0 - SOC_end).
+    Never Table 3's nominal run (cycle start, SOC 0.6) nor its correction runs nor a Table 4 cycle."""
+    env = hm.HEVVecEnv(n, hm.EnvConfig(cycle=cycle), params)
+    obs, info = env.reset(seed=seed)
+    soc_start, fuel, psi = info["soc"], np.zeros(n), np.zeros(n)
+    for _ in range(env.cursor.n_steps):
+        obs, _, cost, _, _, info = env.step(actor(obs))
+        fuel += info["fuel_rate"] * env.cursor.dt
+        psi += cost
+    return float(np.mean(psi + fuel + K_EQ * (soc_start - info["soc"])))
+
+
 def soc_potential(args: Args, params: hm.HEVParams, soc: np.ndarray) -> np.ndarray:
     """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of price(SOC) (Args.soc_value);
     the price is centred on the SOC window [soc_min, soc_max] (0.6 for [0.4, 0.8]) and slopes over its half-width."""
@@ -489,7 +527,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> di
 
     torch.manual_seed(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
-    params = hm.HEVParams()
+    params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
     env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale), params,
                        autoreset=True)
     agent = Agent(args)
@@ -563,15 +601,16 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> di
             obs = obs_next
             # Alg. 1, l.8-14: updates_per_step gradient steps per vectorized step
             if env_steps >= args.learning_starts:
-                update_credit += args.updates_per_step
+                update_credit += args.updates_per_transition * args.num_envs
                 while update_credit >= 1.0:
                     agent.update(*buffer.sample(args.batch_size, gen), gen)
                     updates += 1
                     update_credit -= 1.0
         soc_final = info["soc"]
         ev = evaluate_greedy(agent.actor, args.cycle, params)
-        if greedy_score(ev) < best_score:  # keep the best round's actor (Args.select_best)
-            best_score, best_round = greedy_score(ev), rnd + 1
+        score = validation_score(agent.actor.act, args.cycle, params)
+        if score < best_score:  # keep the best round's actor (Args.select_best), scored on validation episodes
+            best_score, best_round = score, rnd + 1
             export_policy(agent, args, best_path, {"round": best_round, "score": round(best_score, 5)})
         wall = time.perf_counter() - t0
         for i in range(args.num_envs):
@@ -582,7 +621,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> di
                 "psi_tm": int(ep_psi[0, i]), "psi_omega": int(ep_psi[1, i]), "psi_soc": int(ep_psi[2, i]),
                 "lam": round(float(agent.lam), 6), "alpha": round(agent.alpha, 6),
                 "eval_fuel_kg": round(ev["fuel_kg"], 5), "eval_soc_final": round(ev["soc_final"], 5),
-                "eval_cost": ev["psi_tm"] + ev["psi_omega"] + ev["psi_soc"],
+                "eval_cost": ev["psi_tm"] + ev["psi_omega"] + ev["psi_soc"], "val_score": round(score, 6),
             })
         _write_log(log_path, rows)
         if args.progress:
@@ -655,30 +694,24 @@ def load_policy(path: str | Path):
 # CLI
 # ----------------------------------------------------------------------------------------------------------
 
-def _add_args(parser: argparse.ArgumentParser) -> None:
-    for f in fields(Args):
-        name = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(name, type=lambda s: s.lower() in ("1", "true", "yes"), default=f.default,
-                                help=f"(default {f.default})")
-        elif f.type in ("tuple", tuple):
-            parser.add_argument(name, type=float, nargs="+", default=f.default, help=f"(default {f.default})")
-        else:
-            typ = {"int": int, "float": float, "str": str}.get(f.type, str)
-            parser.add_argument(name, type=typ, default=f.default, help=f"(default {f.default})")
+def args_for(preset: str = "project", **overrides) -> Args:
+    """The settings of a track (``PRESETS``), with ``overrides`` on top: ``args_for("paper", seed=1)``."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset: expected one of {tuple(PRESETS)}, got {preset!r}")
+    return Args(**{**PRESETS[preset], "preset": preset, **overrides})
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Train PASAC-Lag (Alg. 1) or PASAC on an HEV driving cycle.")
+    argv = sys.argv[1:] if argv is None else argv
+    parser = cli.Parser(description="Train PASAC-Lag (Alg. 1) or PASAC on an HEV driving cycle.")
     sub = parser.add_subparsers(dest="command", required=True)
     tr = sub.add_parser("train", help="train one run")
-    _add_args(tr)
+    cli.add_fields(tr, Args)
     tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir from state.pt")
     tr.add_argument("--export", default="", help="also copy the final policy to this path (e.g. checkpoints/X.pt)")
     ns = parser.parse_args(argv)
-    kw = {f.name: getattr(ns, f.name) for f in fields(Args)}
-    kw["obs_scale"], kw["obs_offset"] = tuple(kw["obs_scale"]), tuple(kw["obs_offset"])
-    args = Args(**kw)
+    given = cli.explicit(argv, Args)  # flags typed by the user override the preset's values
+    args = args_for(ns.preset, **{k: v for k, v in vars(cli.build(Args, ns)).items() if k in given})
     result = train(args, resume=ns.resume)
     if ns.export:
         ckpt = load_checkpoint(result["selected"])

@@ -186,7 +186,7 @@ def test_policy_checkpoint_round_trip(tmp_path):
 
 def test_short_run_on_tiny_cycle_learns(tmp_path):
     """PASAC-Lag on the 40 s synthetic cycle: the greedy policy's cost + fuel must improve clearly."""
-    args = tiny_args(tmp_path, total_episodes=192, num_envs=16, updates_per_step=4, learning_starts=640,
+    args = tiny_args(tmp_path, total_episodes=192, num_envs=16, updates_per_transition=0.25, learning_starts=640,
                      batch_size=128, checkpoint_every=100)
     rows = pl.train(args)["log"]
     first = rows[0]
@@ -197,9 +197,8 @@ def test_short_run_on_tiny_cycle_learns(tmp_path):
 
 def test_select_best_ships_the_best_round(tmp_path):
     result = pl.train(tiny_args(tmp_path, total_episodes=32, num_envs=8))
-    rows = result["log"][7::8]  # one row per round carries that round's greedy evaluation
-    scores = [pl.greedy_score({"psi_tm": int(r["eval_cost"]), "psi_omega": 0, "psi_soc": 0,
-                               "fuel_kg": r["eval_fuel_kg"], "soc_final": r["eval_soc_final"]}) for r in rows]
+    rows = result["log"][7::8]  # one row per round carries that round's validation score
+    scores = [float(r["val_score"]) for r in rows]
     best = torch.load(result["selected"], weights_only=True)
     assert best["meta"]["round"] == int(np.argmin(scores)) + 1
     assert best["meta"]["final_round"] == len(rows)
