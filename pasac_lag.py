@@ -711,7 +711,7 @@ def main(argv: list[str] | None = None) -> None:
     tr.add_argument("--export", default="", help="also copy the final policy to this path (e.g. checkpoints/X.pt)")
     ns = parser.parse_args(argv)
     given = cli.explicit(argv, Args)  # flags typed by the user override the preset's values
-    args = args_for(ns.preset, **{k: v for k, v in vars(cli.build(Args, ns)).items() if k in given})
+    args = args_for(ns.preset, **{k: v for k, v in vars(cli.build(Args, ns)).items() if k in given - {"preset"}})
     result = train(args, resume=ns.resume)
     if ns.export:
         ckpt = load_checkpoint(result["selected"])
