@@ -46,14 +46,15 @@ CLI: ``python pasac_lag.py train --algo pasac-lag --cycle whvc --seed 0 [--run-d
 """
 from __future__ import annotations
 
-import argparse
+import contextlib
 import csv
+import fcntl
 import json
 import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import cli
-import evaluation
+import cycles as cycles_mod
 import hev_model as hm
 
 ALGOS = ("pasac", "pasac-lag")
@@ -102,8 +103,7 @@ class Args:
     seed: int = 0
     """Seed of torch, the replay sampler and the environments (Sec. 5.2: seeds 0, 1, 2)."""
     total_episodes: int = 1024
-    """Training episodes of one cycle length each (paper: 3000; our choice: 1024 = 64 rounds of 16, 115k
-    gradient steps, so that the six runs of Tables 3-4 train within one session on this 2-core CPU)."""
+    """Training episodes of one cycle length each (Sec. 5.1: 3000; our choice 1024, for compute, README decision 22)."""
     num_envs: int = 16
     """Parallel environments in lockstep (our choice, by measurement: benchmarks/bench_train.py)."""
     updates_per_transition: float = 0.125
@@ -114,18 +114,14 @@ class Args:
     """Hidden units of both layers; 0 = the paper's size (Sec. 5.1: 64 for PASAC-Lag, 128 for PASAC)."""
     lr: float = 3e-4
     """Adam learning rate of actor and critics (Sec. 5.1)."""
-    lr_final_frac: float = 1.0
-    """Actor and critic learning rates decay linearly to lr * lr_final_frac over the run (1.0 = constant;
-    our choice: constant, a trial with decay to 0.1 ended worse than its mid-run policies)."""
     loss_on_regen: bool = True
     """Driveline losses in the direction of power flow (README decision 3); False = Eq. (29) as printed."""
     select_best: bool = True
-    """Our choice: the exported policy is the round's greedy policy with the best training-cycle score
-    (``greedy_score``: violations first, then SOC-corrected fuel); False = the last round's policy."""
+    """Our choice: the exported policy is the actor of the round with the best score on validation episodes
+    (``validate``: violations first, then SOC-corrected fuel); False = the last round's actor."""
     gamma: float = 0.5
-    """Discount factor (our choice, by a sweep on WHVC, README decision 17): with the SOC price of ``soc_value`` in
-    the reward, the step reward already carries the battery's future value, and what remains (gear, clutch) is
-    short-horizon; a short horizon keeps the critics' targets low-variance (the paper gives no gamma)."""
+    """Discount factor (the paper gives none; our choice, README decision 17): with the SOC price in the reward the
+    step reward already carries the battery's future value, and what remains (gear, clutch) spans a few steps."""
     tau: float = 0.005
     """Soft target update rate (our choice: SAC default)."""
     alpha_init: float = 0.1
@@ -147,10 +143,9 @@ class Args:
     reward_scale: float = 1000.0
     """Reward = -(fuel rate [kg/s]) * reward_scale, i.e. grams per 1 s step (our choice)."""
     soc_value: float = K_EQ
-    """Our choice, a departure from Eq. (36): the training reward also charges the SOC drawn at a price in kg fuel
-    per unit SOC, -(m_f dot + (Phi(SOC_t) - Phi(SOC_{t+1})) / dt) * reward_scale with Phi' = price(SOC)
-    = soc_value * (1 - soc_slope * (SOC - 0.6) / 0.2) (``soc_potential``). 0 = Eq. (36) as printed, under which
-    discounting leaves the stored charge all but worthless until SOC_min is near (README decision 15)."""
+    """Our choice, a departure from Eq. (36) (README decision 15): the training reward also charges the SOC drawn at
+    a price in kg fuel per unit SOC, -(m_f dot + (Phi(SOC_t) - Phi(SOC_{t+1})) / dt) * reward_scale with
+    Phi' = soc_value * (1 - soc_slope * (SOC - 0.6) / 0.2) (``soc_potential``); 0 = Eq. (36) as printed."""
     soc_slope: float = 1.0
     """How the SOC price grows as SOC falls (A-ECMS-like feedback): the price is soc_value * (1 + soc_slope) at
     SOC_min = 0.4 and soc_value * (1 - soc_slope) at SOC_max = 0.8 (our choice)."""
@@ -178,21 +173,30 @@ class Args:
         return Path(self.run_dir or f"runs/{self.algo}_{self.cycle}_seed{self.seed}")
 
     def validate(self) -> None:
+        """Raise ValueError naming the first setting outside its range."""
         if self.algo not in ALGOS:
             raise ValueError(f"algo: expected one of {ALGOS}, got {self.algo!r}")
-        for name in ("total_episodes", "num_envs", "batch_size", "buffer_size", "checkpoint_every", "threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        if not 0.0 < self.lr_final_frac <= 1.0:
-            raise ValueError(f"lr_final_frac: must lie in (0, 1], got {self.lr_final_frac}")
-        if not 0.0 < self.gamma < 1.0:
-            raise ValueError(f"gamma: must lie in (0, 1), got {self.gamma}")
-        if self.updates_per_transition <= 0:
-            raise ValueError(f"updates_per_transition: must be > 0, got {self.updates_per_transition}")
-        if self.soc_value < 0 or not 0 <= self.soc_slope <= 1:
-            raise ValueError(f"soc_value must be >= 0 and soc_slope in [0, 1], got {self.soc_value}, {self.soc_slope}")
-        if self.cost_limit < 0 or self.lam_init < 0 or self.lam_lr < 0:
-            raise ValueError("cost_limit, lam_init and lam_lr must be >= 0")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset: expected one of {tuple(PRESETS)}, got {self.preset!r}")
+        cycles_mod.load(self.cycle)  # CycleError (a ValueError) naming the valid cycles
+        inf = math.inf
+        ranges = {  # name: (low, high, brackets); every number must also be finite
+            "total_episodes": (1, inf, "[)"), "num_envs": (1, inf, "[)"), "batch_size": (1, inf, "[)"),
+            "buffer_size": (self.batch_size, inf, "[)"), "checkpoint_every": (1, inf, "[)"), "threads": (1, inf, "[)"),
+            "hidden": (0, inf, "[)"), "learning_starts": (0, inf, "[)"), "updates_per_transition": (0, inf, "()"),
+            "lr": (0, 1, "(]"), "gamma": (0, 1, "()"), "tau": (0, 1, "(]"), "alpha_init": (0, inf, "()"),
+            "target_entropy": (-inf, inf, "()"), "cost_limit": (0, inf, "[)"), "lam_init": (0, inf, "[)"),
+            "lam_lr": (0, inf, "[)"), "reward_scale": (0, inf, "()"), "soc_value": (0, inf, "[)"),
+            "soc_slope": (0, 1, "[]")}
+        for name, (low, high, b) in ranges.items():
+            v = getattr(self, name)
+            inside = (v >= low if b[0] == "[" else v > low) and (v <= high if b[1] == "]" else v < high)
+            if not (math.isfinite(v) and inside):
+                raise ValueError(f"{name}: must lie in {b[0]}{low}, {high}{b[1]}, got {v!r}")
+        for name in ("obs_scale", "obs_offset"):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.shape != (hm.OBS_DIM,) or not np.all(np.isfinite(v)) or (name == "obs_scale" and np.any(v <= 0)):
+                raise ValueError(f"{name}: expected {hm.OBS_DIM} finite numbers (scales > 0), got {getattr(self, name)}")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -302,66 +306,62 @@ class Agent:
     def critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.actor.normalize(obs), act], dim=-1)
 
-    def actor_loss(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    def actor_loss(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-(1/(1+lam)) * mean(min_j Q_wj(s, a~) - alpha log pi(a~|s) - lam (Q_phi(s, a~) - eps)), Eqs. (23), (25).
 
-        The critics are evaluated with detached weights: this loss moves the actor only. Note: Adam divides by
-        the gradient's running RMS, so the constant factor 1/(1+lam) mostly cancels in the step; what it keeps
-        is the objective as a convex mix of the soft Q and the cost terms (weights 1/(1+lam), lam/(1+lam)).
+        Returns (loss, log pi(a~|s), Q_phi(s, a~) of the current policy, 0 for PASAC). The critics are evaluated
+        with detached weights: this loss moves the actor only. Adam divides by the gradient's running RMS, so the
+        factor 1/(1+lam) mostly cancels in the step; what it keeps is the objective as a convex mix of the soft Q
+        and the cost terms (weights 1/(1+lam), lam/(1+lam)).
         """
         act_new, logp = self.actor.sample(obs, gen)
-        q_pi = self.critics(self.critic_input(obs, act_new), detach=True)
-        objective = torch.min(q_pi[0], q_pi[1]) - self.log_alpha.detach().exp() * logp  # Eq. (17)
-        qc_pi = torch.zeros(())
-        if self.lagrangian:
-            objective = objective - self.lam * (q_pi[2] - self.args.cost_limit)  # Eq. (23)
-            qc_pi = q_pi[2].detach().mean()
-        self._qc_pi = qc_pi  # the current policy's cost estimate, for the multiplier step
-        return -objective.mean() / (1.0 + self.lam), logp  # Eq. (25)
+        q1, q2, *qc = self.critics(self.critic_input(obs, act_new), detach=True)
+        objective = torch.min(q1, q2) - self.log_alpha.detach().exp() * logp  # Eq. (17)
+        if not self.lagrangian:
+            return -objective.mean(), logp, torch.zeros(())
+        objective = objective - self.lam * (qc[0] - self.args.cost_limit)  # Eq. (23)
+        return -objective.mean() / (1.0 + self.lam), logp, qc[0].detach()  # Eq. (25)
 
     def update(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
-        """One gradient step of Alg. 1 (l.9-14) on a minibatch; returns scalars for the log."""
-        a = self.args
+        """One gradient step of Alg. 1 (l.9-14) on a minibatch (s_i, a_i, r_i, c_i, s_{i+1}); returns log scalars."""
+        cfg = self.args
         alpha = self.log_alpha.detach().exp()
         # Alg. 1, l.9 (and the cost target of l.11): a_{i+1} ~ pi(.|s_{i+1}) from the current policy
         with torch.no_grad():
             act_next, logp_next = self.actor.sample(obs_next, gen)
-            q_next = self.critics_target(self.critic_input(obs_next, act_next))  # (E, B)
-            y = rew + a.gamma * (torch.min(q_next[0], q_next[1]) - alpha * logp_next)  # Eq. (15)
+            q1_next, q2_next, *qc_next = self.critics_target(self.critic_input(obs_next, act_next))
+            y = rew + cfg.gamma * (torch.min(q1_next, q2_next) - alpha * logp_next)  # Eq. (15)
             targets = [y, y]
             if self.lagrangian:
-                targets.append(cost + a.gamma * q_next[2])  # Alg. 1, l.11 target (no entropy term on cost)
-            targets = torch.stack(targets)
-        # Alg. 1, l.10-11: one step on the twin Q critics and the cost critic (one batched forward)
+                targets.append(cost + cfg.gamma * qc_next[0])  # Alg. 1, l.11 target: no entropy term on cost
+        # Alg. 1, l.10-11: one step on Q_w1, Q_w2 (and Q_phi), evaluated as one batched network
         q = self.critics(self.critic_input(obs, act))
-        critic_loss = ((q - targets) ** 2).mean(dim=1).sum()  # Eq. (13), summed over members
+        critic_loss = ((q - torch.stack(targets)) ** 2).mean(dim=1).sum()  # Eq. (13), summed over critics
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
         # Alg. 1, l.12: actor step on the Lagrangian (Eq. 23), rescaled by 1/(1+lam) (Eq. 25)
-        lam = self.lam
-        actor_loss, logp = self.actor_loss(obs, gen)
+        actor_loss, logp, qc_pi = self.actor_loss(obs, gen)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
         if self.alpha_opt is not None:  # our choice: tune alpha towards the target entropy
-            alpha_loss = -(self.log_alpha * (logp.detach() + a.target_entropy)).mean()
+            alpha_loss = -(self.log_alpha * (logp.detach() + cfg.target_entropy)).mean()
             self.alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_opt.step()
 
         # Alg. 1, l.13: soft target update of w1-, w2- (and phi-)
         with torch.no_grad():
-            torch._foreach_lerp_(self._target, self._online, a.tau)
-        # Alg. 1, l.14: lam <- max(0, lam - eta * mean(eps - Q_phi(s_i, a_i))), projected to lam >= 0 (Eq. 26).
-        # Our choice (lam_on_policy=True): Q_phi at the current policy's actions a~_i, i.e. the cost of the
-        # policy being trained; the buffer's a_i (Alg. 1 as printed) measure old behaviour, and with eps = 0
-        # they keep lam rising for as long as the buffer remembers early violations.
+            torch._foreach_lerp_(self._target, self._online, cfg.tau)
+        # Alg. 1, l.14 / Eq. (26): lam <- max(0, lam - eta * mean(eps - Q_phi)). Q_phi at the buffer's a_i as
+        # printed (lam_on_policy=False), or (our choice) at the current policy's a~_i: the buffer's actions
+        # measure old behaviour, and with eps = 0 they keep lam rising while the buffer remembers early violations.
         qc_mean = 0.0
         if self.lagrangian:
-            qc_mean = float(self._qc_pi) if a.lam_on_policy else float(q[2].detach().mean())
-            self.lam = torch.clamp(lam - a.lam_lr * (a.cost_limit - qc_mean), min=0.0)
+            qc_mean = float(qc_pi.mean() if cfg.lam_on_policy else q[2].detach().mean())
+            self.lam = torch.clamp(self.lam - cfg.lam_lr * (cfg.cost_limit - qc_mean), min=0.0)
         return {"critic_loss": float(critic_loss.detach()), "qc": qc_mean}
 
     # --- checkpoints (plain dicts of tensors and numbers) ------------------------------------------------
@@ -420,15 +420,17 @@ class Replay:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Training loop
+# Training loop (Alg. 1, l.3-15) and its book-keeping
 # ----------------------------------------------------------------------------------------------------------
 
 LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fuel_kg", "soc_final",
-              "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "eval_fuel_kg", "eval_soc_final", "eval_cost", "val_score")
+              "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "val_fuel_kg", "val_cost", "val_score")
+FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir")  # a resume may change these unasked
+SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, unreadable or does not match the run's settings."""
+class CheckpointError(ValueError):
+    """A checkpoint or run folder is missing, unreadable, busy or does not match the run's settings."""
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
@@ -453,31 +455,18 @@ def load_checkpoint(path: str | Path) -> dict:
 
 def _args_from_dict(d: dict) -> Args:
     known = {f.name for f in fields(Args)}
-    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known}
-    return Args(**kw)
+    return Args(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known})
 
 
-def greedy_score(ev: dict, soc0: float = 0.6) -> float:
-    """Model-selection score of a greedy run [kg]: 1 kg per violation step, plus fuel moved to SOC_final = SOC0."""
-    return ev["psi_tm"] + ev["psi_omega"] + ev["psi_soc"] + ev["fuel_kg"] + K_EQ * (soc0 - ev["soc_final"])
-
-
-def evaluate_greedy(actor: Actor, cycle: str, params: hm.HEVParams, soc0: float = 0.6) -> dict:
-    """Deterministic rollout from SOC0 at the cycle start: fuel [kg], final SOC, violations per constraint."""
-    traj = evaluation.rollout(evaluation.rl_policy(actor.act), cycle, soc0, params, time_policy=False)
-    return {"fuel_kg": float(traj.fuel_kg[0]), "soc_final": float(traj.soc[0, -1]), "psi_tm": int(traj.psi_tm[0]),
-            "psi_omega": int(traj.psi_omega[0]), "psi_soc": int(traj.psi_soc[0])}
-
-
-VALIDATION_SEED = 20_240_501  # our choice: a seed no training run uses (training envs draw from seed * 1000 + i)
+VALIDATION_SEED = 20_240_501  # our choice: a seed no training run draws (training envs use seed * 1000 + i)
 N_VALIDATION = 8  # our choice: greedy validation episodes per score
 
 
-def validation_score(actor, cycle: str, params: hm.HEVParams, n: int = N_VALIDATION,
-                     seed: int = VALIDATION_SEED) -> float:
-    """Model-selection score [kg]: mean over ``n`` greedy episodes from random start times and SOCs (the reset
-    distribution of Sec. 5.1, drawn from ``seed``) of 1 kg per violation step + fuel + K_EQ x (SOC_0 - SOC_end).
-    Never Table 3's nominal run (cycle start, SOC 0.6) nor its correction runs nor a Table 4 cycle."""
+def validate(actor, cycle: str, params: hm.HEVParams, n: int = N_VALIDATION, seed: int = VALIDATION_SEED) -> dict:
+    """Greedy ``actor`` on ``n`` validation episodes: random start times and SOCs (the reset distribution of
+    Sec. 5.1) drawn from ``seed``, never Table 3's nominal run (cycle start, SOC 0.6), its correction runs or a
+    Table 4 cycle. Means over the episodes: fuel [kg], violation steps, and the selection score [kg] = 1 kg per
+    violation step + fuel + K_EQ x (SOC_start - SOC_end)."""
     env = hm.HEVVecEnv(n, hm.EnvConfig(cycle=cycle), params)
     obs, info = env.reset(seed=seed)
     soc_start, fuel, psi = info["soc"], np.zeros(n), np.zeros(n)
@@ -485,7 +474,9 @@ def validation_score(actor, cycle: str, params: hm.HEVParams, n: int = N_VALIDAT
         obs, _, cost, _, _, info = env.step(actor(obs))
         fuel += info["fuel_rate"] * env.cursor.dt
         psi += cost
-    return float(np.mean(psi + fuel + K_EQ * (soc_start - info["soc"])))
+    score = psi + fuel + K_EQ * (soc_start - info["soc"])
+    return {"fuel_kg": float(fuel.mean()), "cost": float(psi.mean()), "score": float(score.mean()),
+            "start": env.start.tolist(), "soc_start": soc_start.tolist()}
 
 
 def soc_potential(args: Args, params: hm.HEVParams, soc: np.ndarray) -> np.ndarray:
@@ -508,150 +499,234 @@ def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParam
     return train_rew
 
 
-def train(args: Args, resume: bool = False, max_rounds: int | None = None) -> dict:
-    """Train PASAC-Lag (Alg. 1) or PASAC and return {"log": rows, "checkpoint": path, "policy": path}.
+@dataclass
+class Run:
+    """Everything a training run carries from one round to the next, and into ``state.pt``."""
 
-    Writes ``<run_dir>/log.csv`` (one row per episode), ``<run_dir>/state.pt`` (resumable, every
-    ``checkpoint_every`` rounds) and ``<run_dir>/policy.pt`` (the final actor for ``load_policy``).
-    A run folder that already holds a log is never overwritten: pass ``resume=True`` or a new ``run_dir``.
+    args: Args
+    dir: Path
+    params: hm.HEVParams
+    env: hm.HEVVecEnv
+    agent: Agent
+    buffer: Replay
+    gen: torch.Generator  # replay sampling and the actor's noise
+    rng: np.random.Generator  # uniform warm-up actions
+    obs: np.ndarray = None
+    round: int = 0
+    env_steps: int = 0
+    updates: int = 0
+    update_credit: float = 0.0
+    wall_s: float = 0.0
+    rows: list = field(default_factory=list)
+    best_score: float = math.inf
+    best_round: int = 0
+
+    def state_dict(self) -> dict:
+        return {"args": asdict(self.args), "agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(),
+                "torch_gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
+                "np_rng": json.dumps(self.rng.bit_generator.state),
+                "env_rngs": json.dumps([r.bit_generator.state for r in self.env._rngs]),
+                "env_state": {k: torch.as_tensor(v) for k, v in self.env.snapshot().items()},
+                "actor": self.agent.actor.state_dict(), "rows": self.rows,
+                **{k: getattr(self, k) for k in ("round", "env_steps", "updates", "update_credit", "wall_s",
+                                                  "best_score", "best_round")}}
+
+    def load_state_dict(self, ckpt: dict) -> None:
+        self.agent.load_state_dict(ckpt["agent"])
+        self.buffer.load_state_dict(ckpt["buffer"])
+        self.gen.set_state(ckpt["torch_gen"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        self.rng.bit_generator.state = json.loads(ckpt["np_rng"])
+        for r, s in zip(self.env._rngs, json.loads(ckpt["env_rngs"])):
+            r.bit_generator.state = s
+        self.obs = self.env.restore({k: v.numpy() for k, v in ckpt["env_state"].items()})  # mid-cycle episodes
+        for k in ("round", "env_steps", "updates", "update_credit", "wall_s", "best_score", "best_round"):
+            setattr(self, k, ckpt[k])
+        self.rows = list(ckpt["rows"])
+
+
+def _open_run(args: Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
+    """A fresh run (Alg. 1, l.1-2 in ``Agent``), or the one in ``run_dir`` continued exactly from ``state.pt``."""
+    run_dir = args.resolved_run_dir()
+    state_path = run_dir / "state.pt"
+    torch.manual_seed(args.seed)
+    params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
+    env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale), params,
+                       autoreset=True)
+    run = Run(args, run_dir, params, env, Agent(args), Replay(args.buffer_size),
+              torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed))
+    if not resume:
+        if any((run_dir / f).exists() for f in ("manifest.json", "state.pt", "log.csv")):
+            raise FileExistsError(f"{run_dir} already holds a run; pass --resume (resume=True) or another run_dir")
+        _write_json(run_dir / "manifest.json", {"args": asdict(args), "changes": []})
+        run.obs, _ = env.reset(seed=args.seed * 1000)
+        return run
+    ckpt = load_checkpoint(state_path)
+    if "rows" not in ckpt:
+        raise CheckpointError(f"checkpoint {state_path}: written by an older version (no log rows); start anew")
+    manifest = _read_json(run_dir / "manifest.json")
+    changes = _check_resume(asdict(args), manifest["args"], allow_changes, run_dir)
+    done, rounds = ckpt["round"], math.ceil(args.total_episodes / args.num_envs)
+    if rounds <= done:
+        raise CheckpointError(f"{run_dir}: {done * args.num_envs} episodes are done; total_episodes="
+                              f"{args.total_episodes} must be above that to resume")
+    run.load_state_dict(ckpt)
+    if changes:
+        manifest["changes"].append({"round": done, **changes})
+        manifest["args"] = asdict(args)
+        _write_json(run_dir / "manifest.json", manifest)
+    _write_log(run_dir / "log.csv", run.rows)  # the log is the checkpoint's: no row missing, none twice
+    return run
+
+
+def _check_resume(new: dict, saved: dict, allow: tuple[str, ...], run_dir: Path) -> dict:
+    """The settings a resume changes, {name: [old, new]}; refuses any not in ``allow`` or FREE_ON_RESUME."""
+    changed = {k: [saved.get(k), v] for k, v in new.items() if _norm(saved.get(k)) != _norm(v)}
+    fixed = [k for k in changed if k in SHAPE_FIELDS]
+    asked = [k for k in changed if k not in FREE_ON_RESUME and k not in allow]
+    if fixed or asked:
+        k = (fixed or asked)[0]
+        hint = "it cannot change in a run" if fixed else f"pass --allow-change {k} to change it"
+        raise CheckpointError(f"{run_dir}: --resume would change {k} from {changed[k][0]!r} to {changed[k][1]!r} "
+                              f"({hint})")
+    return {k: v for k, v in changed.items() if k not in FREE_ON_RESUME}
+
+
+def _norm(value):
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: cannot be read ({type(exc).__name__}: {exc})") from None
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def _claimed(run_dir: Path):
+    """Hold ``run_dir/lock`` for the whole run: a second process training into the same folder is refused."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise CheckpointError(f"{run_dir}: another process is training in this folder") from None
+        yield
+
+
+def _select_action(run: Run) -> np.ndarray:
+    """Alg. 1, l.4: a_t ~ pi_theta(.|s_t); uniform random during the first ``learning_starts`` transitions."""
+    if run.env_steps < run.args.learning_starts:
+        return run.rng.uniform(-1.0, 1.0, (run.args.num_envs, hm.ACTION_DIM))
+    with torch.no_grad():
+        act, _ = run.agent.actor.sample(torch.as_tensor(run.obs, dtype=torch.float32), run.gen)
+    return act.numpy().astype(np.float64)
+
+
+def _updates_due(run: Run) -> int:
+    """Count the transitions just stored; the gradient steps now due (``updates_per_transition`` on average)."""
+    run.env_steps += run.args.num_envs
+    if run.env_steps < run.args.learning_starts:
+        return 0
+    run.update_credit += run.args.updates_per_transition * run.args.num_envs
+    n = int(run.update_credit)
+    run.update_credit -= n
+    run.updates += n
+    return n
+
+
+def train(args: Args, resume: bool = False, max_rounds: int | None = None,
+          allow_changes: tuple[str, ...] = ()) -> dict:
+    """Train PASAC-Lag (Alg. 1) or PASAC; returns {"log": rows, "checkpoint", "policy", "selected": paths}.
+
+    Writes into ``run_dir``: ``manifest.json`` (the settings), ``log.csv`` (a row per episode), ``state.pt``
+    (resumable, every ``checkpoint_every`` rounds), ``policy.pt`` (the last actor) and, with ``select_best``,
+    ``policy_best.pt`` (the actor of the round with the best validation score). A folder holding a run is never
+    overwritten; ``resume=True`` continues it exactly and refuses a change of settings not in ``allow_changes``.
     ``max_rounds`` stops this call after that many rounds (checkpointed, resumable) as an interruption would.
     """
     args.validate()
     torch.set_num_threads(args.threads)
-    run_dir = args.resolved_run_dir()
-    state_path, log_path, policy_path = run_dir / "state.pt", run_dir / "log.csv", run_dir / "policy.pt"
-    if not resume and (log_path.exists() or state_path.exists()):
-        raise FileExistsError(f"{run_dir} already holds a run; pass resume=True (--resume) or another run_dir")
-    if resume and not state_path.exists():
-        raise CheckpointError(f"checkpoint {state_path}: file not found, nothing to resume")
+    with _claimed(args.resolved_run_dir()):
+        run = _open_run(args, resume, allow_changes)
+        env, agent, buffer, dt = run.env, run.agent, run.buffer, run.env.cursor.dt
+        p_ref = hm.reference_penalty(run.params)
+        rounds = math.ceil(args.total_episodes / args.num_envs)
+        end_round = rounds if max_rounds is None else min(rounds, run.round + max_rounds)
+        t0 = time.perf_counter() - run.wall_s
+        while run.round < end_round:  # Alg. 1, l.3: t = 1..T, a round of num_envs episodes at a time
+            episode = {k: np.zeros(args.num_envs) for k in ("return", "cost", "fuel_kg", "psi_tm", "psi_omega",
+                                                            "psi_soc")}
+            for _ in range(env.cursor.n_steps):
+                act = _select_action(run)  # Alg. 1, l.4
+                obs_next, rew, cost, _, trunc, info = env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
+                # l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
+                buffer.add(obs=run.obs, act=act, rew=training_reward(args, rew, info, run.params, p_ref, dt),
+                           cost=cost, obs_next=info["final_obs"] if trunc[0] else obs_next)
+                run.obs = obs_next  # l.7: the env (autoreset) has already reset at the end of the cycle
+                for _ in range(_updates_due(run)):  # l.8-14: sample B transitions, one gradient step
+                    agent.update(*buffer.sample(args.batch_size, run.gen), run.gen)
+                _accumulate(episode, rew, cost, info, dt)
+            run.wall_s = time.perf_counter() - t0
+            _end_round(run, episode, info["soc"])
+    return _finish(run, rounds)
 
-    torch.manual_seed(args.seed)
-    gen = torch.Generator().manual_seed(args.seed)
-    params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
-    env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale), params,
-                       autoreset=True)
-    agent = Agent(args)
-    buffer = Replay(args.buffer_size)
-    p_ref = hm.reference_penalty(params)
-    rng = np.random.default_rng(args.seed)  # random warm-up actions
-    n_steps = env.cursor.n_steps
+
+def _accumulate(episode: dict, rew, cost, info: dict, dt: float) -> None:
+    episode["return"] += rew
+    episode["cost"] += cost
+    episode["fuel_kg"] += info["fuel_rate"] * dt
+    for k in ("tm", "omega", "soc"):
+        episode[f"psi_{k}"] += info[f"cost_{k}"]
+
+
+def _end_round(run: Run, episode: dict, soc_final: np.ndarray) -> None:
+    """After each round: validation score (and the best round's actor), log rows, progress line, checkpoint."""
+    args, agent = run.args, run.agent
+    run.round += 1
+    val = validate(agent.actor.act, args.cycle, run.params)
+    if val["score"] < run.best_score:  # our choice (select_best): the best round on validation episodes
+        run.best_score, run.best_round = val["score"], run.round
+        export_policy(agent, args, run.dir / "policy_best.pt", {"round": run.round, "val_score": val["score"]})
+    for i in range(args.num_envs):
+        run.rows.append({
+            "episode": (run.round - 1) * args.num_envs + i + 1, "env_steps": run.env_steps, "updates": run.updates,
+            "wall_s": round(run.wall_s, 2), "soc_final": round(float(soc_final[i]), 5),
+            **{k: round(float(v[i]), 5) for k, v in episode.items()},
+            "lam": round(float(agent.lam), 6), "alpha": round(agent.alpha, 6),
+            "val_fuel_kg": round(val["fuel_kg"], 5), "val_cost": val["cost"], "val_score": round(val["score"], 6)})
+    _write_log(run.dir / "log.csv", run.rows)
+    if args.progress:
+        print(f"[{args.preset} {args.algo} s{args.seed}] round {run.round} ep {run.round * args.num_envs} "
+              f"steps {run.env_steps} upd {run.updates} {run.wall_s:.0f}s | return {episode['return'].mean():.1f} "
+              f"cost {episode['cost'].mean():.1f} lam {float(agent.lam):.3f} alpha {agent.alpha:.4f} | validation "
+              f"fuel {val['fuel_kg']:.4f} psi {val['cost']:.2f} score {val['score']:.4f}", file=sys.stderr, flush=True)
     rounds = math.ceil(args.total_episodes / args.num_envs)
-    start_round, env_steps, updates, rows, wall0 = 0, 0, 0, [], 0.0
-    best_path, best_score, best_round = run_dir / "policy_best.pt", math.inf, 0
-    update_credit = 0.0
+    if run.round % args.checkpoint_every == 0 or run.round == rounds:
+        _save_atomic(run.state_dict(), run.dir / "state.pt")
 
-    if resume:
-        ckpt = load_checkpoint(state_path)
-        saved = _args_from_dict(ckpt["args"])
-        for name in ("algo", "cycle", "seed", "num_envs", "hidden", "batch_size"):
-            if getattr(saved, name) != getattr(args, name):
-                raise CheckpointError(f"checkpoint {state_path}: {name}={getattr(saved, name)!r} differs from "
-                                      f"the requested {getattr(args, name)!r}")
-        agent.load_state_dict(ckpt["agent"])
-        buffer.load_state_dict(ckpt["buffer"])
-        gen.set_state(ckpt["torch_gen"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        rng.bit_generator.state = json.loads(ckpt["np_rng"])
-        for r, s in zip(env._rngs, json.loads(ckpt["env_rngs"])):
-            r.bit_generator.state = s
-        env_state = ckpt["env_state"]
-        start_round, env_steps, updates = ckpt["round"], ckpt["env_steps"], ckpt["updates"]
-        update_credit, wall0 = ckpt["update_credit"], ckpt["wall_s"]
-        best_score, best_round = ckpt["best_score"], ckpt["best_round"]
-        with log_path.open() as f:
-            rows = [r for r in csv.DictReader(f)][: start_round * args.num_envs]
-    run_dir.mkdir(parents=True, exist_ok=True)
 
-    t0 = time.perf_counter() - wall0
-    if resume:  # continue the episodes that the interrupted run had just started (saved at a round boundary)
-        obs = env.restore({k: v.numpy() for k, v in env_state.items()})
-    else:
-        obs, _ = env.reset(seed=args.seed * 1000)
-    end_round = rounds if max_rounds is None else min(rounds, start_round + max_rounds)
-    for rnd in range(start_round, end_round):
-        lr = args.lr * (1.0 - (1.0 - args.lr_final_frac) * rnd / max(rounds - 1, 1))
-        for opt in (agent.actor_opt, agent.critic_opt):
-            for group in opt.param_groups:
-                group["lr"] = lr
-        ep_ret = np.zeros(args.num_envs)
-        ep_cost = np.zeros(args.num_envs)
-        ep_fuel = np.zeros(args.num_envs)
-        ep_psi = np.zeros((3, args.num_envs))
-        for _ in range(n_steps):
-            # Alg. 1, l.4: a_t ~ pi_theta(.|s_t) (uniform random during warm-up)
-            if env_steps < args.learning_starts:
-                act = rng.uniform(-1.0, 1.0, (args.num_envs, hm.ACTION_DIM))
-            else:
-                with torch.no_grad():
-                    act_t, _ = agent.actor.sample(torch.as_tensor(obs, dtype=torch.float32), gen)
-                act = act_t.numpy().astype(np.float64)
-            # Alg. 1, l.5: execute a_t, observe r_t, c_t, s_{t+1}
-            obs_next, rew, cost, _, trunc, info = env.step(act)
-            fuel = info["fuel_rate"]
-            train_rew = training_reward(args, rew, info, params, p_ref, env.cursor.dt)
-            # Alg. 1, l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
-            real_next = info["final_obs"] if trunc[0] else obs_next
-            buffer.add(obs=obs, act=act, rew=train_rew, cost=cost, obs_next=real_next)
-            ep_ret += rew
-            ep_cost += cost
-            ep_fuel += fuel * env.cursor.dt
-            ep_psi += np.stack([info["cost_tm"], info["cost_omega"], info["cost_soc"]])
-            env_steps += args.num_envs
-            # Alg. 1, l.7: HEVVecEnv(autoreset=True) has already reset at the end of the cycle
-            obs = obs_next
-            # Alg. 1, l.8-14: updates_per_step gradient steps per vectorized step
-            if env_steps >= args.learning_starts:
-                update_credit += args.updates_per_transition * args.num_envs
-                while update_credit >= 1.0:
-                    agent.update(*buffer.sample(args.batch_size, gen), gen)
-                    updates += 1
-                    update_credit -= 1.0
-        soc_final = info["soc"]
-        ev = evaluate_greedy(agent.actor, args.cycle, params)
-        score = validation_score(agent.actor.act, args.cycle, params)
-        if score < best_score:  # keep the best round's actor (Args.select_best), scored on validation episodes
-            best_score, best_round = score, rnd + 1
-            export_policy(agent, args, best_path, {"round": best_round, "score": round(best_score, 5)})
-        wall = time.perf_counter() - t0
-        for i in range(args.num_envs):
-            rows.append({
-                "episode": rnd * args.num_envs + i + 1, "env_steps": env_steps, "updates": updates,
-                "wall_s": round(wall, 2), "return": round(ep_ret[i], 4), "cost": ep_cost[i],
-                "fuel_kg": round(ep_fuel[i], 5), "soc_final": round(float(soc_final[i]), 5),
-                "psi_tm": int(ep_psi[0, i]), "psi_omega": int(ep_psi[1, i]), "psi_soc": int(ep_psi[2, i]),
-                "lam": round(float(agent.lam), 6), "alpha": round(agent.alpha, 6),
-                "eval_fuel_kg": round(ev["fuel_kg"], 5), "eval_soc_final": round(ev["soc_final"], 5),
-                "eval_cost": ev["psi_tm"] + ev["psi_omega"] + ev["psi_soc"], "val_score": round(score, 6),
-            })
-        _write_log(log_path, rows)
-        if args.progress:
-            print(f"[{args.algo} s{args.seed}] round {rnd + 1}/{rounds} ep {(rnd + 1) * args.num_envs} "
-                  f"steps {env_steps} upd {updates} {wall:.0f}s | return {ep_ret.mean():.1f} "
-                  f"cost {ep_cost.mean():.1f} lam {float(agent.lam):.3f} alpha {agent.alpha:.4f}"
-                  f" | greedy fuel {ev['fuel_kg']:.4f} soc {ev['soc_final']:.3f} "
-                  f"psi {ev['psi_tm']}/{ev['psi_omega']}/{ev['psi_soc']}", file=sys.stderr, flush=True)
-        if (rnd + 1) % args.checkpoint_every == 0 or rnd + 1 == end_round:
-            _save_atomic({
-                "args": asdict(args), "agent": agent.state_dict(), "buffer": buffer.state_dict(),
-                "torch_gen": gen.get_state(), "torch_rng": torch.get_rng_state(),
-                "np_rng": json.dumps(rng.bit_generator.state),
-                "env_rngs": json.dumps([r.bit_generator.state for r in env._rngs]),
-                "env_state": {k: torch.as_tensor(v) for k, v in env.snapshot().items()},
-                "round": rnd + 1, "env_steps": env_steps, "updates": updates,
-                "update_credit": update_credit, "wall_s": wall, "actor": agent.actor.state_dict(),
-                "best_score": best_score, "best_round": best_round,
-            }, state_path)
-    if end_round < rounds:
-        return {"log": rows, "checkpoint": str(state_path), "policy": None}
-    meta = {"wall_s": round(time.perf_counter() - t0, 1), "env_steps": env_steps, "updates": updates,
-            "round": rounds}
-    export_policy(agent, args, policy_path, meta)
-    if args.select_best:  # the shipped policy: the best round's actor, with the whole run's statistics
+def _finish(run: Run, rounds: int) -> dict:
+    """Export the last actor (and stamp the selected one with the run's statistics) once all rounds are done."""
+    state_path, policy_path, best_path = run.dir / "state.pt", run.dir / "policy.pt", run.dir / "policy_best.pt"
+    if run.round < rounds:  # interrupted on purpose (max_rounds): resumable
+        _save_atomic(run.state_dict(), state_path)
+        return {"log": run.rows, "checkpoint": str(state_path), "policy": None}
+    meta = {"wall_s": round(run.wall_s, 1), "env_steps": run.env_steps, "updates": run.updates, "round": rounds}
+    export_policy(run.agent, run.args, policy_path, meta)
+    if run.args.select_best:
         best = load_checkpoint(best_path)
         best["meta"].update({k: v for k, v in meta.items() if k != "round"}, final_round=rounds)
         _save_atomic(best, best_path)
-    return {"log": rows, "checkpoint": str(state_path), "policy": str(policy_path),
-            "selected": str(best_path if args.select_best else policy_path)}
+    return {"log": run.rows, "checkpoint": str(state_path), "policy": str(policy_path),
+            "selected": str(best_path if run.args.select_best else policy_path)}
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
@@ -666,12 +741,16 @@ def _write_log(path: Path, rows: list[dict]) -> None:
 def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> None:
     """Write the small shipped checkpoint: actor weights, args and metadata, loadable with weights_only."""
     _save_atomic({"args": asdict(args), "actor": agent.actor.state_dict(), "lam": float(agent.lam),
-                  "alpha": agent.alpha, "meta": {"algo": args.algo, "seed": args.seed,
-                                                                  "cycle": args.cycle, **meta}}, Path(path))
+                  "alpha": agent.alpha, "meta": {"algo": args.algo, "seed": args.seed, "cycle": args.cycle,
+                                                 "track": args.preset, "selected_on": "validation" if
+                                                 args.select_best else "last round", **meta}}, Path(path))
 
 
 def load_policy(path: str | Path):
-    """Load a policy checkpoint -> (policy, meta); ``policy(obs (N, 6)) -> action (N, 7)`` is deterministic."""
+    """Load a policy checkpoint -> (policy, meta); ``policy(obs (N, 6)) -> action (N, 7)`` is deterministic.
+
+    ``meta`` holds ``track`` ('project' or 'paper') and ``loss_on_regen`` (the Eq. 29 reading it was trained on).
+    """
     ckpt = load_checkpoint(path)
     args = _args_from_dict(ckpt["args"])
     # one torch thread (process-wide): a single-observation forward of these small nets is fastest on one thread,
@@ -683,10 +762,8 @@ def load_policy(path: str | Path):
     except RuntimeError as exc:
         raise CheckpointError(f"checkpoint {path}: actor weights do not match its args ({exc})") from None
     actor.eval()
-    meta = dict(ckpt.get("meta", {}))
-    meta.setdefault("algo", args.algo)
-    meta.setdefault("seed", args.seed)
-    meta.setdefault("cycle", args.cycle)
+    meta = {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
+            **ckpt.get("meta", {}), "loss_on_regen": args.loss_on_regen}
     return actor.act, meta
 
 
@@ -701,29 +778,48 @@ def args_for(preset: str = "project", **overrides) -> Args:
     return Args(**{**PRESETS[preset], "preset": preset, **overrides})
 
 
+@cli.guard
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     parser = cli.Parser(description="Train PASAC-Lag (Alg. 1) or PASAC on an HEV driving cycle.")
     sub = parser.add_subparsers(dest="command", required=True)
-    tr = sub.add_parser("train", help="train one run")
+    tr = sub.add_parser("train", help="train one run", description="Train one run. Flags typed here override the "
+                        "preset's values; with --resume the settings come from the run's manifest.json.")
     cli.add_fields(tr, Args)
-    tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir from state.pt")
-    tr.add_argument("--export", default="", help="also copy the final policy to this path (e.g. checkpoints/X.pt)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir exactly from its state.pt")
+    tr.add_argument("--allow-change", nargs="+", default=(), metavar="NAME",
+                    help="with --resume: settings that may differ from the run's manifest (e.g. total_episodes)")
+    tr.add_argument("--export", default="", help="copy the selected policy and its log to this path "
+                    "(e.g. checkpoints/X.pt; X_log.csv beside it)")
+    tr.add_argument("--force", action="store_true", help="let --export overwrite an existing file")
     ns = parser.parse_args(argv)
-    given = cli.explicit(argv, Args)  # flags typed by the user override the preset's values
-    args = args_for(ns.preset, **{k: v for k, v in vars(cli.build(Args, ns)).items() if k in given - {"preset"}})
-    result = train(args, resume=ns.resume)
-    if ns.export:
+    given = cli.explicit(argv, Args) - {"preset"}
+    chosen = {k: v for k, v in vars(cli.build(Args, ns)).items() if k in given}
+    if ns.resume:  # the run's own settings, changed only where a flag says so (checked by train)
+        run_dir = Path(chosen.get("run_dir") or args_for(ns.preset, **chosen).resolved_run_dir())
+        saved = _read_json(run_dir / "manifest.json")["args"]
+        args = _args_from_dict({**saved, **chosen})
+    else:
+        args = args_for(ns.preset, **chosen)
+    export = Path(ns.export) if ns.export else None
+    if export is not None:  # checked before any training
+        for path in (export, export.with_name(export.stem + "_log.csv")):
+            if path.exists() and not ns.force:
+                raise FileExistsError(f"--export: {path} exists; pass --force to overwrite it")
+            if path.is_dir():
+                raise IsADirectoryError(f"--export: {path} is a folder")
+    args.validate()
+    result = train(args, resume=ns.resume, allow_changes=tuple(ns.allow_change))
+    if export is not None:
         ckpt = load_checkpoint(result["selected"])
-        ckpt["meta"]["command"] = "python pasac_lag.py " + " ".join(argv if argv is not None else sys.argv[1:])
-        export = Path(ns.export)
+        ckpt["meta"]["command"] = "python pasac_lag.py " + " ".join(argv)
         export.parent.mkdir(parents=True, exist_ok=True)
         _save_atomic(ckpt, export)
-        # the training log travels with the shipped policy: <name>_log.csv beside <name>.pt
-        log_copy = export.with_name(export.stem + "_log.csv")
-        log_copy.write_text((args.resolved_run_dir() / "log.csv").read_text())
-    print(json.dumps({"policy": result["policy"], "episodes": len(result["log"]),
-                      "final": result["log"][-1] if result["log"] else None}))
+        log_copy = export.with_name(export.stem + "_log.csv")  # the training log travels with the policy
+        tmp = log_copy.with_suffix(".csv.tmp")
+        tmp.write_text((args.resolved_run_dir() / "log.csv").read_text())
+        os.replace(tmp, log_copy)
+    print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,7 @@
 """PASAC / PASAC-Lag: oracles for the pieces of Alg. 1 and real (tiny) training runs."""
+import copy
 import csv
+import json
 import math
 
 import numpy as np
@@ -96,7 +98,7 @@ def test_actor_gradient_is_lagrangian_rescaled_by_one_plus_lambda():
     agent = pl.Agent(pl.Args(cost_limit=0.5))
     agent.lam = torch.tensor(3.0)
     obs = filled_buffer().sample(32, torch.Generator().manual_seed(2))[0]
-    loss, _ = agent.actor_loss(obs, torch.Generator().manual_seed(5))
+    loss, _, _ = agent.actor_loss(obs, torch.Generator().manual_seed(5))
     loss.backward()
     got = agent.actor.mu.weight.grad.clone()
     agent.actor.zero_grad()
@@ -191,7 +193,7 @@ def test_short_run_on_tiny_cycle_learns(tmp_path):
     rows = pl.train(args)["log"]
     first = rows[0]
     last = rows[-1]
-    score = lambda r: float(r["eval_cost"]) + 100 * float(r["eval_fuel_kg"])  # violations first, then fuel
+    score = lambda r: float(r["val_cost"]) + 100 * float(r["val_fuel_kg"])  # violations first, then fuel
     assert score(last) < 0.7 * score(first), (first, last)
 
 
@@ -219,3 +221,134 @@ def test_training_reward_charges_soc_drawn_and_pasac_penalty():
     np.testing.assert_allclose(sloped, [-2.0 - 4.6125, -3.0 + 4.3875])
     pasac = pl.training_reward(pl.Args(algo="pasac", soc_value=0.45, soc_slope=0.0), rew, info, params, 1e-3, 1.0)
     np.testing.assert_allclose(pasac, [-6.5, 1.5 - 10.0])  # Eq. (41): 10 * p_ref = 0.01 kg/s = 10 g
+
+
+def test_resume_refuses_changed_settings_and_finished_runs(tmp_path):
+    args = tiny_args(tmp_path, total_episodes=16)
+    pl.train(args, max_rounds=1)
+    with pytest.raises(pl.CheckpointError, match="gamma"):  # a silent change of settings mid-run
+        pl.train(tiny_args(tmp_path, total_episodes=16, gamma=0.9), resume=True)
+    with pytest.raises(pl.CheckpointError, match="num_envs"):  # shapes never change, even when allowed
+        pl.train(tiny_args(tmp_path, total_episodes=16, num_envs=4), resume=True, allow_changes=("num_envs",))
+    with pytest.raises(pl.CheckpointError, match="8 episodes are done"):
+        pl.train(tiny_args(tmp_path, total_episodes=8), resume=True, allow_changes=("total_episodes",))
+    pl.train(tiny_args(tmp_path, total_episodes=16, gamma=0.9), resume=True, allow_changes=("gamma",))
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert manifest["args"]["gamma"] == 0.9 and manifest["changes"] == [{"round": 1, "gamma": [0.5, 0.9]}]
+
+
+def test_resume_rebuilds_a_cut_log_from_the_checkpoint(tmp_path):
+    full = tiny_args(tmp_path / "full", total_episodes=24)
+    pl.train(full)
+    part = tiny_args(tmp_path / "part", total_episodes=24)
+    pl.train(part, max_rounds=2)
+    log = tmp_path / "part" / "run" / "log.csv"
+    log.write_text("".join(log.read_text().splitlines(keepends=True)[:4]) + "1,2,3")  # cut mid-row
+    pl.train(part, resume=True)
+    rows = _rows(log)
+    assert [int(r["episode"]) for r in rows] == list(range(1, 25))  # none missing, none twice
+    assert rows == _rows(tmp_path / "full" / "run" / "log.csv")
+
+
+def test_one_run_at_a_time_in_a_run_dir(tmp_path):
+    args = tiny_args(tmp_path, total_episodes=8)
+    with pl._claimed(args.resolved_run_dir()):
+        with pytest.raises(pl.CheckpointError, match="another process"):
+            pl.train(args)
+    pl.train(args)  # the lock is released with the first holder
+
+
+def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    export = tmp_path / "ship.pt"
+    export.write_bytes(b"earlier result")
+    common = ["train", "--cycle", "tiny", "--total-episodes", "8", "--num-envs", "8", "--run-dir", str(run_dir)]
+    for extra, needle in ((["--tau", "3"], "tau: must lie in (0, 1]"),
+                          (["--select-best", "maybe"], "--select-best"),
+                          (["--export", str(export)], "exists; pass --force")):
+        with pytest.raises(SystemExit) as exit_info:
+            pl.main(common + extra)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert export.read_bytes() == b"earlier result" and not (run_dir / "log.csv").exists()
+
+
+def _q(critics, m, x):
+    """Member m of a batched critic written as a plain MLP (the oracle's own forward)."""
+    for k, (w, b) in enumerate(zip(critics.weights, critics.biases)):
+        x = x @ w[m] + b[m]
+        x = torch.relu(x) if k < len(critics.weights) - 1 else x
+    return x.squeeze(-1)
+
+
+@pytest.mark.parametrize("algo,lam_on_policy", [("pasac-lag", False), ("pasac-lag", True), ("pasac", False)])
+def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
+    """Agent.update against Alg. 1, l.9-14 written out line by line on a deep copy of the same agent."""
+    torch.manual_seed(0)
+    args = pl.Args(algo=algo, batch_size=32, gamma=0.9, tau=0.1, lam_lr=0.05, cost_limit=0.1,
+                   lam_on_policy=lam_on_policy, target_entropy=-3.0)
+    agent = pl.Agent(args)
+    agent.lam = torch.tensor(0.7 if algo == "pasac-lag" else 0.0)
+    with torch.no_grad():  # targets differ from the online critics, as they do after the first steps
+        for p in agent.critics_target.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    ref = copy.deepcopy(agent)
+    obs, act, rew, cost, obs_next = filled_buffer(cost=0.5).sample(32, torch.Generator().manual_seed(3))
+    agent.update(obs, act, rew, cost, obs_next, torch.Generator().manual_seed(4))
+
+    gen, lag, lam = torch.Generator().manual_seed(4), algo == "pasac-lag", float(ref.lam)
+    alpha = ref.log_alpha.detach().exp()
+    x = lambda s, a: torch.cat([ref.actor.normalize(s), a], -1)
+    with torch.no_grad():  # l.9: y = r + gamma (min_j Q_wj-(s', a') - alpha log pi(a'|s')); l.11: c + gamma Q_phi-(s', a')
+        a_next, logp_next = ref.actor.sample(obs_next, gen)
+        q_next = [_q(ref.critics_target, m, x(obs_next, a_next)) for m in range(3 if lag else 2)]
+        y = rew + 0.9 * (torch.min(q_next[0], q_next[1]) - alpha * logp_next)
+        y_c = cost + 0.9 * q_next[2] if lag else None
+    q = [_q(ref.critics, m, x(obs, act)) for m in range(3 if lag else 2)]  # l.10-11: squared errors
+    loss = ((q[0] - y) ** 2).mean() + ((q[1] - y) ** 2).mean() + (((q[2] - y_c) ** 2).mean() if lag else 0.0)
+    ref.critic_opt.zero_grad()
+    loss.backward()
+    ref.critic_opt.step()
+    a_new, logp = ref.actor.sample(obs, gen)  # l.12: ascent on min Q - alpha log pi - lam (Q_phi - eps), / (1 + lam)
+    with torch.no_grad():
+        frozen = copy.deepcopy(ref.critics)
+    q_new = [_q(frozen, m, x(obs, a_new)) for m in range(3 if lag else 2)]
+    objective = torch.min(q_new[0], q_new[1]) - alpha * logp - (lam * (q_new[2] - 0.1) if lag else 0.0)
+    ref.actor_opt.zero_grad()
+    (-objective.mean() / (1.0 + lam)).backward()
+    ref.actor_opt.step()
+    alpha_loss = -(ref.log_alpha * (logp.detach() - 3.0)).mean()  # SAC temperature step towards the target entropy
+    ref.alpha_opt.zero_grad()
+    alpha_loss.backward()
+    ref.alpha_opt.step()
+    with torch.no_grad():  # l.13: w- <- tau w + (1 - tau) w-
+        for t, o in zip(ref.critics_target.parameters(), ref.critics.parameters()):
+            t.copy_(0.1 * o + 0.9 * t)
+    if lag:  # l.14: lam <- max(0, lam - eta (eps - mean Q_phi)), Q_phi at the buffer's a_i or (ours) the policy's a~_i
+        qc = (q_new[2] if lam_on_policy else q[2]).detach().mean()
+        lam = max(0.0, lam - 0.05 * (0.1 - float(qc)))
+
+    for mine, theirs in ((agent.critics, ref.critics), (agent.critics_target, ref.critics_target),
+                         (agent.actor, ref.actor)):
+        for p_mine, p_ref in zip(mine.parameters(), theirs.parameters()):
+            torch.testing.assert_close(p_mine, p_ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(agent.log_alpha.detach(), ref.log_alpha.detach())
+    assert float(agent.lam) == pytest.approx(lam, rel=1e-5, abs=1e-7)
+    assert lam != 0.7 or not lag  # the multiplier moved
+
+
+def test_validation_episodes_are_not_the_reported_runs():
+    params = hm.HEVParams()
+    actor = lambda obs: hm.encode_action(params, np.zeros(len(obs), int), np.ones(len(obs), int), np.full(len(obs), 0.3))
+    val = pl.validate(actor, "tiny", params)
+    _, info = hm.HEVVecEnv(pl.N_VALIDATION, hm.EnvConfig(cycle="tiny")).reset(seed=pl.VALIDATION_SEED)
+    assert val["start"] == info["start"].tolist() and val["soc_start"] == info["soc"].tolist()
+    assert len(set(val["start"])) > 1 and 0.6 not in val["soc_start"]  # random starts, never the nominal run
+    assert pl.validate(actor, "tiny", params) == val  # the same episodes every round
+
+
+def test_time_limit_transitions_store_the_true_last_state(tmp_path):
+    pl.train(tiny_args(tmp_path, total_episodes=16, learning_starts=10_000))
+    buf = torch.load(tmp_path / "run" / "state.pt", weights_only=True)["buffer"]
+    # SOC moves by well under 0.02 per 1 s step; a reset observation stored as s_{t+1} would jump up to 0.4
+    assert float((buf["obs_next"][:, 3] - buf["obs"][:, 3]).abs().max()) < 0.02

@@ -1,0 +1,100 @@
+"""Mutation check of the tests that pin Algorithm 1: each mutation changes one line, and some test must fail.
+
+Every mutation is applied to a fresh copy of the tracked tree in a temporary folder (the checkout is never
+touched), then the named test files run there; a mutation the tests do not notice is reported as SURVIVED.
+
+    python benchmarks/mutations.py            # the table; exit 1 if any mutation survived
+    python benchmarks/mutations.py --json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TESTS = "tests/test_pasac_lag.py"
+
+#: (what the mutation does, file, the exact source text, its replacement, the tests that must catch it)
+MUTATIONS = [
+    ("l.11: entropy term added to the cost target", "pasac_lag.py",
+     "targets.append(cost + cfg.gamma * qc_next[0])",
+     "targets.append(cost + cfg.gamma * (qc_next[0] - alpha * logp_next))", TESTS),
+    ("Eq. 15: max instead of min over the twin targets", "pasac_lag.py",
+     "y = rew + cfg.gamma * (torch.min(q1_next, q2_next)", "y = rew + cfg.gamma * (torch.max(q1_next, q2_next)",
+     TESTS),
+    ("l.9: no entropy term in the Q target", "pasac_lag.py",
+     "(torch.min(q1_next, q2_next) - alpha * logp_next)", "(torch.min(q1_next, q2_next))", TESTS),
+    ("l.9/l.11: no target networks (targets = online critics)", "pasac_lag.py",
+     "self.critics_target(self.critic_input(obs_next, act_next))",
+     "self.critics(self.critic_input(obs_next, act_next), detach=True)", TESTS),
+    ("l.11: no gamma in the cost target", "pasac_lag.py",
+     "cost + cfg.gamma * qc_next[0]", "cost + qc_next[0]", TESTS),
+    ("temperature loss with its sign flipped", "pasac_lag.py",
+     "alpha_loss = -(self.log_alpha", "alpha_loss = (self.log_alpha", TESTS),
+    ("l.14: multiplier step ignores Q_phi", "pasac_lag.py",
+     "self.lam - cfg.lam_lr * (cfg.cost_limit - qc_mean)", "self.lam - cfg.lam_lr * cfg.cost_limit", TESTS),
+    ("l.14: buffer actions and policy actions swapped", "pasac_lag.py",
+     "qc_pi.mean() if cfg.lam_on_policy else q[2].detach().mean()",
+     "q[2].detach().mean() if cfg.lam_on_policy else qc_pi.mean()", TESTS),
+    ("Eq. 26: multiplier not projected onto lam >= 0", "pasac_lag.py", "min=0.0)", "min=-1e9)", TESTS),
+    ("Eq. 23: actor objective without the cost term", "pasac_lag.py",
+     "objective = objective - self.lam * (qc[0] - self.args.cost_limit)", "objective = objective", TESTS),
+    ("Eq. 25: actor step not rescaled by 1/(1+lam)", "pasac_lag.py",
+     "return -objective.mean() / (1.0 + self.lam), logp", "return -objective.mean(), logp", TESTS),
+    ("l.13: soft update with 1 - tau", "pasac_lag.py",
+     "torch._foreach_lerp_(self._target, self._online, cfg.tau)",
+     "torch._foreach_lerp_(self._target, self._online, 1.0 - cfg.tau)", TESTS),
+    ("Eq. 17: log-probability without the tanh correction", "pasac_lag.py",
+     "return (log_normal - log_det).sum(-1)", "return log_normal.sum(-1)", TESTS),
+    ("l.6: the reset observation stored as s_{t+1} at the time limit", "pasac_lag.py",
+     'obs_next=info["final_obs"] if trunc[0] else obs_next', "obs_next=obs_next", TESTS),
+    ("SOC price charged with the wrong sign", "pasac_lag.py",
+     "train_rew = rew - drawn / dt * args.reward_scale", "train_rew = rew + drawn / dt * args.reward_scale", TESTS),
+    ("selection scored on the nominal run instead of validation episodes", "pasac_lag.py",
+     "obs, info = env.reset(seed=seed)", 'obs, info = env.reset(options={"soc0": 0.6, "start": 0})', TESTS),
+    ("Sec. 5.3: SOC fit on 6 instead of 7 points", "evaluation.py",
+     "keep = np.ones(len(dsoc), bool)", "keep = np.arange(len(dsoc)) > 0", "tests/test_evaluation.py"),
+]
+
+
+def run_one(src: str, old: str, new: str, tests: str) -> str:
+    with tempfile.TemporaryDirectory() as tmp:
+        files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        for rel in files.split():
+            if rel.endswith(".py") or rel.startswith(("data/", "results/", "checkpoints/")) or rel == "pytest.ini":
+                (Path(tmp) / rel).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(ROOT / rel, Path(tmp) / rel)
+        path = Path(tmp) / src
+        text = path.read_text()
+        if text.count(old) != 1:
+            return f"NOT APPLIED ({old!r} found {text.count(old)} times)"
+        path.write_text(text.replace(old, new))
+        out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", tests],
+                             cwd=tmp, capture_output=True, text=True, env={**os.environ, "HEV_QUICK": "1"})
+        failed = [line.split("::")[-1].split(" ")[0] for line in out.stdout.splitlines() if line.startswith("FAILED")]
+        return f"caught by {failed[0]}" if out.returncode != 0 and failed else (
+            "SURVIVED" if out.returncode == 0 else f"caught (pytest exit {out.returncode})")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print the table as JSON")
+    ns = parser.parse_args()
+    rows = [{"mutation": what, "file": src, "result": run_one(src, old, new, tests)}
+            for what, src, old, new, tests in MUTATIONS]
+    if ns.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        for r in rows:
+            print(f"| {r['mutation']} | {r['file']} | {r['result']} |")
+    return int(any(r["result"] == "SURVIVED" or r["result"].startswith("NOT") for r in rows))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
