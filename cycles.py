@@ -12,7 +12,9 @@ t       time      s
 v       speed     m/s   (the CSV files hold km/h; converted at load, the only place km/h enters)
 a       accel     m/s^2 (forward difference a_k = (v_{k+1} - v_k) / dt, last sample 0)
 
-The traces live in ``data/cycles/`` with their provenance in ``data/PROVENANCE.md``.
+The traces live in ``data/cycles/`` with their provenance in ``data/PROVENANCE.md``. ``load`` takes a shipped name
+(any case, '-' or '_') or a path to a user's ``time_s,speed_kmh`` CSV; every file is checked row by row against
+the plausibility limits below, and an error names the file, the row and the limit.
 
 CLI: ``python cycles.py`` prints a statistics table, ``python cycles.py --json`` prints it as JSON.
 """
@@ -43,6 +45,13 @@ CYCLES: dict[str, tuple[str, int | None]] = {
 #: The cycles of Table 3 (training) and Table 4 (generalization), in the paper's order.
 PAPER_CYCLES = ("whvc", "hd_udds", "chtc_lt", "je05", "hhddt")
 SYNTHETIC = "tiny"
+#: Our choice: the fastest plausible sample [km/h]. Heavy-duty test cycles stay below 100 km/h (97 km/h is the
+#: fastest shipped), the truck's top speed at omega_max in 6th gear is 169 km/h; a faster sample is a unit error
+#: (m/s, mph) or a corrupt row.
+V_MAX_KMH = 150.0
+#: Our choice: the largest plausible |acceleration| between 1 s samples [m/s^2], about g / 2: twice the steepest
+#: shipped trace (HHDDT transient, 2.43 m/s^2); a larger step is a dropout or a spike, not a truck's driving.
+A_MAX = 5.0
 
 
 @dataclass(frozen=True)
@@ -79,29 +88,37 @@ def _from_speed(name: str, time: np.ndarray, speed: np.ndarray) -> Cycle:
 
 
 def read_csv(path: str | Path, name: str | None = None) -> Cycle:
-    """Read a ``time_s,speed_kmh`` file, checking every row; errors name the file and the row."""
+    """Read a ``time_s,speed_kmh`` file, checking every row; errors name the file and the row.
+
+    Besides the format (header, two numbers per row, uniform 1 s steps) a trace must be plausible: speeds in
+    [0, V_MAX_KMH], |acceleration| <= A_MAX, and it starts and ends at standstill (episodes wrap around from the
+    last sample to the first, ``hev_model.Cursor``).
+    """
     path = Path(path)
     if not path.is_file():
-        raise CycleError(f"{path}: file not found")
-    with path.open(newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None or [h.strip() for h in header[:2]] != ["time_s", "speed_kmh"]:
-            raise CycleError(f"{path}: row 1: header must be 'time_s,speed_kmh', got {header}")
-        times, speeds = [], []
-        for row_no, row in enumerate(reader, start=2):
-            if len(row) < 2:
-                raise CycleError(f"{path}: row {row_no}: expected 2 columns (time_s, speed_kmh), got {row}")
-            try:
-                t, v = float(row[0]), float(row[1])
-            except ValueError:
-                raise CycleError(f"{path}: row {row_no}: not a number: {row}") from None
-            if not (math.isfinite(t) and math.isfinite(v)):
-                raise CycleError(f"{path}: row {row_no}: NaN or infinite value: {row}")
-            if v < 0:
-                raise CycleError(f"{path}: row {row_no}: negative speed {v} km/h")
-            times.append(t)
-            speeds.append(v)
+        raise CycleError(f"{path}: file not found" if not path.exists() else f"{path}: not a file")
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise CycleError(f"{path}: not a text CSV file ({exc})") from None
+    header = rows[0] if rows else None
+    if header is None or [h.strip() for h in header[:2]] != ["time_s", "speed_kmh"]:
+        raise CycleError(f"{path}: row 1: header must be 'time_s,speed_kmh', got {header}")
+    times, speeds = [], []
+    for row_no, row in enumerate(rows[1:], start=2):
+        if len(row) < 2:
+            raise CycleError(f"{path}: row {row_no}: expected 2 columns (time_s, speed_kmh), got {row}")
+        try:
+            t, v = float(row[0]), float(row[1])
+        except ValueError:
+            raise CycleError(f"{path}: row {row_no}: not a number: {row}") from None
+        if not (math.isfinite(t) and math.isfinite(v)):
+            raise CycleError(f"{path}: row {row_no}: NaN or infinite value: {row}")
+        if not 0.0 <= v <= V_MAX_KMH:
+            raise CycleError(f"{path}: row {row_no}: speed {v} km/h outside [0, {V_MAX_KMH:g}] km/h")
+        times.append(t)
+        speeds.append(v)
     if len(times) < 2:
         raise CycleError(f"{path}: needs at least 2 samples, has {len(times)}")
     time = np.asarray(times)
@@ -110,7 +127,16 @@ def read_csv(path: str | Path, name: str | None = None) -> Cycle:
     if bad.size:
         row_no = int(bad[0]) + 3  # +1 header, +1 one-based, +1 the later sample of the pair
         raise CycleError(f"{path}: row {row_no}: time step {steps[bad[0]]} s, expected uniform 1 s sampling")
-    return _from_speed(name or path.stem, time - time[0], np.asarray(speeds) * KMH)
+    for row_no, v in ((2, speeds[0]), (len(speeds) + 1, speeds[-1])):
+        if v != 0.0:
+            raise CycleError(f"{path}: row {row_no}: the trace must start and end at standstill (0 km/h), got {v} "
+                             f"km/h (episodes wrap around from the last sample to the first)")
+    cycle = _from_speed(name or path.stem, time - time[0], np.asarray(speeds) * KMH)
+    bad = np.flatnonzero(np.abs(cycle.accel) > A_MAX)
+    if bad.size:
+        raise CycleError(f"{path}: row {int(bad[0]) + 3}: acceleration {cycle.accel[bad[0]]:.2f} m/s^2 beyond "
+                         f"+-{A_MAX:g} m/s^2")
+    return cycle
 
 
 def synthetic(n_repeat: int = 1) -> Cycle:
@@ -124,14 +150,23 @@ def synthetic(n_repeat: int = 1) -> Cycle:
     return _from_speed(SYNTHETIC, np.arange(len(speed), dtype=float), speed)
 
 
-def load(name: str) -> Cycle:
-    """Load a cycle by name: one of ``CYCLES`` or ``'tiny'`` (synthetic, for tests)."""
-    key = name.lower().replace("-", "_")
+def load(name: str | Path) -> Cycle:
+    """Load a cycle: a name of ``CYCLES`` or ``'tiny'`` (synthetic, for tests), any case, or a path to a CSV.
+
+    ``.name`` is the canonical name: the lower-case key of a shipped cycle; a CSV's file stem, with ``_csv``
+    appended when the stem would be a shipped name (so a user's file never passes for a shipped cycle, e.g. when
+    ``results/dp_<name>.npz`` is looked up).
+    """
+    key = str(name).lower().replace("-", "_")
     if key == SYNTHETIC:
         return synthetic()
     if key not in CYCLES:
+        path = Path(name)
+        if path.suffix.lower() == ".csv" or path.exists():
+            shipped = path.stem.lower().replace("-", "_") in (*CYCLES, SYNTHETIC)
+            return read_csv(path, name=path.stem + "_csv" if shipped else path.stem)
         valid = ", ".join(list(CYCLES) + [SYNTHETIC])
-        raise CycleError(f"unknown cycle {name!r}; valid names: {valid}")
+        raise CycleError(f"unknown cycle {name!r}; valid names: {valid}, or a path to a time_s,speed_kmh CSV")
     file, n_keep = CYCLES[key]
     cycle = read_csv(DATA_DIR / file, name=key)
     if n_keep is not None:

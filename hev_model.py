@@ -3,15 +3,15 @@
 Paper map
 ---------
 Eq. (27)      wheel torque demand                      -> ``wheel_torque``
-Eq. (28)      shaft (motor / transmission) speed       -> ``drivetrain`` (``omega``)
+Eq. (28)      shaft (motor / transmission) speed       -> ``shaft_speed``
 Eq. (29)      torque balance through clutch and gears  -> ``drivetrain`` (``t_m``, ``t_b``)
-Eq. (30)      engine speed, idling when declutched     -> ``drivetrain`` (``omega_e``)
+Eq. (30)      engine speed, idling when declutched     -> ``engine_speed_from_shaft``
 Fig. 3a/3b    fuel map, motor efficiency, limits       -> ``fuel_rate``, ``motor_efficiency``
 Eq. (31)      battery current and SOC                  -> ``battery``
 Eq. (33)      operating constraints                    -> the ``viol_*`` flags
-Eq. (34)      observation                              -> ``HEVEnv._obs``
+Eq. (34)      observation                              -> ``HEVVecEnv._obs``
 Eq. (35), Eqs. (19)-(20)  composite hybrid action      -> ``decode_action``
-Eq. (36)      reward                                   -> ``HEVEnv.step``
+Eq. (36)      reward                                   -> ``HEVVecEnv.step``; training SOC price -> ``soc_price_reward``
 Eqs. (37)-(38) cost indicators                         -> ``StepResult.cost``
 Eqs. (40)-(43) PASAC penalty reward                    -> ``penalty``
 
@@ -26,6 +26,13 @@ R_b -> r_b [Ohm]; I_b -> i_b [A]; Q_max -> q_max [Ah]; SOC -> soc [-].
 Every function takes numpy arrays of any (broadcastable) batch shape, so the scalar environment, the
 vectorized environment and DP all run exactly this physics.
 
+Environments: ``HEVEnv`` / ``HEVVecEnv`` (Safety-Gymnasium-style 6-tuple step, the project's own loops),
+``GymHEVEnv`` / ``HEVVectorEnv`` (``gymnasium.Env`` / ``gymnasium.vector.VectorEnv`` views, cost in
+``info["cost"]``). ``import hev_model`` registers ``HEVTruck-v0`` (``gymnasium.make`` and ``make_vec``) and
+``HEVTruckSafe-v0`` (the 6-tuple step; Gymnasium's env checker and ``TimeLimit`` expect 5-tuples, so it is
+registered with the checker off and without ``max_episode_steps``: episodes truncate at the cycle's end anyway).
+Wrappers: ``ScaleObservation``, ``SOCPriceReward``, ``EpisodeCost``.
+
 Component maps: the numbers published by the paper's first author for this truck, repository
 ``xujinming01/PAPPOLag`` (MIT licence, Copyright (c) 2025 Jinming Xu); see ``data/PROVENANCE.md``.
 Linear interpolation inside the maps; a point outside a map is evaluated at the map's edge and *flagged*
@@ -34,11 +41,15 @@ Linear interpolation inside the maps; a point outside a map is evaluated at the 
 from __future__ import annotations
 
 import csv
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
+import gymnasium as gym
 import numpy as np
+from gymnasium.vector import AutoresetMode
 
 import cycles as cycles_mod
 
@@ -47,6 +58,15 @@ N_GEARS = 6
 N_DISCRETE = 6  # (shift in {down, none, up}) x (clutch in {0, 1}), Eq. (19)
 ACTION_DIM = N_DISCRETE + 1  # + engine torque, Eq. (20)
 OBS_DIM = 6  # Eq. (34)
+SOC_0 = 0.6  # [-] nominal initial SOC of evaluation and DP (Table 3 caption)
+#: Our choice: the networks' fixed physical observation scaling (obs - OBS_OFFSET) / OBS_SCALE of Eq. (34)'s
+#: [v m/s, a m/s^2, T_w Nm, SOC, i_g, clutch]: each entry's usual range maps to about [-1, 1].
+OBS_OFFSET = (0.0, 0.0, 0.0, 0.6, 2.0, 0.5)
+OBS_SCALE = (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
+#: Our choice: the fuel value of one unit of SOC [kg] for the training reward's SOC price and the model-selection
+#: score. The paper's Table 3 implies ~0.44 (PASAC-Lag seed 0: Fuel_o - Fuel_e over SOC_o - SOC_e); the same
+#: energy priced like the ECMS baseline's s0 = 1.9 is 0.45.
+K_EQ = 0.45
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -127,7 +147,7 @@ class HEVParams:
     """Lower SOC bound [-] (Sec. 5.1: the DP SOC grid spans 0.4..0.8)."""
     soc_max: float = 0.8
     """Upper SOC bound [-] (Sec. 5.1)."""
-    soc0: float = 0.6
+    soc0: float = SOC_0
     """Nominal initial SOC for evaluation [-] (Table 3 caption)."""
     loss_on_regen: bool = True
     """Our choice: driveline losses act in the direction of power flow (Eq. 29 divides by eta_f*eta_g when
@@ -220,6 +240,20 @@ def battery_ocv_r(p: HEVParams, soc: np.ndarray) -> tuple[np.ndarray, np.ndarray
 # Physics of one control interval
 # ----------------------------------------------------------------------------------------------------------
 
+def shaft_speed(p: HEVParams, v: np.ndarray, i_g: np.ndarray) -> np.ndarray:
+    """Eq. (28): shaft (= motor = transmission input) speed omega [rad/s] at speed v [m/s] in gear ratio i_g."""
+    return v / p.r_wheel * p.i_d * i_g
+
+
+def engine_speed_from_shaft(p: HEVParams, omega: np.ndarray, clutch: np.ndarray) -> np.ndarray:
+    """Eq. (30): omega_e [rad/s], the shaft speed when engaged, the idle speed omega_e,i when declutched.
+
+    Our choice: with the clutch engaged below idle speed the clutch slips and the engine stays at omega_e,i (a
+    launch through a slipping clutch): the slip power is lost, the fuel map stays in range.
+    """
+    return np.where(clutch > 0, np.maximum(omega, p.omega_e_idle), p.omega_e_idle)
+
+
 def wheel_torque(p: HEVParams, v: np.ndarray, a: np.ndarray) -> np.ndarray:
     """Eq. (27): wheel torque demand T_w [Nm] at interval-mean speed v [m/s] and acceleration a [m/s^2]."""
     moving = v > 0.0  # our choice: rolling resistance acts only while the truck moves (none at standstill)
@@ -256,13 +290,10 @@ def drivetrain(p: HEVParams, v: np.ndarray, a: np.ndarray, gear: np.ndarray, clu
     i_g = p.gear_ratios[gear]
     ratio = p.i_d * i_g
     eta = p.eta_f * p.eta_g
-    engaged = clutch > 0
     t_w = wheel_torque(p, v, a)
-    omega = v / p.r_wheel * ratio  # Eq. (28)
-    # Eq. (30). Our choice: with the clutch engaged below idle speed the clutch slips and the engine stays at
-    # omega_e,i (a launch through a slipping clutch): the slip power is lost, the fuel map stays in range.
-    omega_e = np.where(engaged, np.maximum(omega, p.omega_e_idle), p.omega_e_idle)
-    t_e = np.where(engaged, t_e, 0.0)  # our choice: a declutched engine only idles, T_e,d = 0
+    omega = shaft_speed(p, v, i_g)  # Eq. (28)
+    omega_e = engine_speed_from_shaft(p, omega, clutch)  # Eq. (30)
+    t_e = np.where(clutch > 0, t_e, 0.0)  # our choice: a declutched engine only idles, T_e,d = 0
     t_e_total = t_e + p.t_e_idle  # the idle torque T_e,i always runs the auxiliaries
     viol_te = t_e_total > engine_max_torque(p, omega_e) + 1e-9
 
@@ -362,9 +393,8 @@ CLUTCHES = np.array([0, 1, 0, 1, 0, 1])
 
 
 def engine_speed(p: HEVParams, v: np.ndarray, gear: np.ndarray, clutch: np.ndarray) -> np.ndarray:
-    """omega_e [rad/s] for a gear and clutch state (Eq. 30 with the slipping-clutch choice of ``drivetrain``)."""
-    omega = v / p.r_wheel * p.i_d * p.gear_ratios[gear]
-    return np.where(clutch > 0, np.maximum(omega, p.omega_e_idle), p.omega_e_idle)
+    """omega_e [rad/s] at speed v [m/s] for a gear index and clutch state: Eq. (28) then Eq. (30)."""
+    return engine_speed_from_shaft(p, shaft_speed(p, v, p.gear_ratios[gear]), clutch)
 
 
 def max_driving_torque(p: HEVParams, omega_e: np.ndarray) -> np.ndarray:
@@ -420,11 +450,37 @@ class EnvConfig:
     """Settings of the environment."""
 
     cycle: str = "whvc"
-    """Driving cycle name (``cycles.load``); Sec. 5.1 trains on the WHVC urban part."""
+    """Driving cycle: a name or a path to a time_s,speed_kmh CSV (``cycles.load``); Sec. 5.1 trains on the WHVC
+    urban part."""
     reward_scale: float = 1000.0
     """Our choice: reward = -m_f dot * reward_scale, i.e. grams of fuel per 1 s step (Eq. 36 is in kg/s)."""
     random_reset: bool = True
     """Sec. 5.1: initial SOC ~ U[SOC_min, SOC_max] and start time ~ U over the cycle at each reset."""
+
+    def __post_init__(self):
+        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale)
+                and self.reward_scale > 0):
+            raise ValueError(f"reward_scale must be a finite number > 0, got {self.reward_scale!r}")
+        if not isinstance(self.random_reset, (bool, np.bool_)):
+            raise ValueError(f"random_reset must be True or False, got {self.random_reset!r}")
+        cycles_mod.load(self.cycle)  # a CycleError (ValueError) names the cycle, file and row
+
+
+def soc_potential(p: HEVParams, soc: np.ndarray, value: float = K_EQ, slope: float = 1.0) -> np.ndarray:
+    """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of the price
+    value * (1 - slope * (SOC - mid) / half), centred on the SOC window [soc_min, soc_max] (mid 0.6, half 0.2)."""
+    mid, half = 0.5 * (p.soc_min + p.soc_max), 0.5 * (p.soc_max - p.soc_min)
+    x = np.asarray(soc) - mid
+    return value * (x - slope * x * x / (2.0 * half))
+
+
+def soc_price_reward(p: HEVParams, reward: np.ndarray, soc_prev: np.ndarray, soc: np.ndarray, dt: float,
+                     reward_scale: float, value: float = K_EQ, slope: float = 1.0) -> np.ndarray:
+    """The project's training reward: Eq. (36)'s ``reward`` less the fuel value of the SOC drawn in the step,
+    r - (Phi(SOC_prev) - Phi(SOC)) / dt * reward_scale. Our choice (README decision 15): it telescopes, so an
+    episode's sum is Eq. (36)'s plus Phi(SOC_end) - Phi(SOC_start), the SOC correction Sec. 5.3 applies after."""
+    drawn = soc_potential(p, soc_prev, value, slope) - soc_potential(p, soc, value, slope)  # [kg]
+    return reward - drawn / dt * reward_scale
 
 
 class Cursor:
@@ -441,8 +497,11 @@ class Cursor:
 
 def initial_gear(p: HEVParams, v: np.ndarray) -> np.ndarray:
     """Our choice for a reset mid-cycle: the lowest gear that keeps omega <= omega_max at speed v."""
-    omega = v[..., None] / p.r_wheel * p.i_d * p.gear_ratios  # (..., 6)
+    omega = shaft_speed(p, v[..., None], p.gear_ratios)  # (..., 6), Eq. (28)
     return np.argmax(omega <= p.omega_max, axis=-1)
+
+
+RESET_OPTIONS = ("soc0", "start")
 
 
 class HEVVecEnv:
@@ -482,6 +541,10 @@ class HEVVecEnv:
 
         ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index.
         """
+        options = {} if options is None else options
+        if not isinstance(options, dict) or set(options) - set(RESET_OPTIONS):
+            bad = sorted(set(options) - set(RESET_OPTIONS)) if isinstance(options, dict) else options
+            raise ValueError(f"options: unknown key(s) {bad}; valid keys: {', '.join(RESET_OPTIONS)}")
         n = self.num_envs
         if seed is not None:
             seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(n)]
@@ -497,7 +560,6 @@ class HEVVecEnv:
                 start[i] = rng.integers(0, c.n_steps)
             else:
                 soc0[i], start[i] = p.soc0, 0
-        options = options or {}
         if "soc0" in options:
             soc0[:] = options["soc0"]
             if not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
@@ -597,28 +659,191 @@ def observation_bounds(p: HEVParams) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
-def make_gymnasium_env(config: EnvConfig | None = None, params: HEVParams | None = None):
-    """A ``gymnasium.Env`` view of ``HEVEnv``: the 5-tuple step API, the cost moved to ``info["cost"]``."""
-    import gymnasium as gym
+# ----------------------------------------------------------------------------------------------------------
+# Gymnasium: env, vector env, wrappers, registration
+# ----------------------------------------------------------------------------------------------------------
 
-    class GymHEVEnv(gym.Env):
-        metadata = {"render_modes": []}
+REWARDS = ("eq36", "soc_price")
 
-        def __init__(self):
-            self.env = HEVEnv(config, params)
-            low, high = observation_bounds(self.env.params)
-            self.observation_space = gym.spaces.Box(low, high, dtype=np.float64)
-            self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float64)
 
-        def reset(self, *, seed=None, options=None):
-            super().reset(seed=seed)
-            if seed is None:  # draw the episode from gymnasium's np_random so reset() stays reproducible
-                seed = int(self.np_random.integers(2**31))
-            return self.env.reset(seed=seed, options=options)
+def _gym_config(cycle: str | None, reward: str, config: EnvConfig | None) -> EnvConfig:
+    if reward not in REWARDS:
+        raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {reward!r}")
+    config = config or EnvConfig()
+    return config if cycle is None else dataclasses.replace(config, cycle=cycle)
 
-        def step(self, action):
-            obs, reward, cost, terminated, truncated, info = self.env.step(action)
-            info["cost"] = cost
-            return obs, reward, terminated, truncated, info
 
-    return GymHEVEnv()
+def _spaces(p: HEVParams) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+    """float32 observation (Eq. 34) and action (Eq. 35) boxes."""
+    low, high = observation_bounds(p)
+    return (gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32),
+            gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32))
+
+
+def _reward(env, reward: np.ndarray, info: dict) -> np.ndarray:
+    """Eq. (36) as the core env gives it, or with the SOC price (``GymHEVEnv`` / ``HEVVectorEnv`` ``reward=``)."""
+    if env.reward == "eq36":
+        return reward
+    return soc_price_reward(env.params, reward, info["soc_prev"], info["soc"], env.dt, env.config.reward_scale)
+
+
+class GymHEVEnv(gym.Env):
+    """``HEVEnv`` as a ``gymnasium.Env`` (``HEVTruck-v0``): 5-tuple step, the cost in ``info["cost"]``, float32.
+
+    cycle: a cycle name or CSV path (replaces ``config.cycle``); reward: ``"eq36"`` (-m_f dot * reward_scale) or
+    ``"soc_price"`` (the project's training reward, ``soc_price_reward``); config, params: as for ``HEVEnv``.
+    Picklable; ``reset(seed=s)`` makes the episode reproducible, ``reset(options={"soc0", "start"})`` fixes it.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, cycle: str | None = None, reward: str = "eq36", config: EnvConfig | None = None,
+                 params: HEVParams | None = None):
+        self.env = HEVEnv(_gym_config(cycle, reward, config), params)
+        self.reward, self.config, self.params, self.dt = reward, self.env.config, self.env.params, self.env.cycle.dt
+        self.observation_space, self.action_space = _spaces(self.params)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        # the episode is drawn from gymnasium's np_random, so reset() after reset(seed=s) stays reproducible
+        obs, info = self.env.reset(seed=int(self.np_random.integers(2**31)), options=options)
+        return obs.astype(np.float32), info
+
+    def step(self, action):
+        obs, reward, cost, terminated, truncated, info = self.env.step(action)
+        info["cost"] = cost
+        return obs.astype(np.float32), float(_reward(self, reward, info)), terminated, truncated, info
+
+
+class SafeGymHEVEnv(GymHEVEnv):
+    """``HEVTruckSafe-v0``: ``GymHEVEnv`` with Safety-Gymnasium's step (obs, reward, cost, terminated, truncated,
+    info), for safe-RL libraries that read the cost from the step."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return obs, reward, info["cost"], terminated, truncated, info
+
+
+class HEVVectorEnv(gym.vector.VectorEnv):
+    """``HEVVecEnv`` as a ``gymnasium.vector.VectorEnv`` (``gymnasium.make_vec("HEVTruck-v0", num_envs=N)``).
+
+    Same kwargs as ``GymHEVEnv`` plus ``autoreset_mode``: NEXT_STEP (Gymnasium's default: the step after an
+    episode's end only resets, reward 0) or SAME_STEP (the ending step returns the new episode's first observation,
+    the true last one in ``info["final_obs"]`` and the step's info in ``info["final_info"]``, with the masks
+    ``_final_obs`` / ``_final_info``, as ``SyncVectorEnv`` does). Info is a dict of (N,) arrays, present for every
+    env; the Eq. (37) cost is ``info["cost"]``. All episodes have the cycle's length, so all end together.
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, cycle: str | None = None, reward: str = "eq36",
+                 config: EnvConfig | None = None, params: HEVParams | None = None,
+                 autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP):
+        modes = {"nextstep": AutoresetMode.NEXT_STEP, "samestep": AutoresetMode.SAME_STEP}
+        mode = modes.get(str(getattr(autoreset_mode, "value", autoreset_mode)).lower().replace("_", ""))
+        if mode is None:
+            raise ValueError(f"autoreset_mode must be next_step or same_step, got {autoreset_mode!r}")
+        self.env = HEVVecEnv(num_envs, _gym_config(cycle, reward, config), params)
+        self.num_envs, self.reward, self.config, self.params = num_envs, reward, self.env.config, self.env.params
+        self.dt = self.env.cycle.dt
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self.single_observation_space, self.single_action_space = _spaces(self.params)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._ended = False
+
+    def reset(self, *, seed: int | list | None = None, options: dict | None = None):
+        self._ended = False
+        obs, info = self.env.reset(seed=seed, options=options)
+        return obs.astype(np.float32), info
+
+    def step(self, actions):
+        n = self.num_envs
+        if self._ended:  # NEXT_STEP: the call after the end starts the next episodes, the actions are ignored
+            obs, info = self.reset()
+            return obs, np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), info
+        obs, reward, cost, terminated, truncated, info = self.env.step(actions)
+        info["cost"] = cost
+        reward = _reward(self, reward, info)
+        obs = obs.astype(np.float32)
+        if truncated[0] or terminated[0]:
+            if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
+                final_obs = np.empty(n, dtype=object)
+                final_obs[:] = list(obs)
+                obs, reset_info = self.reset()
+                done = np.ones(n, dtype=bool)
+                info = {**reset_info, "final_obs": final_obs, "_final_obs": done, "final_info": info,
+                        "_final_info": done}
+            else:
+                self._ended = True
+        return obs, reward, terminated, truncated, info
+
+
+def scale_observation(obs: np.ndarray) -> np.ndarray:
+    """(obs - OBS_OFFSET) / OBS_SCALE as float32, for observations of any batch shape (..., 6)."""
+    return ((np.asarray(obs) - np.asarray(OBS_OFFSET)) / np.asarray(OBS_SCALE)).astype(np.float32)
+
+
+class ScaleObservation(gym.ObservationWrapper):
+    """Observations scaled by the trainer's fixed physical scales (``scale_observation``): no running statistics
+    (as ``VecNormalize`` keeps) to carry into evaluation; ``scale_observation`` applies the same outside."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        space = env.observation_space
+        self.observation_space = gym.spaces.Box(scale_observation(space.low), scale_observation(space.high),
+                                                dtype=np.float32)
+
+    def observation(self, obs):
+        return scale_observation(obs)
+
+
+class SOCPriceReward(gym.Wrapper):
+    """The project's training reward (``soc_price_reward``) on an ``HEVTruck-v0`` env made with ``reward="eq36"``,
+    so any library trains on the objective the shipped agents were trained on."""
+
+    def __init__(self, env: gym.Env, value: float = K_EQ, slope: float = 1.0):
+        super().__init__(env)
+        if env.unwrapped.reward != "eq36":
+            raise ValueError(f"SOCPriceReward: the env already uses reward={env.unwrapped.reward!r}; use 'eq36'")
+        self.value, self.slope = value, slope
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        base = self.env.unwrapped
+        reward = soc_price_reward(base.params, reward, info["soc_prev"], info["soc"], base.dt,
+                                  base.config.reward_scale, self.value, self.slope)
+        return obs, float(reward), terminated, truncated, info
+
+
+class EpisodeCost(gym.Wrapper):
+    """At an episode's end ``info`` gains ``episode_cost`` (the summed Eq. 37 cost), ``episode_psi_omega``,
+    ``episode_psi_tm``, ``episode_psi_soc`` (violation steps per constraint, Eq. 38) and ``episode_fuel_kg``, in the
+    spirit of ``RecordEpisodeStatistics`` (for ``Monitor(info_keywords=...)`` and similar loggers)."""
+
+    KEYS = {"episode_cost": "cost", "episode_psi_omega": "cost_omega", "episode_psi_tm": "cost_tm",
+            "episode_psi_soc": "cost_soc"}
+
+    def reset(self, **kwargs):
+        self._sums = dict.fromkeys([*self.KEYS, "episode_fuel_kg"], 0.0)
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        for key, name in self.KEYS.items():
+            self._sums[key] += float(info[name])
+        self._sums["episode_fuel_kg"] += float(info["fuel_rate"]) * self.env.unwrapped.dt
+        if terminated or truncated:
+            info = {**info, **self._sums}
+        return obs, reward, terminated, truncated, info
+
+
+def make_gymnasium_env(config: EnvConfig | None = None, params: HEVParams | None = None) -> GymHEVEnv:
+    """``GymHEVEnv(config=config, params=params)`` (kept for older callers; ``gymnasium.make`` is the usual way)."""
+    return GymHEVEnv(config=config, params=params)
+
+
+ENV_ID, SAFE_ENV_ID = "HEVTruck-v0", "HEVTruckSafe-v0"
+if ENV_ID not in gym.registry:
+    gym.register(ENV_ID, entry_point=f"{__name__}:GymHEVEnv", vector_entry_point=f"{__name__}:HEVVectorEnv")
+    gym.register(SAFE_ENV_ID, entry_point=f"{__name__}:SafeGymHEVEnv", disable_env_checker=True)

@@ -1,4 +1,6 @@
-"""Throughput of the environment: scalar ``HEVEnv`` and vectorized ``HEVVecEnv`` steps per second.
+"""Throughput of the environment: scalar ``HEVEnv``, vectorized ``HEVVecEnv``, and the Gymnasium vector env
+``HEVVectorEnv`` (``gymnasium.make_vec("HEVTruck-v0")``) against ``gymnasium.vector.SyncVectorEnv`` of as many
+``GymHEVEnv`` (target: >= 10 times as fast).
 
 Not a paper result: the paper reports 0.94 ms per agent step (Table 2) including the networks. This measures the
 environment alone, so the training loops can budget for it. Targets: scalar >= 5,000 steps/s, vectorized >=
@@ -7,7 +9,7 @@ environment alone, so the training loops can budget for it. Targets: scalar >= 5
 Each measurement runs whole episodes with fixed seeded random actions drawn before the clock starts, is repeated
 ``repeats`` times and reported as the median.
 
-CLI: ``python benchmarks/bench_env.py [--json] [--num-envs 1024] [--repeats 5]``.
+CLI: ``python benchmarks/bench_env.py [--json] [--num-envs 1024] [--gym-num-envs 16] [--repeats 5]``.
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import hev_model as hm  # noqa: E402
@@ -38,6 +41,10 @@ class Args:
     """Our choice: scalar steps per repeat (crosses episode ends, so resets are included)."""
     vector_steps: int = 900
     """Our choice: vectorized steps per repeat (one WHVC episode; the autoreset at its end is included)."""
+    gym_num_envs: int = 16
+    """Environments of the Gymnasium vector comparison (the trainer runs 16)."""
+    gym_steps: int = 900
+    """Vector steps per repeat of the Gymnasium comparison (one WHVC episode and its autoreset)."""
     repeats: int = 5
     """Our choice: repeats per measurement; the median is reported."""
     seed: int = 0
@@ -75,12 +82,34 @@ def bench_vector(args: Args) -> list[float]:
     return rates
 
 
+def bench_gym_vector(args: Args, env: gym.vector.VectorEnv) -> list[float]:
+    """Env-steps per second of a Gymnasium vector env (NEXT_STEP autoreset), one value per repeat."""
+    rng = np.random.default_rng(args.seed)
+    actions = [rng.uniform(-1.0, 1.0, (args.gym_num_envs, hm.ACTION_DIM)).astype(np.float32) for _ in range(8)]
+    rates = []
+    for _ in range(args.repeats):
+        env.reset(seed=args.seed)
+        start = time.perf_counter()
+        for k in range(args.gym_steps):
+            env.step(actions[k % len(actions)])
+        rates.append(args.gym_steps * args.gym_num_envs / (time.perf_counter() - start))
+    return rates
+
+
 def run(args: Args) -> dict:
-    """Median scalar and vectorized throughput."""
+    """Median scalar and vectorized throughput, and the Gymnasium vector env against ``SyncVectorEnv``."""
+    n = args.gym_num_envs
+    ours = gym.make_vec("HEVTruck-v0", num_envs=n, cycle=args.cycle)
+    sync = gym.vector.SyncVectorEnv([lambda: hm.GymHEVEnv(cycle=args.cycle)] * n)
+    gym_rate, sync_rate = (statistics.median(bench_gym_vector(args, env)) for env in (ours, sync))
     return {
         "scalar_steps_per_s": round(statistics.median(bench_scalar(args))),
         "vector_steps_per_s": round(statistics.median(bench_vector(args))),
         "num_envs": args.num_envs,
+        "gym_vector_steps_per_s": round(gym_rate),
+        "sync_vector_steps_per_s": round(sync_rate),
+        "gym_vector_ratio": round(gym_rate / sync_rate, 2),
+        "gym_num_envs": n,
     }
 
 
@@ -98,3 +127,6 @@ if __name__ == "__main__":
         print(f"scalar:     {result['scalar_steps_per_s']:>12,d} steps/s     (target >= 5,000)")
         print(f"vectorized: {result['vector_steps_per_s']:>12,d} env-steps/s (target >= 1,000,000, "
               f"{result['num_envs']} envs)")
+        print(f"HEVVectorEnv: {result['gym_vector_steps_per_s']:>10,d} env-steps/s, SyncVectorEnv "
+              f"{result['sync_vector_steps_per_s']:,d}: {result['gym_vector_ratio']}x (target >= 10x, "
+              f"{result['gym_num_envs']} envs)")

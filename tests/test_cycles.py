@@ -227,7 +227,12 @@ def test_time_offset_is_removed(tmp_path):
     ("time_s,speed_kmh\n0,0\n1,nan\n2,0\n", 3, "NaN"),
     ("time_s,speed_kmh\n0,0\n1,inf\n2,0\n", 3, "infinite"),
     ("time_s,speed_kmh\n0,0\n1,fast\n2,0\n", 3, "not a number"),
-    ("time_s,speed_kmh\n0,0\n1,5\n2,-1\n3,0\n", 4, "negative speed"),
+    ("time_s,speed_kmh\n0,0\n1,5\n2,-1\n3,0\n", 4, "speed -1.0 km/h outside [0, 150] km/h"),
+    # plausibility: 150 km/h, 5 m/s^2 (18 km/h within 1 s), standstill at both ends
+    ("time_s,speed_kmh\n0,0\n1,5\n2,9999\n3,0\n", 4, "speed 9999.0 km/h outside [0, 150] km/h"),
+    ("time_s,speed_kmh\n0,0\n1,18\n2,36.1\n3,20\n4,0\n", 4, "acceleration 5.03 m/s^2 beyond +-5 m/s^2"),
+    ("time_s,speed_kmh\n0,2\n1,3\n2,0\n", 2, "must start and end at standstill (0 km/h), got 2.0"),
+    ("time_s,speed_kmh\n0,0\n1,3\n2,1\n", 4, "must start and end at standstill (0 km/h), got 1.0"),
     ("time_s,speed_kmh\n0,0\n1,5\n2,5\n4,0\n", 5, "time step"),
     ("time_s,speed_kmh\n0,0\n1,5\n1,5\n2,0\n", 4, "time step"),
 ])
@@ -249,6 +254,39 @@ def test_too_short_and_missing_file(tmp_path):
         cycles.read_csv(path)
     with pytest.raises(cycles.CycleError, match="not found"):
         cycles.read_csv(tmp_path / "absent.csv")
+
+
+def test_binary_file_and_folder_give_one_line(tmp_path):
+    path = tmp_path / "trace.csv"
+    path.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(cycles.CycleError, match=r"trace.csv: not a text CSV file \(.*codec can't decode"):
+        cycles.load(path)
+    with pytest.raises(cycles.CycleError, match="not a file"):
+        cycles.read_csv(tmp_path)
+
+
+def test_a_csv_path_is_accepted_wherever_a_name_is(tmp_path):
+    path = tmp_path / "My-Route.csv"
+    path.write_text(GOOD)
+    for arg in (path, str(path)):
+        c = cycles.load(arg)
+        assert c.name == "My-Route" and len(c) == 4
+    # a user's file named like a shipped cycle never passes for it (e.g. for the results/dp_<name>.npz look-up)
+    copy = tmp_path / "WHVC.csv"
+    copy.write_text((REPO / "data" / "cycles" / "WHVC.csv").read_text())
+    c = cycles.load(copy)
+    assert c.name == "WHVC_csv" and len(c) == 1801  # the whole file, not the shipped urban part
+    assert cycles.load("WHVC").name == "whvc"  # shipped: the canonical lower-case key
+    with pytest.raises(cycles.CycleError, match="absent.csv: file not found"):
+        cycles.load(tmp_path / "absent.csv")
+    with pytest.raises(cycles.CycleError, match="or a path to a time_s,speed_kmh CSV"):
+        cycles.load("whvc2")
+
+
+def test_shipped_traces_are_within_the_plausibility_limits():
+    for name in cycles.CYCLES:
+        c = cycles.load(name)
+        assert c.speed.max() * 3.6 <= 100.0 < cycles.V_MAX_KMH and np.abs(c.accel).max() <= 2.5 < cycles.A_MAX
 
 
 def test_statistics_are_finite():

@@ -7,7 +7,6 @@ Oracles used here, none of them calls the formula under test:
 - N scalar environments against one vectorized environment, bit for bit;
 - the PASAC penalty of Eqs. (40)-(43) worked by hand for each branch.
 """
-import warnings
 
 import numpy as np
 import pytest
@@ -432,6 +431,29 @@ def test_reset_options_and_first_observation():
         env.reset(options={"start": 900})
 
 
+def test_unknown_reset_option_names_the_key_and_the_valid_ones():
+    env = hm.HEVEnv(hm.EnvConfig(cycle="tiny"))
+    with pytest.raises(ValueError, match=r"options: unknown key\(s\) \['soc_0'\]; valid keys: soc0, start"):
+        env.reset(options={"soc_0": 0.5})
+    with pytest.raises(ValueError, match="valid keys"):
+        hm.HEVVecEnv(2, hm.EnvConfig(cycle="tiny")).reset(options=[("soc0", 0.5)])
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"reward_scale": float("nan")}, "reward_scale must be a finite number > 0, got nan"),
+    ({"reward_scale": 0.0}, "reward_scale must be a finite number > 0"),
+    ({"reward_scale": -1}, "reward_scale must be a finite number > 0"),
+    ({"reward_scale": "1000"}, "reward_scale must be a finite number > 0, got '1000'"),
+    ({"random_reset": "no"}, "random_reset must be True or False"),
+    ({"cycle": "whvc_urban"}, "unknown cycle 'whvc_urban'"),
+    ({"cycle": "absent.csv"}, "absent.csv: file not found"),
+])
+def test_env_config_is_validated_at_construction(kwargs, words):
+    with pytest.raises(ValueError) as err:
+        hm.EnvConfig(**kwargs)
+    assert words in str(err.value)
+
+
 def test_start_wraps_around_the_cycle():
     env = hm.HEVEnv(hm.EnvConfig(cycle="whvc"))
     start = 897
@@ -669,30 +691,6 @@ def test_pasac_penalty_on_real_step_and_scaling():
     soc_excess = (0.4 - r.soc_next) / 0.4
     close(hm.penalty(P, r, 0.0047), 0.047 * (2.0 + soc_excess))
     close(hm.penalty(P, r, 0.0094), 2.0 * hm.penalty(P, r, 0.0047))  # linear in p~
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Gymnasium view
-# ---------------------------------------------------------------------------------------------------------
-
-def test_gymnasium_env_checker():
-    from gymnasium.utils.env_checker import check_env
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # only the "no spec, cannot test render modes" notice
-        check_env(hm.make_gymnasium_env())
-
-
-def test_gymnasium_env_api():
-    env = hm.make_gymnasium_env(hm.EnvConfig(cycle="tiny"))
-    obs, info = env.reset(seed=3)
-    assert env.observation_space.contains(obs)
-    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
-    assert env.observation_space.contains(obs)
-    assert info["cost"] == info["cost_omega"] + info["cost_tm"] + info["cost_soc"]
-    obs_a, _ = env.reset(seed=3)
-    obs_b, _ = env.reset(seed=3)
-    np.testing.assert_array_equal(obs_a, obs_b)
 
 
 def test_snapshot_restore_replays_the_episode():

@@ -1,0 +1,193 @@
+"""The environment as a Gymnasium citizen: registration, checkers, pickling, wrappers, the vector env.
+
+Oracles: Gymnasium's own env checker and its ``SyncVectorEnv`` (the reference semantics of autoreset and
+batched infos), the SOC price worked by hand, and sums over an episode recomputed from the step infos.
+Stable-Baselines3 is optional (requirements-sb3.txt): its tests skip with the reason when it is absent.
+"""
+import pickle
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode
+
+import hev_model as hm
+
+REPO = Path(__file__).resolve().parents[1]
+P = hm.HEVParams()
+
+
+def random_actions(n, shape=(), seed=0):
+    return np.random.default_rng(seed).uniform(-1, 1, (n, *shape, hm.ACTION_DIM)).astype(np.float32)
+
+
+def test_make_registered_env_float32_and_pickle():
+    env = gym.make("HEVTruck-v0", cycle="tiny")
+    assert env.spec.id == "HEVTruck-v0" and isinstance(env.unwrapped, hm.GymHEVEnv)
+    assert env.observation_space.dtype == np.float32 and env.action_space.dtype == np.float32
+    obs, _ = env.reset(seed=3)
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs)
+    actions = random_actions(40)  # tiny: 41 steps per episode
+    for a in actions[:20]:
+        env.step(a)
+    twin = pickle.loads(pickle.dumps(env))  # the copy continues exactly as the original
+    for a in actions[20:]:
+        out, out_twin = env.step(a), twin.step(a)
+        np.testing.assert_array_equal(out[0], out_twin[0])
+        assert out[1:4] == out_twin[1:4] and out[4]["cost"] == out_twin[4]["cost"]
+    assert hm.make_gymnasium_env(hm.EnvConfig(cycle="tiny")).spec is None  # the old entry point still works
+
+
+@pytest.mark.parametrize("reward", ["eq36", "soc_price"])
+def test_gymnasium_checker_passes_without_warnings(reward):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(gym.make("HEVTruck-v0", reward=reward).unwrapped)
+
+
+def test_make_kwargs_cycle_path_and_bad_values(tmp_path):
+    path = tmp_path / "mine.csv"
+    path.write_text("time_s,speed_kmh\n" + "".join(f"{t},{v}\n" for t, v in enumerate([0, 3.6, 7.2, 3.6, 0])))
+    env = gym.make("HEVTruck-v0", cycle=str(path))
+    assert env.unwrapped.env.n_steps == 4
+    with pytest.raises(ValueError, match="reward must be one of eq36, soc_price"):
+        gym.make("HEVTruck-v0", reward="fuel")
+    with pytest.raises(ValueError, match="unknown cycle 'nope'"):
+        gym.make("HEVTruck-v0", cycle="nope")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['soc_0'\]; valid keys: soc0, start"):
+        env.reset(options={"soc_0": 0.5})
+
+
+def test_safety_gymnasium_style_id_steps_six_tuple():
+    env = gym.make("HEVTruckSafe-v0", cycle="tiny")
+    env.reset(seed=0)
+    obs, reward, cost, terminated, truncated, info = env.step(random_actions(1)[0])
+    assert cost == info["cost"] == info["cost_omega"] + info["cost_tm"] + info["cost_soc"]
+
+
+def phi_by_hand(soc):
+    """Phi(SOC) = 0.45 * (x - x^2 / 0.4), x = SOC - 0.6: price 0.9 kg at SOC 0.4, 0 at 0.8 (README decision 15)."""
+    x = soc - 0.6
+    return 0.45 * (x - x * x / 0.4)
+
+
+def test_soc_price_by_hand_and_wrapper_equals_kwarg():
+    np.testing.assert_allclose(hm.soc_potential(P, np.array([0.4, 0.6, 0.8])), [-0.135, 0.0, 0.045], atol=1e-15)
+    h = 1e-6  # the price is the derivative: 0.9 kg at SOC_min, 0.45 at the centre, 0 at SOC_max
+    price = (hm.soc_potential(P, np.array([0.4, 0.6, 0.8]) + h) - hm.soc_potential(P, np.array([0.4, 0.6, 0.8]))) / h
+    np.testing.assert_allclose(price, [0.9, 0.45, 0.0], atol=1e-5)
+    plain = gym.make("HEVTruck-v0", cycle="tiny")
+    priced = gym.make("HEVTruck-v0", cycle="tiny", reward="soc_price")
+    wrapped = hm.SOCPriceReward(gym.make("HEVTruck-v0", cycle="tiny"))
+    for e in (plain, priced, wrapped):
+        e.reset(seed=5)
+    total_plain = total_priced = 0.0
+    for a in random_actions(41, seed=2):
+        _, r, *_, info = plain.step(a)
+        _, r_priced, *_, _ = priced.step(a)
+        _, r_wrapped, *_, _ = wrapped.step(a)
+        by_hand = r - (phi_by_hand(info["soc_prev"]) - phi_by_hand(info["soc"])) * 1000.0
+        np.testing.assert_allclose([r_priced, r_wrapped], by_hand, rtol=1e-12)
+        total_plain, total_priced = total_plain + r, total_priced + r_priced
+        soc_start = info["soc_prev"] if total_plain == r else soc_start
+    # telescoping: the episode adds Phi(SOC_end) - Phi(SOC_start)
+    np.testing.assert_allclose(total_priced - total_plain, (phi_by_hand(info["soc"]) - phi_by_hand(soc_start)) * 1e3)
+    with pytest.raises(ValueError, match="already uses reward='soc_price'"):
+        hm.SOCPriceReward(priced)
+
+
+def test_scale_observation_constants_and_space():
+    assert hm.OBS_OFFSET == (0.0, 0.0, 0.0, 0.6, 2.0, 0.5) and hm.OBS_SCALE == (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
+    env = hm.ScaleObservation(gym.make("HEVTruck-v0"))
+    raw, _ = env.unwrapped.reset(seed=1, options={"start": 100, "soc0": 0.7})
+    scaled, _ = env.reset(seed=1, options={"start": 100, "soc0": 0.7})
+    v, a, t_w, soc, i_g, clutch = raw.astype(float)
+    np.testing.assert_allclose(scaled, [v / 15, a, t_w / 2000, (soc - 0.6) / 0.2, (i_g - 2) / 3, clutch - 0.5],
+                               rtol=1e-6)
+    assert env.observation_space.contains(scaled) and scaled.dtype == np.float32
+
+
+def test_episode_cost_totals_at_the_end_only():
+    env = hm.EpisodeCost(gym.make("HEVTruck-v0", cycle="tiny"))
+    for episode in range(2):
+        env.reset(seed=episode)
+        infos, done = [], False
+        for a in random_actions(41, seed=episode):
+            *_, terminated, truncated, info = env.step(a)
+            infos.append(info)
+            done = terminated or truncated
+        assert done and all("episode_cost" not in i for i in infos[:-1])
+        last = infos[-1]
+        assert last["episode_cost"] == sum(i["cost"] for i in infos) > 0  # random actions do violate
+        for name in ("omega", "tm", "soc"):
+            assert last[f"episode_psi_{name}"] == sum(i[f"cost_{name}"] for i in infos)
+        np.testing.assert_allclose(last["episode_fuel_kg"], sum(i["fuel_rate"] for i in infos) * 1.0)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_vector_env_matches_sync_vector_env(mode):
+    """Against Gymnasium's SyncVectorEnv of GymHEVEnv on fixed resets: same obs, rewards, flags, costs, finals."""
+    cfg = hm.EnvConfig(cycle="tiny", random_reset=False)
+    n = 3
+    ours = gym.make_vec("HEVTruck-v0", num_envs=n, config=cfg, reward="soc_price", autoreset_mode=mode)
+    ref = gym.vector.SyncVectorEnv([lambda: hm.GymHEVEnv(config=cfg, reward="soc_price")] * n, autoreset_mode=mode)
+    assert isinstance(ours, hm.HEVVectorEnv) and ours.metadata["autoreset_mode"] == mode
+    assert ours.observation_space == ref.observation_space and ours.action_space == ref.action_space
+    np.testing.assert_array_equal(ours.reset(seed=0)[0], ref.reset(seed=0)[0])
+    ends = 0
+    for a in random_actions(2 * 41 + 5, (n,), seed=7):
+        o, r, term, trunc, info = ours.step(a)
+        o_ref, r_ref, term_ref, trunc_ref, info_ref = ref.step(a)
+        np.testing.assert_array_equal(o, o_ref)
+        np.testing.assert_allclose(r, r_ref, rtol=1e-12)
+        np.testing.assert_array_equal(term, term_ref)
+        np.testing.assert_array_equal(trunc, trunc_ref)
+        if "cost" in info_ref:
+            np.testing.assert_array_equal(info["cost"], info_ref["cost"])
+        if "final_obs" in info_ref:
+            ends += 1
+            np.testing.assert_array_equal(info["_final_obs"], info_ref["_final_obs"])
+            np.testing.assert_array_equal(np.stack(info["final_obs"]), np.stack(info_ref["final_obs"]))
+            np.testing.assert_array_equal(info["final_info"]["cost"], info_ref["final_info"]["cost"])
+        ends += int(mode == AutoresetMode.NEXT_STEP and trunc.all())
+    assert ends == 2
+
+
+def test_vector_env_same_step_exposes_true_last_observation():
+    core = hm.HEVVecEnv(2, hm.EnvConfig(cycle="tiny"))
+    ours = hm.HEVVectorEnv(2, cycle="tiny", autoreset_mode="same_step")
+    core.reset(seed=4)
+    ours.reset(seed=4)
+    for a in random_actions(41, (2,), seed=1):
+        o_core, _, cost, _, trunc, _ = core.step(a)
+        o, _, _, trunc_ours, info = ours.step(a)
+    assert trunc.all() and trunc_ours.all()
+    np.testing.assert_array_equal(np.stack(info["final_obs"]), o_core.astype(np.float32))
+    np.testing.assert_array_equal(info["final_info"]["cost"], cost)
+    assert not np.array_equal(o, o_core.astype(np.float32))  # the returned obs is the next episode's first
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        hm.HEVVectorEnv(2, autoreset_mode="disabled")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Stable-Baselines3 (optional: pip install -r requirements-sb3.txt)
+# ---------------------------------------------------------------------------------------------------------
+
+def _sb3():
+    return pytest.importorskip("stable_baselines3", reason="Stable-Baselines3 not installed "
+                               "(optional: pip install -r requirements-sb3.txt)")
+
+
+def test_sb3_checker_passes_without_warnings():
+    _sb3()
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sb3_check_env(hm.ScaleObservation(hm.EpisodeCost(gym.make("HEVTruck-v0", reward="soc_price"))))
