@@ -1,6 +1,7 @@
-"""Throughput of the environment: scalar ``HEVEnv``, vectorized ``HEVVecEnv``, and the Gymnasium vector env
-``HEVVectorEnv`` (``gymnasium.make_vec("HEVTruck-v0")``) against ``gymnasium.vector.SyncVectorEnv`` of as many
-``GymHEVEnv`` (target: >= 10 times as fast).
+"""Throughput of the environments: HEVEnv, HEVVecEnv, and HEVVectorEnv next to Gymnasium's SyncVectorEnv.
+
+The Gymnasium vector env ``HEVVectorEnv`` (``gymnasium.make_vec("HEVTruck-v0")``) is compared with
+``gymnasium.vector.SyncVectorEnv`` of as many ``GymHEVEnv`` (target: >= 10 times as fast).
 
 Not a paper result: the paper reports 0.94 ms per agent step (Table 2) including the networks. This measures the
 environment alone, so the training loops can budget for it. Targets: scalar >= 5,000 steps/s, vectorized >=
@@ -13,7 +14,6 @@ CLI: ``python benchmarks/bench_env.py [--json] [--num-envs 1024] [--gym-num-envs
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
+import cli  # noqa: E402
 import hev_model as hm  # noqa: E402
 
 
@@ -114,13 +115,11 @@ def run(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    defaults = Args()
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = cli.Parser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print JSON only")
-    for name, value in vars(defaults).items():
-        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+    cli.add_fields(parser, Args)
     ns = parser.parse_args()
-    result = run(Args(**{k: v for k, v in vars(ns).items() if k != "json"}))
+    result = cli.guard(run)(cli.build(Args, ns))
     if ns.json:
         print(json.dumps(result))
     else:
