@@ -191,3 +191,19 @@ def test_sb3_checker_passes_without_warnings():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sb3_check_env(hm.ScaleObservation(hm.EpisodeCost(gym.make("HEVTruck-v0", reward="soc_price"))))
+
+
+def test_sb3_sac_example_runs_and_is_evaluated():
+    _sb3()
+    sys.path.insert(0, str(REPO / "examples"))
+    import sb3_sac
+
+    args = sb3_sac.Args(cycle="tiny", total_timesteps=300, learning_starts=200)
+    row = sb3_sac.run(args)
+    assert row["cycle"] == "tiny" and row["algo"] == "sb3-sac"
+    assert set(row["violations"]) == {"tm", "omega", "soc"} and len(row["fit_fuel_kg"]) == 7
+    assert np.isfinite(row["gap"]) and row["fuel_dp_kg"] > 0  # DP solved in memory: tiny has no result file
+    out = subprocess.run([sys.executable, str(REPO / "examples" / "sb3_sac.py"), "--total-timesteps", "0"],
+                         capture_output=True, text=True)
+    assert out.returncode == 2 and "total_timesteps must be >= 1, got 0" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1

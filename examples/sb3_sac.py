@@ -1,0 +1,97 @@
+"""Stable-Baselines3 SAC on the registered environment, judged by the project's Sec. 5.3 evaluation.
+
+Not the paper's algorithm: plain SAC (no Lagrangian, the composite action's six scores read by argmax in the
+environment) as an outside library would run it, on the same objective and observations the shipped agents use:
+``gymnasium.make("HEVTruck-v0", reward="soc_price")`` (Eq. 36 less the SOC price), ``EpisodeCost`` (the episode's
+cost and violations per constraint, logged by SB3's ``Monitor``) and ``ScaleObservation`` (the trainer's fixed
+physical scales, so evaluation applies ``hev_model.scale_observation`` and carries no running statistics).
+``evaluation.evaluate`` then runs the seven SOC-correction runs against DP: ``results/dp_<cycle>.npz`` where it
+exists, else DP solved in memory (seconds for ``tiny``, minutes for a long cycle).
+
+Optional dependency: ``pip install -r requirements-sb3.txt``.
+CLI: ``python examples/sb3_sac.py --cycle tiny --total-timesteps 300`` prints the evaluation row as JSON.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import gymnasium as gym  # noqa: E402
+
+import cli  # noqa: E402
+import cycles  # noqa: E402
+import dp  # noqa: E402
+import evaluation  # noqa: E402
+import hev_model as hm  # noqa: E402
+
+
+@dataclass
+class Args:
+    """Settings of the example run."""
+
+    cycle: str = "whvc"
+    """Training and evaluation cycle: a name or a time_s,speed_kmh CSV path (Sec. 5.1 trains on the WHVC urban part)."""
+    total_timesteps: int = 20_000
+    """SAC environment steps (our choice; the shipped PASAC-Lag runs see about 900k)."""
+    learning_starts: int = 1_000
+    """Steps of random actions before SAC's first update (our choice)."""
+    seed: int = 0
+    """Seed of SAC, of the environment and of its resets."""
+    threads: int = 1
+    """torch CPU threads (our choice: 1; SAC's small networks gain nothing from more on a shared CPU)."""
+
+
+def make_env(cycle: str) -> gym.Env:
+    """The registered env with the project's training reward, episode statistics and observation scaling."""
+    from stable_baselines3.common.monitor import Monitor
+
+    env = hm.EpisodeCost(gym.make("HEVTruck-v0", cycle=cycle, reward="soc_price"))
+    return hm.ScaleObservation(Monitor(env, info_keywords=("episode_cost", "episode_psi_tm", "episode_psi_omega",
+                                                           "episode_psi_soc", "episode_fuel_kg")))
+
+
+def dp_reference(cycle: str):
+    """DP's result for the cycle: the shipped ``results/dp_<name>.npz``, else solved in memory."""
+    name = cycles.load(cycle).name
+    if evaluation.dp_path(name).is_file():
+        return evaluation.load_dp(name)
+    return dp.solve(dp.DPArgs(cycle=cycle))
+
+
+def run(args: Args) -> dict:
+    """Train SAC for ``args.total_timesteps`` steps and return the Sec. 5.3 evaluation row (finite JSON values)."""
+    import torch
+    from stable_baselines3 import SAC
+
+    for name, low in (("total_timesteps", 1), ("learning_starts", 0), ("threads", 1)):
+        if getattr(args, name) < low:
+            raise ValueError(f"{name} must be >= {low}, got {getattr(args, name)}")
+    torch.set_num_threads(args.threads)
+    env = make_env(args.cycle)
+    env.reset(seed=args.seed)
+    model = SAC("MlpPolicy", env, learning_starts=args.learning_starts, seed=args.seed, verbose=0)
+    model.learn(total_timesteps=args.total_timesteps)
+
+    def policy(obs, vec_env):  # evaluation hands raw Eq. (34) observations (N, 6)
+        return model.predict(hm.scale_observation(obs), deterministic=True)[0]
+
+    row = evaluation.evaluate(policy, args.cycle, dp_reference(args.cycle), algo="sb3-sac", seed=args.seed)
+    row["cycle"] = cycles.load(args.cycle).name
+    return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = cli.Parser(description=__doc__.splitlines()[0])
+    cli.add_fields(parser, Args)
+    args = cli.build(Args, parser.parse_args(argv))
+    row = run(args)
+    print(json.dumps(row, allow_nan=False))
+
+
+if __name__ == "__main__":
+    cli.guard(main)()
