@@ -594,6 +594,8 @@ class HEVVecEnv:
         return self._obs()
 
     def step(self, action: np.ndarray, _checked: bool = False):
+        """One interval for all N: decode the action (Eq. 35), the physics (Eqs. 27-31), reward (Eq. 36), cost
+        (Eq. 37); ``info`` holds every physical quantity of the interval as an (N,) array."""
         if self._needs_reset:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
         if not _checked:
