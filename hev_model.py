@@ -28,9 +28,10 @@ vectorized environment and DP all run exactly this physics.
 
 Environments: ``HEVEnv`` / ``HEVVecEnv`` (Safety-Gymnasium-style 6-tuple step, the project's own loops),
 ``GymHEVEnv`` / ``HEVVectorEnv`` (``gymnasium.Env`` / ``gymnasium.vector.VectorEnv`` views, cost in
-``info["cost"]``). ``import hev_model`` registers ``HEVTruck-v0`` (``gymnasium.make`` and ``make_vec``) and
-``HEVTruckSafe-v0`` (the 6-tuple step; Gymnasium's env checker and ``TimeLimit`` expect 5-tuples, so it is
-registered with the checker off and without ``max_episode_steps``: episodes truncate at the cycle's end anyway).
+``info["cost"]``). ``import hev_model`` (or ``gymnasium.make("hev_model:HEVTruck-v0")``) registers ``HEVTruck-v0``
+(``gymnasium.make`` and ``make_vec``) and ``HEVTruckSafe-v0`` (the 6-tuple step; Gymnasium's env checker and
+``TimeLimit`` expect 5-tuples, so it is registered with the checker off and without ``max_episode_steps``: episodes
+truncate at the cycle's end anyway).
 Wrappers: ``ScaleObservation``, ``SOCPriceReward``, ``EpisodeCost``.
 
 Component maps: the numbers published by the paper's first author for this truck, repository
@@ -458,7 +459,7 @@ class EnvConfig:
     """Sec. 5.1: initial SOC ~ U[SOC_min, SOC_max] and start time ~ U over the cycle at each reset."""
 
     def __post_init__(self):
-        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale)
+        if not (isinstance(self.reward_scale, (int, float, np.number)) and math.isfinite(self.reward_scale)
                 and self.reward_scale > 0):
             raise ValueError(f"reward_scale must be a finite number > 0, got {self.reward_scale!r}")
         if not isinstance(self.random_reset, (bool, np.bool_)):
