@@ -25,24 +25,30 @@ Algorithm 1 (PASAC-Lag), as implemented in ``train`` / ``update``
 12      theta <- theta + lr/(1+lam) * grad mean (min_j Q_wj(s_i, a~_i) - alpha log pi(a~_i|s_i)
                                                   - lam (Q_phi(s_i, a~_i) - eps))          Eqs. (23), (25)
 13      w_j- <- tau w_j + (1 - tau) w_j-;  phi- <- tau phi + (1 - tau) phi-
-14      lam <- max(0, lam - eta * mean(eps - Q_phi(s_i, a~_i)))                             Eq. (26)
-        (Alg. 1 prints the buffer's a_i; we use the current policy's a~_i: Args.lam_on_policy)
+14      lam <- max(0, lam - eta * mean(eps - Q_phi(s_i, a_i)))                              Eq. (26)
 PASAC is the same loop without lines 11 and 14 (no cost critic, lam = 0) on the penalty reward of Eq. (40).
-r_i in D (both algorithms) is Eq. (36) less the fuel value of the SOC drawn (``training_reward``, ``Args.soc_value``):
-our departure from the paper, README decision 15; ``--soc-value 0`` trains on Eq. (36) as printed.
+
+Two tracks (``PRESETS``, ``args_for``, ``--preset``)
+--------------------------------------------------
+paper:   Alg. 1 as printed: r_i = Eq. (36) (PASAC: Eq. 40), l.14 on the buffer's a_i, a_t ~ pi_theta from the
+         first step, 3000 episodes, the last policy, Eq. (29) as printed (``loss_on_regen=False``).
+project: our defaults, each departure named in its field's docstring and the README's decisions: a SOC price in
+         r_i (``soc_value``), l.14 on the current policy's a~_i (``lam_on_policy``), a uniform warm-up, gamma 0.5,
+         1024 episodes, the round with the best score on validation episodes (``validate``, ``select_best``).
+Both: ``updates_per_transition`` gradient steps per transition (Alg. 1: one; ours 1/8, forced by compute).
 
 Symbols (paper -> code)
 -----------------------
-pi_theta -> ``Actor``; Q_w1, Q_w2, Q_phi -> members 0, 1, 2 of ``Critics`` (one batched network);
+pi_theta -> ``Actor``; Q_w1, Q_w2, Q_phi -> ``q1, q2, qc``: members 0, 1, 2 of ``Critics`` (one batched network);
 alpha -> ``alpha`` (entropy temperature, tuned: our choice); lam -> ``lam``; eps -> ``cost_limit``;
 eta -> ``lam_lr``; beta = zeta = lr -> ``lr``; tau -> ``tau``; gamma -> ``gamma``; B -> ``batch_size``.
 
 Implementation choices for speed (this runs on a 2-core CPU): experience from ``num_envs`` environments in
-lockstep (``hev_model.HEVVecEnv``), ``updates_per_step`` gradient steps per vectorized step, the two or three
-critics evaluated as one batched (ensemble) network, one Adam over all critics (Adam is elementwise, so this
-equals separate optimizers), a preallocated replay buffer, and one torch thread per process.
+lockstep (``hev_model.HEVVectorEnv``), the two or three critics evaluated as one batched (ensemble) network, one
+Adam over all critics (Adam is elementwise, so this equals separate optimizers), a preallocated replay buffer,
+and one torch thread per process.
 
-CLI: ``python pasac_lag.py train --algo pasac-lag --cycle whvc --seed 0 [--run-dir runs/X] [--resume]``.
+CLI: ``python pasac_lag.py train [--preset paper] --algo pasac-lag --seed 0 [--run-dir runs/X] [--resume]``.
 """
 from __future__ import annotations
 
@@ -84,10 +90,6 @@ PRESETS = {
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
 
 
-#: Our choice: the fuel value of one unit of SOC [kg] for the training reward's SOC price (``Args.soc_value``) and
-#: the selection score (``greedy_score``). The paper's Table 3 implies ~0.44 (PASAC-Lag seed 0: Fuel_o - Fuel_e over
-#: SOC_o - SOC_e); the same energy priced like the ECMS baseline's s0 = 1.9 is 0.45.
-K_EQ = 0.45
 
 
 @dataclass
@@ -142,7 +144,7 @@ class Args:
     at the replay buffer's actions a_i, as Alg. 1 prints it."""
     reward_scale: float = 1000.0
     """Reward = -(fuel rate [kg/s]) * reward_scale, i.e. grams per 1 s step (our choice)."""
-    soc_value: float = K_EQ
+    soc_value: float = hm.K_EQ
     """Our choice, a departure from Eq. (36) (README decision 15): the training reward also charges the SOC drawn at
     a price in kg fuel per unit SOC, -(m_f dot + (Phi(SOC_t) - Phi(SOC_{t+1})) / dt) * reward_scale with
     Phi' = soc_value * (1 - soc_slope * (SOC - 0.6) / 0.2) (``soc_potential``); 0 = Eq. (36) as printed."""
@@ -153,9 +155,9 @@ class Args:
     """Replay buffer capacity in transitions (our choice)."""
     learning_starts: int = 10_000
     """Transitions of uniformly random actions before learning (our choice)."""
-    obs_scale: tuple = (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
+    obs_scale: tuple = hm.OBS_SCALE
     """Observation scale for the networks: v [m/s], a [m/s^2], T_w [Nm], SOC, i_g, clutch (our choice)."""
-    obs_offset: tuple = (0.0, 0.0, 0.0, 0.6, 2.0, 0.5)
+    obs_offset: tuple = hm.OBS_OFFSET
     """Observation offset, subtracted before scaling (our choice)."""
     checkpoint_every: int = 5
     """Save a resumable checkpoint every this many rounds of num_envs episodes."""
@@ -474,25 +476,17 @@ def validate(actor, cycle: str, params: hm.HEVParams, n: int = N_VALIDATION, see
         obs, _, cost, _, _, info = env.step(actor(obs))
         fuel += info["fuel_rate"] * env.cursor.dt
         psi += cost
-    score = psi + fuel + K_EQ * (soc_start - info["soc"])
+    score = psi + fuel + hm.K_EQ * (soc_start - info["soc"])
     return {"fuel_kg": float(fuel.mean()), "cost": float(psi.mean()), "score": float(score.mean()),
             "start": env.start.tolist(), "soc_start": soc_start.tolist()}
-
-
-def soc_potential(args: Args, params: hm.HEVParams, soc: np.ndarray) -> np.ndarray:
-    """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of price(SOC) (Args.soc_value);
-    the price is centred on the SOC window [soc_min, soc_max] (0.6 for [0.4, 0.8]) and slopes over its half-width."""
-    mid, half = 0.5 * (params.soc_min + params.soc_max), 0.5 * (params.soc_max - params.soc_min)
-    x = np.asarray(soc) - mid
-    return args.soc_value * (x - args.soc_slope * x * x / (2.0 * half))
 
 
 def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParams, p_ref: float,
                     dt: float) -> np.ndarray:
     """The reward stored in D: Eq. (36) (the env's ``rew``), less the fuel value of the SOC drawn (``soc_value``;
     it telescopes: an episode's sum is Phi(SOC_start) - Phi(SOC_end)), less (PASAC) the penalty of Eqs. (40)-(43)."""
-    drawn = soc_potential(args, params, info["soc_prev"]) - soc_potential(args, params, info["soc"])  # [kg]
-    train_rew = rew - drawn / dt * args.reward_scale
+    train_rew = hm.soc_price_reward(params, rew, info["soc_prev"], info["soc"], dt, args.reward_scale,
+                                    args.soc_value, args.soc_slope)
     if args.algo == "pasac":  # Eq. (40): the penalty enters PASAC's reward
         res = hm.StepResult(None, info["soc"], None, info["cost_omega"], info["cost_tm"], info["cost_soc"])
         train_rew = train_rew - hm.penalty(params, res, p_ref) * args.reward_scale
@@ -506,7 +500,7 @@ class Run:
     args: Args
     dir: Path
     params: hm.HEVParams
-    env: hm.HEVVecEnv
+    env: hm.HEVVectorEnv  # a gymnasium VectorEnv, SAME_STEP autoreset
     agent: Agent
     buffer: Replay
     gen: torch.Generator  # replay sampling and the actor's noise
@@ -525,8 +519,8 @@ class Run:
         return {"args": asdict(self.args), "agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(),
                 "torch_gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
                 "np_rng": json.dumps(self.rng.bit_generator.state),
-                "env_rngs": json.dumps([r.bit_generator.state for r in self.env._rngs]),
-                "env_state": {k: torch.as_tensor(v) for k, v in self.env.snapshot().items()},
+                "env_rngs": json.dumps([r.bit_generator.state for r in self.env.env._rngs]),
+                "env_state": {k: torch.as_tensor(v) for k, v in self.env.env.snapshot().items()},
                 "actor": self.agent.actor.state_dict(), "rows": self.rows,
                 **{k: getattr(self, k) for k in ("round", "env_steps", "updates", "update_credit", "wall_s",
                                                   "best_score", "best_round")}}
@@ -537,9 +531,9 @@ class Run:
         self.gen.set_state(ckpt["torch_gen"])
         torch.set_rng_state(ckpt["torch_rng"])
         self.rng.bit_generator.state = json.loads(ckpt["np_rng"])
-        for r, s in zip(self.env._rngs, json.loads(ckpt["env_rngs"])):
+        for r, s in zip(self.env.env._rngs, json.loads(ckpt["env_rngs"])):
             r.bit_generator.state = s
-        self.obs = self.env.restore({k: v.numpy() for k, v in ckpt["env_state"].items()})  # mid-cycle episodes
+        self.obs = self.env.env.restore({k: v.numpy() for k, v in ckpt["env_state"].items()})  # mid-cycle episodes
         for k in ("round", "env_steps", "updates", "update_credit", "wall_s", "best_score", "best_round"):
             setattr(self, k, ckpt[k])
         self.rows = list(ckpt["rows"])
@@ -551,8 +545,8 @@ def _open_run(args: Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
     state_path = run_dir / "state.pt"
     torch.manual_seed(args.seed)
     params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
-    env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale), params,
-                       autoreset=True)
+    env = hm.HEVVectorEnv(args.num_envs, config=hm.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale),
+                          params=params, autoreset_mode="same_step")
     run = Run(args, run_dir, params, env, Agent(args), Replay(args.buffer_size),
               torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed))
     if not resume:
@@ -656,7 +650,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
     torch.set_num_threads(args.threads)
     with _claimed(args.resolved_run_dir()):
         run = _open_run(args, resume, allow_changes)
-        env, agent, buffer, dt = run.env, run.agent, run.buffer, run.env.cursor.dt
+        env, agent, buffer, dt = run.env, run.agent, run.buffer, run.env.dt
         p_ref = hm.reference_penalty(run.params)
         rounds = math.ceil(args.total_episodes / args.num_envs)
         end_round = rounds if max_rounds is None else min(rounds, run.round + max_rounds)
@@ -664,24 +658,25 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
         while run.round < end_round:  # Alg. 1, l.3: t = 1..T, a round of num_envs episodes at a time
             episode = {k: np.zeros(args.num_envs) for k in ("return", "cost", "fuel_kg", "psi_tm", "psi_omega",
                                                             "psi_soc")}
-            for _ in range(env.cursor.n_steps):
+            for _ in range(env.env.cursor.n_steps):
                 act = _select_action(run)  # Alg. 1, l.4
-                obs_next, rew, cost, _, trunc, info = env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
+                obs_next, rew, _, trunc, info = env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
+                step = info.get("final_info", info)  # at the time limit: this step's info (the top one is the reset's)
                 # l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
-                buffer.add(obs=run.obs, act=act, rew=training_reward(args, rew, info, run.params, p_ref, dt),
-                           cost=cost, obs_next=info["final_obs"] if trunc[0] else obs_next)
-                run.obs = obs_next  # l.7: the env (autoreset) has already reset at the end of the cycle
+                buffer.add(obs=run.obs, act=act, rew=training_reward(args, rew, step, run.params, p_ref, dt),
+                           cost=step["cost"], obs_next=np.stack(info["final_obs"]) if trunc[0] else obs_next)
+                run.obs = obs_next  # l.7: the env (SAME_STEP autoreset) has already reset at the end of the cycle
                 for _ in range(_updates_due(run)):  # l.8-14: sample B transitions, one gradient step
                     agent.update(*buffer.sample(args.batch_size, run.gen), run.gen)
-                _accumulate(episode, rew, cost, info, dt)
+                _accumulate(episode, rew, step, dt)
             run.wall_s = time.perf_counter() - t0
-            _end_round(run, episode, info["soc"])
+            _end_round(run, episode, step["soc"])
     return _finish(run, rounds)
 
 
-def _accumulate(episode: dict, rew, cost, info: dict, dt: float) -> None:
+def _accumulate(episode: dict, rew, info: dict, dt: float) -> None:
     episode["return"] += rew
-    episode["cost"] += cost
+    episode["cost"] += info["cost"]
     episode["fuel_kg"] += info["fuel_rate"] * dt
     for k in ("tm", "omega", "soc"):
         episode[f"psi_{k}"] += info[f"cost_{k}"]

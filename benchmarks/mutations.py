@@ -53,7 +53,7 @@ MUTATIONS = [
     ("Eq. 17: log-probability without the tanh correction", "pasac_lag.py",
      "return (log_normal - log_det).sum(-1)", "return log_normal.sum(-1)", TESTS),
     ("l.6: the reset observation stored as s_{t+1} at the time limit", "pasac_lag.py",
-     'obs_next=info["final_obs"] if trunc[0] else obs_next', "obs_next=obs_next", TESTS),
+     'obs_next=np.stack(info["final_obs"]) if trunc[0] else obs_next', "obs_next=obs_next", TESTS),
     ("SOC price charged with the wrong sign", "pasac_lag.py",
      "train_rew = rew - drawn / dt * args.reward_scale", "train_rew = rew + drawn / dt * args.reward_scale", TESTS),
     ("selection scored on the nominal run instead of validation episodes", "pasac_lag.py",
