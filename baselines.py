@@ -43,22 +43,26 @@ Decisions (also listed in the README)
   ``ECMSParams`` defaults (s0 = 1.9, k_p = 5; ``results/baselines_ecms_calibration.json``). The four
   generalization cycles stay unseen.
 
-CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``python evaluation.py --baseline ecms``.
+CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``python policies.py --baseline ecms``.
 """
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+import cli
 import cycles as cycles_mod
 import dp as dp_mod
+import evaluation
 import hev_model as hm
+
+#: the baselines by name (``make``)
+NAMES = ("ecms", "rule")
 
 #: the shift commands ECMS tries, in tie-break order (our choice: ties go to "no shift")
 SHIFT_ORDER = np.array([0, -1, 1])
@@ -166,8 +170,7 @@ class ECMS:
 
     def __call__(self, obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
         gear, shift, clutch, t_e = self.choose(obs, env)
-        obs = np.asarray(obs, dtype=float)
-        v = obs[:, 0] + 0.5 * obs[:, 1] * env.cursor.dt  # [m/s] interval-mean speed of the current demand
+        v = env.cursor.v[env.idx]  # [m/s] interval-mean speed of the interval about to be driven
         t_max = hm.max_driving_torque(env.params, hm.engine_speed(env.params, v, gear, clutch))
         return hm.encode_action(env.params, shift, clutch, np.where(clutch > 0, t_e / t_max, 0.0))
 
@@ -180,12 +183,9 @@ class ECMS:
 class RuleParams:
     """Thresholds of the rule-based electric-assist strategy (our choice throughout: no rule set in the paper).
 
-    Hand-set from the maps; a look at 36 settings of (t_e_min, omega_up, omega_down, p_ev) on WHVC only moved
-    t_e_min from 175 to 100 Nm and omega_up from 190 to 160 rad/s (WHVC gap to DP 8.4 % -> 5.2 %).
+    Hand-set from the maps and looked at on WHVC only (the README's decisions list the settings tried).
     """
 
-    dt: float = 1.0
-    """Control period [s] (the cycles are sampled at 1 Hz); recovers the interval-mean speed v0 + a * dt / 2."""
     omega_up: float = 160.0
     """Upshift above this shaft speed [rad/s] (our choice: near the engine's best-BSFC speed of 150 rad/s, and
     90 rad/s of margin to omega_max = 250 for the one second until the next shift)."""
@@ -211,7 +211,8 @@ class RuleParams:
 
 
 class RuleBased:
-    """Rule-based electric-assist policy: acts on the observation and the env's gear and SOC only.
+    """Rule-based electric-assist policy: acts on the observation, the env's gear and SOC, and the interval about to
+    be driven (``env.cursor.v[env.idx]``).
 
     Rules, in order: (1) shift schedule by shaft speed with hysteresis, one gear per step;
     (2) braking or standstill: clutch open, regeneration first (``hev_model.drivetrain`` splits the brake);
@@ -227,10 +228,10 @@ class RuleBased:
     def __call__(self, obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
         q, p = self.params, env.params
         obs = np.asarray(obs, dtype=float)
-        v0, a, t_w, soc = obs[:, 0], obs[:, 1], obs[:, 2], obs[:, 3]
-        v = v0 + 0.5 * a * q.dt  # [m/s] interval-mean speed of the current demand
+        a, t_w, soc = obs[:, 1], obs[:, 2], obs[:, 3]
+        v = env.cursor.v[env.idx]  # [m/s] interval-mean speed of the interval about to be driven
         gear = env.gear
-        n = len(v0)
+        n = len(v)
         rows = np.arange(n)
         all_gears = np.arange(hm.N_GEARS)
         # the controller's model of the driveline: the motor-alone operating point in every gear
@@ -300,8 +301,6 @@ def calibrate_ecms(dp_result, grid: CalibrationGrid | None = None, base: ECMSPar
     correction to DP's final SOC). Admissible: no violation in any of the 7 runs, and each ends within
     ``cs_tol`` of soc_target. Returns the best parameters and one row per grid point.
     """
-    import evaluation
-
     grid = grid or CalibrationGrid()
     base = base or ECMSParams()
     rows = []
@@ -328,22 +327,22 @@ def make(name: str):
         return ECMS()
     if name == "rule":
         return RuleBased()
-    raise ValueError(f"unknown baseline {name!r}; valid: ecms, rule")
+    raise ValueError(f"unknown baseline {name!r}; valid: {', '.join(NAMES)}")
 
 
+@cli.guard
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Real-time baselines: calibrate ECMS on WHVC.")
+    parser = cli.Parser(description="Real-time baselines: calibrate ECMS on WHVC.")
     sub = parser.add_subparsers(dest="cmd", required=True)
     cal = sub.add_parser("calibrate", help="grid search of ECMS (s0, k_p) on WHVC against DP")
     cal.add_argument("--results-dir", default="results", help="folder holding dp_whvc.npz")
     cal.add_argument("--out", default="results/baselines_ecms_calibration.json", help="JSON written here")
+    cal.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     args = parser.parse_args(argv)
-    import evaluation
-
-    try:
-        dp_result = evaluation.load_dp("whvc", args.results_dir)
-    except (FileNotFoundError, ValueError) as exc:
-        parser.error(str(exc))
+    out = Path(args.out)
+    if out.is_dir() or (out.exists() and not args.force):
+        parser.error(f"--out {out}: {'is a folder' if out.is_dir() else 'exists; add --force to overwrite it'}")
+    dp_result = evaluation.load_dp("whvc", args.results_dir)  # a missing or corrupt file: one line (cli.guard)
     t0 = time.perf_counter()
     best, rows = calibrate_ecms(dp_result)
     for r in rows:
@@ -351,12 +350,13 @@ def main(argv: list[str] | None = None) -> None:
               f"Fuel_e={r['fuel_e_kg']:.4f} gap={r['gap']:+.2%} psi(7 runs)={r['psi_all_runs']} "
               f"max|SOC_f-target|={r['max_final_soc_error']:.4f} {'ok' if r['admissible'] else '-'}")
     print(f"best: s0={best.s0} k_p={best.k_p} ({time.perf_counter() - t0:.0f} s)")
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     record = {"best": asdict(best), "search": asdict(CalibrationGrid()),
               "dp": {"fuel_kg": float(dp_result.fuel_kg), "soc_final": float(dp_result.soc_final)}, "grid": rows}
-    out.write_text(json.dumps(record, indent=2) + "\n")
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(evaluation.jsonable(record), indent=2) + "\n")
+    os.replace(tmp, out)  # atomic: an interrupted write never leaves half a file
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -32,15 +32,15 @@ Fuel = k_eq * Delta SOC + b through the seven points gives k_eq; the nominal run
 final SOC along that slope. The paper's check (Table 3, PASAC-Lag seed 0): SOC_o 0.6394, Fuel_o 0.7526 kg,
 Fuel_e 0.7292 kg at SOC_e 0.5858, i.e. k_eq = 0.44 kg per unit SOC.
 
-CLI: ``python evaluation.py --checkpoint PATH --cycle whvc --json`` or ``--baseline {ecms,rule}``; DP results
-are read from ``results/dp_<cycle>.npz`` (``python dp.py`` writes them).
+Every row says whether its correction can be trusted (``valid``, ``reason``; see ``correction_validity``).
+The command line that evaluates a checkpoint or a baseline lives in ``policies.py``, above the algorithms, so
+this module imports neither of them.
 """
 from __future__ import annotations
 
-import argparse
-import json
-import sys
+import math
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -48,11 +48,11 @@ from typing import Callable
 import numpy as np
 
 import cycles as cycles_mod
+import dp
 import hev_model as hm
 
 REPO = Path(__file__).resolve().parent
 RESULTS_DIR = REPO / "results"
-BASELINES = ("ecms", "rule")
 Policy = Callable[[np.ndarray, hm.HEVVecEnv], np.ndarray]
 
 
@@ -66,6 +66,9 @@ class EvalConfig:
     """Runs per side of SOC_0 for the correction (Sec. 5.3: three in [SOC_0, SOC_max], three in [SOC_min, SOC_0])."""
     fit_nominal: bool = True
     """Our choice: the nominal run is the seventh point of the least-squares fit (the paper fits "the data")."""
+    r2_min: float = 0.8
+    """Our choice: a fit with R^2 below this explains too little of the fuel's spread for its slope k_eq to be
+    trusted; the row is marked invalid (the shipped policies' fits have R^2 >= 0.87)."""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -245,6 +248,30 @@ def soc_correction(soc_initial, soc_final, fuel_kg, soc_ref: float, nominal: int
                          x, y, r2)
 
 
+def correction_validity(corr: SOCCorrection, soc_initial, soc_final, params: hm.HEVParams | None = None,
+                        r2_min: float = EvalConfig.r2_min) -> tuple[bool, str | None]:
+    """(valid, reason): whether Fuel_e is a SOC correction one can trust, and why not.
+
+    Invalid when the slope k_eq <= 0 (charging would save fuel: the runs do not span a line), when R^2 < r2_min
+    (poor fit), or when any of the runs ends outside [SOC_min, SOC_max] (the line is fitted to runs that broke the
+    SOC constraint). reason is None for a valid row, else one line naming the first failed check.
+    """
+    p = params or hm.HEVParams()
+    soc_initial, soc_final = np.asarray(soc_initial, float), np.asarray(soc_final, float)
+    where = f"SOC_o {corr.soc_o:.3f}, Fuel_o {corr.fuel_o:.4f} kg"
+    if not corr.k_eq > 1e-9:  # [kg per unit SOC]; 1e-9, not 0: a flat line fitted in floating point
+        return False, f"k_eq {corr.k_eq:.2f} <= 0 ({where})"
+    if not corr.r2 >= r2_min:
+        return False, f"R^2 {corr.r2:.2f} < {r2_min} of the SOC fit ({where})"
+    if not p.soc_min <= corr.soc_o <= p.soc_max:
+        return False, f"SOC_o {corr.soc_o:.3f} outside the window (Fuel_o {corr.fuel_o:.4f} kg)"
+    outside = np.flatnonzero((soc_final < p.soc_min) | (soc_final > p.soc_max))
+    if outside.size:
+        i = int(outside[0])
+        return False, f"the run from SOC {soc_initial[i]:.2f} ended at {soc_final[i]:.3f}, outside the window"
+    return True, None
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Tables 3 and 4
 # ----------------------------------------------------------------------------------------------------------
@@ -261,11 +288,9 @@ def load_dp(cycle_name: str, results_dir: str | Path = RESULTS_DIR):
     if not path.is_file():
         raise FileNotFoundError(f"DP result {path} not found: solve it first with `python dp.py --cycle "
                                 f"{cycle_name} --save {path}` (the gap to DP needs DP's fuel and final SOC)")
-    import dp  # imported here: evaluating a policy needs dp only for its stored result
-
     try:
         return dp.DPResult.load(path)
-    except (ValueError, TypeError, KeyError, OSError) as exc:  # corrupt, or written by an older dp.py
+    except (ValueError, TypeError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:  # corrupt or old
         raise ValueError(f"DP result {path} cannot be read ({type(exc).__name__}: {exc}); re-solve it with "
                          f"`python dp.py --cycle {cycle_name} --save {path}`") from None
 
@@ -277,18 +302,24 @@ def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=No
 
     dp_result: anything with ``fuel_kg`` [kg] and ``soc_final`` [-] (``dp.DPResult``): the reference.
     Returns a dict with cycle, algo, seed, soc_o, fuel_o_kg, soc_e, fuel_e_kg, gap, violations {tm, omega,
-    soc} and psi of the nominal run, exec_ms_per_step (NaN unless ``time_policy``), k_eq_kg_per_soc, r2 and
-    the fit points (fit_soc0, fit_dsoc, fit_fuel_kg); with ``return_trajectory`` also the 7-run Trajectory.
+    soc} and psi of the nominal run, exec_ms_per_step (NaN unless ``time_policy``), k_eq_kg_per_soc, r2, the fit
+    points (fit_soc0, fit_dsoc, fit_fuel_kg), and valid / reason (``correction_validity``); with
+    ``return_trajectory`` also the 7-run Trajectory. A DP reference solved on other physics
+    (``loss_on_regen``) than ``params`` is a ValueError: the gap would compare two different trucks.
     """
     params = params or hm.HEVParams()
     config = config or EvalConfig()
     for name in ("fuel_kg", "soc_final"):
         if not hasattr(dp_result, name):
             raise TypeError(f"dp_result: needs attribute {name!r} (a dp.DPResult), got {type(dp_result).__name__}")
+    if getattr(dp_result, "loss_on_regen", params.loss_on_regen) != params.loss_on_regen:
+        raise ValueError(f"dp_result: solved with loss_on_regen={dp_result.loss_on_regen}, but the policy is "
+                         f"evaluated with loss_on_regen={params.loss_on_regen}")
     soc0s = correction_soc0s(params, config)
     traj = rollout(policy, cycle_name, soc0s, params, time_policy=time_policy)
     corr = soc_correction(traj.soc0, traj.soc_final, traj.fuel_kg, float(dp_result.soc_final), nominal=0,
                           fit_nominal=config.fit_nominal)
+    valid, reason = correction_validity(corr, traj.soc0, traj.soc_final, params, config.r2_min)
     row = {
         "cycle": cycle_name,
         "algo": algo,
@@ -307,61 +338,37 @@ def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=No
         "fit_dsoc": (traj.soc_final - traj.soc0).tolist(),
         "fit_fuel_kg": traj.fuel_kg.tolist(),
         "fuel_dp_kg": float(dp_result.fuel_kg),
+        "valid": valid,
+        "reason": reason,
     }
     return (row, traj) if return_trajectory else row
 
 
 def format_row(row: dict) -> str:
-    """One human-readable Table 3/4 line."""
+    """One human-readable Table 3/4 line (a second line warns when the SOC correction is invalid)."""
     v = row["violations"]
-    return (f"{row['cycle']:<8} {row['algo']:<10} seed={row['seed']!s:<5} SOC_o={row['soc_o']:.4f} "
+    line = (f"{row['cycle']:<8} {row['algo']:<10} seed={row['seed']!s:<5} SOC_o={row['soc_o']:.4f} "
             f"Fuel_o={row['fuel_o_kg']:.4f} kg SOC_e={row['soc_e']:.4f} Fuel_e={row['fuel_e_kg']:.4f} kg "
             f"gap={row['gap']:+.2%} psi_Tm={v['tm']} psi_omega={v['omega']} psi_soc={v['soc']} "
             f"k_eq={row['k_eq_kg_per_soc']:.3f} kg/SOC exec={row['exec_ms_per_step']:.3f} ms/step")
+    return line if row.get("valid", True) else line + "\n" + invalid_warning(row)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# CLI
-# ----------------------------------------------------------------------------------------------------------
-
-def _load_policy(args, parser) -> tuple[Policy, str, object]:
-    if args.baseline is not None:
-        import baselines
-
-        return baselines.make(args.baseline), args.baseline, None
-    path = Path(args.checkpoint)
-    if not path.is_file():
-        parser.error(f"--checkpoint {path}: file not found")
-    import pasac_lag
-
-    try:
-        actor, meta = pasac_lag.load_policy(path)
-    except Exception as exc:  # CheckpointError and friends: report, do not trace back
-        parser.error(f"--checkpoint {path}: {exc}")
-    return rl_policy(actor), str(meta.get("algo", "")), meta.get("seed")
+def invalid_warning(row: dict) -> str:
+    """The warning line of a row whose SOC correction is invalid."""
+    return f"warning: invalid SOC correction ({row['reason']}): read Fuel_o and psi, not Fuel_e and the gap"
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Sec. 5.3 evaluation of a policy: SOC correction, gap to DP.")
-    source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--checkpoint", help="policy checkpoint (pasac_lag.load_policy)")
-    source.add_argument("--baseline", choices=BASELINES, help="a real-time baseline of baselines.py instead")
-    parser.add_argument("--cycle", default="whvc", help=f"cycle name, one of {', '.join(cycles_mod.PAPER_CYCLES)}")
-    parser.add_argument("--results-dir", default=str(RESULTS_DIR), help="folder holding dp_<cycle>.npz")
-    parser.add_argument("--json", action="store_true", help="print the result dict as JSON")
-    args = parser.parse_args(argv)
-    try:
-        cycles_mod.load(args.cycle)
-    except cycles_mod.CycleError as exc:
-        parser.error(f"--cycle: {exc}")
-    try:
-        dp_result = load_dp(args.cycle, args.results_dir)
-    except (FileNotFoundError, ValueError) as exc:
-        parser.error(str(exc))
-    policy, algo, seed = _load_policy(args, parser)
-    row = evaluate(policy, args.cycle, dp_result, algo=algo, seed=seed)
-    print(json.dumps(row, indent=2) if args.json else format_row(row))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+def jsonable(x):
+    """``x`` with numpy types made plain and every non-finite float made None, so ``json.dumps`` writes strict JSON."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [jsonable(v) for v in (x.tolist() if isinstance(x, np.ndarray) else x)]
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(float(x)) else None
+    return x

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import subprocess
 import sys
 import time
@@ -263,14 +262,16 @@ def evaluate_checkpoints(found: dict, dps: dict, cycle_names=TABLE_CYCLES, time_
     """
     import evaluation as ev
     import pasac_lag
+    import policies
 
     rows, trajs, problems = [], {}, []
     for (algo, seed), path in sorted(found.items()):
         try:
-            actor, meta = pasac_lag.load_policy(path)
+            loaded = policies.load(path)
         except pasac_lag.CheckpointError as exc:
             problems.append(str(exc))
             continue
+        meta = loaded.meta
         if meta.get("algo") != algo or int(meta.get("seed", -1)) != seed:
             problems.append(f"checkpoint {_show(path)}: holds algo={meta.get('algo')!r} seed={meta.get('seed')!r}, "
                             f"not what its name says; skipped")
@@ -278,7 +279,7 @@ def evaluate_checkpoints(found: dict, dps: dict, cycle_names=TABLE_CYCLES, time_
         for name in cycle_names:
             if name not in dps:
                 continue
-            row, traj = ev.evaluate(ev.rl_policy(actor), name, dps[name], algo=algo, seed=seed,
+            row, traj = ev.evaluate(loaded.policy, name, dps[name], algo=algo, seed=seed, params=loaded.params,
                                     time_policy=name in time_cycles, return_trajectory=True)
             row["train_cycle"] = meta.get("cycle")
             row["policy_meta"] = {k: meta[k] for k in ("round", "final_round", "score", "wall_s") if k in meta}
@@ -313,9 +314,10 @@ def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) 
             soc0 = np.asarray(r["fit_soc0"], float)
             corr = ev.soc_correction(soc0, soc0 + np.asarray(r["fit_dsoc"], float), r["fit_fuel_kg"],
                                      float(dps[name].soc_final), nominal=0)
+            valid, reason = ev.correction_validity(corr, soc0, soc0 + np.asarray(r["fit_dsoc"], float))
             r.update(cycle=name, algo=algo, seed=None, soc_e=corr.soc_e, fuel_e_kg=corr.fuel_e,
                      k_eq_kg_per_soc=corr.k_eq, gap=corr.fuel_e / float(dps[name].fuel_kg) - 1.0,
-                     fuel_dp_kg=float(dps[name].fuel_kg))
+                     fuel_dp_kg=float(dps[name].fuel_kg), r2=corr.r2, valid=valid, reason=reason)
             rows.append(r)
     return rows, missing
 
@@ -324,25 +326,13 @@ def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) 
 # Tables 2-4
 # ----------------------------------------------------------------------------------------------------------
 
-def correction_flag(r: dict) -> str | None:
-    """Why a row's Fuel_e cannot be trusted, or None: the linear SOC correction needs a positive slope, and a
-    nominal run that ends outside the SOC window [0.4, 0.8] is moved along a line fitted to broken runs."""
-    import hev_model as hm
-
-    p = hm.HEVParams()
-    if r.get("k_eq_kg_per_soc") is not None and r["k_eq_kg_per_soc"] <= 0.0:
-        return f"k_eq {r['k_eq_kg_per_soc']:.2f} <= 0 (SOC_o {r['soc_o']:.3f}, Fuel_o {r['fuel_o_kg']:.4f} kg)"
-    if not p.soc_min <= r["soc_o"] <= p.soc_max:
-        return f"SOC_o {r['soc_o']:.3f} outside the window (Fuel_o {r['fuel_o_kg']:.4f} kg)"
-    return None
-
-
 def _table_row(r: dict, paper: dict | None) -> dict:
     v = r["violations"]
     return {"strategy": r["algo"], "seed": r["seed"], "cycle": r["cycle"], "soc_o": r["soc_o"],
             "fuel_o_kg": r["fuel_o_kg"], "soc_e": r["soc_e"], "fuel_e_kg": r["fuel_e_kg"], "gap": r["gap"],
             "violations": {k: v[k] for k in ("tm", "omega", "soc")}, "psi": v["tm"] + v["omega"] + v["soc"],
-            "k_eq_kg_per_soc": r.get("k_eq_kg_per_soc"), "flag": correction_flag(r), "paper": paper}
+            "k_eq_kg_per_soc": r.get("k_eq_kg_per_soc"), "flag": None if r.get("valid", True) else r["reason"],
+            "paper": paper}
 
 
 def _mean_row(rows: list[dict], paper: dict | None) -> dict:
@@ -770,8 +760,8 @@ def format_table3(t3: list[dict]) -> str:
 def _flag_note(rows: list[dict]) -> list[str]:
     if not any(r.get("flag") for r in rows):
         return []
-    return ["! Fuel_e of this row is not a valid SOC correction (a non-positive slope, or a run that ended outside "
-            "the SOC window): read its Fuel_o and psi, not its gap"]
+    return ["! Fuel_e of this row is not a valid SOC correction (evaluation.correction_validity: a non-positive "
+            "slope, a poor fit, or a run that ended outside the SOC window): read its Fuel_o and psi, not its gap"]
 
 
 def format_table4(t4: dict[str, list[dict]]) -> str:
@@ -872,21 +862,9 @@ def format_report(report: dict) -> str:
 
 def to_json(report: dict) -> str:
     """The report without trajectories as strict JSON (NaN -> null)."""
-    return json.dumps(_jsonable({k: v for k, v in report.items() if k != "trajectories"}), indent=1)
+    import evaluation as ev
 
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return None if not math.isfinite(float(x)) else float(x)
-    return x
+    return json.dumps(ev.jsonable({k: v for k, v in report.items() if k != "trajectories"}), indent=1)
 
 
 def _show(path: Path) -> str:

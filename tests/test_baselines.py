@@ -96,11 +96,12 @@ def test_rule_based_has_no_violations_on_whvc():
     assert abs(traj.soc_final[0] - 0.6) < 0.05
 
 
-def test_rule_based_reads_only_obs_gear_and_soc():
+def test_rule_based_reads_only_obs_gear_soc_and_the_current_interval():
     env = hm.HEVVecEnv(4, hm.EnvConfig(cycle="whvc", random_reset=True), P)
     obs, _ = env.reset(seed=3)
     rule = baselines.RuleBased()
-    bare = SimpleNamespace(gear=env.gear.copy(), soc=env.soc.copy(), params=P)
+    bare = SimpleNamespace(gear=env.gear.copy(), soc=env.soc.copy(), params=P, idx=env.idx.copy(),
+                           cursor=SimpleNamespace(v=env.cursor.v))
     np.testing.assert_array_equal(rule(obs, env), rule(obs, bare))
 
 

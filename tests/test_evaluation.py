@@ -156,27 +156,56 @@ def test_evaluate_row_is_consistent():
     json.dumps(row)  # the CLI prints it: plain types only
 
 
-def test_cli_errors_are_clear(tmp_path, capsys):
-    with pytest.raises(SystemExit):
-        ev.main(["--baseline", "rule", "--cycle", "no_such_cycle"])
-    assert "unknown cycle" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        ev.main(["--baseline", "rule", "--cycle", "tiny", "--results-dir", str(tmp_path)])
-    err = capsys.readouterr().err
-    assert "dp_tiny.npz not found" in err and "dp.py" in err
-    (tmp_path / "dp_tiny.npz").write_bytes(b"not an npz file")
-    with pytest.raises(SystemExit):
-        ev.main(["--baseline", "rule", "--cycle", "tiny", "--results-dir", str(tmp_path)])
-    assert "dp_tiny.npz cannot be read" in capsys.readouterr().err
-    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
-    with pytest.raises(SystemExit):
-        ev.main(["--checkpoint", str(tmp_path / "missing.pt"), "--cycle", "tiny", "--results-dir", str(tmp_path)])
-    assert "missing.pt: file not found" in capsys.readouterr().err
+def test_validity_marks_each_kind_of_broken_correction():
+    soc_initial = ev.correction_soc0s(P)
+    soc_final = np.array([0.61, 0.64, 0.66, 0.68, 0.59, 0.57, 0.55])
+    fuel = 0.45 * (soc_final - soc_initial) + 0.7
+
+    def check(soc_f, fuel_kg):
+        corr = ev.soc_correction(soc_initial, soc_f, fuel_kg, soc_ref=0.59)
+        return ev.correction_validity(corr, soc_initial, soc_f, P)
+
+    assert check(soc_final, fuel) == (True, None)
+    valid, reason = check(soc_final, np.full(7, 0.7) - 0.1 * (soc_final - soc_initial))  # slope < 0
+    assert not valid and "k_eq" in reason
+    valid, reason = check(soc_final, np.full(7, 0.7))  # slope 0: every run at one fuel (an idling policy)
+    assert not valid and "k_eq 0.00 <= 0" in reason
+    scatter = fuel + np.array([0.02, -0.03, 0.03, -0.02, 0.03, -0.03, 0.0])
+    valid, reason = check(soc_final, scatter)
+    assert not valid and "R^2" in reason
+    low = soc_final.copy()
+    low[6] = 0.35  # one correction run ends below SOC_min
+    valid, reason = check(low, 0.45 * (low - soc_initial) + 0.7)
+    assert not valid and "ended at 0.350, outside the window" in reason
+    low[0] = 0.3  # the nominal run itself
+    valid, reason = check(low, 0.45 * (low - soc_initial) + 0.7)
+    assert not valid and reason.startswith("SOC_o 0.300 outside the window")
 
 
-def test_cli_prints_the_row_as_json(tmp_path, capsys):
+def test_evaluate_marks_an_invalid_row_and_stays_strict_json():
+    """A policy that holds every run at one fuel (engine idle, battery untouched) gets valid False and a reason."""
+    dp_result = SimpleNamespace(fuel_kg=0.05, soc_final=0.59)
+    row = ev.evaluate(downshift_policy, "tiny", dp_result, time_policy=False)
+    assert row["valid"] is False and row["reason"]
+    assert "warning: invalid SOC correction" in ev.format_row(row)
+    text = json.dumps(ev.jsonable(row), allow_nan=False)  # raises on NaN: exec_ms_per_step is NaN untimed
+    assert json.loads(text)["exec_ms_per_step"] is None
+    good = ev.evaluate(baselines.RuleBased(), "tiny", dp_result, time_policy=False)
+    assert good["valid"] is True and good["reason"] is None
+
+
+def test_evaluate_refuses_a_dp_reference_on_other_physics():
+    dp_result = SimpleNamespace(fuel_kg=0.05, soc_final=0.59, loss_on_regen=False)
+    with pytest.raises(ValueError, match="loss_on_regen"):
+        ev.evaluate(baselines.RuleBased(), "tiny", dp_result, time_policy=False)
+    row = ev.evaluate(baselines.RuleBased(), "tiny", dp_result, time_policy=False,
+                      params=hm.HEVParams(loss_on_regen=False))
+    assert row["fuel_e_kg"] > 0
+
+
+def test_load_dp_names_a_truncated_file(tmp_path):
     dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
-    ev.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json"])
-    row = json.loads(capsys.readouterr().out)
-    assert row["algo"] == "ecms" and row["cycle"] == "tiny"
-    assert row["fuel_e_kg"] > 0 and row["violations"] == {"tm": 0, "omega": 0, "soc": 0}
+    data = (tmp_path / "dp_tiny.npz").read_bytes()
+    (tmp_path / "dp_tiny.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="dp_tiny.npz cannot be read"):
+        ev.load_dp("tiny", tmp_path)

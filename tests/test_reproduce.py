@@ -218,12 +218,14 @@ def test_cli_json_without_figures(shipped, capsys):
     assert "figures" not in parsed
 
 
-def test_correction_flag_marks_rows_whose_fuel_e_is_not_a_correction():
-    ok = {"k_eq_kg_per_soc": 0.45, "soc_o": 0.6, "fuel_o_kg": 0.7}
-    assert rp.correction_flag(ok) is None
-    assert "k_eq" in rp.correction_flag({**ok, "k_eq_kg_per_soc": -0.1})
-    assert "outside the window" in rp.correction_flag({**ok, "soc_o": 0.05})
-    assert "outside the window" in rp.correction_flag({**ok, "soc_o": 0.85})
+def test_table_rows_take_their_flag_from_the_evaluation():
+    row = {"algo": "pasac", "seed": 0, "cycle": "whvc", "soc_o": 0.6, "fuel_o_kg": 0.7, "soc_e": 0.59,
+           "fuel_e_kg": 0.69, "gap": 0.01, "violations": {"tm": 0, "omega": 0, "soc": 0}, "k_eq_kg_per_soc": 0.45,
+           "valid": True, "reason": None}
+    assert rp.table3([row], SimpleNamespace(fuel_kg=0.68, soc_final=0.59, solve_s=1.0))[1]["flag"] is None
+    bad = {**row, "valid": False, "reason": "k_eq -0.10 <= 0"}
+    t3 = rp.table3([bad], SimpleNamespace(fuel_kg=0.68, soc_final=0.59, solve_s=1.0))
+    assert t3[1]["flag"] == "k_eq -0.10 <= 0" and t3[2]["flag"] == "includes flagged seed(s) 0"
 
 
 def test_selected_episode_is_the_end_of_the_shipped_round():

@@ -1,0 +1,96 @@
+"""A policy by name, with the physics it was trained on, and the one-row evaluation command (paper Sec. 5.3).
+
+    python policies.py --checkpoint checkpoints/pasac-lag_seed0.pt --cycle whvc --json
+    python policies.py --baseline ecms --cycle hd_udds
+
+A module of its own because loading "a checkpoint path or 'ecms' / 'rule'" needs both algorithms and the
+evaluation: it sits above ``baselines`` and ``pasac_lag``, so ``evaluation`` imports neither.
+
+Two tracks (Sec. 5 as printed, and ours): a checkpoint's ``meta["track"]`` ('paper' or 'project', 'project'
+when absent) says which; its args' ``loss_on_regen`` (True when absent) says which physics it was trained on,
+and it is evaluated on exactly that physics against a DP solved on the same (``results/dp_<cycle>.npz`` for
+Eq. 29 with losses in the direction of power flow, ``results/paper/dp_<cycle>.npz`` for Eq. 29 as printed).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import baselines
+import cli
+import cycles as cycles_mod
+import evaluation as ev
+import hev_model as hm
+import pasac_lag
+
+TRACKS = ("project", "paper")
+
+
+def results_dir(loss_on_regen: bool, root: Path = ev.RESULTS_DIR) -> Path:
+    """Where the DP results of a physics live: results/ (default physics), results/paper/ (Eq. 29 as printed)."""
+    return Path(root) if loss_on_regen else Path(root) / "paper"
+
+
+class Loaded(NamedTuple):
+    """A policy ready for ``evaluation.evaluate`` and what its file says about it."""
+
+    policy: ev.Policy
+    algo: str
+    seed: int | None
+    track: str  # 'project' or 'paper'
+    params: hm.HEVParams  # the physics it was trained on, to evaluate it with
+    meta: dict  # the checkpoint's metadata ({} for a baseline)
+
+
+def load(spec: str | Path) -> Loaded:
+    """'ecms' / 'rule' (``baselines.make``, default physics) or a checkpoint path (``pasac_lag.load_policy``).
+
+    A file that cannot be read or holds no policy of this project is a ``pasac_lag.CheckpointError``.
+    """
+    if str(spec) in baselines.NAMES:
+        return Loaded(baselines.make(str(spec)), str(spec), None, "project", hm.HEVParams(), {})
+    args = pasac_lag.load_checkpoint(spec)["args"]
+    actor, meta = pasac_lag.load_policy(spec)
+    track = meta.get("track", "project")
+    if track not in TRACKS:
+        raise pasac_lag.CheckpointError(f"checkpoint {spec}: meta track {track!r} is not one of {TRACKS}")
+    params = hm.HEVParams(loss_on_regen=bool(args.get("loss_on_regen", True)))
+    return Loaded(ev.rl_policy(actor), str(meta.get("algo", "")), meta.get("seed"), track, params, meta)
+
+
+@cli.guard
+def main(argv: list[str] | None = None) -> None:
+    parser = cli.Parser(description="Sec. 5.3 evaluation of one policy on one cycle: SOC correction, gap to DP.")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="policy checkpoint of pasac_lag.py (its track and physics are read "
+                                             "from its metadata and args)")
+    source.add_argument("--baseline", choices=baselines.NAMES, help="a real-time baseline of baselines.py instead")
+    parser.add_argument("--cycle", default="whvc", help=f"cycle name, one of {', '.join(cycles_mod.PAPER_CYCLES)}")
+    parser.add_argument("--results-dir", default=None, help="folder holding dp_<cycle>.npz (default: results/ "
+                        "for the default physics, results/paper/ for Eq. 29 as printed)")
+    parser.add_argument("--json", action="store_true", help="print the result dict as JSON (NaN as null)")
+    args = parser.parse_args(argv)
+    try:
+        cycles_mod.load(args.cycle)
+    except cycles_mod.CycleError as exc:
+        parser.error(f"--cycle: {exc}")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        parser.error(f"--checkpoint {args.checkpoint}: file not found")
+    try:
+        loaded = load(args.checkpoint or args.baseline)
+    except pasac_lag.CheckpointError as exc:
+        parser.error(f"--checkpoint {args.checkpoint}: {exc}")
+    results = args.results_dir or results_dir(loaded.params.loss_on_regen)
+    dp_result = ev.load_dp(args.cycle, results)  # FileNotFoundError / ValueError: one line (cli.guard)
+    row = ev.evaluate(loaded.policy, args.cycle, dp_result, algo=loaded.algo, seed=loaded.seed,
+                      params=loaded.params)
+    row["track"] = loaded.track
+    print(json.dumps(ev.jsonable(row), indent=2) if args.json else ev.format_row(row).splitlines()[0])
+    if not row["valid"]:
+        print(ev.invalid_warning(row), file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

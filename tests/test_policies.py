@@ -1,0 +1,76 @@
+"""Tests of policies.py: a policy by name or checkpoint, with the physics its args say, and the one-row CLI."""
+import json
+
+import pytest
+
+import dp
+import pasac_lag
+import policies
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpt")
+    out = pasac_lag.train(pasac_lag.Args(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
+                                         run_dir=str(root / "run"), progress=False))
+    return out["policy"]
+
+
+def test_load_baseline_and_checkpoint(checkpoint):
+    ecms = policies.load("ecms")
+    assert ecms.algo == "ecms" and ecms.track == "project" and ecms.params.loss_on_regen is True
+    rl = policies.load(checkpoint)
+    assert rl.algo == "pasac-lag" and rl.seed == 0 and rl.track == "project"
+    assert rl.params.loss_on_regen is True  # absent from the args: the default physics
+
+
+def test_checkpoint_track_and_physics_come_from_its_file(checkpoint, tmp_path):
+    import torch
+
+    ckpt = torch.load(checkpoint, weights_only=True)
+    ckpt["args"]["loss_on_regen"] = False
+    ckpt.setdefault("meta", {})["track"] = "paper"
+    torch.save(ckpt, tmp_path / "paper.pt")
+    loaded = policies.load(tmp_path / "paper.pt")
+    assert loaded.track == "paper" and loaded.params.loss_on_regen is False
+    ckpt["meta"]["track"] = "other"
+    torch.save(ckpt, tmp_path / "bad.pt")
+    with pytest.raises(pasac_lag.CheckpointError, match="track 'other'"):
+        policies.load(tmp_path / "bad.pt")
+    assert policies.results_dir(False, tmp_path) == tmp_path / "paper"
+
+
+def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):
+    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
+    policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json"])
+    row = json.loads(capsys.readouterr().out)
+    assert row["algo"] == "ecms" and row["cycle"] == "tiny" and row["track"] == "project"
+    assert row["fuel_e_kg"] > 0 and row["violations"] == {"tm": 0, "omega": 0, "soc": 0} and "valid" in row
+    policies.main(["--checkpoint", str(checkpoint), "--cycle", "tiny", "--results-dir", str(tmp_path), "--json"])
+    out, err = capsys.readouterr()
+    row = json.loads(out)
+    assert row["algo"] == "pasac-lag" and row["seed"] == 0
+    assert ("warning: invalid SOC correction" in err) == (not row["valid"])
+    policies.main(["--checkpoint", str(checkpoint), "--cycle", "tiny", "--results-dir", str(tmp_path)])
+    assert capsys.readouterr().out.startswith("tiny     pasac-lag")
+
+
+def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
+    def error(argv):
+        with pytest.raises(SystemExit) as exc:
+            policies.main(argv)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+        return err
+
+    assert "unknown cycle" in error(["--baseline", "rule", "--cycle", "no_such_cycle"])
+    err = error(["--baseline", "rule", "--cycle", "tiny", "--results-dir", str(tmp_path)])
+    assert "dp_tiny.npz not found" in err and "dp.py" in err
+    (tmp_path / "dp_tiny.npz").write_bytes(b"not an npz file")
+    assert "dp_tiny.npz cannot be read" in error(["--baseline", "rule", "--cycle", "tiny", "--results-dir",
+                                                  str(tmp_path)])
+    assert "missing.pt: file not found" in error(["--checkpoint", str(tmp_path / "missing.pt"), "--cycle", "tiny"])
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    assert "cannot be read" in error(["--checkpoint", str(tmp_path / "junk.pt"), "--cycle", "tiny"])
+    assert "invalid choice" in error(["--baseline", "mpc"])
