@@ -28,6 +28,13 @@ import pasac_lag
 TRACKS = ("project", "paper")
 
 
+def track_params(track: str) -> hm.HEVParams:
+    """The physics of a track's DP: the default (project), Eq. 29 as printed (paper)."""
+    if track not in TRACKS:
+        raise ValueError(f"track: expected one of {TRACKS}, got {track!r}")
+    return hm.HEVParams(loss_on_regen=track == "project")
+
+
 def results_dir(loss_on_regen: bool, root: Path = ev.RESULTS_DIR) -> Path:
     """Where the DP results of a physics live: results/ (default physics), results/paper/ (Eq. 29 as printed)."""
     return Path(root) if loss_on_regen else Path(root) / "paper"

@@ -10,8 +10,10 @@ import pytest
 
 import dp
 import evaluation as ev
+import figures as fg
 import pasac_lag
 import reproduce as rp
+import tables as tb
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +30,7 @@ def shipped(tmp_path_factory):
     shutil.copy(root / "run" / "log.csv", ckpt / "pasac-lag_seed0_log.csv")
     coarse = dp.solve(dp.DPArgs(cycle="whvc", n_soc=41, te_step=25.0))  # fast; the tables only need a reference
     coarse.save(ev.dp_path("whvc", results))
-    shutil.copy(rp.RESULTS / "baselines_whvc.json", results / "baselines_whvc.json")
+    shutil.copy(tb.RESULTS / "baselines_whvc.json", results / "baselines_whvc.json")
     return SimpleNamespace(ckpt=ckpt, results=results, dp=coarse)
 
 
@@ -46,24 +48,24 @@ def report(shipped, tmp_path_factory):
 
 def test_paper_tables_are_self_consistent():
     """The typed-in gaps must follow from the typed-in fuels (a transcription check): Gap = Fuel_e / DP - 1."""
-    fuel_dp = rp.PAPER_TABLE3["dp"]["fuel_e_kg"]
-    for algo in rp.ALGOS:
-        for seed, row in rp.PAPER_TABLE3[algo].items():
+    fuel_dp = tb.PAPER_TABLE3["dp"]["fuel_e_kg"]
+    for algo in tb.ALGOS:
+        for seed, row in tb.PAPER_TABLE3[algo].items():
             assert row["fuel_e_kg"] / fuel_dp - 1.0 == pytest.approx(row["gap"], abs=6e-4), (algo, seed)
-    for name, table in rp.PAPER_TABLE4.items():
+    for name, table in tb.PAPER_TABLE4.items():
         assert table["dp"] == dp.PAPER_FUEL_KG[name]
-        for algo in rp.ALGOS:
+        for algo in tb.ALGOS:
             assert table[algo]["fuel_e_kg"] / table["dp"] - 1.0 == pytest.approx(table[algo]["gap"], abs=6e-4)
 
 
 def test_sec53_check_finds_the_swapped_averages():
-    check = rp.sec53_check()
+    check = tb.sec53_check()
     assert round(100 * check["table_mean_gap"]["pasac-lag"], 2) == 11.11
     assert round(100 * check["table_mean_gap"]["pasac"], 2) == 9.32
     assert round(100 * check["table_mean_gap_from_fuel"]["pasac-lag"], 2) == 11.11
     assert round(100 * check["table_mean_gap_from_fuel"]["pasac"], 2) == 9.32
     assert check["text_swaps_them"] is True
-    unswapped = rp.sec53_check(text_gap={"pasac-lag": 0.1111, "pasac": 0.0932})
+    unswapped = tb.sec53_check(text_gap={"pasac-lag": 0.1111, "pasac": 0.0932})
     assert unswapped["text_swaps_them"] is False
 
 
@@ -72,10 +74,10 @@ def test_sec53_check_finds_the_swapped_averages():
 # ---------------------------------------------------------------------------------------------------------
 
 def test_missing_checkpoints_are_listed(tmp_path):
-    found, missing = rp.find_checkpoints(tmp_path)
+    found, missing = tb.find_checkpoints(tmp_path)
     assert found == {} and len(missing) == 6
     (tmp_path / "pasac_seed2.pt").write_bytes(b"x")
-    found, missing = rp.find_checkpoints(tmp_path)
+    found, missing = tb.find_checkpoints(tmp_path)
     assert list(found) == [("pasac", 2)] and len(missing) == 5
     assert not any(m.endswith("pasac_seed2.pt") for m in missing)
 
@@ -84,8 +86,8 @@ def test_corrupt_checkpoint_is_reported_not_raised(shipped, tmp_path):
     shutil.copy(shipped.ckpt / "pasac-lag_seed0.pt", tmp_path / "pasac-lag_seed0.pt")
     (tmp_path / "pasac_seed1.pt").write_bytes(b"not a checkpoint")
     shutil.copy(shipped.ckpt / "pasac-lag_seed0.pt", tmp_path / "pasac_seed2.pt")  # a Lag policy under PASAC's name
-    found, _ = rp.find_checkpoints(tmp_path)
-    rows, _, problems = rp.evaluate_checkpoints(found, {"tiny": shipped.dp}, cycle_names=("tiny",),
+    found, _ = tb.find_checkpoints(tmp_path)
+    rows, _, problems = tb.evaluate_checkpoints(found, {"tiny": shipped.dp}, cycle_names=("tiny",),
                                                 time_cycles=())
     assert [(r["algo"], r["seed"]) for r in rows] == [("pasac-lag", 0)]
     assert len(problems) == 2
@@ -95,7 +97,7 @@ def test_corrupt_checkpoint_is_reported_not_raised(shipped, tmp_path):
 
 def test_read_log_names_the_bad_column_and_row(shipped, tmp_path):
     good = shipped.ckpt / "pasac-lag_seed0_log.csv"
-    log = rp.read_log(good)
+    log = tb.read_log(good)
     assert set(log) == set(pasac_lag.LOG_FIELDS) and len(log["episode"]) == 8
     rows = list(csv.DictReader(good.open()))
     rows[3]["cost"] = "oops"
@@ -105,16 +107,16 @@ def test_read_log_names_the_bad_column_and_row(shipped, tmp_path):
         w.writeheader()
         w.writerows(rows)
     with pytest.raises(ValueError, match=r"bad.csv: row 5, column 'cost'"):
-        rp.read_log(bad)
+        tb.read_log(bad)
     (tmp_path / "short.csv").write_text("episode,wall_s\n1,2\n")
     with pytest.raises(ValueError, match="missing columns"):
-        rp.read_log(tmp_path / "short.csv")
+        tb.read_log(tmp_path / "short.csv")
 
 
 def test_missing_dp_is_reported_or_solved(tmp_path):
-    dps, source = rp.dp_references(("tiny",), tmp_path, solve_missing=False)
+    dps, source = tb.dp_references(("tiny",), tmp_path, solve_missing=False)
     assert dps == {} and "missing" in source["tiny"]
-    dps, source = rp.dp_references(("tiny",), tmp_path, solve_missing=True)
+    dps, source = tb.dp_references(("tiny",), tmp_path, solve_missing=True)
     assert dps["tiny"].fuel_kg > 0 and source["tiny"].startswith("solved now")
     assert not (tmp_path / "dp_tiny.npz").exists()  # solved in memory, never written
 
@@ -135,7 +137,7 @@ def test_report_has_the_tables_and_lists_what_is_missing(report, shipped):
         assert {"soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "psi", "violations"} <= set(r)
         assert r["soc_e"] == pytest.approx(shipped.dp.soc_final)  # every row corrected to OUR DP's final SOC
         assert r["gap"] == pytest.approx(r["fuel_e_kg"] / shipped.dp.fuel_kg - 1.0, rel=1e-12)
-    assert t3[1]["paper"] == rp.PAPER_TABLE3["pasac-lag"][0]
+    assert t3[1]["paper"] == tb.PAPER_TABLE3["pasac-lag"][0]
     assert t3[3]["paper"] is None  # baselines are not in the paper
     assert report["table4"] == {}  # no generalization cycle asked for
     text = rp.format_report(report)
@@ -154,9 +156,9 @@ def test_table3_row_equals_a_direct_evaluation(report, shipped):
 
 
 def test_baselines_are_recorrected_to_the_current_dp(shipped):
-    stored = json.loads((rp.RESULTS / "baselines_whvc.json").read_text())["ecms"]
+    stored = json.loads((tb.RESULTS / "baselines_whvc.json").read_text())["ecms"]
     shifted = SimpleNamespace(fuel_kg=1.0, soc_final=stored["soc_e"] + 0.01)
-    rows, missing = rp.baseline_rows({"whvc": shifted}, rp.RESULTS, ("whvc",))
+    rows, missing = tb.baseline_rows({"whvc": shifted}, tb.RESULTS, ("whvc",))
     ecms = next(r for r in rows if r["algo"] == "ecms")
     assert missing == []
     assert ecms["fuel_e_kg"] == pytest.approx(stored["fuel_e_kg"] + 0.01 * stored["k_eq_kg_per_soc"], rel=1e-9)
@@ -165,7 +167,7 @@ def test_baselines_are_recorrected_to_the_current_dp(shipped):
 
 def test_table2_times_come_from_the_log_and_the_rollout(report, shipped):
     t2 = {r["strategy"]: r for r in report["table2"]}
-    log = rp.read_log(shipped.ckpt / "pasac-lag_seed0_log.csv")
+    log = tb.read_log(shipped.ckpt / "pasac-lag_seed0_log.csv")
     assert t2["pasac-lag"]["train_h"] == pytest.approx(log["wall_s"][-1] / 3600.0)
     assert 0.0 < t2["pasac-lag"]["exec_ms"] < 50.0
     assert t2["pasac"]["train_h"] is None and t2["pasac"]["exec_ms"] is None  # nothing shipped
@@ -194,9 +196,9 @@ def test_figures_are_written(report):
 def test_trailing_mean_against_a_loop():
     x = np.random.default_rng(0).normal(size=37)
     expected = [x[max(0, i - 4):i + 1].mean() for i in range(len(x))]
-    np.testing.assert_allclose(rp.trailing_mean(x, 5), expected, rtol=1e-12)
+    np.testing.assert_allclose(fg.trailing_mean(x, 5), expected, rtol=1e-12)
     with pytest.raises(ValueError, match="window"):
-        rp.trailing_mean(x, 0)
+        fg.trailing_mean(x, 0)
 
 
 def test_seed_band_is_mean_and_std_over_seeds():
@@ -204,7 +206,7 @@ def test_seed_band_is_mean_and_std_over_seeds():
     logs = {("pasac", 0): {"episode": ep, "return": np.full(10, 1.0)},
             ("pasac", 1): {"episode": ep, "return": np.full(10, 3.0)},
             ("pasac", 2): {"episode": ep[:6], "return": np.full(6, 5.0)}}
-    episodes, mean, std, seeds = rp.seed_band(logs, "pasac", "return", window=3)
+    episodes, mean, std, seeds = fg.seed_band(logs, "pasac", "return", window=3)
     assert seeds == [0, 1, 2] and len(episodes) == 6  # cut to the episodes every seed has
     np.testing.assert_allclose(mean, 3.0)
     np.testing.assert_allclose(std, np.std([1.0, 3.0, 5.0]))
@@ -214,17 +216,18 @@ def test_cli_json_without_figures(shipped, capsys):
     rp.main(["--json", "--no-figures", "--checkpoints", str(shipped.ckpt), "--results", str(shipped.results),
              "--cycles", "whvc"])
     parsed = json.loads(capsys.readouterr().out)
-    assert len(parsed["checkpoints"]["missing"]) == 5
-    assert "figures" not in parsed
+    assert len(parsed["project"]["checkpoints"]["missing"]) == 5
+    assert "figures" not in parsed["project"]
+    assert "retrain --preset paper" in parsed["paper"]["note"]  # no paper checkpoints in this folder
 
 
 def test_table_rows_take_their_flag_from_the_evaluation():
     row = {"algo": "pasac", "seed": 0, "cycle": "whvc", "soc_o": 0.6, "fuel_o_kg": 0.7, "soc_e": 0.59,
            "fuel_e_kg": 0.69, "gap": 0.01, "violations": {"tm": 0, "omega": 0, "soc": 0}, "k_eq_kg_per_soc": 0.45,
            "valid": True, "reason": None}
-    assert rp.table3([row], SimpleNamespace(fuel_kg=0.68, soc_final=0.59, solve_s=1.0))[1]["flag"] is None
+    assert tb.table3([row], SimpleNamespace(fuel_kg=0.68, soc_final=0.59, solve_s=1.0))[1]["flag"] is None
     bad = {**row, "valid": False, "reason": "k_eq -0.10 <= 0"}
-    t3 = rp.table3([bad], SimpleNamespace(fuel_kg=0.68, soc_final=0.59, solve_s=1.0))
+    t3 = tb.table3([bad], SimpleNamespace(fuel_kg=0.68, soc_final=0.59, solve_s=1.0))
     assert t3[1]["flag"] == "k_eq -0.10 <= 0" and t3[2]["flag"] == "includes flagged seed(s) 0"
 
 
@@ -232,4 +235,83 @@ def test_selected_episode_is_the_end_of_the_shipped_round():
     logs = {("pasac", 1): {"env_steps": np.repeat([100.0, 200.0, 300.0], 8)}}
     rows = [{"algo": "pasac", "seed": 1, "policy_meta": {"round": 2}},
             {"algo": "pasac", "seed": 2, "policy_meta": {"round": 1}}]  # no log: no mark
-    assert rp.selected_episodes(logs, rows) == {("pasac", 1): 16}
+    assert fg.selected_episodes(logs, rows) == {("pasac", 1): 16}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The main job's inputs, each checked where it is read, and the CLI's user errors
+# ---------------------------------------------------------------------------------------------------------
+
+def test_retrain_retrains_everything_only_with_force_and_missing_only_otherwise(tmp_path):
+    ckpt = tmp_path / "checkpoints"
+    (ckpt / "paper").mkdir(parents=True)
+    (ckpt / "pasac_seed1.pt").write_bytes(b"shipped")
+    with pytest.raises(ValueError, match=r"overwrite 1 tracked checkpoint.*pasac_seed1.pt.*--force"):
+        rp.retrain_plan("project", checkpoints=ckpt, runs=tmp_path / "runs")
+    every = rp.retrain_plan("project", force=True, checkpoints=ckpt, runs=tmp_path / "runs")
+    assert len(every) == 6 and [c for c in every if "--force" in c] == [c for c in every if "pasac_seed1.pt" in
+                                                                         " ".join(c)]
+    missing = rp.retrain_plan("project", missing_only=True, checkpoints=ckpt, runs=tmp_path / "runs")
+    assert len(missing) == 5 and not any("pasac_seed1.pt" in " ".join(c) for c in missing)
+    paper = rp.retrain_plan("paper", checkpoints=ckpt, runs=tmp_path / "runs")
+    cmd = " ".join(paper[0][1:])
+    assert "train --preset paper --algo pasac-lag --seed 0" in cmd and "paper/pasac-lag_seed0.pt" in cmd
+    with pytest.raises(ValueError, match="--parallel"):
+        rp.train_all(0)
+
+
+def cli_error(argv, capsys) -> str:
+    with pytest.raises(SystemExit) as exc:
+        rp.main(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    return err
+
+
+def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(rp, "reproduce", lambda *a, **k: pytest.fail("evaluated before checking the paths"))
+    assert "--parallel: must be >= 1" in cli_error(["--retrain", "--parallel", "0"], capsys)
+    assert "choose one" in cli_error(["--retrain", "--retrain-missing"], capsys)
+    assert "no such folder" in cli_error(["--checkpoints", str(tmp_path / "nope")], capsys)
+    (tmp_path / "figs").write_text("a file, not a folder")
+    assert "is not a folder" in cli_error(["--figures", str(tmp_path / "figs")], capsys)
+    assert "invalid choice" in cli_error(["--preset", "both"], capsys)
+
+
+def test_corrupt_dp_result_is_named_and_solved_in_memory(tmp_path):
+    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
+    data = (tmp_path / "dp_tiny.npz").read_bytes()
+    (tmp_path / "dp_tiny.npz").write_bytes(data[:100])  # truncated
+    dps, source = tb.dp_references(("tiny",), tmp_path)
+    assert dps["tiny"].fuel_kg > 0 and source["tiny"].startswith("solved now") and "dp_tiny.npz" in source["tiny"]
+    assert (tmp_path / "dp_tiny.npz").read_bytes() == data[:100]  # never rewritten
+    paper = tb.dp_references(("tiny",), tmp_path / "none", params=tb.hm.HEVParams(loss_on_regen=False))[0]
+    assert paper["tiny"].loss_on_regen is False
+
+
+def test_log_cut_mid_row_is_named_and_skipped(shipped, tmp_path):
+    shutil.copy(shipped.ckpt / "pasac-lag_seed0_log.csv", tmp_path / "pasac-lag_seed0_log.csv")
+    text = (shipped.ckpt / "pasac-lag_seed0_log.csv").read_text()
+    (tmp_path / "pasac_seed0_log.csv").write_text(text[: text.rindex(",")])  # the last row cut mid-row
+    logs, missing = tb.find_logs(tmp_path, seeds=(0,))
+    assert list(logs) == [("pasac-lag", 0)]
+    assert any("pasac_seed0_log.csv: row 9" in m and "cut short" in m and "skipped" in m for m in missing)
+
+
+def test_invalid_baselines_file_is_named_and_skipped(tmp_path):
+    (tmp_path / "baselines_whvc.json").write_text('{"ecms": {"fit_soc0": [0.6]')  # cut short
+    stored = json.loads((tb.RESULTS / "baselines_hd_udds.json").read_text())
+    del stored["rule"]["fit_dsoc"]
+    (tmp_path / "baselines_hd_udds.json").write_text(json.dumps(stored))
+    ref = SimpleNamespace(fuel_kg=1.0, soc_final=0.6)
+    rows, missing = tb.baseline_rows({"whvc": ref, "hd_udds": ref}, tmp_path, ("whvc", "hd_udds"))
+    assert [(r["cycle"], r["algo"]) for r in rows] == [("hd_udds", "ecms")]
+    assert any("baselines_whvc.json: not valid JSON" in m for m in missing)
+    assert any("baselines_hd_udds.json: invalid 'rule' entry" in m and "fit_dsoc" in m for m in missing)
+
+
+def test_checkpoint_of_another_track_is_skipped(shipped):
+    found, _ = tb.find_checkpoints(shipped.ckpt, seeds=(0,))
+    rows, _, problems = tb.evaluate_checkpoints(found, {"tiny": shipped.dp}, ("tiny",), time_cycles=(),
+                                                track="paper")
+    assert rows == [] and "belongs to the project track" in problems[0]

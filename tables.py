@@ -1,0 +1,567 @@
+"""Tables 2-4 of the paper (Sec. 5.2-5.4) and the Sec. 5.3 text: gather the rows, build the tables, print them.
+
+Paper map
+---------
+Sec. 5.2, Table 2   training time [h], execution time [ms]                 -> ``table2``
+Sec. 5.3, Table 3   SOC_o, Fuel_o, SOC_e, Fuel_e, Gap, psi on WHVC          -> ``table3``
+Sec. 5.4, Table 4   Fuel_e, Gap, psi_Tm / psi_omega / psi_soc, 4 cycles     -> ``table4``
+Sec. 5.3 text       "9.32 % and 11.11 % higher than DP"                     -> ``sec53_check``
+
+Symbols (paper -> code, unit): SOC_o -> soc_o [-]; Fuel_o -> fuel_o_kg [kg]; SOC_e -> soc_e [-] (DP's final
+SOC); Fuel_e -> fuel_e_kg [kg]; Gap -> gap [-] = Fuel_e / Fuel_DP - 1; psi_Tm, psi_omega, psi_soc ->
+violations["tm"], ["omega"], ["soc"] [steps]; psi -> psi [steps].
+
+What is compared with what
+--------------------------
+Every gap is against OUR DP (``results/dp_<cycle>.npz``, solved by ``dp.py`` on this project's physics); the
+paper's DP fuel (``dp.PAPER_FUEL_KG``) is printed beside it for reference only, so compare gaps, not kilograms.
+Rows come from ``evaluation.evaluate`` (seven runs per policy, GB/T 19754 SOC correction to DP's final SOC);
+a row whose correction is invalid (``evaluation.correction_validity``) is marked ``!``. The ECMS and
+rule-based rows are extra (not in the paper): their stored runs (``results/baselines_<cycle>.json``) are
+re-corrected here against the current DP's final SOC. Every input is checked where it is read: a missing or
+unreadable checkpoint, log or baseline file is listed and skipped; a missing or unreadable DP result is solved
+in memory (a few seconds per cycle) and reported as such.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+import baselines
+import dp
+import evaluation as ev
+import hev_model as hm
+import pasac_lag
+import policies
+
+ROOT = Path(__file__).resolve().parent
+
+SEEDS = (0, 1, 2)
+
+
+ALGOS = ("pasac-lag", "pasac")
+
+
+CHECKPOINTS = ROOT / "checkpoints"
+
+
+RESULTS = ROOT / "results"
+
+
+GENERALIZATION_CYCLES = ("hd_udds", "chtc_lt", "je05", "hhddt")  # Table 4, Sec. 5.4
+
+
+TABLE_CYCLES = ("whvc",) + GENERALIZATION_CYCLES
+
+
+BASELINES = baselines.NAMES
+
+
+LABELS = {"dp": "DP", "pasac-lag": "PASAC-Lag", "pasac": "PASAC", "ecms": "ECMS*", "rule": "Rule-based*"}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The paper's numbers (Tables 2-4 and the Sec. 5.3 text), typed in once from the paper
+# ----------------------------------------------------------------------------------------------------------
+
+#: Table 2: training time [h] and execution time [ms] (DP: one whole-cycle solve; RL: per step).
+PAPER_TABLE2 = {"dp": {"train_h": None, "exec_ms": 592077.0},
+                "pasac-lag": {"train_h": 4.90, "exec_ms": 0.94},
+                "pasac": {"train_h": 3.89, "exec_ms": 0.91}}
+
+
+PAPER_SOC_E = 0.5858  #: [-] the paper's DP final SOC on WHVC from SOC_0 = 0.6 (Table 3), SOC_e of every row
+
+
+def _t3(soc_o, fuel_o, fuel_e, gap_pct, psi, soc_e=PAPER_SOC_E):
+    return {"soc_o": soc_o, "fuel_o_kg": fuel_o, "soc_e": soc_e, "fuel_e_kg": fuel_e, "gap": gap_pct / 100.0,
+            "psi": psi}
+
+
+#: Table 3 (WHVC, SOC_0 = 0.6): DP and the three seeds of each algorithm.
+PAPER_TABLE3 = {"dp": _t3(PAPER_SOC_E, dp.PAPER_FUEL_KG["whvc"], dp.PAPER_FUEL_KG["whvc"], 0.0, 0),
+                "pasac-lag": {0: _t3(0.6394, 0.7526, 0.7292, 9.19, 0), 1: _t3(0.7221, 0.8138, 0.7521, 12.62, 0),
+                              2: _t3(0.4892, 0.6979, 0.7447, 11.51, 0)},
+                "pasac": {0: _t3(0.4751, 0.6871, 0.7329, 9.74, 1), 1: _t3(0.5468, 0.7076, 0.7290, 9.17, 0),
+                          2: _t3(0.5402, 0.7054, 0.7282, 9.05, 0)}}
+
+
+def _t4(fuel_e, gap_pct, tm, omega, soc):
+    return {"fuel_e_kg": fuel_e, "gap": gap_pct / 100.0, "violations": {"tm": tm, "omega": omega, "soc": soc}}
+
+
+#: Table 4: DP fuel [kg] (``dp.PAPER_FUEL_KG``) and one row per algorithm (the paper does not say which seed).
+PAPER_TABLE4 = {name: {"dp": dp.PAPER_FUEL_KG[name], "pasac-lag": _t4(*lag), "pasac": _t4(*pasac)} for name, lag, pasac in (
+    ("hd_udds", (1.3058, 5.24, 17, 0, 0), (1.3453, 8.42, 2, 8, 60)),
+    ("chtc_lt", (2.0861, 7.20, 4, 0, 0), (2.1112, 8.49, 1, 4, 192)),
+    ("je05", (1.8644, 7.23, 4, 0, 0), (1.8914, 8.78, 2, 3, 156)),
+    ("hhddt", (5.1889, 4.17, 0, 0, 44), (5.2949, 6.29, 0, 32, 1352)))}
+
+
+#: Sec. 5.3 text: "the average fuel consumption of PASAClag and PASAC is 9.32% and 11.11% higher than that of DP".
+PAPER_TEXT_MEAN_GAP = {"pasac-lag": 0.0932, "pasac": 0.1111}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Inputs: shipped checkpoints, their training logs, DP results, stored baseline runs
+# ----------------------------------------------------------------------------------------------------------
+
+def checkpoint_path(algo: str, seed: int, checkpoints: Path = CHECKPOINTS) -> Path:
+    """checkpoints/<algo>_seed<k>.pt"""
+    return Path(checkpoints) / f"{algo}_seed{seed}.pt"
+
+
+def log_path(algo: str, seed: int, checkpoints: Path = CHECKPOINTS) -> Path:
+    """checkpoints/<algo>_seed<k>_log.csv, the training log exported beside the policy."""
+    return Path(checkpoints) / f"{algo}_seed{seed}_log.csv"
+
+
+def _find(path_of, load, checkpoints: Path, seeds) -> tuple[dict, list[str]]:
+    """{(algo, seed): load(path)} for every path_of(algo, seed, checkpoints) that exists and loads, and the
+    missing ones (an unreadable file is listed with its reason: ``load`` raised a ValueError naming it)."""
+    found, missing = {}, []
+    for algo in ALGOS:
+        for seed in seeds:
+            path = path_of(algo, seed, checkpoints)
+            if not path.is_file():
+                missing.append(show_path(path))
+                continue
+            try:
+                found[algo, seed] = load(path)
+            except ValueError as exc:
+                missing.append(f"{exc}; skipped")
+    return found, missing
+
+
+def find_checkpoints(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict, list[str]]:
+    """The shipped policies that exist -> ({(algo, seed): path}, [missing paths, as strings])."""
+    return _find(checkpoint_path, lambda path: path, checkpoints, seeds)
+
+
+def read_log(path: Path) -> dict[str, np.ndarray]:
+    """One training log (pasac_lag.LOG_FIELDS, one row per episode) as float arrays.
+
+    A malformed log (missing columns, no rows, a row cut short or holding a non-number, undecodable bytes) is a
+    ValueError naming the file, and the row and column where it is bad.
+    """
+    path = Path(show_path(path))
+    try:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            absent = [k for k in pasac_lag.LOG_FIELDS if k not in (reader.fieldnames or [])]
+            if absent:
+                raise ValueError(f"training log {path}: missing columns {absent}")
+            rows = list(reader)
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"training log {path}: not a CSV text file ({type(exc).__name__})") from None
+    if not rows:
+        raise ValueError(f"training log {path}: no episodes")
+    for i, r in enumerate(rows):  # row i + 2 of the file (the header is row 1)
+        bad = next((k for k in pasac_lag.LOG_FIELDS if not _is_float(r[k])), None)
+        if bad is not None:
+            what = "cut short" if r[bad] is None else f"{r[bad]!r} is not a number"
+            raise ValueError(f"training log {path}: row {i + 2}, column {bad!r}: {what}")
+    return {k: np.array([float(r[k]) for r in rows]) for k in pasac_lag.LOG_FIELDS}
+
+
+def find_logs(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict, list[str]]:
+    """The exported training logs that exist -> ({(algo, seed): log arrays}, [missing paths])."""
+    return _find(log_path, read_log, checkpoints, seeds)
+
+
+def dp_references(cycle_names, results: Path = RESULTS, solve_missing: bool = True,
+                  params: hm.HEVParams | None = None) -> tuple[dict, dict]:
+    """DP's result per cycle on the physics ``params`` -> ({cycle: dp.DPResult}, {cycle: where it came from}).
+
+    A missing or unreadable results/dp_<cycle>.npz, or one solved on other physics (``loss_on_regen``), is
+    solved in memory when ``solve_missing`` (a few seconds per cycle, not written), else the cycle is left out
+    and its reason recorded.
+    """
+    params = params or hm.HEVParams()
+    out, source = {}, {}
+    for name in cycle_names:
+        path = ev.dp_path(name, results)
+        try:
+            out[name] = ev.load_dp(name, results)
+            source[name] = show_path(path)
+            if out[name].loss_on_regen != params.loss_on_regen:
+                raise ValueError(f"{show_path(path)} solved with loss_on_regen={out.pop(name).loss_on_regen}")
+        except (FileNotFoundError, ValueError) as exc:
+            if not solve_missing:
+                source[name] = f"missing ({exc})"
+                continue
+            out[name] = dp.solve(dp.DPArgs(cycle=name), params)
+            why = "missing" if isinstance(exc, FileNotFoundError) else f"unreadable ({exc})"
+            source[name] = f"solved now, {show_path(path)} {why}"
+    return out, source
+
+
+def evaluate_checkpoints(found: dict, dps: dict, cycle_names=TABLE_CYCLES, time_cycles=("whvc",),
+                         keep_trajectories=("whvc",), track: str | None = None) -> tuple[list[dict], dict, list[str]]:
+    """``evaluation.evaluate`` for every shipped policy on every cycle with a DP reference, on the physics its
+    args say (``policies.load``).
+
+    found: {(algo, seed): checkpoint path}; dps: {cycle: DPResult}. The policy is timed (Table 2) only on
+    ``time_cycles``. Returns (rows, {(algo, seed, cycle): Trajectory of the 7 runs} for ``keep_trajectories``,
+    [problems: checkpoints that could not be loaded, do not match their file name or ``track``, or whose
+    physics differs from DP's]).
+    """
+    rows, trajs, problems = [], {}, []
+    for (algo, seed), path in sorted(found.items()):
+        try:
+            loaded = policies.load(path)
+        except pasac_lag.CheckpointError as exc:
+            problems.append(str(exc))
+            continue
+        meta = loaded.meta
+        if meta.get("algo") != algo or int(meta.get("seed", -1)) != seed:
+            problems.append(f"checkpoint {show_path(path)}: holds algo={meta.get('algo')!r} seed={meta.get('seed')!r}, "
+                            f"not what its name says; skipped")
+            continue
+        if track is not None and loaded.track != track:
+            problems.append(f"checkpoint {show_path(path)}: belongs to the {loaded.track} track, not the {track} "
+                            "track of its folder; skipped")
+            continue
+        for name in cycle_names:
+            if name not in dps:
+                continue
+            try:
+                row, traj = ev.evaluate(loaded.policy, name, dps[name], algo=algo, seed=seed, params=loaded.params,
+                                        time_policy=name in time_cycles, return_trajectory=True)
+            except ValueError as exc:  # DP solved on other physics than the policy's
+                problems.append(f"checkpoint {show_path(path)} on {name}: {exc}; skipped")
+                continue
+            row["train_cycle"] = meta.get("cycle")
+            row["policy_meta"] = {k: meta[k] for k in ("round", "final_round", "score", "wall_s") if k in meta}
+            rows.append(row)
+            if name in keep_trajectories:
+                trajs[algo, seed, name] = traj
+    return rows, trajs, problems
+
+
+def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) -> tuple[list[dict], list[str]]:
+    """ECMS and rule-based rows from results/baselines_<cycle>.json, re-corrected to the current DP's final SOC.
+
+    The stored seven runs (fit_soc0, fit_dsoc, fit_fuel_kg) go through ``evaluation.soc_correction`` again, so
+    a re-solved DP moves Fuel_e and the gap consistently. Returns (rows, [missing or invalid files, each with
+    its reason]): a file that is not JSON or lacks a field is named and skipped (notebook 06 recomputes it).
+    """
+    rows, missing = [], []
+    for name in cycle_names:
+        path = Path(results) / f"baselines_{name}.json"
+        if name not in dps:
+            continue
+        if not path.is_file():
+            missing.append(show_path(path))
+            continue
+        try:
+            stored = json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError) as exc:
+            missing.append(f"{show_path(path)}: not valid JSON ({exc}); skipped")
+            continue
+        for algo in BASELINES:
+            try:
+                r = dict(stored[algo])  # our choice: reuse the stored runs (ECMS is slow to re-run), re-correct them
+                soc0, dsoc = np.asarray(r["fit_soc0"], float), np.asarray(r["fit_dsoc"], float)
+                corr = ev.soc_correction(soc0, soc0 + dsoc, r["fit_fuel_kg"], float(dps[name].soc_final))
+                v = r["violations"]
+                r.update(violations={k: int(v[k]) for k in ("tm", "omega", "soc")}, soc_o=float(r["soc_o"]),
+                         fuel_o_kg=float(r["fuel_o_kg"]))
+            except (KeyError, TypeError, ValueError) as exc:
+                missing.append(f"{show_path(path)}: invalid {algo!r} entry ({type(exc).__name__}: {exc}); skipped")
+                continue
+            valid, reason = ev.correction_validity(corr, soc0, soc0 + dsoc)
+            r.update(cycle=name, algo=algo, seed=None, soc_e=corr.soc_e, fuel_e_kg=corr.fuel_e,
+                     k_eq_kg_per_soc=corr.k_eq, gap=corr.fuel_e / float(dps[name].fuel_kg) - 1.0,
+                     fuel_dp_kg=float(dps[name].fuel_kg), r2=corr.r2, valid=valid, reason=reason)
+            rows.append(r)
+    return rows, missing
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Tables 2-4
+# ----------------------------------------------------------------------------------------------------------
+
+def _table_row(r: dict, paper: dict | None) -> dict:
+    v = r["violations"]
+    return {"strategy": r["algo"], "seed": r["seed"], "cycle": r["cycle"], "soc_o": r["soc_o"],
+            "fuel_o_kg": r["fuel_o_kg"], "soc_e": r["soc_e"], "fuel_e_kg": r["fuel_e_kg"], "gap": r["gap"],
+            "violations": {k: v[k] for k in ("tm", "omega", "soc")}, "psi": v["tm"] + v["omega"] + v["soc"],
+            "k_eq_kg_per_soc": r.get("k_eq_kg_per_soc"), "flag": None if r.get("valid", True) else r["reason"],
+            "paper": paper}
+
+
+def _mean_row(rows: list[dict], paper: dict | None) -> dict:
+    """Mean over seeds of the per-seed table rows (violations become mean counts)."""
+    out = {"strategy": rows[0]["strategy"], "seed": "mean", "cycle": rows[0]["cycle"],
+           "seeds": [r["seed"] for r in rows], "paper": paper}
+    for k in ("soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "psi", "k_eq_kg_per_soc"):
+        out[k] = float(np.mean([r[k] for r in rows]))
+    out["violations"] = {k: float(np.mean([r["violations"][k] for r in rows])) for k in ("tm", "omega", "soc")}
+    flagged = [str(r["seed"]) for r in rows if r.get("flag")]
+    out["flag"] = f"includes flagged seed(s) {','.join(flagged)}" if flagged else None
+    return out
+
+
+def _dp_row(name: str, dp_result, paper: dict | None) -> dict:
+    """DP as a table row: its own final SOC is the reference, so SOC_o = SOC_e and Fuel_o = Fuel_e."""
+    return {"strategy": "dp", "seed": None, "cycle": name, "flag": None, "soc_o": float(dp_result.soc_final),
+            "fuel_o_kg": float(dp_result.fuel_kg), "soc_e": float(dp_result.soc_final),
+            "fuel_e_kg": float(dp_result.fuel_kg), "gap": 0.0, "psi": 0,
+            "violations": {"tm": 0, "omega": 0, "soc": 0}, "paper": paper}
+
+
+def _algo_rows(rows: list[dict], name: str, algo: str) -> list[dict]:
+    return sorted((r for r in rows if r["cycle"] == name and r["algo"] == algo), key=lambda r: r["seed"])
+
+
+def _paper_mean3(algo: str, seeds) -> dict:
+    """Mean of the paper's Table 3 rows over the same seeds as ours."""
+    rows = [PAPER_TABLE3[algo][s] for s in seeds if s in PAPER_TABLE3[algo]]
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else None
+
+
+def table3(rows: list[dict], dp_whvc) -> list[dict]:
+    """Table 3 (WHVC, SOC_0 = 0.6): DP, each seed and the seed mean of both algorithms, then the baselines."""
+    out = [_dp_row("whvc", dp_whvc, PAPER_TABLE3["dp"])]
+    for algo in ALGOS:
+        per_seed = [_table_row(r, PAPER_TABLE3[algo].get(r["seed"])) for r in _algo_rows(rows, "whvc", algo)]
+        out += per_seed
+        if per_seed:
+            out.append(_mean_row(per_seed, _paper_mean3(algo, [r["seed"] for r in per_seed])))
+    out += [_table_row(r, None) for algo in BASELINES for r in _algo_rows(rows, "whvc", algo)]
+    return out
+
+
+def table4(rows: list[dict], dps: dict, cycle_names=GENERALIZATION_CYCLES) -> dict[str, list[dict]]:
+    """Table 4 per cycle: DP, each seed and the seed mean (the paper's row stands beside the mean), baselines."""
+    out = {}
+    for name in cycle_names:
+        if name not in dps:
+            continue
+        paper = PAPER_TABLE4[name]
+        table = [_dp_row(name, dps[name], {"fuel_e_kg": paper["dp"], "gap": 0.0, "violations": None})]
+        for algo in ALGOS:
+            per_seed = [_table_row(r, None) for r in _algo_rows(rows, name, algo)]
+            table += per_seed
+            if per_seed:  # our choice: the paper names no seed for Table 4, so its row stands beside our mean
+                table.append(_mean_row(per_seed, paper[algo]))
+        table += [_table_row(r, None) for algo in BASELINES for r in _algo_rows(rows, name, algo)]
+        out[name] = table
+    return out
+
+
+def table2(logs: dict, rows: list[dict], dp_whvc, dp_source: str = "") -> list[dict]:
+    """Table 2: training time = logged wall_s of the last episode [h]; execution time = median policy time per
+    step on WHVC for one observation [ms], averaged over seeds; DP = one whole-cycle solve of WHVC [ms]."""
+    out = [{"strategy": "dp", "train_h": None, "exec_ms": float(dp_whvc.solve_s) * 1e3 if dp_whvc else None,
+            "what": "one whole-cycle DP solve of WHVC", "source": dp_source, "paper": PAPER_TABLE2["dp"]}]
+    for algo in ALGOS:
+        train_h = {s: float(log["wall_s"][-1]) / 3600.0 for (a, s), log in sorted(logs.items()) if a == algo}
+        episodes = {s: int(log["episode"][-1]) for (a, s), log in sorted(logs.items()) if a == algo}
+        exec_ms = {r["seed"]: r["exec_ms_per_step"] for r in _algo_rows(rows, "whvc", algo)}
+        out.append({"strategy": algo, "train_h": float(np.mean(list(train_h.values()))) if train_h else None,
+                    "train_h_per_seed": train_h, "episodes_per_seed": episodes,
+                    "exec_ms": float(np.mean(list(exec_ms.values()))) if exec_ms else None,
+                    "exec_ms_per_seed": exec_ms, "what": "policy forward pass per step, one observation",
+                    "paper": PAPER_TABLE2[algo]})
+    return out
+
+
+def sec53_check(paper_table3: dict = PAPER_TABLE3, text_gap: dict = PAPER_TEXT_MEAN_GAP) -> dict:
+    """The Sec. 5.3 text against the paper's own Table 3: the seed means of the gap (and of Fuel_e / DP - 1).
+
+    Returns {"table_mean_gap": {algo: mean of the printed gaps}, "table_mean_gap_from_fuel": {algo:
+    mean(Fuel_e) / Fuel_DP - 1}, "text_gap": the text's numbers, "text_swaps_them": True if the text's number
+    for each algorithm is the table's mean of the other (to 0.05 %)}.
+    """
+    fuel_dp = paper_table3["dp"]["fuel_e_kg"]
+    means = {a: float(np.mean([r["gap"] for r in paper_table3[a].values()])) for a in ALGOS}
+    from_fuel = {a: float(np.mean([r["fuel_e_kg"] for r in paper_table3[a].values()])) / fuel_dp - 1.0
+                 for a in ALGOS}
+    lag, pasac = ALGOS
+    swapped = (abs(text_gap[lag] - means[pasac]) < 5e-4 and abs(text_gap[pasac] - means[lag]) < 5e-4
+               and abs(means[lag] - means[pasac]) >= 5e-4)
+    return {"table_mean_gap": means, "table_mean_gap_from_fuel": from_fuel, "text_gap": dict(text_gap),
+            "text_swaps_them": bool(swapped)}
+
+
+def means(t3: list[dict], t4: dict[str, list[dict]]) -> dict:
+    """Per-algorithm means: Table 3 gap and psi over seeds; Table 4 gap and violations over cycles and seeds,
+    each with the paper's mean over the same cycles beside it."""
+    out = {"table3": {}, "table4": {}}
+    for algo in ALGOS + BASELINES:
+        rows3 = [r for r in t3 if r["strategy"] == algo and r["seed"] != "mean"]
+        if rows3:
+            paper = _paper_mean3(algo, [r["seed"] for r in rows3]) if algo in ALGOS else None
+            out["table3"][algo] = {"gap": float(np.mean([r["gap"] for r in rows3])),
+                                   "psi": float(np.mean([r["psi"] for r in rows3])), "n_rows": len(rows3),
+                                   "n_flagged": sum(bool(r.get("flag")) for r in rows3),
+                                   "paper_gap": paper["gap"] if paper else None,
+                                   "paper_psi": paper["psi"] if paper else None}
+        rows4 = [r for name, table in t4.items() for r in table if r["strategy"] == algo and r["seed"] != "mean"]
+        if rows4:
+            names = sorted({r["cycle"] for r in rows4})
+            valid = [r["gap"] for r in rows4 if not r.get("flag")]
+            entry = {"gap": float(np.mean([r["gap"] for r in rows4])), "n_rows": len(rows4), "cycles": names,
+                     "n_flagged": sum(bool(r.get("flag")) for r in rows4),
+                     "gap_valid": float(np.mean(valid)) if valid else None,
+                     "violations": {k: float(np.mean([r["violations"][k] for r in rows4]))
+                                    for k in ("tm", "omega", "soc")}}
+            if algo in ALGOS:
+                entry["paper_gap"] = float(np.mean([PAPER_TABLE4[n][algo]["gap"] for n in names]))
+                entry["paper_violations"] = {k: float(np.mean([PAPER_TABLE4[n][algo]["violations"][k]
+                                                                for n in names])) for k in ("tm", "omega", "soc")}
+            out["table4"][algo] = entry
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Printing
+# ----------------------------------------------------------------------------------------------------------
+
+def _pair(ours, paper, spec: str, width: int = 18) -> str:
+    """'ours (paper)' with '-' for a missing value."""
+    a = "-" if ours is None else format(ours, spec)
+    b = "" if paper is None else f" ({format(paper, spec)})"
+    return f"{a + b:<{width}}"
+
+
+def _seed_label(row: dict) -> str:
+    return "-" if row["seed"] is None else str(row["seed"])
+
+
+def format_table2(t2: list[dict], track: str = "project") -> str:
+    """Table 2 in the paper's layout, cells 'ours (paper)'."""
+    L = [f"Table 2 ({track} track). Training time and execution time; cells: ours (paper)",
+         f"{'Strategy':<12}{'Training time [h]':<20}{'Execution time [ms]':<22}note"]
+    for r in t2:
+        name = LABELS[r["strategy"]]
+        if r["strategy"] == "dp":
+            ex = _pair(r["exec_ms"], r["paper"]["exec_ms"], ",.0f", 22)
+            L.append(f"{name:<12}{'N/A (N/A)':<20}{ex}{r['what']} ({r['source']})")
+        else:
+            seeds = seeds_text(sorted(r["train_h_per_seed"]))
+            eps = sorted(set(r["episodes_per_seed"].values()))
+            note = (f"logged wall_s, seeds {seeds}, {'/'.join(map(str, eps))} episodes (paper 3000); "
+                    f"exec: {r['what']}, seeds {seeds_text(sorted(r['exec_ms_per_seed']))}") if r["train_h"] else r["what"]
+            L.append(f"{name:<12}{_pair(r['train_h'], r['paper']['train_h'], '.2f', 20)}"
+                     f"{_pair(r['exec_ms'], r['paper']['exec_ms'], '.3f', 22)}{note}")
+    return "\n".join(L)
+
+
+def format_table3(t3: list[dict], track: str = "project") -> str:
+    """Table 3 in the paper's layout, cells 'ours (paper)', psi split as [Tm/omega/soc]."""
+    L = [f"Table 3 ({track} track). WHVC (SOC_0 = 0.6); cells: ours (paper); Gap = Fuel_e / Fuel_DP(ours) - 1",
+         f"{'Strategy':<12}{'Seed':<6}{'SOC_o':<18}{'Fuel_o [kg]':<18}{'SOC_e':<18}{'Fuel_e [kg]':<18}"
+         f"{'Gap':<18}psi [Tm/omega/soc]"]
+    for r in t3:
+        p = r["paper"] or {}
+        v = r["violations"]
+        vs = "/".join(_num(v[k]) for k in ("tm", "omega", "soc"))
+        L.append(f"{LABELS[r['strategy']]:<12}{_seed_label(r):<6}{_pair(r['soc_o'], p.get('soc_o'), '.4f')}"
+                 f"{_pair(r['fuel_o_kg'], p.get('fuel_o_kg'), '.4f')}{_pair(r['soc_e'], p.get('soc_e'), '.4f')}"
+                 f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}{_pair(r['gap'], p.get('gap'), '.2%')}"
+                 f"{_num(r['psi'])}{'' if p.get('psi') is None else ' (' + _num(p['psi']) + ')'}  [{vs}]"
+                 f"{'  ! ' + r['flag'] if r.get('flag') else ''}")
+    return "\n".join(L + _flag_note(t3))
+
+
+def _flag_note(rows: list[dict]) -> list[str]:
+    if not any(r.get("flag") for r in rows):
+        return []
+    return ["! Fuel_e of this row is not a valid SOC correction (evaluation.correction_validity: a non-positive "
+            "slope, a poor fit, or a run that ended outside the SOC window): read its Fuel_o and psi, not its gap"]
+
+
+def format_table4(t4: dict[str, list[dict]], track: str = "project") -> str:
+    """Table 4 in the paper's layout, cells 'ours (paper)'; the paper's row stands beside our seed mean."""
+    L = [f"Table 4 ({track} track). Generalization (trained on WHVC); cells: ours (paper); the paper's row is "
+         "beside our seed mean",
+         f"{'Cycle':<9}{'Strategy':<12}{'Seed':<6}{'Fuel_e [kg]':<18}{'Gap':<18}"
+         f"{'psi_Tm':<13}{'psi_omega':<13}psi_soc"]
+    for name, table in t4.items():
+        for i, r in enumerate(table):
+            p = r["paper"] or {}
+            pv = p.get("violations") or {}
+            cells = "".join(f"{_num(r['violations'][k]) + ('' if k not in pv else ' (' + str(pv[k]) + ')'):<13}"
+                            for k in ("tm", "omega"))
+            soc = r["violations"]["soc"]
+            cells += f"{_num(soc) + ('' if 'soc' not in pv else ' (' + str(pv['soc']) + ')'):<15}"
+            if r["strategy"] == "dp":
+                cells = f"{'-':<13}{'-':<13}{'-':<15}"
+            L.append(f"{(name if i == 0 else ''):<9}{LABELS[r['strategy']]:<12}{_seed_label(r):<6}"
+                     f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}"
+                     f"{_pair(r['gap'], p.get('gap'), '.2%')}{cells}{'  ! ' + r['flag'] if r.get('flag') else ''}"
+                     .rstrip())
+    return "\n".join(L + _flag_note([r for table in t4.values() for r in table]))
+
+
+def format_means(m: dict, track: str = "project") -> str:
+    """The per-algorithm means of gap and violations, ours (paper)."""
+    L = [f"Per-algorithm means ({track} track); ours (paper)"]
+    for algo, e in m["table3"].items():
+        L.append(f"  Table 3 {LABELS[algo]:<12} gap {_pair(e['gap'], e['paper_gap'], '.2%', 18)}"
+                 f"psi {_pair(e['psi'], e['paper_psi'], '.2f', 12)} over {e['n_rows']} seed(s)"
+                 f"{_flagged(e)}")
+    for algo, e in m["table4"].items():
+        pv = e.get("paper_violations") or {}
+        vs = ", ".join(f"{k} {_pair(e['violations'][k], pv.get(k), '.1f', 0)}" for k in ("tm", "omega", "soc"))
+        L.append(f"  Table 4 {LABELS[algo]:<12} gap {_pair(e['gap'], e.get('paper_gap'), '.2%', 18)}"
+                 f"violations per cycle: {vs}; over {e['n_rows']} (cycle, seed) rows"
+                 f"{_flagged(e)}")
+    return "\n".join(L)
+
+
+def _flagged(entry: dict) -> str:
+    if not entry.get("n_flagged"):
+        return ""
+    valid = entry.get("gap_valid")
+    return (f" ({entry['n_flagged']} flagged !" + ("" if valid is None else f"; gap without them {valid:.2%}") + ")")
+
+
+def format_sec53(check: dict, ours: dict | None = None) -> str:
+    """The Sec. 5.3 text against the paper's Table 3 (``sec53_check``), and our Table 3 means if given."""
+    tm, tf, tt = check["table_mean_gap"], check["table_mean_gap_from_fuel"], check["text_gap"]
+    L = ["Sec. 5.3 text vs the paper's own Table 3:",
+         f"  text: PASAC-Lag {tt['pasac-lag']:.2%}, PASAC {tt['pasac']:.2%} above DP",
+         f"  Table 3 seed means of the printed gaps: PASAC-Lag {tm['pasac-lag']:.2%}, PASAC {tm['pasac']:.2%} "
+         f"(from mean Fuel_e / {PAPER_TABLE3['dp']['fuel_e_kg']} - 1: {tf['pasac-lag']:.2%}, {tf['pasac']:.2%})",
+         "  -> the text swaps the two averages: by its own table PASAC-Lag is further from DP on WHVC than PASAC"
+         if check["text_swaps_them"] else "  -> the text agrees with the table"]
+    if ours and "pasac-lag" in ours and "pasac" in ours:
+        lag, pasac = ours["pasac-lag"], ours["pasac"]
+        better = "PASAC-Lag" if lag["gap"] < pasac["gap"] else "PASAC"
+        L.append(f"  ours (WHVC, {lag['n_rows']} and {pasac['n_rows']} seeds): PASAC-Lag {lag['gap']:.2%} "
+                 f"(psi {lag['psi']:.2f}), PASAC {pasac['gap']:.2%} (psi {pasac['psi']:.2f}): "
+                 f"{better} has the lower mean gap")
+    return "\n".join(L)
+
+
+def show_path(path: Path) -> str:
+    """A path relative to the repository where it lies inside it."""
+    path = Path(path)
+    try:
+        return str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def _is_float(s) -> bool:
+    try:
+        float(s)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+def seeds_text(seeds) -> str:
+    return ",".join(str(s) for s in seeds)
+
+
+def _num(x) -> str:
+    """A violation count: integer as is, a mean over seeds with one decimal."""
+    return str(int(x)) if float(x).is_integer() else f"{x:.1f}"
