@@ -147,23 +147,23 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
     A malformed log (missing columns, no rows, a row cut short or holding a non-number, undecodable bytes) is a
     ValueError naming the file, and the row and column where it is bad.
     """
-    path = Path(show_path(path))
+    path, name = Path(path), show_path(path)
     try:
         with path.open(newline="") as f:
             reader = csv.DictReader(f)
             absent = [k for k in pasac_lag.LOG_FIELDS if k not in (reader.fieldnames or [])]
             if absent:
-                raise ValueError(f"training log {path}: missing columns {absent}")
+                raise ValueError(f"training log {name}: missing columns {absent}")
             rows = list(reader)
     except (UnicodeDecodeError, csv.Error) as exc:
-        raise ValueError(f"training log {path}: not a CSV text file ({type(exc).__name__})") from None
+        raise ValueError(f"training log {name}: not a CSV text file ({type(exc).__name__})") from None
     if not rows:
-        raise ValueError(f"training log {path}: no episodes")
+        raise ValueError(f"training log {name}: no episodes")
     for i, r in enumerate(rows):  # row i + 2 of the file (the header is row 1)
         bad = next((k for k in pasac_lag.LOG_FIELDS if not _is_float(r[k])), None)
         if bad is not None:
             what = "cut short" if r[bad] is None else f"{r[bad]!r} is not a number"
-            raise ValueError(f"training log {path}: row {i + 2}, column {bad!r}: {what}")
+            raise ValueError(f"training log {name}: row {i + 2}, column {bad!r}: {what}")
     return {k: np.array([float(r[k]) for r in rows]) for k in pasac_lag.LOG_FIELDS}
 
 
