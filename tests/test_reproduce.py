@@ -315,3 +315,28 @@ def test_checkpoint_of_another_track_is_skipped(shipped):
     rows, _, problems = tb.evaluate_checkpoints(found, {"tiny": shipped.dp}, ("tiny",), time_cycles=(),
                                                 track="paper")
     assert rows == [] and "belongs to the project track" in problems[0]
+
+
+def test_paper_track_evaluates_each_checkpoint_on_its_physics(shipped, tmp_path):
+    import torch
+
+    ckpt, results = tmp_path / "checkpoints" / "paper", tmp_path / "results" / "paper"
+    ckpt.mkdir(parents=True)
+    results.mkdir(parents=True)
+    state = torch.load(shipped.ckpt / "pasac-lag_seed0.pt", weights_only=True)
+    state["args"]["loss_on_regen"] = False
+    state.setdefault("meta", {})["track"] = "paper"
+    torch.save(state, ckpt / "pasac-lag_seed0.pt")
+    paper_physics = tb.hm.HEVParams(loss_on_regen=False)
+    dp.solve(dp.DPArgs(cycle="whvc", n_soc=41, te_step=25.0), paper_physics).save(results / "dp_whvc.npz")
+    report = rp.reproduce(rp.ReproduceConfig(checkpoints=ckpt, results=results, figures=None, cycles=("whvc",),
+                                             baselines=False, track="paper"))
+    assert report["checkpoints"]["problems"] == [] and [r["algo"] for r in report["rows"]] == ["pasac-lag"]
+    direct = ev.evaluate(ev.rl_policy(pasac_lag.load_policy(ckpt / "pasac-lag_seed0.pt")[0]), "whvc",
+                         dp.DPResult.load(results / "dp_whvc.npz"), params=paper_physics, time_policy=False)
+    assert report["rows"][0]["fuel_o_kg"] == pytest.approx(direct["fuel_o_kg"], rel=1e-12)
+    text = rp.format_report(report)
+    assert text.startswith("Paper track") and "Table 3 (paper track)" in text and "Table 2 (paper track)" in text
+    # the project track's DP file is on the other physics: the paper track never uses it
+    dps, source = tb.dp_references(("whvc",), shipped.results, params=paper_physics, solve_missing=False)
+    assert dps == {} and "loss_on_regen=True" in source["whvc"]
