@@ -119,6 +119,8 @@ def train_all(parallel: int = 2, exclude: tuple = (), track: str = "project", mi
         raise ValueError(f"--parallel: must be >= 1, got {parallel}")
     queue = [c for c in retrain_plan(track, missing_only, force)
              if (c[c.index("--algo") + 1], int(c[c.index("--seed") + 1])) not in exclude]
+    if not queue:
+        print("nothing to train: every checkpoint of the track exists (--retrain --force retrains them)")
     for cmd in queue:
         if "--force" in cmd:
             print(f"overwriting (tracked; `git checkout` restores it): {cmd[cmd.index('--export') + 1]}", flush=True)
