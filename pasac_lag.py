@@ -85,6 +85,7 @@ PRESETS = {
         "select_best": False,  # the last policy, no selection
         "loss_on_regen": False,  # Eq. (29) as printed
         "gamma": 0.99,  # silent: the SAC convention
+        "updates_per_transition": 0.125,  # Alg. 1: one per step; forced by compute (README, "The two tracks")
     },
 }
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)

@@ -2,7 +2,10 @@
 
 The reference is what a first implementation of Alg. 1 looks like: one scalar environment, separate nn.Sequential
 critics Q_w1, Q_w2, Q_phi with their own targets and Adam optimizers, one gradient update per env step.
-Both run in this process, one torch thread, repeated; medians are reported.
+The project loop runs twice: at the reference's schedule (one update per transition: the ratio at equal work)
+and at the shipped schedule (``Args.updates_per_transition``, whose env-step ratio counts 1/8 of the work).
+Both run in this process on the ``tiny`` cycle (the per-step cost does not depend on the cycle), one torch
+thread, repeated; medians are reported.
 
     python benchmarks/bench_train.py --json
 """
@@ -26,6 +29,8 @@ import torch.nn as nn  # noqa: E402
 
 import hev_model as hm  # noqa: E402
 import pasac_lag as pl  # noqa: E402
+
+CYCLE = "tiny"
 
 
 def mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
@@ -91,46 +96,48 @@ def reference_loop(n_steps: int, args: pl.Args) -> float:
 
 
 def project_loop(args: pl.Args) -> tuple[float, float]:
-    """One round of pasac_lag.train after a warm-up round. Returns (env steps / s, updates / s)."""
+    """pasac_lag.train; rounds after the first are timed. Returns (env steps / s, updates / s)."""
     with tempfile.TemporaryDirectory() as tmp:
         args.run_dir = str(Path(tmp) / "run")
-        t0 = time.perf_counter()
         rows = pl.train(args)["log"]
-        wall = time.perf_counter() - t0
-    first, last = rows[0], rows[-1]
-    # time only the rounds after the first (which holds the random warm-up)
+    first, last = rows[args.num_envs - 1], rows[-1]  # the end of round 1 and of the last round
     t_learn = float(last["wall_s"]) - float(first["wall_s"])
     steps = int(last["env_steps"]) - int(first["env_steps"])
-    updates = int(last["updates"]) - int(first["updates"])
-    assert t_learn > 0 and wall > 0
-    return steps / t_learn, updates / t_learn
+    return steps / t_learn, (int(last["updates"]) - int(first["updates"])) / t_learn
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", action="store_true")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--reference-steps", type=int, default=500)
-    parser.add_argument("--num-envs", type=int, default=pl.Args.num_envs)
-    parser.add_argument("--updates-per-step", type=float, default=pl.Args.updates_per_step)
+    parser.add_argument("--json", action="store_true", help="print one line of JSON")
+    parser.add_argument("--repeats", type=int, default=3, help="repeats; medians are reported (default: 3)")
+    parser.add_argument("--reference-steps", type=int, default=500, help="timed steps of the reference loop")
+    parser.add_argument("--rounds", type=int, default=4, help="rounds of num_envs episodes of the project loop")
     ns = parser.parse_args()
     torch.set_num_threads(1)
-    env_rates, upd_rates, ref_rates = [], [], []
+    base = pl.Args()
+    rates = {"equal": ([], []), "shipped": ([], [])}
+    ref_rates = []
     for rep in range(ns.repeats):
-        args = pl.Args(algo="pasac-lag", cycle="whvc", num_envs=ns.num_envs, updates_per_step=ns.updates_per_step,
-                       total_episodes=2 * ns.num_envs, learning_starts=0, progress=False, seed=rep,
-                       checkpoint_every=1000)
-        e, u = project_loop(args)
-        env_rates.append(e)
-        upd_rates.append(u)
-        ref_rates.append(reference_loop(ns.reference_steps, pl.Args(algo="pasac-lag", seed=rep)))
+        for name, upt in (("equal", 1.0), ("shipped", base.updates_per_transition)):
+            args = pl.Args(algo="pasac-lag", cycle=CYCLE, updates_per_transition=upt, learning_starts=0,
+                           total_episodes=ns.rounds * base.num_envs, progress=False, seed=rep, checkpoint_every=1000)
+            e, u = project_loop(args)
+            rates[name][0].append(e)
+            rates[name][1].append(u)
+        ref_rates.append(reference_loop(ns.reference_steps, pl.Args(algo="pasac-lag", cycle=CYCLE, seed=rep)))
+    med = statistics.median
+    ref = med(ref_rates)  # the reference makes one update per env step: its env steps/s = its updates/s
     out = {
-        "env_steps_per_s": round(statistics.median(env_rates), 1),
-        "updates_per_s": round(statistics.median(upd_rates), 1),
-        "reference_env_steps_per_s": round(statistics.median(ref_rates), 1),
-        "ratio": round(statistics.median(env_rates) / statistics.median(ref_rates), 2),
-        "update_speed_ratio": round(statistics.median(upd_rates) / statistics.median(ref_rates), 2),
-        "num_envs": ns.num_envs, "updates_per_step": ns.updates_per_step,
+        "reference_updates_per_s": round(ref, 1),
+        "equal_schedule": {"updates_per_transition": 1.0, "env_steps_per_s": round(med(rates["equal"][0]), 1),
+                           "updates_per_s": round(med(rates["equal"][1]), 1),
+                           "ratio_to_reference": round(med(rates["equal"][1]) / ref, 2)},
+        "shipped_schedule": {"updates_per_transition": base.updates_per_transition,
+                             "env_steps_per_s": round(med(rates["shipped"][0]), 1),
+                             "updates_per_s": round(med(rates["shipped"][1]), 1),
+                             "env_steps_ratio_to_reference_at_one_update_per_step":
+                                 round(med(rates["shipped"][0]) / ref, 2)},
+        "num_envs": base.num_envs, "cycle": CYCLE, "repeats": ns.repeats,
     }
     print(json.dumps(out) if ns.json else json.dumps(out, indent=2))
 
