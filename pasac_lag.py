@@ -789,6 +789,8 @@ def main(argv: list[str] | None = None) -> None:
                     "(e.g. checkpoints/X.pt; X_log.csv beside it)")
     tr.add_argument("--force", action="store_true", help="let --export overwrite an existing file")
     ns = parser.parse_args(argv)
+    if ns.allow_change and not ns.resume:
+        raise ValueError("--allow-change: only with --resume")
     given = cli.explicit(argv, Args) - {"preset"}
     chosen = {k: v for k, v in vars(cli.build(Args, ns)).items() if k in given}
     if ns.resume:  # the run's own settings, changed only where a flag says so (checked by train)
