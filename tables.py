@@ -106,6 +106,39 @@ PAPER_TEXT_MEAN_GAP = {"pasac-lag": 0.0932, "pasac": 0.1111}
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Statistics over seeds (not in the paper, which prints three seeds and their mean)
+# ----------------------------------------------------------------------------------------------------------
+
+N_BOOTSTRAP = 10_000  #: our choice: resamples of the percentile bootstrap over seeds
+BOOTSTRAP_SEED = 0  #: our choice: its fixed seed, so the same rows print the same interval
+SPREAD_KEYS = ("gap", "psi")  #: the columns whose mean row carries an interval and an IQM
+
+
+def bootstrap_ci(values, level: float = 0.95, n_resamples: int = N_BOOTSTRAP, seed: int = BOOTSTRAP_SEED
+                 ) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean over seeds: draw the n values with replacement ``n_resamples``
+    times, take the (1 - level) / 2 and (1 + level) / 2 quantiles of the resampled means (one value: [x, x])."""
+    x = np.asarray(values, dtype=float)
+    if x.ndim != 1 or x.size == 0 or not 0.0 < level < 1.0:
+        raise ValueError(f"bootstrap_ci: expected a non-empty list of values and 0 < level < 1, got {values!r}, {level}")
+    resampled = x[np.random.default_rng(seed).integers(0, x.size, (n_resamples, x.size))].mean(axis=1)
+    lo, hi = np.quantile(resampled, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    return float(lo), float(hi)
+
+
+def iqm(values) -> float:
+    """Interquartile mean: the mean of the middle half of the sorted values, an order statistic that straddles a
+    quartile weighted by its fraction inside (n = 4k: the mean of the middle 2k). rliable's IQM
+    (``scipy.stats.trim_mean(x, 0.25)``) drops whole values instead, so the two differ when 4 does not divide n."""
+    x = np.asarray(values, dtype=float)
+    if x.ndim != 1 or x.size == 0:
+        raise ValueError(f"iqm: expected a non-empty list of values, got {values!r}")
+    x, n, i = np.sort(x), x.size, np.arange(x.size)
+    weight = np.clip(np.minimum(i + 1, 0.75 * n) - np.maximum(i, 0.25 * n), 0.0, None)  # overlap of [i, i+1) with [n/4, 3n/4]
+    return float(weight @ x / (0.5 * n))
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Inputs: shipped checkpoints, their training logs, DP results, stored baseline runs
 # ----------------------------------------------------------------------------------------------------------
 
@@ -301,6 +334,8 @@ def _mean_row(rows: list[dict], paper: dict | None) -> dict:
     for k in ("soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "psi", "k_eq_kg_per_soc"):
         out[k] = float(np.mean([r[k] for r in rows]))
     out["violations"] = {k: float(np.mean([r["violations"][k] for r in rows])) for k in ("tm", "omega", "soc")}
+    out["ci95"] = {k: list(bootstrap_ci([r[k] for r in rows])) for k in SPREAD_KEYS}
+    out["iqm"] = {k: iqm([r[k] for r in rows]) for k in SPREAD_KEYS}
     flagged = [str(r["seed"]) for r in rows if r.get("flag")]
     out["flag"] = f"includes flagged seed(s) {','.join(flagged)}" if flagged else None
     return out
@@ -391,7 +426,8 @@ def sec53_check(paper_table3: dict = PAPER_TABLE3, text_gap: dict = PAPER_TEXT_M
 
 def means(t3: list[dict], t4: dict[str, list[dict]]) -> dict:
     """Per-algorithm means: Table 3 gap and psi over seeds; Table 4 gap and violations over cycles and seeds,
-    each with the paper's mean over the same cycles beside it."""
+    each with the paper's mean over the same cycles beside it; the gap's bootstrap 95 % interval and IQM over
+    seeds (Table 4: of each seed's gap averaged over its cycles)."""
     out = {"table3": {}, "table4": {}}
     for algo in ALGOS + BASELINES:
         rows3 = [r for r in t3 if r["strategy"] == algo and r["seed"] != "mean"]
@@ -401,7 +437,7 @@ def means(t3: list[dict], t4: dict[str, list[dict]]) -> dict:
                                    "psi": float(np.mean([r["psi"] for r in rows3])), "n_rows": len(rows3),
                                    "n_flagged": sum(bool(r.get("flag")) for r in rows3),
                                    "paper_gap": paper["gap"] if paper else None,
-                                   "paper_psi": paper["psi"] if paper else None}
+                                   "paper_psi": paper["psi"] if paper else None, **_spread(rows3)}
         rows4 = [r for name, table in t4.items() for r in table if r["strategy"] == algo and r["seed"] != "mean"]
         if rows4:
             names = sorted({r["cycle"] for r in rows4})
@@ -411,12 +447,20 @@ def means(t3: list[dict], t4: dict[str, list[dict]]) -> dict:
                      "gap_valid": float(np.mean(valid)) if valid else None,
                      "violations": {k: float(np.mean([r["violations"][k] for r in rows4]))
                                     for k in ("tm", "omega", "soc")}}
-            if algo in ALGOS:
+            if algo in ALGOS:  # the seeds are the independent draws: each seed's gap averaged over the cycles first
+                seeds = sorted({r["seed"] for r in rows4})
+                entry.update(_spread([{"gap": np.mean([r["gap"] for r in rows4 if r["seed"] == s])} for s in seeds]))
                 entry["paper_gap"] = float(np.mean([PAPER_TABLE4[n][algo]["gap"] for n in names]))
                 entry["paper_violations"] = {k: float(np.mean([PAPER_TABLE4[n][algo]["violations"][k]
                                                                 for n in names])) for k in ("tm", "omega", "soc")}
             out["table4"][algo] = entry
     return out
+
+
+def _spread(rows: list[dict]) -> dict:
+    """The gap's bootstrap 95 % interval and IQM over ``rows`` (one per seed) and their count."""
+    gaps = [r["gap"] for r in rows]
+    return {"gap_ci95": list(bootstrap_ci(gaps)), "gap_iqm": iqm(gaps), "n_seeds": len(gaps)}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -467,7 +511,15 @@ def format_table3(t3: list[dict], track: str = "project") -> str:
                  f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}{_pair(r['gap'], p.get('gap'), '.2%')}"
                  f"{_num(r['psi'])}{'' if p.get('psi') is None else ' (' + _num(p['psi']) + ')'}  [{vs}]"
                  f"{'  ! ' + r['flag'] if r.get('flag') else ''}")
+        L += [_spread_line(r, 18)] if "ci95" in r else []
     return "\n".join(L + _flag_note(t3))
+
+
+def _spread_line(r: dict, indent: int) -> str:
+    """Below a mean row: the bootstrap 95 % interval of the mean and the IQM over its seeds (not in the paper)."""
+    (g0, g1), (p0, p1) = r["ci95"]["gap"], r["ci95"]["psi"]
+    return (f"{'':<{indent}}over {len(r['seeds'])} seed(s): Gap 95 % CI [{g0:.2%}, {g1:.2%}], IQM {r['iqm']['gap']:.2%}; "
+            f"psi 95 % CI [{_num(p0)}, {_num(p1)}], IQM {_num(r['iqm']['psi'])} (bootstrap over seeds)")
 
 
 def _flag_note(rows: list[dict]) -> list[str]:
@@ -497,6 +549,7 @@ def format_table4(t4: dict[str, list[dict]], track: str = "project") -> str:
                      f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}"
                      f"{_pair(r['gap'], p.get('gap'), '.2%')}{cells}{'  ! ' + r['flag'] if r.get('flag') else ''}"
                      .rstrip())
+            L += [_spread_line(r, 27)] if "ci95" in r else []
     return "\n".join(L + _flag_note([r for table in t4.values() for r in table]))
 
 
@@ -506,14 +559,21 @@ def format_means(m: dict, track: str = "project") -> str:
     for algo, e in m["table3"].items():
         L.append(f"  Table 3 {LABELS[algo]:<12} gap {_pair(e['gap'], e['paper_gap'], '.2%', 18)}"
                  f"psi {_pair(e['psi'], e['paper_psi'], '.2f', 12)} over {e['n_rows']} seed(s)"
-                 f"{_flagged(e)}")
+                 f"{_flagged(e)}{_ci_text(e)}")
     for algo, e in m["table4"].items():
         pv = e.get("paper_violations") or {}
         vs = ", ".join(f"{k} {_pair(e['violations'][k], pv.get(k), '.1f', 0)}" for k in ("tm", "omega", "soc"))
         L.append(f"  Table 4 {LABELS[algo]:<12} gap {_pair(e['gap'], e.get('paper_gap'), '.2%', 18)}"
                  f"violations per cycle: {vs}; over {e['n_rows']} (cycle, seed) rows"
-                 f"{_flagged(e)}")
+                 f"{_flagged(e)}{_ci_text(e)}")
     return "\n".join(L)
+
+
+def _ci_text(entry: dict) -> str:
+    if "gap_ci95" not in entry or entry["n_seeds"] < 2:
+        return ""
+    lo, hi = entry["gap_ci95"]
+    return f"; gap 95 % CI [{lo:.2%}, {hi:.2%}], IQM {entry['gap_iqm']:.2%} over {entry['n_seeds']} seeds"
 
 
 def _flagged(entry: dict) -> str:
