@@ -1,0 +1,367 @@
+"""Sweeps: (algorithm, seed) training runs of one track and their per-cycle evaluations as Ray tasks, gathered into
+Tables 3-4 with the mean over seeds, its bootstrap 95 % interval and the interquartile mean (Sec. 5.2-5.4).
+
+    pip install -r requirements-ray.txt                          # Ray is optional
+    python sweep.py --seeds 0 1 2 3 4 5 6 7 8 9                  # 10 seeds x both algorithms, local Ray, every core
+    python sweep.py --seeds 0 1 --num-cpus 2 --cycles whvc       # two runs at a time; evaluated on WHVC only
+    python sweep.py --address auto --seeds ...                   # on a running Ray cluster (`ray start --head`)
+    python sweep.py --local --seeds ...                          # no Ray: the same tasks one after another, here
+    python sweep.py --preset paper --checkpoints sweeps/ckpt --total-episodes 64 ...   # any pasac_lag.Args flag
+
+One Ray task per run (``train_run``: ``pasac_lag.train`` on one torch thread), then one task per (policy, cycle)
+(``evaluate_run``: ``tables.evaluate_checkpoints``). A task returns bytes, never writes a shared file: the driver
+alone writes each export (``<checkpoints>/<algo>_seed<k>.pt`` and its ``_log.csv``, atomically, the log first)
+as soon as its run ends, and prints the tables. Resumable: rerun the same command and a run whose export exists
+is skipped (its settings checked against the sweep's), one whose run folder holds a finished run is exported
+without training, one whose folder holds ``state.pt`` continues from it (``pasac_lag.train(args, resume=True)``),
+and a folder killed before its first checkpoint is set aside as ``<run_dir>.unfinished-<k>``, never deleted.
+A failed run is reported and the others go on. An existing export is overwritten only with ``--force``.
+
+On a cluster the code travels as Ray's ``working_dir``; ``--runs`` must be a path the nodes can write (resuming
+an interrupted run on another node needs it shared). The DP references are loaded (or solved) on the driver.
+"""
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import importlib.util
+import io
+import itertools
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import cli
+import evaluation as ev
+import pasac_lag
+import policies
+import tables
+
+RUNS = tables.ROOT / "runs"
+PER_RUN = ("preset", "algo", "seed", "run_dir", "progress")  # set by the sweep for each run, not by a flag
+RAY_HINT = "Ray is not installed: pip install -r requirements-ray.txt, or pass --local to run the tasks here in turn"
+CLUSTER_EXCLUDES = ["runs/", "checkpoints/", "figures/", "notebooks/", ".git/"]  # not shipped to a cluster's nodes
+
+
+@dataclass
+class SweepConfig:
+    """What a sweep trains and evaluates, and where; every other training setting is a ``pasac_lag.Args`` flag."""
+
+    preset: str = "project"
+    """The track: 'project' (our defaults) or 'paper' (Alg. 1 and Eq. 29 as printed), ``pasac_lag.PRESETS``."""
+    algos: tuple = tables.ALGOS
+    """Algorithms trained."""
+    seeds: tuple = tables.SEEDS
+    """Seeds trained per algorithm (Sec. 5.2: three; ten give the bootstrap interval something to resample)."""
+    checkpoints: Path = tables.CHECKPOINTS
+    """Export folder of <algo>_seed<k>.pt and <algo>_seed<k>_log.csv (the paper track's: DIR/paper)."""
+    runs: Path = RUNS
+    """Run folders (log, state.pt): <algo>_<cycle>_seed<k> (the paper track's: DIR/paper/<algo>_seed<k>)."""
+    results: Path = tables.RESULTS
+    """Folder of the DP results dp_<cycle>.npz (the paper track's: DIR/paper); a missing one is solved in memory."""
+    cycles: tuple = tables.TABLE_CYCLES
+    """Cycles every policy is evaluated on: whvc (Table 3), the other four (Table 4)."""
+    num_cpus: int = 0
+    """CPUs of the local Ray instance = runs at a time, one torch thread each; 0 = every core."""
+    address: str = ""
+    """Ray cluster to join ('auto' or host:port); '' = start a local Ray instance."""
+    local: bool = False
+    """No Ray: run the same tasks one after another in this process."""
+    force: bool = False
+    """Retrain a run whose export exists and overwrite the export (a tracked one: `git checkout` restores it)."""
+    evaluate: bool = True
+    """Evaluate the exports on ``cycles`` and build the tables; False = train only."""
+
+
+class Job(NamedTuple):
+    """One training run: its settings (run folder included), its export and the command that trains it alone."""
+
+    args: pasac_lag.Args
+    export: Path
+    command: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.args.algo}_seed{self.args.seed}"
+
+    @property
+    def log(self) -> Path:
+        return tables.log_path(self.args.algo, self.args.seed, self.export.parent)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The plan: which runs to train, which are done
+# ----------------------------------------------------------------------------------------------------------
+
+def track_dirs(config: SweepConfig) -> tuple[Path, Path, Path]:
+    """(checkpoints, runs, results) of the config's track: the paper track's live in a ``paper`` subfolder."""
+    sub = "paper" if config.preset == "paper" else ""
+    return Path(config.checkpoints) / sub, Path(config.runs) / sub, Path(config.results) / sub
+
+
+def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job], list[Job]]:
+    """(jobs to train, jobs skipped because their export exists with the sweep's settings), seed-major.
+
+    ``overrides``: ``pasac_lag.Args`` fields on top of the preset (one torch thread unless it says otherwise).
+    Every setting is checked here, before any training: a bad one, an export that is a folder, or an existing
+    export trained with other settings (and no ``force``) is a ValueError / OSError naming it.
+    """
+    if config.preset not in pasac_lag.PRESETS:
+        raise ValueError(f"--preset: expected one of {tuple(pasac_lag.PRESETS)}, got {config.preset!r}")
+    bad = [a for a in config.algos if a not in pasac_lag.ALGOS]
+    if bad:
+        raise ValueError(f"--algos: expected some of {pasac_lag.ALGOS}, got {bad[0]!r}")
+    if set(overrides or {}) & set(PER_RUN):
+        raise ValueError(f"settings: {sorted(set(overrides) & set(PER_RUN))} are set per run by the sweep")
+    checkpoints, runs, _ = track_dirs(config)
+    todo, skipped = [], []
+    for seed in config.seeds:
+        for algo in config.algos:
+            args = pasac_lag.args_for(config.preset, **{"threads": 1, **(overrides or {})}, algo=algo, seed=seed,
+                                      progress=False)
+            folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
+            args = dataclasses.replace(args, run_dir=str(runs / folder))
+            args.validate()
+            flags = [f"{cli.flag(k)} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
+                     for k, v in sorted((overrides or {}).items())]
+            job = Job(args, tables.checkpoint_path(algo, seed, checkpoints), " ".join(
+                ["python pasac_lag.py train --preset", config.preset, "--algo", algo, "--seed", str(seed),
+                 "--run-dir", tables.show_path(args.run_dir), *flags]))
+            for path in (job.export, job.log):
+                if path.is_dir():
+                    raise IsADirectoryError(f"--checkpoints: {tables.show_path(path)} is a folder")
+            if job.export.exists() and not config.force:
+                differs = settings_differ(args, pasac_lag.load_checkpoint(job.export)["args"])
+                if differs:
+                    raise ValueError(f"{tables.show_path(job.export)} exists, trained with other settings ({differs}): "
+                                     "pass another --checkpoints, or --force to retrain it")
+                skipped.append(job)
+            else:
+                todo.append(job)
+    return todo, skipped
+
+
+def settings_differ(args: pasac_lag.Args, saved: dict) -> str | None:
+    """The first setting (besides ``pasac_lag.FREE_ON_RESUME``) where a saved run's args differ from ``args``, as
+    'name saved != ours'; fields one of them lacks (an older version's) are not compared."""
+    def norm(v):
+        return list(v) if isinstance(v, (tuple, list)) else v
+
+    ours = dataclasses.asdict(args)
+    return next((f"{k} {saved[k]!r} != {ours[k]!r}" for k in ours if k in saved and k not in
+                 pasac_lag.FREE_ON_RESUME and norm(saved[k]) != norm(ours[k])), None)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The tasks (run on a Ray worker, or here with --local)
+# ----------------------------------------------------------------------------------------------------------
+
+def train_run(job: Job) -> dict:
+    """One run to its end: read back if its folder holds a finished run with these settings, else resumed from
+    its state.pt, else trained anew. -> {"status", "policy": the selected policy's bytes, "log": its CSV text}."""
+    args, run_dir = job.args, Path(job.args.run_dir)
+    last = run_dir / "policy.pt"  # written once, when the run's last round is done
+    if last.is_file() and not settings_differ(args, pasac_lag.load_checkpoint(last)["args"]):
+        status, selected = "exported from its run folder", run_dir / ("policy_best.pt" if args.select_best else "policy.pt")
+    else:
+        resume = (run_dir / "state.pt").is_file()
+        if not resume and (run_dir / "manifest.json").exists():
+            _set_aside(run_dir)
+        selected = Path(pasac_lag.train(args, resume=resume)["selected"])
+        status = "resumed" if resume else "trained"
+    return {"status": status, "policy": selected.read_bytes(), "log": (run_dir / "log.csv").read_text()}
+
+
+def _set_aside(run_dir: Path) -> None:
+    """Rename a run folder killed before its first checkpoint (nothing to resume) to <run_dir>.unfinished-<k>."""
+    with open(run_dir / "lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise pasac_lag.CheckpointError(f"{run_dir}: another process is training in this folder") from None
+        k = next(k for k in itertools.count(1) if not Path(f"{run_dir}.unfinished-{k}").exists())
+        run_dir.rename(f"{run_dir}.unfinished-{k}")
+
+
+def evaluate_run(name: str, policy: bytes, algo: str, seed: int, cycle: str, dp_result, track: str
+                 ) -> tuple[list[dict], list[str]]:
+    """``tables.evaluate_checkpoints`` of one exported policy (its bytes) on one cycle -> (rows, problems)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = tables.checkpoint_path(algo, seed, tmp)
+        path.write_bytes(policy)
+        rows, _, problems = tables.evaluate_checkpoints({(algo, seed): path}, {cycle: dp_result}, (cycle,),
+                                                        time_cycles=(), keep_trajectories=(), track=track)
+    return rows, [p.replace(str(path), name) for p in problems]
+
+
+def run_tasks(fn: Callable, calls: list[tuple], config: SweepConfig, done: Callable[[int, object], None]) -> None:
+    """``fn(*call)`` for every call, as Ray tasks of one CPU each (``config.local``: here, in turn); ``done(i,
+    result)`` as each ends, in the driver, with the exception in place of the result of one that raised."""
+    if config.local:
+        for i, call in enumerate(calls):
+            try:
+                result = fn(*call)
+            except (ValueError, OSError) as exc:  # a user error (settings, files); anything else is a bug
+                result = exc
+            done(i, result)
+        return
+    ray = _ray(config)
+    task = ray.remote(num_cpus=1)(fn)
+    pending = {task.remote(*call): i for i, call in enumerate(calls)}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        try:
+            result = ray.get(ready[0])
+        except ray.exceptions.RayError as exc:  # the task raised (its cause), or its worker died
+            result = getattr(exc, "cause", None) or exc
+        done(pending.pop(ready[0]), result)
+
+
+def _ray(config: SweepConfig):
+    """Ray, connected: to ``config.address``, or a local instance of ``config.num_cpus`` CPUs started once."""
+    if importlib.util.find_spec("ray") is None:
+        raise ModuleNotFoundError(RAY_HINT)
+    import ray
+
+    if not ray.is_initialized():
+        code = {"working_dir": str(tables.ROOT), "excludes": CLUSTER_EXCLUDES} if config.address else \
+            {"env_vars": {"PYTHONPATH": str(tables.ROOT)}}  # local workers import the modules from here
+        ray.init(address=config.address or None, num_cpus=None if config.address else config.num_cpus or None,
+                 include_dashboard=False, runtime_env=code, log_to_driver=False)
+    return ray
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The driver: train, export, evaluate, tabulate
+# ----------------------------------------------------------------------------------------------------------
+
+def write_export(job: Job, result: dict, force: bool) -> None:
+    """The run's log, then its policy (stamped with the command that trains it alone), each written atomically;
+    an export that appeared while the run trained is kept unless ``force``."""
+    import torch
+
+    if job.export.exists() and not force:
+        raise FileExistsError(f"{tables.show_path(job.export)}: appeared while the run trained; not overwritten")
+    ckpt = torch.load(io.BytesIO(result["policy"]), map_location="cpu", weights_only=True)
+    ckpt["meta"]["command"] = job.command
+    job.export.parent.mkdir(parents=True, exist_ok=True)
+    for path, write in ((job.log, lambda p: p.write_text(result["log"])), (job.export, lambda p: torch.save(ckpt, p))):
+        tmp = path.with_name(path.name + ".tmp")
+        write(tmp)
+        os.replace(tmp, path)
+
+
+def train_all(jobs: list[Job], config: SweepConfig, say: Callable[[str], None] = print) -> dict:
+    """Train ``jobs`` (``run_tasks``) and export each as it ends -> {run name: status or 'failed: why'}."""
+    status = {}
+
+    def done(i: int, result) -> None:
+        job = jobs[i]
+        try:
+            if isinstance(result, BaseException):  # the task's error (a dead Ray worker's included)
+                raise result
+            write_export(job, result, config.force)
+            status[job.name] = result["status"]
+        except Exception as exc:  # reported; the other runs go on, and a rerun retries this one
+            status[job.name] = f"failed: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        say(f"{job.name}: {status[job.name]} ({len(status)} of {len(jobs)})")
+
+    for job in jobs:
+        if job.export.exists():
+            say(f"overwriting (tracked; `git checkout` restores it): {tables.show_path(job.export)}")
+    run_tasks(train_run, [(job,) for job in jobs], config, done)
+    return status
+
+
+def evaluate_all(jobs: list[Job], config: SweepConfig) -> dict:
+    """Every export of ``jobs`` on every cycle as tasks, gathered into Tables 3-4 and the means (the report)."""
+    _, _, results = track_dirs(config)
+    dps, dp_source = tables.dp_references(config.cycles, results, True, policies.track_params(config.preset))
+    exported = [j for j in jobs if j.export.is_file()]
+    calls = [(tables.show_path(j.export), j.export.read_bytes(), j.args.algo, j.args.seed, cycle, dps[cycle],
+              config.preset) for j in exported for cycle in config.cycles if cycle in dps]
+    rows, problems = [], []
+
+    def done(i: int, result) -> None:
+        if isinstance(result, BaseException):
+            problems.append(f"{calls[i][0]} on {calls[i][4]}: {result}")
+        else:
+            rows.extend(result[0])
+            problems.extend(result[1])
+
+    run_tasks(evaluate_run, calls, config, done)
+    extra, _ = tables.baseline_rows(dps, results, config.cycles) if config.preset == "project" else ([], [])
+    t3 = tables.table3(rows + extra, dps["whvc"]) if "whvc" in dps else []
+    t4 = tables.table4(rows + extra, dps, [c for c in tables.GENERALIZATION_CYCLES if c in dps])
+    return {"dp": dp_source, "problems": problems, "table3": t3, "table4": t4, "means": tables.means(t3, t4),
+            "rows": rows}
+
+
+def sweep(config: SweepConfig, overrides: dict | None = None, say: Callable[[str], None] = print) -> dict:
+    """Plan, train (or skip, resume, read back), export and, with ``config.evaluate``, tabulate -> the report:
+    {"runs": {name: status}, "wall_s", and the tables of ``evaluate_all``}."""
+    t0 = time.perf_counter()
+    todo, skipped = plan(config, overrides)
+    runs = {job.name: "skipped: export exists" for job in skipped}
+    runs.update(train_all(todo, config, say) if todo else {})
+    report = {"track": config.preset, "runs": runs}
+    if config.evaluate:
+        report.update(evaluate_all(skipped + todo, config))
+    report["wall_s"] = time.perf_counter() - t0
+    return report
+
+
+def format_report(report: dict) -> str:
+    """The runs' statuses, then Tables 3-4 and the means with their intervals (``tables`` layout)."""
+    counts = {}
+    for status in report["runs"].values():
+        counts[status.split(":")[0]] = counts.get(status.split(":")[0], 0) + 1
+    L = [f"Sweep ({report['track']} track): {len(report['runs'])} runs ("
+         + ", ".join(f"{n} {s}" for s, n in counts.items()) + f") in {report['wall_s']:.1f} s"]
+    L += [f"  {name}: {s}" for name, s in report["runs"].items() if s.startswith("failed")]
+    L += [f"  problem: {p}" for p in report.get("problems", [])]
+    if report.get("table3"):
+        L += ["", tables.format_table3(report["table3"], report["track"])]
+    if report.get("table4"):
+        L += ["", tables.format_table4(report["table4"], report["track"])]
+    if "means" in report:
+        L += ["", tables.format_means(report["means"], report["track"])]
+    return "\n".join(L)
+
+
+@cli.guard
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = cli.Parser(description="Train (algorithm, seed) runs and evaluate them as Ray tasks; Tables 3-4 over seeds.")
+    cli.add_fields(parser, SweepConfig, skip=("local", "force", "evaluate"))
+    parser.add_argument("--local", action="store_true", help=cli.field_docs(SweepConfig)["local"])
+    parser.add_argument("--force", action="store_true", help=cli.field_docs(SweepConfig)["force"])
+    parser.add_argument("--train-only", action="store_true", help="train and export; no evaluation, no tables")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    settings = parser.add_argument_group("training settings (pasac_lag.Args, on top of the preset)")
+    cli.add_fields(settings, pasac_lag.Args, skip=PER_RUN)
+    ns = parser.parse_args(argv)
+    config = cli.build(SweepConfig, ns, evaluate=not ns.train_only)
+    if not config.local and importlib.util.find_spec("ray") is None:
+        cli.fail(RAY_HINT)
+    if config.num_cpus < 0:
+        parser.error(f"--num-cpus: must be >= 0, got {config.num_cpus}")
+    bad = [c for c in config.cycles if c not in tables.TABLE_CYCLES]
+    if bad:
+        parser.error(f"--cycles: {bad[0]!r} is not one of {tables.TABLE_CYCLES}")
+    given = cli.explicit(argv, pasac_lag.Args) - set(PER_RUN)
+    overrides = {k: v for k, v in vars(cli.build(pasac_lag.Args, ns)).items() if k in given}
+    report = sweep(config, overrides, say=lambda line: print(line, file=sys.stderr, flush=True))
+    print(json.dumps(ev.jsonable(report), indent=1) if ns.json else format_report(report))
+    failed = [name for name, s in report["runs"].items() if s.startswith("failed")]
+    if failed:
+        cli.fail(f"{len(failed)} run(s) failed: {', '.join(failed)} (see above); rerun to retry them")
+
+
+if __name__ == "__main__":
+    main()

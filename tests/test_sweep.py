@@ -1,0 +1,123 @@
+"""sweep.py: a local Ray of two workers on the tiny cycle (skipped without Ray), and the resumability of the
+sequential path: finished runs skipped, interrupted ones resumed exactly, nothing overwritten unasked."""
+import dataclasses
+import json
+import shutil
+
+import pytest
+import torch
+
+import pasac_lag
+import sweep
+import tables as tb
+
+TINY = dict(cycle="tiny", total_episodes=16, num_envs=8, learning_starts=200, batch_size=64, checkpoint_every=1)
+
+
+def config(tmp_path, **kw):
+    return sweep.SweepConfig(**{"seeds": (0, 1), "checkpoints": tmp_path / "ckpt", "runs": tmp_path / "runs",
+                                "cycles": ("whvc",), "local": True, **kw})
+
+
+def actor(path):
+    return torch.load(path, weights_only=True)["actor"]
+
+
+def same_weights(a, b) -> bool:
+    a, b = actor(a), actor(b)
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_ray_sweep_of_two_workers_on_the_tiny_cycle(tmp_path):
+    ray = pytest.importorskip("ray", reason="Ray is not installed: pip install -r requirements-ray.txt")
+    try:
+        report = sweep.sweep(config(tmp_path, local=False, num_cpus=2), TINY, say=lambda line: None)
+        assert ray.cluster_resources()["CPU"] == 2
+    finally:
+        ray.shutdown()
+    assert report["runs"] == {f"{a}_seed{s}": "trained" for s in (0, 1) for a in tb.ALGOS}
+    assert [(r["strategy"], r["seed"]) for r in report["table3"]][:4] == [("dp", None), ("pasac-lag", 0),
+                                                                         ("pasac-lag", 1), ("pasac-lag", "mean")]
+    assert {(r["algo"], r["seed"], r["cycle"]) for r in report["rows"]} == {(a, s, "whvc") for a in tb.ALGOS
+                                                                          for s in (0, 1)}
+    assert report["means"]["table3"]["pasac"]["n_seeds"] == 2 and report["problems"] == []
+    # a Ray task trains exactly what the same job trains here, in this process
+    job = next(j for j in sweep.plan(config(tmp_path / "here"), TINY)[0] if j.name == "pasac_seed1")
+    sweep.write_export(job, sweep.train_run(job), force=False)
+    assert same_weights(job.export, tmp_path / "ckpt" / "pasac_seed1.pt")
+    text = sweep.format_report(report)
+    assert "4 runs (4 trained)" in text and "over 2 seed(s): Gap 95 % CI" in text
+
+
+def test_finished_runs_are_skipped_and_exports_carry_log_and_command(tmp_path):
+    cfg = config(tmp_path, evaluate=False, algos=("pasac",))
+    first = sweep.sweep(cfg, TINY, say=lambda line: None)
+    assert first["runs"] == {"pasac_seed0": "trained", "pasac_seed1": "trained"}
+    export = tmp_path / "ckpt" / "pasac_seed1.pt"
+    meta = pasac_lag.load_checkpoint(export)["meta"]
+    assert meta["command"].startswith("python pasac_lag.py train --preset project --algo pasac --seed 1 --run-dir")
+    assert "--total-episodes 16" in meta["command"]
+    assert len(tb.read_log(tb.log_path("pasac", 1, tmp_path / "ckpt"))["episode"]) == 16
+    before = export.read_bytes()
+    again = sweep.sweep(cfg, TINY, say=lambda line: None)
+    assert set(again["runs"].values()) == {"skipped: export exists"} and export.read_bytes() == before
+    # an export lost, its run folder kept: exported again from the folder, no training
+    export.unlink()
+    third = sweep.sweep(cfg, TINY, say=lambda line: None)
+    assert third["runs"]["pasac_seed1"] == "exported from its run folder" and same_weights(
+        export, tmp_path / "runs" / "pasac_tiny_seed1" / "policy_best.pt")
+    # the same exports asked for with other settings: refused before any training, not mixed in
+    with pytest.raises(ValueError, match=r"pasac_seed0.pt exists, trained with other settings \(gamma 0.5 != 0.9\)"):
+        sweep.plan(cfg, {**TINY, "gamma": 0.9})
+
+
+def test_an_interrupted_run_is_resumed_exactly(tmp_path):
+    cfg = config(tmp_path, evaluate=False, algos=("pasac-lag",), seeds=(0,))
+    (job,), _ = sweep.plan(cfg, TINY)
+    pasac_lag.train(job.args, max_rounds=1)  # interrupted after its first round, state.pt written
+    assert sweep.sweep(cfg, TINY, say=lambda line: None)["runs"] == {"pasac-lag_seed0": "resumed"}
+    whole = config(tmp_path / "whole", evaluate=False, algos=("pasac-lag",), seeds=(0,))
+    sweep.sweep(whole, TINY, say=lambda line: None)
+    assert same_weights(job.export, tmp_path / "whole" / "ckpt" / "pasac-lag_seed0.pt")
+
+
+def test_a_run_killed_before_its_first_checkpoint_is_set_aside_not_deleted(tmp_path):
+    cfg = config(tmp_path, evaluate=False, algos=("pasac",), seeds=(0,))
+    (job,), _ = sweep.plan(cfg, TINY)
+    run_dir = tmp_path / "runs" / "pasac_tiny_seed0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "manifest.json").write_text(json.dumps({"args": dataclasses.asdict(job.args), "changes": []}))
+    (run_dir / "log.csv").write_text("partial")
+    assert sweep.sweep(cfg, TINY, say=lambda line: None)["runs"] == {"pasac_seed0": "trained"}
+    assert (tmp_path / "runs" / "pasac_tiny_seed0.unfinished-1" / "log.csv").read_text() == "partial"
+    assert job.export.is_file()
+
+
+def test_force_and_a_failed_run_that_does_not_stop_the_others(tmp_path):
+    cfg = config(tmp_path, evaluate=False, algos=("pasac",))
+    sweep.sweep(cfg, TINY, say=lambda line: None)
+    shutil.rmtree(tmp_path / "runs" / "pasac_tiny_seed1")
+    kept = (tmp_path / "ckpt" / "pasac_seed0.pt").read_bytes()
+    # seed 0's folder holds a finished 16-episode run: 24 episodes resume it, which pasac_lag refuses (a changed
+    # setting); seed 1, its folder gone, trains anew and --force overwrites its export
+    report = sweep.sweep(dataclasses.replace(cfg, force=True), {**TINY, "total_episodes": 24},
+                         say=lambda line: None)
+    assert report["runs"]["pasac_seed0"].startswith("failed: CheckpointError") and "total_episodes" in \
+        report["runs"]["pasac_seed0"]
+    assert (tmp_path / "ckpt" / "pasac_seed0.pt").read_bytes() == kept
+    assert report["runs"]["pasac_seed1"] == "trained"
+    assert len(tb.read_log(tb.log_path("pasac", 1, tmp_path / "ckpt"))["episode"]) == 24
+
+
+def test_bad_settings_are_refused_before_training(tmp_path, capsys):
+    with pytest.raises(ValueError, match="--algos"):
+        sweep.plan(config(tmp_path, algos=("sac",)))
+    with pytest.raises(ValueError, match="total_episodes"):
+        sweep.plan(config(tmp_path), {"total_episodes": 0})
+    with pytest.raises(ValueError, match="set per run"):
+        sweep.plan(config(tmp_path), {"seed": 3})
+    with pytest.raises(SystemExit) as exc:
+        sweep.main(["--local", "--cycles", "tiny", "--checkpoints", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1 and "--cycles" in err
+    assert not (tmp_path / "runs").exists()
