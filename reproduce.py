@@ -10,9 +10,11 @@ physics, the README's training choices) and the paper track (``checkpoints/paper
 Eq. 29 as printed and Algorithm 1 as printed: ``pasac_lag.py train --preset paper``). Every checkpoint is
 evaluated on the physics its own args say (``policies.load``); every table names its track.
 
-Retraining runs ``--parallel`` training processes at a time, each resumable: rerunning the command after an
-interruption continues the unfinished runs from their last checkpoint in ``runs/`` and re-exports the finished
-ones. The checkpoints are tracked files: ``--retrain`` names every one it would overwrite and needs ``--force``.
+Retraining is a sweep (``sweep.py``, training only): on a local Ray, ``--parallel`` runs at a time, when Ray is
+installed, else one after another in this process. Resumable: rerunning the command after an interruption
+continues the unfinished runs from their last checkpoint in ``runs/`` and exports the finished ones (a finished
+run folder is exported again, not retrained: move it away to train anew). The checkpoints are tracked files:
+``--retrain`` names every one it would overwrite and needs ``--force``.
 It never re-solves DP (``python dp.py --paper-cycles results`` does; a missing DP result is solved in memory).
 
 This module is the command line and the orchestration only: ``tables.py`` gathers the rows and builds Tables
@@ -20,9 +22,9 @@ This module is the command line and the orchestration only: ``tables.py`` gather
 """
 from __future__ import annotations
 
+import dataclasses
+import importlib.util
 import json
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +33,7 @@ import cli
 import dp
 import evaluation as ev
 import policies
+import sweep
 from figures import plot_fig6, selected_episodes, trailing_mean, write_figures  # noqa: F401 (notebooks use rp.*)
 from tables import (ALGOS, CHECKPOINTS, GENERALIZATION_CYCLES, LABELS, RESULTS, ROOT, SEEDS,  # noqa: F401
                     TABLE_CYCLES, baseline_rows, checkpoint_path, dp_references, evaluate_checkpoints,
@@ -80,66 +83,50 @@ class ReproduceConfig:
 # Retraining
 # ----------------------------------------------------------------------------------------------------------
 
-def train_command(algo: str, seed: int, cycle: str = "whvc", track: str = "project", force: bool = False,
-                  checkpoints: Path = CHECKPOINTS, runs: Path = RUNS) -> list[str]:
-    """The exact command that produces the track's checkpoint of (algo, seed), resuming its run if one exists."""
-    if track == "paper":
-        run_dir, export = runs / "paper" / f"{algo}_seed{seed}", checkpoints / "paper" / f"{algo}_seed{seed}.pt"
-        cmd = ["--preset", "paper", "--algo", algo, "--seed", str(seed)]
-    else:
-        run_dir, export = runs / f"{algo}_{cycle}_seed{seed}", checkpoints / f"{algo}_seed{seed}.pt"
-        cmd = ["--algo", algo, "--cycle", cycle, "--seed", str(seed)]
-    cmd = [sys.executable, "pasac_lag.py", "train", *cmd, "--run-dir", show_path(run_dir), "--export", show_path(export)]
-    return cmd + ["--resume"] * (run_dir / "state.pt").exists() + ["--force"] * force
-
-
 def retrain_plan(track: str = "project", missing_only: bool = False, force: bool = False,
-                 checkpoints: Path = CHECKPOINTS, runs: Path = RUNS) -> list[list[str]]:
-    """The training commands of ``--retrain`` (every run) or ``--retrain-missing`` (runs without a checkpoint).
+                 checkpoints: Path = CHECKPOINTS, runs: Path = RUNS, parallel: int = 2) -> list[sweep.Job]:
+    """The runs of ``--retrain`` (every run of the track) or ``--retrain-missing`` (runs without a checkpoint).
 
     Overwriting an existing (tracked) checkpoint needs ``force``; without it a ValueError names the files.
     """
-    folder = checkpoints / "paper" if track == "paper" else checkpoints
-    runs_todo = [(a, s) for s in SEEDS for a in ALGOS]
-    existing = [(a, s) for a, s in runs_todo if checkpoint_path(a, s, folder).exists()]
-    if missing_only:
-        runs_todo = [r for r in runs_todo if r not in existing]
-    elif existing and not force:
-        names = ", ".join(show_path(checkpoint_path(a, s, folder)) for a, s in existing)
+    config = retrain_config(track, force, checkpoints, runs, parallel)
+    todo, _ = sweep.plan(dataclasses.replace(config, force=not missing_only))  # missing only: the sweep skips the rest
+    existing = [j for j in todo if j.export.exists()]
+    if existing and not (force or missing_only):
+        names = ", ".join(show_path(j.export) for j in existing)
         raise ValueError(f"--retrain would overwrite {len(existing)} tracked checkpoint(s) and their logs ({names}): "
                          "add --force to retrain them, or use --retrain-missing")
-    return [train_command(a, s, track=track, force=(a, s) in existing, checkpoints=checkpoints, runs=runs)
-            for a, s in runs_todo]
+    return todo
 
 
-def train_all(parallel: int = 2, exclude: tuple = (), track: str = "project", missing_only: bool = True,
-              force: bool = False) -> None:
-    """Run ``retrain_plan`` (minus ``exclude`` (algo, seed) pairs), ``parallel`` processes at a time."""
+def retrain_config(track: str, force: bool, checkpoints: Path = CHECKPOINTS, runs: Path = RUNS,
+                   parallel: int = 2) -> sweep.SweepConfig:
+    """The sweep of a track's 3 seeds x 2 algorithms, training only: on Ray (``parallel`` runs at a time) when it
+    is installed, else one after another in this process."""
     if parallel < 1:
         raise ValueError(f"--parallel: must be >= 1, got {parallel}")
-    queue = [c for c in retrain_plan(track, missing_only, force)
-             if (c[c.index("--algo") + 1], int(c[c.index("--seed") + 1])) not in exclude]
-    if not queue:
+    return sweep.SweepConfig(preset=track, seeds=SEEDS, algos=ALGOS, checkpoints=checkpoints, runs=runs,
+                             num_cpus=parallel, local=importlib.util.find_spec("ray") is None, force=force,
+                             evaluate=False)
+
+
+def train_all(parallel: int = 2, track: str = "project", missing_only: bool = True, force: bool = False,
+              checkpoints: Path = CHECKPOINTS, runs: Path = RUNS) -> dict:
+    """Train ``retrain_plan`` with ``sweep.train_all``: resumable, each export written as its run ends.
+    -> {run name: status}; a failed run is a SystemExit naming it once the others are done."""
+    config = retrain_config(track, force, checkpoints, runs, parallel)
+    jobs = retrain_plan(track, missing_only, force, checkpoints, runs, parallel)
+    if not jobs:
         print("nothing to train: every checkpoint of the track exists (--retrain --force retrains them)")
-    for cmd in queue:
-        if "--force" in cmd:
-            print(f"overwriting (tracked; `git checkout` restores it): {cmd[cmd.index('--export') + 1]}", flush=True)
-    running: list[tuple[subprocess.Popen, str]] = []
-    RUNS.mkdir(exist_ok=True)
-    while queue or running:
-        while queue and len(running) < parallel:
-            cmd = queue.pop(0)
-            name = Path(cmd[cmd.index("--export") + 1]).stem
-            log = open(RUNS / f"{name}{'_paper' * (track == 'paper')}.out", "a")
-            print("started:", " ".join(cmd[1:]), flush=True)
-            running.append((subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=log), name))
-        time.sleep(5)
-        for proc, name in list(running):
-            if proc.poll() is not None:
-                running.remove((proc, name))
-                print(f"finished: {name} (exit {proc.returncode})", flush=True)
-                if proc.returncode != 0:
-                    raise SystemExit(f"training {name} failed; see runs/ for its log")
+        return {}
+    if config.local:
+        print(f"Ray is not installed: training {len(jobs)} run(s) one after another here "
+              "(pip install -r requirements-ray.txt for --parallel runs at a time)", flush=True)
+    status = sweep.train_all(jobs, config, say=lambda line: print(line, flush=True))
+    failed = [f"{name} ({s})" for name, s in status.items() if s.startswith("failed")]
+    if failed:
+        raise SystemExit(f"training failed: {'; '.join(failed)}; the finished runs are kept; rerun to retry")
+    return status
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -257,7 +244,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="the track: 'paper' (Eq. 29 and Algorithm 1 as printed) or 'project'; --retrain "
                              "defaults to project, the tables to both")
     parser.add_argument("--force", action="store_true", help="let --retrain overwrite the shipped checkpoints")
-    parser.add_argument("--parallel", type=int, default=2, help="training processes at a time (>= 1, with --retrain)")
+    parser.add_argument("--parallel", type=int, default=2, help="with --retrain: runs at a time on a local Ray (>= 1; "
+                        "without Ray the runs train one after another)")
     parser.add_argument("--json", action="store_true", help="print the tables of both tracks as JSON")
     parser.add_argument("--figures", type=Path, default=FIGURES, metavar="DIR", help="where Figs. 6-9 go")
     parser.add_argument("--no-figures", action="store_true", help="do not write figures")
@@ -274,7 +262,8 @@ def main(argv: list[str] | None = None) -> None:
     if ns.retrain or ns.retrain_missing:
         if ns.retrain and ns.retrain_missing:
             parser.error("--retrain and --retrain-missing: choose one")
-        train_all(ns.parallel, track=ns.preset or "project", missing_only=ns.retrain_missing, force=ns.force)
+        train_all(ns.parallel, track=ns.preset or "project", missing_only=ns.retrain_missing, force=ns.force,
+                  checkpoints=ns.checkpoints, runs=RUNS)
         return
     for flag, path in (("--checkpoints", ns.checkpoints), ("--results", ns.results)):
         if path.exists() and not path.is_dir():

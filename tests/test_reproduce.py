@@ -1,6 +1,7 @@
 """Tests of reproduce.py: the paper's numbers as typed in, the Sec. 5.3 check, the table builders on a tiny
 trained checkpoint and a coarse DP in tmp_path (never the shipped checkpoints), missing and corrupt inputs."""
 import csv
+import dataclasses
 import json
 import shutil
 from types import SimpleNamespace
@@ -243,21 +244,43 @@ def test_selected_episode_is_the_end_of_the_shipped_round():
 # ---------------------------------------------------------------------------------------------------------
 
 def test_retrain_retrains_everything_only_with_force_and_missing_only_otherwise(tmp_path):
-    ckpt = tmp_path / "checkpoints"
+    import torch
+
+    ckpt, runs = tmp_path / "checkpoints", tmp_path / "runs"
     (ckpt / "paper").mkdir(parents=True)
-    (ckpt / "pasac_seed1.pt").write_bytes(b"shipped")
+    torch.save({"args": dataclasses.asdict(pasac_lag.args_for("project", algo="pasac", seed=1)), "actor": {}},
+               ckpt / "pasac_seed1.pt")  # a shipped checkpoint of the project's settings
     with pytest.raises(ValueError, match=r"overwrite 1 tracked checkpoint.*pasac_seed1.pt.*--force"):
-        rp.retrain_plan("project", checkpoints=ckpt, runs=tmp_path / "runs")
-    every = rp.retrain_plan("project", force=True, checkpoints=ckpt, runs=tmp_path / "runs")
-    assert len(every) == 6 and [c for c in every if "--force" in c] == [c for c in every if "pasac_seed1.pt" in
-                                                                         " ".join(c)]
-    missing = rp.retrain_plan("project", missing_only=True, checkpoints=ckpt, runs=tmp_path / "runs")
-    assert len(missing) == 5 and not any("pasac_seed1.pt" in " ".join(c) for c in missing)
-    paper = rp.retrain_plan("paper", checkpoints=ckpt, runs=tmp_path / "runs")
-    cmd = " ".join(paper[0][1:])
-    assert "train --preset paper --algo pasac-lag --seed 0" in cmd and "paper/pasac-lag_seed0.pt" in cmd
+        rp.retrain_plan("project", checkpoints=ckpt, runs=runs)
+    every = rp.retrain_plan("project", force=True, checkpoints=ckpt, runs=runs)
+    assert sorted(j.name for j in every) == sorted(f"{a}_seed{s}" for a in tb.ALGOS for s in tb.SEEDS)
+    assert [j.export.exists() for j in every].count(True) == 1
+    missing = rp.retrain_plan("project", missing_only=True, checkpoints=ckpt, runs=runs)
+    assert len(missing) == 5 and "pasac_seed1" not in [j.name for j in missing]
+    job = rp.retrain_plan("paper", checkpoints=ckpt, runs=runs)[0]
+    assert job.command.startswith("python pasac_lag.py train --preset paper --algo pasac-lag --seed 0")
+    assert job.export == ckpt / "paper" / "pasac-lag_seed0.pt" and job.args.run_dir == str(runs / "paper" /
+                                                                                          "pasac-lag_seed0")
+    assert job.args.total_episodes == 3000 and job.args.threads == 1 and not job.args.progress
+    assert rp.retrain_plan("project", checkpoints=ckpt, runs=runs, force=True)[0].args.run_dir == str(
+        runs / "pasac-lag_whvc_seed0")
     with pytest.raises(ValueError, match="--parallel"):
         rp.train_all(0)
+
+
+def test_retrain_missing_trains_through_the_sweep_and_is_resumable(tmp_path, monkeypatch, capsys):
+    """--retrain-missing on a folder missing one checkpoint trains exactly that run (sequentially, as without
+    Ray; tiny settings patched into the plan), and a second call finds nothing to train."""
+    ckpt, plan, config = tmp_path / "checkpoints", rp.sweep.plan, rp.retrain_config
+    monkeypatch.setattr(rp, "retrain_config", lambda *a, **k: dataclasses.replace(config(*a, **k), local=True))
+    monkeypatch.setattr(rp.sweep, "plan", lambda c, overrides=None: plan(
+        dataclasses.replace(c, seeds=(0,), algos=("pasac",)),
+        dict(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100, batch_size=64)))
+    status = rp.train_all(track="project", missing_only=True, checkpoints=ckpt, runs=tmp_path / "runs")
+    assert status == {"pasac_seed0": "trained"} and (ckpt / "pasac_seed0.pt").is_file()
+    assert rp.train_all(track="project", missing_only=True, checkpoints=ckpt, runs=tmp_path / "runs") == {}
+    out = capsys.readouterr().out
+    assert "Ray is not installed: training 1 run(s) one after another" in out and "nothing to train" in out
 
 
 def cli_error(argv, capsys) -> str:
