@@ -16,6 +16,7 @@ is skipped (its settings checked against the sweep's), one whose run folder hold
 without training, one whose folder holds ``state.pt`` continues from it (``pasac_lag.train(args, resume=True)``),
 and a folder killed before its first checkpoint is set aside as ``<run_dir>.unfinished-<k>``, never deleted.
 A failed run is reported and the others go on. An existing export is overwritten only with ``--force``.
+Table 2 is not printed: a policy timed beside busy workers does not measure Table 2's execution time.
 
 On a cluster the code travels as Ray's ``working_dir``; ``--runs`` must be a path the nodes can write (resuming
 an interrupted run on another node needs it shared). The DP references are loaded (or solved) on the driver.
