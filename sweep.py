@@ -100,9 +100,9 @@ class Job(NamedTuple):
 # ----------------------------------------------------------------------------------------------------------
 
 def track_dirs(config: SweepConfig) -> tuple[Path, Path, Path]:
-    """(checkpoints, runs, results) of the config's track: the paper track's live in a ``paper`` subfolder."""
+    """(checkpoints, runs, results) of the config's track, absolute: the paper track's in a ``paper`` subfolder."""
     sub = "paper" if config.preset == "paper" else ""
-    return Path(config.checkpoints) / sub, Path(config.runs) / sub, Path(config.results) / sub
+    return tuple(Path(d).resolve() / sub for d in (config.checkpoints, config.runs, config.results))
 
 
 def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job], list[Job]]:
@@ -121,8 +121,8 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
         raise ValueError(f"settings: {sorted(set(overrides) & set(PER_RUN))} are set per run by the sweep")
     checkpoints, runs, _ = track_dirs(config)
     todo, skipped = [], []
-    for seed in config.seeds:
-        for algo in config.algos:
+    for seed in dict.fromkeys(config.seeds):  # a seed or algorithm named twice is one run
+        for algo in dict.fromkeys(config.algos):
             args = pasac_lag.args_for(config.preset, **{"threads": 1, **(overrides or {})}, algo=algo, seed=seed,
                                       progress=False)
             folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
@@ -232,7 +232,7 @@ def _ray(config: SweepConfig):
     if not ray.is_initialized():
         code = {"working_dir": str(tables.ROOT), "excludes": CLUSTER_EXCLUDES} if config.address else \
             {"env_vars": {"PYTHONPATH": str(tables.ROOT)}}  # local workers import the modules from here
-        ray.init(address=config.address or None, num_cpus=None if config.address else config.num_cpus or None,
+        ray.init(address=config.address or "local", num_cpus=None if config.address else config.num_cpus or None,
                  include_dashboard=False, runtime_env=code, log_to_driver=False)
     return ray
 

@@ -109,6 +109,14 @@ def test_force_and_a_failed_run_that_does_not_stop_the_others(tmp_path):
     assert len(tb.read_log(tb.log_path("pasac", 1, tmp_path / "ckpt"))["episode"]) == 24
 
 
+def test_without_ray_the_cli_says_how_to_install_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sweep.importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(SystemExit) as exc:
+        sweep.main(["--checkpoints", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.count("\n") == 1 and "pip install -r requirements-ray.txt" in err
+
+
 def test_bad_settings_are_refused_before_training(tmp_path, capsys):
     with pytest.raises(ValueError, match="--algos"):
         sweep.plan(config(tmp_path, algos=("sac",)))
