@@ -574,9 +574,15 @@ def _open_run(args: Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
     return run
 
 
+def changed_settings(new: dict, saved: dict) -> dict:
+    """{name: [saved, new]} for every setting both dicts hold that differs (tuples and lists compare equal)."""
+    norm = lambda v: list(v) if isinstance(v, (tuple, list)) else v  # noqa: E731
+    return {k: [saved[k], v] for k, v in new.items() if k in saved and norm(saved[k]) != norm(v)}
+
+
 def _check_resume(new: dict, saved: dict, allow: tuple[str, ...], run_dir: Path) -> dict:
     """The settings a resume changes, {name: [old, new]}; refuses any not in ``allow`` or FREE_ON_RESUME."""
-    changed = {k: [saved.get(k), v] for k, v in new.items() if _norm(saved.get(k)) != _norm(v)}
+    changed = changed_settings(new, saved)
     fixed = [k for k in changed if k in SHAPE_FIELDS]
     asked = [k for k in changed if k not in FREE_ON_RESUME and k not in allow]
     if fixed or asked:
@@ -585,10 +591,6 @@ def _check_resume(new: dict, saved: dict, allow: tuple[str, ...], run_dir: Path)
         raise CheckpointError(f"{run_dir}: --resume would change {k} from {changed[k][0]!r} to {changed[k][1]!r} "
                               f"({hint})")
     return {k: v for k, v in changed.items() if k not in FREE_ON_RESUME}
-
-
-def _norm(value):
-    return list(value) if isinstance(value, tuple) else value
 
 
 def _read_json(path: Path) -> dict:
@@ -605,7 +607,7 @@ def _write_json(path: Path, obj: dict) -> None:
 
 
 @contextlib.contextmanager
-def _claimed(run_dir: Path):
+def claimed(run_dir: Path):
     """Hold ``run_dir/lock`` for the whole run: a second process training into the same folder is refused."""
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "lock", "w") as f:
@@ -649,7 +651,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
     """
     args.validate()
     torch.set_num_threads(args.threads)
-    with _claimed(args.resolved_run_dir()):
+    with claimed(args.resolved_run_dir()):
         run = _open_run(args, resume, allow_changes)
         env, agent, buffer, dt = run.env, run.agent, run.buffer, run.env.dt
         p_ref = hm.reference_penalty(run.params)
@@ -742,6 +744,18 @@ def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> None:
                                                  args.select_best else "last round", **meta}}, Path(path))
 
 
+def export_selected(ckpt: dict, log_text: str, export: Path, command: str) -> None:
+    """Ship a policy checkpoint: ``export`` (stamped with the ``command`` that trains it) and its training log
+    ``<export stem>_log.csv`` beside it, the log first, each written atomically."""
+    ckpt["meta"]["command"] = command
+    export.parent.mkdir(parents=True, exist_ok=True)
+    log_copy = export.with_name(export.stem + "_log.csv")
+    tmp = log_copy.with_suffix(".csv.tmp")
+    tmp.write_text(log_text)
+    os.replace(tmp, log_copy)
+    _save_atomic(ckpt, export)
+
+
 def load_policy(path: str | Path):
     """Load a policy checkpoint -> (policy, meta); ``policy(obs (N, 6)) -> action (N, 7)`` is deterministic.
 
@@ -809,14 +823,8 @@ def main(argv: list[str] | None = None) -> None:
     args.validate()
     result = train(args, resume=ns.resume, allow_changes=tuple(ns.allow_change))
     if export is not None:
-        ckpt = load_checkpoint(result["selected"])
-        ckpt["meta"]["command"] = "python pasac_lag.py " + " ".join(argv)
-        export.parent.mkdir(parents=True, exist_ok=True)
-        _save_atomic(ckpt, export)
-        log_copy = export.with_name(export.stem + "_log.csv")  # the training log travels with the policy
-        tmp = log_copy.with_suffix(".csv.tmp")
-        tmp.write_text((args.resolved_run_dir() / "log.csv").read_text())
-        os.replace(tmp, log_copy)
+        export_selected(load_checkpoint(result["selected"]), (args.resolved_run_dir() / "log.csv").read_text(),
+                        export, "python pasac_lag.py " + " ".join(argv))
     print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
 
 

@@ -24,7 +24,6 @@ an interrupted run on another node needs it shared). The DP references are loade
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import importlib.util
 import io
 import itertools
@@ -150,12 +149,9 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
 def settings_differ(args: pasac_lag.Args, saved: dict) -> str | None:
     """The first setting (besides ``pasac_lag.FREE_ON_RESUME``) where a saved run's args differ from ``args``, as
     'name saved != ours'; fields one of them lacks (an older version's) are not compared."""
-    def norm(v):
-        return list(v) if isinstance(v, (tuple, list)) else v
-
-    ours = dataclasses.asdict(args)
-    return next((f"{k} {saved[k]!r} != {ours[k]!r}" for k in ours if k in saved and k not in
-                 pasac_lag.FREE_ON_RESUME and norm(saved[k]) != norm(ours[k])), None)
+    changed = pasac_lag.changed_settings(dataclasses.asdict(args), saved)
+    return next((f"{k} {old!r} != {new!r}" for k, (old, new) in changed.items() if k not in pasac_lag.FREE_ON_RESUME),
+                None)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -180,11 +176,7 @@ def train_run(job: Job) -> dict:
 
 def _set_aside(run_dir: Path) -> None:
     """Rename a run folder killed before its first checkpoint (nothing to resume) to <run_dir>.unfinished-<k>."""
-    with open(run_dir / "lock", "w") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise pasac_lag.CheckpointError(f"{run_dir}: another process is training in this folder") from None
+    with pasac_lag.claimed(run_dir):
         k = next(k for k in itertools.count(1) if not Path(f"{run_dir}.unfinished-{k}").exists())
         run_dir.rename(f"{run_dir}.unfinished-{k}")
 
@@ -249,12 +241,7 @@ def write_export(job: Job, result: dict, force: bool) -> None:
     if job.export.exists() and not force:
         raise FileExistsError(f"{tables.show_path(job.export)}: appeared while the run trained; not overwritten")
     ckpt = torch.load(io.BytesIO(result["policy"]), map_location="cpu", weights_only=True)
-    ckpt["meta"]["command"] = job.command
-    job.export.parent.mkdir(parents=True, exist_ok=True)
-    for path, write in ((job.log, lambda p: p.write_text(result["log"])), (job.export, lambda p: torch.save(ckpt, p))):
-        tmp = path.with_name(path.name + ".tmp")
-        write(tmp)
-        os.replace(tmp, path)
+    pasac_lag.export_selected(ckpt, result["log"], job.export, job.command)
 
 
 def train_all(jobs: list[Job], config: SweepConfig, say: Callable[[str], None] = print) -> dict:

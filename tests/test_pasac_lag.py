@@ -252,7 +252,7 @@ def test_resume_rebuilds_a_cut_log_from_the_checkpoint(tmp_path):
 
 def test_one_run_at_a_time_in_a_run_dir(tmp_path):
     args = tiny_args(tmp_path, total_episodes=8)
-    with pl._claimed(args.resolved_run_dir()):
+    with pl.claimed(args.resolved_run_dir()):
         with pytest.raises(pl.CheckpointError, match="another process"):
             pl.train(args)
     pl.train(args)  # the lock is released with the first holder
