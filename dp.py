@@ -4,7 +4,7 @@ Paper map
 ---------
 Sec. 5.1      DP benchmark: SOC grid of 400 points on [0.4, 0.8], inputs T_e (5 Nm grid), shift zeta, clutch rho
 Eq. (32)      objective: total fuel sum_k m_f dot * dt                  -> stage cost ``StageTables.fuel``
-Eq. (33)      constraints on omega, T_e, T_m (incl. battery power), SOC -> ``StageTables.feasible`` + SOC checks
+Eq. (33)      constraints on omega, T_e, T_m (incl. battery power), SOC -> ``StageTables.feasible`` + ``_values``
 Eq. (31)      SOC dynamics                                              -> ``hev_model.battery`` on the SOC grid
 Table 2       DP run time 592,077 ms (MATLAB DPM toolbox of Sundstrom et al.) -> ``DPResult.solve_s``
 Table 3/4     DP fuel 0.6678 (WHVC, SOC 0.6 -> 0.5858), 1.2408, 1.9460, 1.7387, 4.9813 kg -> ``PAPER_FUEL_KG``
@@ -30,39 +30,41 @@ with +inf for every (rho, T_e) that the environment would count as a violation (
 battery over-power, I(SOC) of SOC') or that exceeds T_e,max. Splitting the minimisation into Q_k (per new
 gear) and the 3-way min over the shift is exact and makes the shift cost nothing.
 
-J_k is stored on the SOC grid nodes and linearly interpolated in SOC. Plain interpolation next to an
-infeasible node must either call the whole cell infeasible (then the feasible region shrinks by up to one cell
-per stage: with 100 SOC points the start state of WHVC becomes "infeasible") or extrapolate (then plans run
-into dead ends). So, like the DPM toolbox the paper used (Sundstrom et al.), we also carry the boundary lines:
-the exact lowest and highest feasible SOC per (k, g_prev), found by inverting Eq. (31) for every input, and J
-there; a cell that holds a boundary interpolates between the boundary point and its feasible node.
+J_k is stored on the SOC grid nodes and interpolated linearly in SOC. Plain interpolation next to an infeasible
+node must either call the whole cell infeasible (the feasible region shrinks by up to one cell per stage: with
+100 SOC points the start state of WHVC becomes "infeasible") or extrapolate (plans run into dead ends). So, like
+the DPM toolbox the paper used (Sundstrom et al.), we also carry the boundary lines: the exact lowest and
+highest feasible SOC per (k, g_prev), found by inverting Eq. (31) for every input, and J there. J_{k+1}(., g)
+is then the piecewise-linear function through (lo, J(lo)), the nodes inside (lo, hi) and (hi, J(hi)), and
+infeasible outside [lo, hi] (``_knots``).
 
-Why it is fast: fuel m_f, battery power P_b and the drivetrain constraints do not depend on SOC (Eqs. 27-30),
-so ``stage_tables`` evaluates ``hev_model.drivetrain`` once on a (step, gear, input) grid. Per stage only
-the SOC-dependent part is left: ``hev_model.battery`` for the surviving inputs on the SOC grid and the
-interpolation of J_{k+1}, on (inputs x SOC) arrays of about 300 x 400 (1 MB) that stay in cache; float64,
-since ``hev_model.battery`` computes in float64 anyway and float32 saved only about a quarter of the
-interpolation time in a trial while breaking bit-equality with the reference DP. Inputs that
-violate a drivetrain limit are dropped before that, and of inputs with equal P_b in the same gear only the
-cheapest is kept (they reach the same SOC', e.g. all engine torques at standstill, which the motor absorbs at
-zero speed): about 310 of 702 (gear, input) pairs per WHVC step remain.
+Cost: fuel m_f, battery power P_b and the drivetrain constraints do not depend on SOC (Eqs. 27-30), so
+``stage_tables`` evaluates ``hev_model.drivetrain`` once on a (step, gear, input) grid, and inputs that violate a
+drivetrain limit or repeat the battery power of a cheaper input in the same gear are dropped (``stage_candidates``:
+about 310 of 702 (gear, input) pairs per WHVC step remain). Per stage only the SOC-dependent part is left:
+``hev_model.battery`` for the remaining inputs x (SOC nodes and boundary points), one ``np.interp`` of J_{k+1}
+and a min, per new gear, on blocks of about 60 x 412 float64 that stay in cache.
 
 Only fuel is a stage cost; SOC enters through the constraints and the final-SOC rule. The DP's actions are
 replayed through ``hev_model.HEVEnv`` by ``replay``.
+
+Tracks: ``project`` solves this project's physics (``HEVParams()``, losses in the direction of power flow);
+``paper`` solves Eq. (29) as printed (``HEVParams(loss_on_regen=False)``) on the paper's grid; ``params_for``
+and ``results_dir`` give each track's physics and result folder.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+import cli
 import cycles as cycles_mod
 import hev_model as hm
 
@@ -72,11 +74,15 @@ PAPER_FUEL_KG = {"whvc": 0.6678, "hd_udds": 1.2408, "chtc_lt": 1.9460, "je05": 1
 PAPER_SOC_FINAL = 0.5858
 #: DP run time of the paper [s] (Table 2: 592,077 ms, MATLAB DPM).
 PAPER_SOLVE_S = 592.077
+#: Where each track's DP results live: this project's physics, and Eq. (29) as printed.
+RESULTS = {"project": Path(__file__).resolve().parent / "results",
+           "paper": Path(__file__).resolve().parent / "results" / "paper"}
+#: Our limit on the SOC grid: J is stored as (steps + 1) x 6 x n_soc float64 (HHDDT at 10,000: 0.9 GB).
+MAX_N_SOC = 10_000
 
 # Our choice: "+inf" is a large finite number, so that linear interpolation with weight exactly 0 on an
-# infeasible node stays exact (0 * BIG = 0, where 0 * inf would be NaN) and any positive weight (>= ~5e-14
-# in float64, SOC values near 0.4..0.8 being 1e-16 apart) still gives a value above INFEASIBLE; such points
-# are then resolved by the boundary lines (``interp_cost_to_go``).
+# infeasible node stays exact (0 * BIG = 0, where 0 * inf would be NaN) and any positive weight still gives a
+# value above INFEASIBLE (BIG / cell width * (>= 1e-17 of SOC) >= 1e26).
 BIG = 1e40  # [kg]
 INFEASIBLE = 1e20  # [kg] values at or above this are infeasible
 
@@ -86,23 +92,23 @@ class DPArgs:
     """Settings of the DP solve."""
 
     cycle: str = "whvc"
-    """Driving cycle name (``cycles.load``); Sec. 5.1 solves the WHVC urban part."""
+    """Driving cycle: a name of ``cycles.CYCLES`` (any case) or a CSV path; Sec. 5.1 solves the WHVC urban part."""
     n_soc: int = 400
-    """Number of SOC grid points on [soc_min, soc_max] (Sec. 5.1: 400 on [0.4, 0.8])."""
+    """Number of SOC grid points on [soc_min, soc_max], 2..10000 (Sec. 5.1: 400 on [0.4, 0.8])."""
     te_step: float = 5.0
-    """Engine-torque grid step [Nm] (Sec. 5.1: 5 Nm)."""
-    soc0: float = 0.6
-    """Initial SOC [-] (Table 3 caption: SOC_0 = 0.6)."""
+    """Engine-torque grid step [Nm], in (0, 575]: up to the largest driving torque of the map (Sec. 5.1: 5 Nm)."""
+    soc0: float = hm.HEVParams.soc0
+    """Initial SOC [-] in [soc_min, soc_max] (Table 3 caption: SOC_0 = 0.6)."""
     gear0: int = 0
     """Initial gear index 0..5; 0 is what ``HEVEnv.reset`` puts at standstill (``hev_model.initial_gear``)."""
     soc_final_min: float = PAPER_SOC_FINAL
-    """Final-SOC constraint SOC_N >= soc_final_min [-]; default the final SOC of the paper's DP (Table 3).
-    Our choice: an inequality, exact on the continuous final SOC (it is the last boundary line), not an
-    equality band; soc_final_min = soc_min leaves the end free."""
+    """Final-SOC constraint SOC_N >= soc_final_min [-] in [soc_min, soc_max]; default the final SOC of the paper's
+    DP (Table 3). Our choice: an inequality, exact on the continuous final SOC (it is the last boundary line),
+    not an equality band; soc_final_min = soc_min leaves the end free."""
     charge_sustaining: bool = False
     """Our choice (option): if True the final constraint is SOC_N >= soc0 instead of soc_final_min."""
     n_steps: int | None = None
-    """Solve only the first n_steps intervals of the cycle (tests, scaling); None = the whole cycle."""
+    """Solve only the first n_steps (>= 1) intervals of the cycle (tests, scaling); None = the whole cycle."""
 
     @property
     def soc_final_bound(self) -> float:
@@ -110,22 +116,50 @@ class DPArgs:
         return self.soc0 if self.charge_sustaining else self.soc_final_min
 
 
+def params_for(track: str) -> hm.HEVParams:
+    """The physics of a track: 'project' = ``HEVParams()``, 'paper' = Eq. (29) as printed (loss_on_regen=False)."""
+    if track not in RESULTS:
+        raise ValueError(f"track must be one of {sorted(RESULTS)}, got {track!r}")
+    return hm.HEVParams(loss_on_regen=track == "project")
+
+
+def results_dir(track: str) -> Path:
+    """Folder of a track's DP results (dp_<cycle>.npz, dp_summary.json): results/ or results/paper/."""
+    if track not in RESULTS:
+        raise ValueError(f"track must be one of {sorted(RESULTS)}, got {track!r}")
+    return RESULTS[track]
+
+
+def _te_top(params: hm.HEVParams) -> float:
+    """The largest engine driving torque T_e,max - T_e,i anywhere on the map [Nm] (575 Nm)."""
+    return float(np.max(hm.max_driving_torque(params, params.maps["te_max_w"])))
+
+
 def check_args(args: DPArgs, params: hm.HEVParams) -> None:
-    """Raise ValueError naming the first bad field of ``args``."""
-    if not isinstance(args.n_soc, (int, np.integer)) or args.n_soc < 2:
-        raise ValueError(f"DPArgs.n_soc must be an integer >= 2, got {args.n_soc!r}")
-    if not (np.isfinite(args.te_step) and args.te_step > 0):
-        raise ValueError(f"DPArgs.te_step must be a positive number of Nm, got {args.te_step!r}")
-    if not (params.soc_min <= args.soc0 <= params.soc_max):
-        raise ValueError(f"DPArgs.soc0 must lie in [soc_min, soc_max] = [{params.soc_min}, {params.soc_max}], "
-                         f"got {args.soc0!r}")
-    if not isinstance(args.gear0, (int, np.integer)) or not 0 <= args.gear0 < hm.N_GEARS:
-        raise ValueError(f"DPArgs.gear0 must be a gear index 0..{hm.N_GEARS - 1}, got {args.gear0!r}")
-    if not (params.soc_min <= args.soc_final_bound <= params.soc_max):
-        raise ValueError(f"DPArgs.soc_final_min must lie in [soc_min, soc_max] = [{params.soc_min}, "
-                         f"{params.soc_max}], got {args.soc_final_bound!r}")
-    if args.n_steps is not None and (not isinstance(args.n_steps, (int, np.integer)) or args.n_steps < 1):
-        raise ValueError(f"DPArgs.n_steps must be None or an integer >= 1, got {args.n_steps!r}")
+    """Raise ValueError naming the first bad field of ``args`` and its valid range."""
+    def integer(x):
+        return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+    def number(x, lo, hi):
+        return isinstance(x, (int, float, np.number)) and not isinstance(x, bool) and lo <= x <= hi
+
+    window = f"[soc_min, soc_max] = [{params.soc_min}, {params.soc_max}]"
+    te_top = _te_top(params)
+    checks = (
+        ("cycle", isinstance(args.cycle, str) and args.cycle != "", "a cycle name or CSV path"),
+        ("n_soc", integer(args.n_soc) and 2 <= args.n_soc <= MAX_N_SOC, f"an integer in 2..{MAX_N_SOC}"),
+        ("te_step", number(args.te_step, 0.0, te_top) and args.te_step > 0,
+         f"a number of Nm in (0, {te_top:g}] (above it the grid holds T_e = 0 only)"),
+        ("soc0", number(args.soc0, params.soc_min, params.soc_max), f"within {window}"),
+        ("gear0", integer(args.gear0) and 0 <= args.gear0 < hm.N_GEARS, f"a gear index 0..{hm.N_GEARS - 1}"),
+        ("soc_final_min", number(args.soc_final_min, params.soc_min, params.soc_max), f"within {window}"),
+        ("charge_sustaining", isinstance(args.charge_sustaining, (bool, np.bool_)), "True or False"),
+        ("n_steps", args.n_steps is None or (integer(args.n_steps) and args.n_steps >= 1),
+         "None or an integer >= 1"),
+    )
+    for name, ok, valid in checks:
+        if not ok:
+            raise ValueError(f"{name} must be {valid}, got {getattr(args, name)!r}")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -170,8 +204,7 @@ def input_grid(params: hm.HEVParams, te_step: float = 5.0) -> tuple[np.ndarray, 
     t_e = (u - 1) * te_step from 0 up to the largest T_e,max - T_e,i of the map (575 Nm: U = 117 at 5 Nm)."""
     if not (np.isfinite(te_step) and te_step > 0):
         raise ValueError(f"te_step must be a positive number of Nm, got {te_step!r}")
-    t_e_top = float(np.max(params.maps["te_max"])) - params.t_e_idle  # [Nm] largest driving torque anywhere
-    n_torque = int(np.floor(t_e_top / te_step + 1e-9)) + 1
+    n_torque = int(np.floor(_te_top(params) / te_step + 1e-9)) + 1
     t_e = np.concatenate([[0.0], te_step * np.arange(n_torque)])  # (U,) [Nm]
     clutch = np.concatenate([[0], np.ones(n_torque, dtype=np.intp)])  # (U,)
     return t_e, clutch
@@ -268,96 +301,62 @@ def final_stage(params: hm.HEVParams, grid: np.ndarray, soc_final: float) -> Sta
     return Stage(j, np.full(n_g, soc_final), np.full(n_g, params.soc_max), np.zeros(n_g), np.zeros(n_g))
 
 
-def _cell(x: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cell index i (int32) and weight w in [0, 1] of x on the uniform grid; x is clamped to the grid."""
-    n_soc = grid.shape[0]
-    f = x - grid[0]
-    f *= (n_soc - 1) / (grid[-1] - grid[0])  # fractional grid index
-    np.clip(f, 0.0, n_soc - 1.0, out=f)
-    idx = f.astype(np.int32)  # floor (f >= 0); int32 halves the index traffic
-    f -= idx
-    return idx, f
+def _min_over_shift(q: np.ndarray, fill: float = BIG) -> np.ndarray:
+    """J_k(., g_prev) = min over g in {g_prev - 1, g_prev, g_prev + 1} of Q_k(., g); q: (6, ...) -> (6, ...)."""
+    padded = np.full((q.shape[0] + 2,) + q.shape[1:], fill)
+    padded[1:-1] = q
+    return np.minimum(np.minimum(padded[:-2], padded[1:-1]), padded[2:])
+
+
+def _knots(nxt: Stage, g: int, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """J_{k+1}(., g) as the knots (SOC, J) of a piecewise-linear function: the boundary point (lo, j_lo), the grid
+    nodes strictly inside (lo, hi) (BIG where infeasible), the boundary point (hi, j_hi); None if none is feasible.
+
+    So ``np.interp`` between the knots is linear interpolation between nodes, between a boundary point and its
+    neighbouring node in the cells that a boundary line runs through, and infeasible outside [lo, hi].
+    """
+    lo, hi = nxt.lo[g], nxt.hi[g]
+    if not lo <= hi:
+        return None
+    if lo == hi:
+        return np.array([lo]), np.array([nxt.j_lo[g]])
+    i0, i1 = int(np.searchsorted(grid, lo, side="right")), int(np.searchsorted(grid, hi, side="left"))
+    return (np.concatenate(([lo], grid[i0:i1], [hi])), np.concatenate(([nxt.j_lo[g]], nxt.j[g, i0:i1], [nxt.j_hi[g]])))
 
 
 def interp_cost_to_go(nxt: Stage, gear: np.ndarray, soc_next: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """J_{k+1}(soc_next, gear) by linear interpolation in SOC [kg]; BIG where infeasible.
+    """J_{k+1}(soc_next, gear) [kg] (``_knots``): BIG where infeasible, i.e. outside [lo, hi] of the gear.
 
-    nxt: J_{k+1}; gear: integer array broadcastable to soc_next. Between two feasible nodes: linear
-    interpolation (J_i + w (J_{i+1} - J_i)). In a cell that holds a boundary line: linear interpolation
-    between the boundary point (lo, j_lo) or (hi, j_hi) and the feasible node. Outside [lo, hi]: infeasible.
-    Points outside [soc_min, soc_max] are masked by the caller (here they are clamped to the edge nodes).
+    gear: integer array broadcastable to soc_next.
     """
-    n_soc = grid.shape[0]
-    j_flat = nxt.j.reshape(-1)  # (6 S,) node (g, i) at g * S + i
-    dj = np.diff(j_flat, append=j_flat[-1])  # J_{i+1} - J_i; at i = S - 1 only ever taken with w = 0
-    idx, w = _cell(soc_next, grid)
-    offset = np.asarray(gear * n_soc, dtype=np.int32)
-    idx += offset
-    out = dj[idx]
-    out *= w  # BIG * 0 = 0 on a feasible node; BIG * w >= 1e26 next to an infeasible one
-    out += j_flat[idx]
-    # the (at most two) cells per gear that a boundary line runs through: fix the points that fell infeasible
-    cell_lo, cell_hi = _boundary_cells(nxt, grid)
-    in_cell = idx == cell_lo[gear] + offset
-    in_cell |= idx == cell_hi[gear] + offset
-    where = np.flatnonzero(in_cell)
-    out_flat = out.reshape(-1)
-    x = soc_next.reshape(-1)[where]
-    g = np.broadcast_to(gear, soc_next.shape).reshape(-1)[where]
-    fix = (out_flat[where] >= INFEASIBLE) & (x >= nxt.lo[g]) & (x <= nxt.hi[g])
-    if fix.any():
-        out_flat[where[fix]] = _interp_boundary_cell(nxt, g[fix], x[fix], grid)
+    soc_next = np.asarray(soc_next, dtype=float)
+    gear = np.broadcast_to(gear, soc_next.shape)
+    out = np.full(soc_next.shape, BIG)
+    for g in np.unique(gear):
+        knots = _knots(nxt, int(g), grid)
+        if knots is not None:
+            at = gear == g
+            out[at] = np.interp(soc_next[at], *knots, left=BIG, right=BIG)
     return out
 
 
-def _boundary_cells(nxt: Stage, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per gear, the index of the grid cell holding lo and the one holding hi (-1 where there is none)."""
-    n_soc = grid.shape[0]
-    scale = (n_soc - 1) / (grid[-1] - grid[0])
-    has = nxt.lo <= nxt.hi
-    cell_lo = np.where(has, np.floor((np.where(has, nxt.lo, grid[0]) - grid[0]) * scale), -1)
-    cell_hi = np.where(has, np.floor((np.where(has, nxt.hi, grid[0]) - grid[0]) * scale), -1)
-    return (np.minimum(cell_lo, n_soc - 2).astype(np.int32), np.minimum(cell_hi, n_soc - 2).astype(np.int32))
+def _blocks(c: Candidates):
+    """(new gear, slice of its candidate rows) for every gear that has candidates."""
+    ends = np.append(c.starts, len(c.gear)).tolist()
+    return [(g, slice(a, b)) for g, a, b in zip(c.gears.tolist(), ends[:-1], ends[1:])]
 
 
-def _interp_boundary_cell(nxt: Stage, gear: np.ndarray, x: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """Interpolation in cells crossed by a boundary line (1-D arrays gear, x) [kg]."""
-    idx, _ = _cell(x.copy(), grid)
-    idx = np.minimum(idx, grid.shape[0] - 2)
-    a, b = grid[idx], grid[idx + 1]
-    j_a, j_b = nxt.j[gear, idx], nxt.j[gear, idx + 1]
-    lo, hi = nxt.lo[gear], nxt.hi[gear]
-    left_ok, right_ok = j_a < INFEASIBLE, j_b < INFEASIBLE
-    x_l = np.where(left_ok, a, lo)
-    v_l = np.where(left_ok, j_a, nxt.j_lo[gear])
-    x_r = np.where(right_ok, b, hi)
-    v_r = np.where(right_ok, j_b, nxt.j_hi[gear])
-    # the boundary must lie inside this cell; an infeasible node inside (lo, hi) stays infeasible
-    valid = (left_ok | (lo > a)) & (right_ok | (hi < b))
-    span = x_r - x_l
-    w = np.where(span > 0.0, (x - x_l) / np.where(span > 0.0, span, 1.0), 0.0)
-    return np.where(valid, v_l + w * (v_r - v_l), BIG)
-
-
-def _stage_values(params: hm.HEVParams, c: Candidates, soc: np.ndarray, nxt: Stage, grid: np.ndarray,
-                  dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """fuel + J_{k+1}(SOC', g) for candidates (P, 1) x SOC -> ((P, S) [kg], soc_next); BIG where infeasible."""
-    soc_next, _, over_power = hm.battery(params, soc, c.p_batt[:, None], dt)  # Eq. (31)
-    value = interp_cost_to_go(nxt, c.gear[:, None], soc_next, grid)
-    value += c.fuel[:, None]
-    # Eq. (33) on the exact SOC': the env's I(SOC) and the over-power part of I(T_m)
-    bad = np.less(soc_next, params.soc_min)
-    bad |= np.greater(soc_next, params.soc_max)
-    bad |= over_power
-    np.putmask(value, bad, BIG)
+def _values(params: hm.HEVParams, c: Candidates, rows: slice, soc: np.ndarray, knots: tuple, dt: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """fuel + J_{k+1}(SOC', g) [kg] for the candidates ``rows`` of one new gear x each SOC, and SOC'; BIG where
+    infeasible. Eq. (33) on the exact SOC': I(SOC) because lo, hi of every stage lie in [soc_min, soc_max]
+    (``_knots``), and the battery over-power that the env counts in I(T_m)."""
+    soc_next, _, over = hm.battery(params, soc[None, :], c.p_batt[rows, None], dt)  # Eq. (31)
+    value = np.interp(soc_next, *knots, left=BIG, right=BIG)
+    value += c.fuel[rows, None]
+    if over.any():
+        np.putmask(value, over, BIG)
     return value, soc_next
-
-
-def _min_over_shift(q: np.ndarray) -> np.ndarray:
-    """J_k(., g_prev) = min over g in {g_prev - 1, g_prev, g_prev + 1} of Q_k(., g); q: (6, ...) -> (6, ...)."""
-    padded = np.full((q.shape[0] + 2,) + q.shape[1:], BIG)
-    padded[1:-1] = q
-    return np.minimum(np.minimum(padded[:-2], padded[1:-1]), padded[2:])
 
 
 def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, dt: float,
@@ -377,71 +376,74 @@ def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, d
     raise RuntimeError("DP boundary line: SOC inversion did not reach the safe side")
 
 
-def _boundary_lines(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(lo, hi, j_lo, j_hi) of stage k per previous gear, from the candidates and J_{k+1}.
+def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of stage k per previous gear [-], from the candidates and the boundary lines of J_{k+1}.
 
     Each input keeps the state feasible for SOC in [a, b] with SOC'(a) = lo_{k+1}, SOC'(b) = hi_{k+1} (SOC' is
     increasing in SOC); lo_k = min a and hi_k = max b over the inputs of the reachable gears. This assumes
     the union of these intervals has no gap; a gap shows up as an infeasible node inside (lo, hi), which is
     counted by ``interior_holes`` and treated as infeasible.
     """
-    p = params
-    n_g = hm.N_GEARS
-    n_c = len(c.gear)
+    p, n_c, n_g = params, len(c.gear), hm.N_GEARS
+    if n_c == 0:
+        return np.full(n_g, np.inf), np.full(n_g, -np.inf)
     lo_next, hi_next = nxt.lo[c.gear], nxt.hi[c.gear]
     ok = lo_next <= hi_next
-    side = np.r_[np.ones(n_c), -np.ones(n_c)]
-    ends = _inverse_soc(p, np.r_[c.p_batt, c.p_batt], np.r_[np.where(ok, lo_next, p.soc_min),
-                                                            np.where(ok, hi_next, p.soc_max)], dt, side)
-    ends = np.clip(ends, p.soc_min, p.soc_max)
-    soc_next, _, over = hm.battery(p, ends, np.r_[c.p_batt, c.p_batt], dt)
+    p_b = np.concatenate([c.p_batt, c.p_batt])
+    target = np.concatenate([np.where(ok, lo_next, p.soc_min), np.where(ok, hi_next, p.soc_max)])
+    ends = np.clip(_inverse_soc(p, p_b, target, dt, np.repeat([1.0, -1.0], n_c)), p.soc_min, p.soc_max)
+    soc_next, _, over = hm.battery(p, ends, p_b, dt)
     a, b = ends[:n_c], ends[n_c:]
     # a clipped end must still reach the target interval, and neither end may ask for over-power
     ok &= (a <= b) & (soc_next[:n_c] >= lo_next) & (soc_next[n_c:] <= hi_next) & ~over[:n_c] & ~over[n_c:]
-    lo_g, hi_g = np.full(n_g, np.inf), np.full(n_g, -np.inf)
-    np.minimum.at(lo_g, c.gear[ok], a[ok])
-    np.maximum.at(hi_g, c.gear[ok], b[ok])
-    lo = np.minimum(np.minimum(np.r_[np.inf, lo_g[:-1]], lo_g), np.r_[lo_g[1:], np.inf])  # reachable gears
-    hi = np.maximum(np.maximum(np.r_[-np.inf, hi_g[:-1]], hi_g), np.r_[hi_g[1:], -np.inf])
-    # J at the boundary points: the Bellman step at SOC = lo(g_prev), hi(g_prev)
+    lo_g, hi_g = np.full(n_g, np.inf), np.full(n_g, np.inf)
+    lo_g[c.gears] = np.minimum.reduceat(np.where(ok, a, np.inf), c.starts)
+    hi_g[c.gears] = np.minimum.reduceat(np.where(ok, -b, np.inf), c.starts)
+    return _min_over_shift(lo_g, np.inf), -_min_over_shift(hi_g, np.inf)  # over the reachable gears
+
+
+def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float) -> Stage:
+    """The Bellman step J_{k+1} -> J_k: Q_k per new gear on the grid nodes and at the boundary points of stage k
+    (one battery call per gear for both), then the 3-way min over the shift."""
+    n_g, n_soc = hm.N_GEARS, len(grid)
+    lo, hi = _boundary_soc(params, c, nxt, dt)
     points = np.concatenate([lo, hi])
-    has = np.isfinite(points)
-    value, _ = _stage_values(p, c, np.where(has, points, p.soc_min)[None, :], nxt, grid, dt)  # (P, 12)
-    g_prev = np.tile(np.arange(n_g), 2)
-    value[np.abs(c.gear[:, None] - g_prev[None, :]) > 1] = BIG
-    j_b = value.min(axis=0) if len(c.gear) else np.full(2 * n_g, BIG)
-    j_b[~has] = BIG
-    empty = j_b >= INFEASIBLE  # rounding at the very edge: treat as no boundary
-    points[empty] = np.r_[np.full(n_g, np.inf), np.full(n_g, -np.inf)][empty]
-    j_b[empty] = BIG
-    return points[:n_g], points[n_g:], j_b[:n_g], j_b[n_g:]
+    soc = np.concatenate([grid, np.where(np.isfinite(points), points, params.soc_min)])
+    q = np.full((n_g, len(soc)), BIG)
+    for g, rows in _blocks(c):
+        knots = _knots(nxt, g, grid)
+        if knots is not None:
+            q[g] = _values(params, c, rows, soc, knots, dt)[0].min(axis=0)  # min over the inputs
+    j = _min_over_shift(q)
+    np.putmask(j, j >= INFEASIBLE, BIG)
+    gears = np.arange(n_g)
+    j_lo, j_hi = j[gears, n_soc + gears], j[gears, n_soc + n_g + gears]
+    # no boundary, or rounding at the very edge (the point itself infeasible): no boundary
+    none_lo, none_hi = ~np.isfinite(lo) | (j_lo >= INFEASIBLE), ~np.isfinite(hi) | (j_hi >= INFEASIBLE)
+    lo[none_lo], j_lo[none_lo], hi[none_hi], j_hi[none_hi] = np.inf, BIG, -np.inf, BIG
+    return Stage(j[:, :n_soc], lo, hi, j_lo, j_hi)
+
+
+def _boundary_lines(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(lo, hi, j_lo, j_hi) of stage k per previous gear (``_boundary_soc``, J there by ``_stage``)."""
+    return _stage(params, c, nxt, grid, dt)[1:]
 
 
 def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
              candidates: list[Candidates] | None = None) -> CostToGo:
     """Backward pass: cost-to-go J_k(SOC, g_prev) [kg] for k = N..0 on the SOC grid plus boundary lines."""
-    p = params
-    grid = soc_grid(p, args.n_soc)
-    n_steps = tables.n_steps
+    grid = soc_grid(params, args.n_soc)
+    n_steps, n_g = tables.n_steps, hm.N_GEARS
     if candidates is None:
         candidates = [stage_candidates(tables, k) for k in range(n_steps)]
-    n_g = hm.N_GEARS
-    ctg = CostToGo(np.empty((n_steps + 1, n_g, args.n_soc)), np.empty((n_steps + 1, n_g)),
-                   np.empty((n_steps + 1, n_g)), np.empty((n_steps + 1, n_g)), np.empty((n_steps + 1, n_g)))
-    for field_, value in zip(ctg, final_stage(p, grid, args.soc_final_bound)):
-        field_[n_steps] = value
-    soc = grid[None, :]
-    for k in range(n_steps - 1, -1, -1):
-        c, nxt = candidates[k], ctg.at(k + 1)
-        q = np.full((n_g, args.n_soc), BIG)
-        if len(c.gear):
-            value, _ = _stage_values(p, c, soc, nxt, grid, tables.dt)
-            q[c.gears] = np.minimum.reduceat(value, c.starts, axis=0)  # min over inputs, per new gear
-        jk = _min_over_shift(q)
-        np.putmask(jk, jk >= INFEASIBLE, BIG)
-        ctg.j[k] = jk
-        ctg.lo[k], ctg.hi[k], ctg.j_lo[k], ctg.j_hi[k] = _boundary_lines(p, c, nxt, grid, tables.dt)
+    ctg = CostToGo(np.empty((n_steps + 1, n_g, args.n_soc)), *(np.empty((n_steps + 1, n_g)) for _ in range(4)))
+    stage = final_stage(params, grid, args.soc_final_bound)
+    for k in range(n_steps, -1, -1):
+        for field_, value in zip(ctg, stage):
+            field_[k] = value
+        if k:
+            stage = _stage(params, candidates[k - 1], stage, grid, tables.dt)
     return ctg
 
 
@@ -464,30 +466,26 @@ def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVPara
             candidates: list[Candidates] | None = None) -> Policy:
     """Forward pass from (soc0, gear0) on the continuous SOC: at each step the input minimising
     fuel + J_{k+1}(SOC', g) (interpolated as in the backward pass). Raises if none is feasible."""
-    p = params
     n_steps = tables.n_steps
     if candidates is None:
         candidates = [stage_candidates(tables, k) for k in range(n_steps)]
-    grid = soc_grid(p, args.n_soc)
+    grid = soc_grid(params, args.n_soc)
     soc = np.empty(n_steps + 1)
     soc[0] = args.soc0
-    gear = np.empty(n_steps, dtype=np.intp)
-    u = np.empty(n_steps, dtype=np.intp)
+    gear, u = np.empty(n_steps, dtype=np.intp), np.empty(n_steps, dtype=np.intp)
     g_prev = args.gear0
     for k in range(n_steps):
         c = candidates[k]
-        near = np.abs(c.gear - g_prev) <= 1  # reachable by one shift command
-        sub = Candidates(c.gear[near], c.u[near], c.fuel[near], c.p_batt[near], c.gears, c.starts)
-        best_value = BIG
-        if len(sub.gear):
-            value, soc_next = _stage_values(p, sub, np.array([soc[k]]), ctg.at(k + 1), grid, tables.dt)
-            best = int(np.argmin(value[:, 0]))
-            best_value = value[best, 0]
-        if best_value >= INFEASIBLE:
-            raise RuntimeError(f"DP forward pass: no input keeps the problem feasible at step {k} from SOC "
+        near = slice(*np.searchsorted(c.gear, (g_prev - 1, g_prev + 2)))  # one shift command at most
+        soc_next, _, over = hm.battery(params, soc[k], c.p_batt[near], tables.dt)  # Eq. (31)
+        value = interp_cost_to_go(ctg.at(k + 1), c.gear[near], soc_next, grid) + c.fuel[near]
+        value[over] = BIG
+        best = int(np.argmin(value)) if len(value) else 0  # ties: the lowest gear, then the lowest P_b
+        if not len(value) or value[best] >= INFEASIBLE:
+            raise InfeasibleError(f"DP forward pass: no input keeps the problem feasible at step {k} from SOC "
                                f"{soc[k]:.4f}, gear {g_prev + 1} (cycle {tables.cycle!r}); is the final-SOC "
                                f"constraint reachable?")
-        gear[k], u[k], soc[k + 1] = sub.gear[best], sub.u[best], soc_next[best, 0]
+        gear[k], u[k], soc[k + 1] = c.gear[near][best], c.u[near][best], soc_next[best]
         g_prev = gear[k]
     return Policy(gear, u, soc)
 
@@ -499,6 +497,10 @@ def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVPara
 _ARRAYS = ("soc", "gear", "clutch", "shift", "t_e", "t_m", "t_b", "fuel_rate", "omega_e", "v")
 _META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen",
          "holes")
+
+
+class InfeasibleError(RuntimeError, ValueError):
+    """No input sequence meets the constraints (e.g. a final-SOC bound out of reach)."""
 
 
 @dataclass
@@ -521,7 +523,7 @@ class DPResult:
     solve_s: float  # wall time of stage_tables + backward + forward [s]
     n_soc: int
     te_step: float  # [Nm]
-    cycle: str
+    cycle: str  # canonical cycle name (``cycles.load(args["cycle"]).name``)
     args: dict  # the DPArgs used
     loss_on_regen: bool  # HEVParams.loss_on_regen used
     holes: int  # infeasible grid nodes inside the boundary lines (0: the interval assumption held)
@@ -529,7 +531,7 @@ class DPResult:
     def save(self, path: str | Path) -> None:
         """Write a .npz of plain arrays plus a small JSON meta (atomic: a failed write leaves no file)."""
         path = Path(path)
-        meta = json.dumps({k: getattr(self, k) for k in _META})
+        meta = json.dumps({k: getattr(self, k) for k in _META}, allow_nan=False)
         fd, tmp = tempfile.mkstemp(suffix=".npz", dir=path.parent)
         os.close(fd)
         try:
@@ -542,22 +544,27 @@ class DPResult:
 
     @classmethod
     def load(cls, path: str | Path) -> "DPResult":
+        """Read ``save``'s file; FileNotFoundError if missing, ValueError naming the file if unreadable."""
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such DP result file")
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in _ARRAYS + ("meta",) if k not in z.files]
-            if missing:
-                raise ValueError(f"{path}: not a DP result, missing arrays {missing}")
-            meta = json.loads(str(z["meta"]))
-            return cls(**{k: z[k] for k in _ARRAYS}, **meta)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = [k for k in _ARRAYS + ("meta",) if k not in z.files]
+                if missing:
+                    raise ValueError(f"missing arrays {missing}")
+                meta = json.loads(str(z["meta"]))
+                return cls(**{k: z[k] for k in _ARRAYS}, **{k: meta[k] for k in _META})
+        except Exception as exc:  # a truncated zip, bad JSON, a missing key: all "not a DP result"
+            raise ValueError(f"{path}: not a DP result ({type(exc).__name__}: {exc})") from None
 
 
 def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
     """Solve the DP of Sec. 5.1 for ``args.cycle`` and return the optimal trajectory.
 
     args: grid sizes, torque step, initial state and final-SOC rule (``DPArgs``); params: the truck
-    (``hev_model.HEVParams()`` if None). Returns a ``DPResult``; raises ValueError on bad arguments.
+    (``hev_model.HEVParams()`` if None). Returns a ``DPResult``; raises ValueError on bad arguments and
+    ``InfeasibleError`` if no input sequence meets the constraints.
     """
     p = params or hm.HEVParams()
     check_args(args, p)
@@ -591,9 +598,8 @@ def replay(result: DPResult, params: hm.HEVParams | None = None) -> dict:
     if p.loss_on_regen != result.loss_on_regen:
         raise ValueError(f"replay: params.loss_on_regen={p.loss_on_regen} but the result was solved with "
                          f"{result.loss_on_regen}")
-    env = hm.HEVEnv(hm.EnvConfig(cycle=result.cycle, random_reset=False), p)
+    env = hm.HEVEnv(hm.EnvConfig(cycle=result.args.get("cycle", result.cycle), random_reset=False), p)
     _, info = env.reset(options={"soc0": result.args["soc0"], "start": 0})
-    n_steps = len(result.gear)
     env_gear0 = int(hm.initial_gear(p, np.asarray(hm.Cursor(env.cycle).v[0])))  # what HEVEnv.reset puts
     if env_gear0 != result.args["gear0"]:
         raise ValueError(f"replay: the env starts in gear index {env_gear0}, the DP solved from gear index "
@@ -601,7 +607,7 @@ def replay(result: DPResult, params: hm.HEVParams | None = None) -> dict:
     fuel = 0.0
     counts = {"omega": 0, "tm": 0, "soc": 0, "any": 0}
     soc = [info["soc"]]
-    for k in range(n_steps):
+    for k in range(len(result.gear)):
         omega_e = hm.engine_speed(p, result.v[k], result.gear[k] - 1, result.clutch[k])
         t_e_frac = result.t_e[k] / hm.max_driving_torque(p, omega_e)
         action = hm.encode_action(p, result.shift[k], result.clutch[k], t_e_frac)
@@ -621,69 +627,114 @@ def summary(result: DPResult) -> dict:
     """The CLI's JSON line for one result."""
     return {"cycle": result.cycle, "fuel_kg": round(result.fuel_kg, 6), "soc_initial": result.args["soc0"],
             "soc_final": round(result.soc_final, 6), "solve_s": round(result.solve_s, 3), "n_soc": result.n_soc,
-            "te_step_nm": result.te_step}
+            "te_step_nm": result.te_step, "loss_on_regen": result.loss_on_regen}
 
 
-def solve_paper_cycles(out_dir: str | Path, args: DPArgs | None = None) -> dict:
-    """Solve the five paper cycles with both Eq. (29) readings; write dp_<cycle>.npz (default params) and
-    dp_summary.json into out_dir only after every solve succeeded. Returns the summary dict."""
+def paper_cycles_files(out_dir: str | Path, names=cycles_mod.PAPER_CYCLES) -> list[Path]:
+    """The files ``solve_paper_cycles`` writes into out_dir."""
+    return [Path(out_dir) / f"dp_{name}.npz" for name in names] + [Path(out_dir) / "dp_summary.json"]
+
+
+def solve_paper_cycles(out_dir: str | Path, args: DPArgs | None = None, track: str = "project",
+                       names=cycles_mod.PAPER_CYCLES) -> dict:
+    """Solve the paper cycles ``names`` with both Eq. (29) readings; write dp_<cycle>.npz of ``track``'s physics
+    (``params_for``) and dp_summary.json (both readings) into out_dir, only after every solve succeeded, each
+    file atomically. Returns the summary dict."""
     out_dir = Path(out_dir)
     base = args or DPArgs()
     results, rows = {}, {}
-    for name in cycles_mod.PAPER_CYCLES:
-        row = {"paper_fuel_kg": PAPER_FUEL_KG[name]}
-        for loss_on_regen in (True, False):
-            res = solve(DPArgs(**{**asdict(base), "cycle": name}), hm.HEVParams(loss_on_regen=loss_on_regen))
-            check = replay(res, hm.HEVParams(loss_on_regen=loss_on_regen))
-            key = "loss_on_regen" if loss_on_regen else "paper_eq29"
+    for name in names:
+        row = {"paper_fuel_kg": PAPER_FUEL_KG.get(name)}
+        for key, reading in (("loss_on_regen", "project"), ("paper_eq29", "paper")):
+            p = params_for(reading)
+            res = solve(DPArgs(**{**asdict(base), "cycle": name}), p)
+            check = replay(res, p)
+            paper = PAPER_FUEL_KG.get(name)
             row[key] = {**summary(res), "value_kg": round(res.value_kg, 6),
-                        "diff_vs_paper_pct": round(100.0 * (res.fuel_kg / PAPER_FUEL_KG[name] - 1.0), 2),
+                        "diff_vs_paper_pct": None if paper is None else round(100.0 * (res.fuel_kg / paper - 1), 2),
                         "replay_fuel_kg": round(check["fuel_kg"], 6), "replay_violations": check["violations"],
                         "holes": res.holes}
-            if loss_on_regen:
-                results[name] = res
+            if reading == track:
+                results[res.cycle] = res
         rows[name] = row
-    out = {"args": {k: v for k, v in asdict(base).items() if k != "cycle"}, "cycles": rows,
+    out = {"track": track, "args": {k: v for k, v in asdict(base).items() if k != "cycle"}, "cycles": rows,
            "note": "loss_on_regen: hev_model default (losses in the direction of power flow); paper_eq29: "
-                   "HEVParams(loss_on_regen=False), Eq. (29) as printed. npz files hold the default."}
+                   f"HEVParams(loss_on_regen=False), Eq. (29) as printed. npz files hold the {track} track: "
+                   f"{'paper_eq29' if track == 'paper' else 'loss_on_regen'}."}
     out_dir.mkdir(parents=True, exist_ok=True)
     for name, res in results.items():
         res.save(out_dir / f"dp_{name}.npz")
-    (out_dir / "dp_summary.json").write_text(json.dumps(out, indent=2) + "\n")
+    fd, tmp = tempfile.mkstemp(suffix=".json", dir=out_dir)
+    with os.fdopen(fd, "w") as f:
+        f.write(json.dumps(out, indent=2) + "\n")
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, out_dir / "dp_summary.json")
     return out
 
 
-def _parse(argv: list[str] | None = None) -> tuple[DPArgs, argparse.Namespace]:
-    parser = argparse.ArgumentParser(description="Dynamic-programming optimum of the HEV energy management "
-                                                 "problem (paper Sec. 5.1).")
-    defaults = DPArgs()
-    for f in fields(DPArgs):
-        name = "--" + f.name.replace("_", "-")
-        value = getattr(defaults, f.name)
-        if isinstance(value, bool):
-            parser.add_argument(name, action="store_true", help=f"(default {value})")
-        elif f.name == "n_steps":
-            parser.add_argument(name, type=int, default=None, help="(default: whole cycle)")
-        else:
-            parser.add_argument(name, type=type(value), default=value, help=f"(default {value})")
-    parser.add_argument("--paper-eq29", action="store_true",
-                        help="use HEVParams(loss_on_regen=False): Eq. (29) as printed")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
-    parser.add_argument("--save", type=Path, default=None, help="write the trajectory to this .npz")
-    parser.add_argument("--paper-cycles", type=Path, default=None, metavar="DIR",
-                        help="solve the five paper cycles (both Eq. 29 readings) into DIR")
-    ns = parser.parse_args(argv)
-    args = DPArgs(**{f.name: getattr(ns, f.name) for f in fields(DPArgs)})
-    return args, ns
+# ----------------------------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------------------------
+
+def _writable(path: Path, force: bool, what: str) -> None:
+    """Refuse a target that is a folder, whose folder is missing or read-only, or that exists without --force."""
+    if path.is_dir():
+        raise ValueError(f"{what} {path} is a folder, not a file")
+    if not path.parent.is_dir():
+        raise ValueError(f"{what} {path}: folder {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK):
+        raise ValueError(f"{what} {path}: folder {path.parent} is not writable")
+    if path.exists() and not force:
+        raise ValueError(f"{what} {path} exists; pass --force to overwrite it")
+
+
+def parser() -> cli.Parser:
+    p = cli.Parser(prog="dp.py", description="Dynamic-programming optimum of the HEV energy management problem "
+                                             "(paper Sec. 5.1). User errors exit 2 with one line.")
+    cli.add_fields(p, DPArgs)
+    p.add_argument("--preset", choices=sorted(RESULTS), default="project",
+                   help="physics of the track: 'project' = HEVParams() (losses in the direction of power flow); "
+                        "'paper' = Eq. (29) as printed, HEVParams(loss_on_regen=False), on the paper's grid (the "
+                        "defaults: 400 SOC points, 5 Nm). With --paper-cycles the default folder is results/ or "
+                        "results/paper/ (default: project)")
+    p.add_argument("--paper-eq29", action="store_true", help="alias of --preset paper (kept for old commands)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+    p.add_argument("--save", type=Path, default=None, metavar="PATH.npz",
+                   help="write the trajectory to this .npz (checked before the solve)")
+    p.add_argument("--paper-cycles", type=Path, nargs="?", const=True, default=None, metavar="DIR",
+                   help="solve the five paper cycles (both Eq. 29 readings) and write dp_<cycle>.npz of the "
+                        "preset's physics and dp_summary.json into DIR (default: the preset's results folder)")
+    p.add_argument("--force", action="store_true", help="overwrite existing --save / --paper-cycles files")
+    return p
+
+
+@cli.guard
+def main(argv: list[str] | None = None) -> None:
+    ns = parser().parse_args(argv)
+    args = cli.build(DPArgs, ns)
+    track = "paper" if ns.paper_eq29 else ns.preset
+    params = params_for(track)
+    check_args(args, params)
+    if ns.paper_cycles is not None:
+        out_dir = results_dir(track) if ns.paper_cycles is True else ns.paper_cycles
+        if out_dir.exists() and not out_dir.is_dir():
+            raise ValueError(f"--paper-cycles {out_dir} is a file, not a folder")
+        if out_dir.is_dir():
+            for path in paper_cycles_files(out_dir):
+                _writable(path, ns.force, "--paper-cycles")
+        print(json.dumps(solve_paper_cycles(out_dir, args, track), indent=2))
+        return
+    cycles_mod.load(args.cycle)  # an unknown cycle or a bad file fails here, before any work
+    if ns.save is not None:
+        if ns.save.suffix != ".npz":
+            raise ValueError(f"--save {ns.save}: the file name must end in .npz")
+        _writable(ns.save, ns.force, "--save")
+    res = solve(args, params)
+    if ns.save is not None:
+        res.save(ns.save)
+    line = summary(res)
+    print(json.dumps(line) if ns.json else "\n".join(f"{k:>14}: {v}" for k, v in line.items()))
 
 
 if __name__ == "__main__":
-    cli_args, ns = _parse()
-    if ns.paper_cycles is not None:
-        print(json.dumps(solve_paper_cycles(ns.paper_cycles, cli_args), indent=2))
-    else:
-        res = solve(cli_args, hm.HEVParams(loss_on_regen=not ns.paper_eq29))
-        if ns.save is not None:
-            res.save(ns.save)
-        line = summary(res)
-        print(json.dumps(line) if ns.json else "\n".join(f"{k:>12}: {v}" for k, v in line.items()))
+    main()
