@@ -726,9 +726,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     cycles_mod.load(args.cycle)  # an unknown cycle or a bad file fails here, before any work
     if ns.save is not None:
+        _writable(ns.save, ns.force, "--save")
         if ns.save.suffix != ".npz":
             raise ValueError(f"--save {ns.save}: the file name must end in .npz")
-        _writable(ns.save, ns.force, "--save")
     res = solve(args, params)
     if ns.save is not None:
         res.save(ns.save)

@@ -15,10 +15,12 @@ Which comparisons are exact, and why:
 """
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import cli
 import cycles
 import dp
 import hev_model as hm
@@ -338,6 +340,120 @@ def test_bad_arguments_raise(field, value, match):
 def test_unknown_cycle_raises():
     with pytest.raises(cycles.CycleError, match="unknown cycle"):
         dp.solve(dp.DPArgs(cycle="nope"), P)
+
+
+def test_cycle_name_is_canonical():
+    assert dp.solve(dp.DPArgs(cycle="TINY", n_soc=50, te_step=50.0, n_steps=3), P).cycle == "tiny"
+
+
+def test_corrupt_result_file_names_it(tmp_path):
+    res = dp.solve(dp.DPArgs(cycle="tiny", n_soc=50, te_step=50.0, n_steps=3), P)
+    path = tmp_path / "dp_tiny.npz"
+    res.save(path)
+    path.write_bytes(path.read_bytes()[:200])  # truncated
+    with pytest.raises(ValueError, match="dp_tiny.npz: not a DP result"):
+        dp.DPResult.load(path)
+
+
+def test_tracks():
+    assert dp.params_for("project").loss_on_regen and not dp.params_for("paper").loss_on_regen
+    assert dp.results_dir("paper") == dp.results_dir("project") / "paper"
+    assert dp.results_dir("project") == Path(dp.__file__).resolve().parent / "results"
+    for fn in (dp.params_for, dp.results_dir):
+        with pytest.raises(ValueError, match="track"):
+            fn("Paper")
+
+
+@pytest.mark.parametrize("track", ["paper", "project"])
+def test_solve_paper_cycles_writes_the_tracks_physics(tmp_path, track):
+    out = dp.solve_paper_cycles(tmp_path, dp.DPArgs(n_soc=50, te_step=50.0), track=track, names=("tiny",))
+    res = dp.DPResult.load(tmp_path / "dp_tiny.npz")
+    assert res.loss_on_regen == (track == "project")
+    saved = json.loads((tmp_path / "dp_summary.json").read_text())
+    assert saved == out and saved["track"] == track
+    row = saved["cycles"]["tiny"]
+    assert row["paper_eq29"]["loss_on_regen"] is False and row["loss_on_regen"]["loss_on_regen"] is True
+    key = "paper_eq29" if track == "paper" else "loss_on_regen"
+    assert row[key]["fuel_kg"] == round(res.fuel_kg, 6) and row[key]["replay_violations"] == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dp_summary.json", "dp_tiny.npz"]  # no temp files left
+
+
+def test_shipped_paper_track_results():
+    root = dp.results_dir("paper")
+    summary = json.loads((root / "dp_summary.json").read_text())
+    assert summary["track"] == "paper" and set(summary["cycles"]) == set(cycles.PAPER_CYCLES)
+    res = dp.DPResult.load(root / "dp_whvc.npz")
+    assert not res.loss_on_regen and res.n_soc == 400 and res.te_step == 5.0
+    check = dp.replay(res, dp.params_for("paper"))
+    assert check["violations"] == 0 and abs(check["fuel_kg"] - res.fuel_kg) < 1e-9
+    assert summary["cycles"]["whvc"]["paper_eq29"]["fuel_kg"] == pytest.approx(res.fuel_kg, abs=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# command line
+# ------------------------------------------------------------------------------------------------------------
+
+TINY = ["--cycle", "tiny", "--n-soc", "50", "--te-step", "50", "--n-steps", "5", "--soc-final-min", "0.4"]
+
+
+def _run(capsys, argv):
+    """(exit status, stdout, stderr) of ``dp.main(argv)``."""
+    code = 0
+    try:
+        dp.main(argv)
+    except SystemExit as exc:
+        code = exc.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_cli_help_shows_every_field_docstring(capsys):
+    code, out, _ = _run(capsys, ["--help"])
+    text = " ".join(out.split())
+    assert code == 0
+    for name, doc in cli.field_docs(dp.DPArgs).items():
+        assert cli.flag(name) in text and doc[:40] in text, name
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--te-step", "1000"], "te_step must be"), (["--n-soc", "1"], "n_soc must be"),
+    (["--n-soc", "1.5"], "--n-soc"), (["--charge-sustaining", "maybe"], "--charge-sustaining"),
+    (["--soc0", "nan"], "soc0 must be"), (["--cycle", "nope"], "unknown cycle"), (["--preset", "x"], "--preset"),
+    (TINY[:-1] + ["0.8"], "no input keeps the problem feasible"),
+])
+def test_cli_user_errors_exit_2_with_one_line(capsys, argv, match):
+    code, out, err = _run(capsys, argv)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and match in err
+
+
+def test_cli_save_checked_before_the_solve(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(dp, "solve", lambda *a: pytest.fail("solved before checking --save"))
+    (tmp_path / "old.npz").write_bytes(b"earlier result")
+    for target, match in ((tmp_path, "is a folder"), (tmp_path / "no" / "x.npz", "does not exist"),
+                          (tmp_path / "old.npz", "pass --force"), (tmp_path / "x.txt", "must end in .npz")):
+        code, _, err = _run(capsys, TINY + ["--save", str(target)])
+        assert code == 2 and match in err, target
+    assert (tmp_path / "old.npz").read_bytes() == b"earlier result"
+
+
+def test_cli_save_force_and_paper_alias(capsys, tmp_path):
+    path = tmp_path / "dp_tiny.npz"
+    code, out, _ = _run(capsys, TINY + ["--save", str(path), "--json"])
+    assert code == 0 and json.loads(out)["loss_on_regen"] is True and dp.DPResult.load(path).loss_on_regen
+    code, _, err = _run(capsys, TINY + ["--save", str(path), "--paper-eq29"])
+    assert code == 2 and "pass --force" in err and dp.DPResult.load(path).loss_on_regen
+    for flags in (["--paper-eq29"], ["--preset", "paper"]):
+        code, out, _ = _run(capsys, TINY + ["--save", str(path), "--force", "--json"] + flags)
+        assert code == 0 and json.loads(out)["loss_on_regen"] is False and not dp.DPResult.load(path).loss_on_regen
+
+
+def test_cli_paper_cycles_refuses_existing_files_before_solving(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(dp, "solve_paper_cycles", lambda *a: pytest.fail("solved before checking the folder"))
+    (tmp_path / "dp_summary.json").write_text("{}")
+    code, _, err = _run(capsys, ["--paper-cycles", str(tmp_path)])
+    assert code == 2 and "dp_summary.json exists; pass --force" in err
+    code, _, err = _run(capsys, ["--paper-cycles", str(tmp_path / "dp_summary.json")])
+    assert code == 2 and "is a file, not a folder" in err
 
 
 def test_infeasible_final_constraint_raises():
