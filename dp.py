@@ -361,11 +361,15 @@ def _values(params: hm.HEVParams, c: Candidates, rows: slice, soc: np.ndarray, k
 
 def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, dt: float,
                  side: np.ndarray) -> np.ndarray:
-    """SOC s with SOC'(s, P_b) = target (Eq. 31 inverted by Newton steps, dSOC'/dSOC = 1 - O(1e-3)), then moved
-    by ulps to the safe side: SOC'(s) >= target where side = +1, SOC'(s) <= target where side = -1."""
+    """SOC s with SOC'(s, P_b) = target (Eq. 31 inverted by the fixed-point step s += target - SOC'(s), which
+    contracts by |1 - dSOC'/dSOC|: 1e-3 for the shipped pack), to a residual of a few ulps, then moved by ulps to
+    the safe side: SOC'(s) >= target where side = +1, SOC'(s) <= target where side = -1."""
     s = target.copy()
-    for _ in range(3):
-        s += target - hm.battery(params, s, p_batt, dt)[0]
+    for _ in range(60):
+        step = target - hm.battery(params, s, p_batt, dt)[0]
+        s += step
+        if np.max(np.abs(step), initial=0.0) <= 4.0 * np.spacing(1.0):
+            break
     for i in range(40):
         soc_next = hm.battery(params, s, p_batt, dt)[0]
         bad = (soc_next - target) * side < 0.0

@@ -163,18 +163,43 @@ def test_backward_equals_loop_oracle(first):
     args = dp.DPArgs(n_soc=11, te_step=100.0, soc0=0.6, soc_final_min=0.6)
     ctg = dp.backward(dp.stage_tables(p, cycle, args.te_step), args, p)
     ref = _loop_oracle(p, cycle, args.te_step, args.n_soc, args.soc_final_min)
-    for name, got, want in zip(("j", "lo", "hi", "j_lo", "j_hi"), ctg, ref):
-        if name.startswith("j"):
-            got = np.where(got >= dp.INFEASIBLE, np.inf, got)
-        assert np.array_equal(np.isinf(got), np.isinf(want)), name
-        finite = np.isfinite(want)
-        np.testing.assert_allclose(got[finite], want[finite], rtol=1e-9, atol=1e-13, err_msg=name)
+    _assert_same(ctg, ref)
     finite = np.isfinite(ref[0][0])
     assert finite.any() and (~finite).any()  # both feasible and infeasible start states occur
     if first == 0:
         assert np.any(ref[1][:-1] > p.soc_min)  # the lower boundary line binds
     else:
         assert np.any(ref[2][:-1] < p.soc_max)  # the upper boundary line binds
+
+
+def _assert_same(ctg, ref):
+    """dp's cost-to-go equals the loop oracle's: same infeasible entries, values to rounding."""
+    for name, got, want in zip(("j", "lo", "hi", "j_lo", "j_hi"), ctg, ref):
+        if name.startswith("j"):
+            got = np.where(got >= dp.INFEASIBLE, np.inf, got)
+        assert np.array_equal(np.isinf(got), np.isinf(want)), name
+        finite = np.isfinite(want)
+        np.testing.assert_allclose(got[finite], want[finite], rtol=1e-9, atol=1e-13, err_msg=name)
+
+
+def test_battery_over_power_is_infeasible():
+    # a 12-cell pack (about 35 kW at SOC 0.6) while accelerating: the motor-heavy inputs ask for more than the
+    # pack can give (counted in I(T_m) by the env); the backward pass must match the oracle and the forward pass
+    # must never pick such an input
+    p = hm.HEVParams(maps=dict(P.maps, n_cells=12))
+    cycle = _slice(3, 4)
+    args = dp.DPArgs(n_soc=11, te_step=100.0, soc_final_min=0.4)
+    tables = dp.stage_tables(p, cycle, args.te_step)
+    _, _, over = hm.battery(p, dp.soc_grid(p, args.n_soc)[:, None, None, None], tables.p_batt[None], tables.dt)
+    assert (over & tables.feasible[None]).any()  # over-power is on offer
+    ctg = dp.backward(tables, args, p)
+    _assert_same(ctg, _loop_oracle(p, cycle, args.te_step, args.n_soc, args.soc_final_min))
+    pol = dp.forward(tables, ctg, args, p)
+    cur, soc = hm.Cursor(cycle), args.soc0
+    for k in range(cycle.n_steps):
+        r = hm.step_physics(p, cur.v[k], cur.a[k], pol.gear[k], tables.clutch[pol.u[k]], tables.t_e[pol.u[k]], soc)
+        assert r.cost == 0 and r.soc_next == pol.soc[k + 1], k
+        soc = r.soc_next
 
 
 def test_boundary_lines_ignore_inputs_that_cannot_reach():
