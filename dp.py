@@ -30,27 +30,22 @@ with +inf for every (rho, T_e) that the environment would count as a violation (
 battery over-power, I(SOC) of SOC') or that exceeds T_e,max. Splitting the minimisation into Q_k (per new
 gear) and the 3-way min over the shift is exact and makes the shift cost nothing.
 
-J_k is stored on the SOC grid nodes and interpolated linearly in SOC. Plain interpolation next to an infeasible
-node must either call the whole cell infeasible (the feasible region shrinks by up to one cell per stage: with
-100 SOC points the start state of WHVC becomes "infeasible") or extrapolate (plans run into dead ends). So, like
-the DPM toolbox the paper used (Sundstrom et al.), we also carry the boundary lines: the exact lowest and
-highest feasible SOC per (k, g_prev), found by inverting Eq. (31) for every input, and J there. J_{k+1}(., g)
-is then the piecewise-linear function through (lo, J(lo)), the nodes inside (lo, hi) and (hi, J(hi)), and
-infeasible outside [lo, hi] (``_knots``).
+J_k lives on the SOC grid nodes. Plain interpolation next to an infeasible node either calls the whole cell
+infeasible (the feasible region shrinks by a cell per stage: with 100 SOC points WHVC's start becomes
+"infeasible") or extrapolates (plans run into dead ends). So, like the DPM toolbox the paper used (Sundstrom et
+al.), we carry the boundary lines: the exact lowest and highest feasible SOC per (k, g_prev), found by inverting
+Eq. (31) for every input, and J there; J_{k+1}(., g) is the piecewise-linear function through (lo, J(lo)), the
+nodes inside (lo, hi) and (hi, J(hi)), infeasible outside [lo, hi] (``_knots``).
 
-Cost: fuel m_f, battery power P_b and the drivetrain constraints do not depend on SOC (Eqs. 27-30), so
-``stage_tables`` evaluates ``hev_model.drivetrain`` once on a (step, gear, input) grid, and inputs that violate a
-drivetrain limit or repeat the battery power of a cheaper input in the same gear are dropped (``stage_candidates``:
-about 310 of 702 (gear, input) pairs per WHVC step remain). Per stage only the SOC-dependent part is left:
-``hev_model.battery`` for the remaining inputs x (SOC nodes and boundary points), one ``np.interp`` of J_{k+1}
-and a min, per new gear, on blocks of about 60 x 412 float64 that stay in cache.
+Cost: fuel, battery power P_b and the drivetrain limits do not depend on SOC (Eqs. 27-30): ``stage_tables``
+calls ``hev_model.drivetrain`` once on a (step, gear, input) grid, and ``stage_candidates`` drops inputs over a
+drivetrain limit or repeating the P_b of a cheaper input in the same gear (about 310 of 702 per WHVC step remain).
+Per stage and new gear, ``hev_model.battery``, one ``np.interp`` of J_{k+1} and a min run on a block of about
+60 inputs x 412 SOC (nodes and boundary points) that stays in cache. Only fuel is a stage cost; ``replay`` drives
+the DP's actions through ``hev_model.HEVEnv``.
 
-Only fuel is a stage cost; SOC enters through the constraints and the final-SOC rule. The DP's actions are
-replayed through ``hev_model.HEVEnv`` by ``replay``.
-
-Tracks: ``project`` solves this project's physics (``HEVParams()``, losses in the direction of power flow);
-``paper`` solves Eq. (29) as printed (``HEVParams(loss_on_regen=False)``) on the paper's grid; ``params_for``
-and ``results_dir`` give each track's physics and result folder.
+Tracks (``params_for``, ``results_dir``): ``project`` solves ``HEVParams()`` (losses in the direction of power
+flow) into results/; ``paper`` solves Eq. (29) as printed (``loss_on_regen=False``) into results/paper/.
 """
 from __future__ import annotations
 
@@ -87,6 +82,10 @@ BIG = 1e40  # [kg]
 INFEASIBLE = 1e20  # [kg] values at or above this are infeasible
 
 
+class InfeasibleError(RuntimeError, ValueError):
+    """No input sequence meets the constraints (e.g. a final-SOC bound out of reach): a user error."""
+
+
 @dataclass
 class DPArgs:
     """Settings of the DP solve."""
@@ -116,18 +115,17 @@ class DPArgs:
         return self.soc0 if self.charge_sustaining else self.soc_final_min
 
 
-def params_for(track: str) -> hm.HEVParams:
-    """The physics of a track: 'project' = ``HEVParams()``, 'paper' = Eq. (29) as printed (loss_on_regen=False)."""
-    if track not in RESULTS:
-        raise ValueError(f"track must be one of {sorted(RESULTS)}, got {track!r}")
-    return hm.HEVParams(loss_on_regen=track == "project")
-
-
 def results_dir(track: str) -> Path:
     """Folder of a track's DP results (dp_<cycle>.npz, dp_summary.json): results/ or results/paper/."""
     if track not in RESULTS:
         raise ValueError(f"track must be one of {sorted(RESULTS)}, got {track!r}")
     return RESULTS[track]
+
+
+def params_for(track: str) -> hm.HEVParams:
+    """The physics of a track: 'project' = ``HEVParams()``, 'paper' = Eq. (29) as printed (loss_on_regen=False)."""
+    results_dir(track)  # checks the name
+    return hm.HEVParams(loss_on_regen=track == "project")
 
 
 def _te_top(params: hm.HEVParams) -> float:
@@ -137,27 +135,21 @@ def _te_top(params: hm.HEVParams) -> float:
 
 def check_args(args: DPArgs, params: hm.HEVParams) -> None:
     """Raise ValueError naming the first bad field of ``args`` and its valid range."""
-    def integer(x):
-        return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+    def num(x, lo, hi, kind=(int, float, np.number)):
+        return isinstance(x, kind) and not isinstance(x, (bool, np.bool_)) and lo <= x <= hi
 
-    def number(x, lo, hi):
-        return isinstance(x, (int, float, np.number)) and not isinstance(x, bool) and lo <= x <= hi
-
-    window = f"[soc_min, soc_max] = [{params.soc_min}, {params.soc_max}]"
-    te_top = _te_top(params)
-    checks = (
-        ("cycle", isinstance(args.cycle, str) and args.cycle != "", "a cycle name or CSV path"),
-        ("n_soc", integer(args.n_soc) and 2 <= args.n_soc <= MAX_N_SOC, f"an integer in 2..{MAX_N_SOC}"),
-        ("te_step", number(args.te_step, 0.0, te_top) and args.te_step > 0,
-         f"a number of Nm in (0, {te_top:g}] (above it the grid holds T_e = 0 only)"),
-        ("soc0", number(args.soc0, params.soc_min, params.soc_max), f"within {window}"),
-        ("gear0", integer(args.gear0) and 0 <= args.gear0 < hm.N_GEARS, f"a gear index 0..{hm.N_GEARS - 1}"),
-        ("soc_final_min", number(args.soc_final_min, params.soc_min, params.soc_max), f"within {window}"),
-        ("charge_sustaining", isinstance(args.charge_sustaining, (bool, np.bool_)), "True or False"),
-        ("n_steps", args.n_steps is None or (integer(args.n_steps) and args.n_steps >= 1),
-         "None or an integer >= 1"),
-    )
-    for name, ok, valid in checks:
+    window, te_top, n, i = f"[soc_min, soc_max] = [{params.soc_min}, {params.soc_max}]", _te_top(params), np.inf, \
+        (int, np.integer)
+    for name, ok, valid in (
+            ("cycle", isinstance(args.cycle, str) and args.cycle != "", "a cycle name or CSV path"),
+            ("n_soc", num(args.n_soc, 2, MAX_N_SOC, i), f"an integer in 2..{MAX_N_SOC}"),
+            ("te_step", num(args.te_step, 0.0, te_top) and args.te_step > 0,
+             f"a number of Nm in (0, {te_top:g}] (above it the grid holds T_e = 0 only)"),
+            ("soc0", num(args.soc0, params.soc_min, params.soc_max), f"within {window}"),
+            ("gear0", num(args.gear0, 0, hm.N_GEARS - 1, i), f"a gear index 0..{hm.N_GEARS - 1}"),
+            ("soc_final_min", num(args.soc_final_min, params.soc_min, params.soc_max), f"within {window}"),
+            ("charge_sustaining", isinstance(args.charge_sustaining, (bool, np.bool_)), "True or False"),
+            ("n_steps", args.n_steps is None or num(args.n_steps, 1, n, i), "None or an integer >= 1")):
         if not ok:
             raise ValueError(f"{name} must be {valid}, got {getattr(args, name)!r}")
 
@@ -191,11 +183,9 @@ class StageTables(NamedTuple):
 
 def _prefix(cycle: cycles_mod.Cycle, n_steps: int | None) -> cycles_mod.Cycle:
     """The first n_steps intervals of a cycle (all of it for None)."""
-    if n_steps is None:
-        return cycle
-    if n_steps > cycle.n_steps:
-        raise ValueError(f"DPArgs.n_steps = {n_steps} exceeds the {cycle.n_steps} intervals of cycle {cycle.name!r}")
-    n = n_steps + 1
+    if n_steps is not None and n_steps > cycle.n_steps:
+        raise ValueError(f"n_steps = {n_steps} exceeds the {cycle.n_steps} intervals of cycle {cycle.name!r}")
+    n = None if n_steps is None else n_steps + 1
     return cycles_mod.Cycle(cycle.name, cycle.time[:n], cycle.speed[:n], cycle.accel[:n])
 
 
@@ -213,18 +203,12 @@ def input_grid(params: hm.HEVParams, te_step: float = 5.0) -> tuple[np.ndarray, 
 def stage_tables(params: hm.HEVParams, cycle: cycles_mod.Cycle | str, te_step: float = 5.0) -> StageTables:
     """One ``hev_model.drivetrain`` call on broadcast arrays (K, 6, U): fuel, battery power, feasibility.
 
-    ``cycle``: a ``cycles.Cycle`` or a name for ``cycles.load``. Intervals as ``hev_model.Cursor`` defines them
-    (interval-mean speed v, acceleration a), K = cycle.n_steps. The torque grid runs from 0 to the largest
-    T_e,max - T_e,i of the map in steps of te_step; grid points above T_e,max(omega_e) at a given engine speed
-    are marked infeasible (viol_te).
-    """
-    if isinstance(cycle, str):
-        cycle = cycles_mod.load(cycle)
-    p = params
+    ``cycle``: a ``cycles.Cycle`` or anything ``cycles.load`` takes; intervals as ``hev_model.Cursor`` defines
+    them, K = cycle.n_steps. Grid torques above T_e,max(omega_e) are infeasible (viol_te)."""
+    cycle = cycles_mod.load(cycle) if isinstance(cycle, (str, Path)) else cycle
     cursor = hm.Cursor(cycle)
-    t_e, clutch = input_grid(p, te_step)
-    gear = np.arange(hm.N_GEARS)
-    d = hm.drivetrain(p, cursor.v[:, None, None], cursor.a[:, None, None], gear[None, :, None],
+    t_e, clutch = input_grid(params, te_step)
+    d = hm.drivetrain(params, cursor.v[:, None, None], cursor.a[:, None, None], np.arange(hm.N_GEARS)[None, :, None],
                       clutch[None, None, :], t_e[None, None, :])
     feasible = ~(d.viol_omega | d.viol_tm | d.viol_te)
     return StageTables(fuel=d.fuel_rate * cursor.dt, p_batt=d.p_batt, feasible=feasible, t_e=t_e, clutch=clutch,
@@ -245,12 +229,10 @@ class Candidates(NamedTuple):
 def stage_candidates(tables: StageTables, k: int) -> Candidates:
     """Feasible inputs of stage k; of equal (gear, P_b) only the cheapest is kept (same SOC', more fuel)."""
     g, u = np.nonzero(tables.feasible[k])
-    fuel = tables.fuel[k, g, u]
-    p_batt = tables.p_batt[k, g, u]
+    fuel, p_batt = tables.fuel[k, g, u], tables.p_batt[k, g, u]
     order = np.lexsort((fuel, p_batt, g))  # by gear, then P_b, then fuel (stable: then lowest u)
     g, u, fuel, p_batt = g[order], u[order], fuel[order], p_batt[order]
-    first = np.ones(len(g), dtype=bool)
-    first[1:] = (g[1:] != g[:-1]) | (p_batt[1:] != p_batt[:-1])
+    first = np.concatenate(([True], (g[1:] != g[:-1]) | (p_batt[1:] != p_batt[:-1])))
     g, u, fuel, p_batt = g[first], u[first], fuel[first], p_batt[first]
     gears, starts = np.unique(g, return_index=True)
     return Candidates(g, u, fuel, p_batt, gears, starts)
@@ -266,13 +248,9 @@ def soc_grid(params: hm.HEVParams, n_soc: int) -> np.ndarray:
 
 
 class Stage(NamedTuple):
-    """The cost-to-go J_k at one step: values on the grid nodes plus the exact boundary lines.
-
-    Boundary lines (the method of the DPM toolbox the paper used): [lo, hi] is the exact set of SOC from
-    which a feasible continuation exists, per previous gear, and j_lo, j_hi are J there. Interpolation in a
-    grid cell that holds a boundary uses the boundary point instead of the infeasible node, so the feasible
-    region neither shrinks by a cell per stage (conservative interpolation) nor grows (optimistic).
-    """
+    """The cost-to-go J_k at one step: values on the grid nodes plus the exact boundary lines (the method of the
+    DPM toolbox the paper used): [lo, hi] is the exact set of SOC from which a feasible continuation exists, per
+    previous gear, and j_lo, j_hi are J there."""
 
     j: np.ndarray  # (6, S) [kg] at the grid nodes, BIG where infeasible
     lo: np.ndarray  # (6,) [-] lowest feasible SOC (+inf if none)
@@ -309,26 +287,20 @@ def _min_over_shift(q: np.ndarray, fill: float = BIG) -> np.ndarray:
 
 
 def _knots(nxt: Stage, g: int, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """J_{k+1}(., g) as the knots (SOC, J) of a piecewise-linear function: the boundary point (lo, j_lo), the grid
-    nodes strictly inside (lo, hi) (BIG where infeasible), the boundary point (hi, j_hi); None if none is feasible.
-
-    So ``np.interp`` between the knots is linear interpolation between nodes, between a boundary point and its
-    neighbouring node in the cells that a boundary line runs through, and infeasible outside [lo, hi].
-    """
+    """J_{k+1}(., g) as the knots (SOC, J) of a piecewise-linear function, (lo, j_lo), the nodes strictly inside
+    (lo, hi) (BIG where infeasible), (hi, j_hi), for ``np.interp`` with BIG outside; None if none is feasible."""
     lo, hi = nxt.lo[g], nxt.hi[g]
     if not lo <= hi:
         return None
     if lo == hi:
         return np.array([lo]), np.array([nxt.j_lo[g]])
     i0, i1 = int(np.searchsorted(grid, lo, side="right")), int(np.searchsorted(grid, hi, side="left"))
-    return (np.concatenate(([lo], grid[i0:i1], [hi])), np.concatenate(([nxt.j_lo[g]], nxt.j[g, i0:i1], [nxt.j_hi[g]])))
+    return np.concatenate(([lo], grid[i0:i1], [hi])), np.concatenate(([nxt.j_lo[g]], nxt.j[g, i0:i1], [nxt.j_hi[g]]))
 
 
 def interp_cost_to_go(nxt: Stage, gear: np.ndarray, soc_next: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """J_{k+1}(soc_next, gear) [kg] (``_knots``): BIG where infeasible, i.e. outside [lo, hi] of the gear.
-
-    gear: integer array broadcastable to soc_next.
-    """
+    """J_{k+1}(soc_next, gear) [kg] on the ``_knots`` of each gear (gear: integers broadcastable to soc_next); BIG
+    where infeasible, i.e. outside [lo, hi] of the gear."""
     soc_next = np.asarray(soc_next, dtype=float)
     gear = np.broadcast_to(gear, soc_next.shape)
     out = np.full(soc_next.shape, BIG)
@@ -381,13 +353,10 @@ def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, d
 
 
 def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, hi) of stage k per previous gear [-], from the candidates and the boundary lines of J_{k+1}.
-
-    Each input keeps the state feasible for SOC in [a, b] with SOC'(a) = lo_{k+1}, SOC'(b) = hi_{k+1} (SOC' is
-    increasing in SOC); lo_k = min a and hi_k = max b over the inputs of the reachable gears. This assumes
-    the union of these intervals has no gap; a gap shows up as an infeasible node inside (lo, hi), which is
-    counted by ``interior_holes`` and treated as infeasible.
-    """
+    """(lo, hi) of stage k per previous gear [-]. Each input keeps the state feasible for SOC in [a, b] with
+    SOC'(a) = lo_{k+1}, SOC'(b) = hi_{k+1} (SOC' increases with SOC); lo_k = min a and hi_k = max b over the inputs
+    of the reachable gears. A gap in the union of the [a, b] would show as an infeasible node inside (lo, hi):
+    ``interior_holes`` counts them."""
     p, n_c, n_g = params, len(c.gear), hm.N_GEARS
     if n_c == 0:
         return np.full(n_g, np.inf), np.full(n_g, -np.inf)
@@ -487,8 +456,8 @@ def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVPara
         best = int(np.argmin(value)) if len(value) else 0  # ties: the lowest gear, then the lowest P_b
         if not len(value) or value[best] >= INFEASIBLE:
             raise InfeasibleError(f"DP forward pass: no input keeps the problem feasible at step {k} from SOC "
-                               f"{soc[k]:.4f}, gear {g_prev + 1} (cycle {tables.cycle!r}); is the final-SOC "
-                               f"constraint reachable?")
+                                  f"{soc[k]:.4f}, gear {g_prev + 1} (cycle {tables.cycle!r}); is the final-SOC "
+                                  f"constraint reachable?")
         gear[k], u[k], soc[k + 1] = c.gear[near][best], c.u[near][best], soc_next[best]
         g_prev = gear[k]
     return Policy(gear, u, soc)
@@ -503,8 +472,17 @@ _META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cyc
          "holes")
 
 
-class InfeasibleError(RuntimeError, ValueError):
-    """No input sequence meets the constraints (e.g. a final-SOC bound out of reach)."""
+def _atomic_write(path: Path, write) -> None:
+    """``write(tmp)`` to a temporary file beside path, then rename it over path: a failed write leaves no file."""
+    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 @dataclass
@@ -534,17 +512,9 @@ class DPResult:
 
     def save(self, path: str | Path) -> None:
         """Write a .npz of plain arrays plus a small JSON meta (atomic: a failed write leaves no file)."""
-        path = Path(path)
-        meta = json.dumps({k: getattr(self, k) for k in _META}, allow_nan=False)
-        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=path.parent)
-        os.close(fd)
-        try:
-            np.savez_compressed(tmp, meta=np.array(meta), **{k: getattr(self, k) for k in _ARRAYS})
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        meta = np.array(json.dumps({k: getattr(self, k) for k in _META}, allow_nan=False))
+        _atomic_write(Path(path), lambda tmp: np.savez_compressed(tmp, meta=meta, **{k: getattr(self, k)
+                                                                                   for k in _ARRAYS}))
 
     @classmethod
     def load(cls, path: str | Path) -> "DPResult":
@@ -608,22 +578,18 @@ def replay(result: DPResult, params: hm.HEVParams | None = None) -> dict:
     if env_gear0 != result.args["gear0"]:
         raise ValueError(f"replay: the env starts in gear index {env_gear0}, the DP solved from gear index "
                          f"{result.args['gear0']}")
-    fuel = 0.0
-    counts = {"omega": 0, "tm": 0, "soc": 0, "any": 0}
-    soc = [info["soc"]]
+    fuel, soc, counts = 0.0, [info["soc"]], dict.fromkeys(("violations", "omega", "tm", "soc"), 0)
     for k in range(len(result.gear)):
         omega_e = hm.engine_speed(p, result.v[k], result.gear[k] - 1, result.clutch[k])
         t_e_frac = result.t_e[k] / hm.max_driving_torque(p, omega_e)
-        action = hm.encode_action(p, result.shift[k], result.clutch[k], t_e_frac)
-        _, _, cost, _, _, info = env.step(action)
+        _, _, cost, _, _, info = env.step(hm.encode_action(p, result.shift[k], result.clutch[k], t_e_frac))
         fuel += info["fuel_rate"] * env.cycle.dt
-        counts["omega"] += int(info["cost_omega"] > 0)
-        counts["tm"] += int(info["cost_tm"] > 0)
-        counts["soc"] += int(info["cost_soc"] > 0)
-        counts["any"] += int(cost > 0)
+        counts["violations"] += int(cost > 0)
+        for name in ("omega", "tm", "soc"):
+            counts[name] += int(info[f"cost_{name}"] > 0)
         soc.append(info["soc"])
-    return {"fuel_kg": float(fuel), "soc_final": float(soc[-1]), "violations": counts["any"],
-            "violations_omega": counts["omega"], "violations_tm": counts["tm"], "violations_soc": counts["soc"],
+    return {"fuel_kg": float(fuel), "soc_final": float(soc[-1]), "violations": counts.pop("violations"),
+            **{f"violations_{k}": v for k, v in counts.items()},
             "max_soc_error": float(np.max(np.abs(np.array(soc) - result.soc)))}
 
 
@@ -634,45 +600,29 @@ def summary(result: DPResult) -> dict:
             "te_step_nm": result.te_step, "loss_on_regen": result.loss_on_regen}
 
 
-def paper_cycles_files(out_dir: str | Path, names=cycles_mod.PAPER_CYCLES) -> list[Path]:
-    """The files ``solve_paper_cycles`` writes into out_dir."""
-    return [Path(out_dir) / f"dp_{name}.npz" for name in names] + [Path(out_dir) / "dp_summary.json"]
-
-
 def solve_paper_cycles(out_dir: str | Path, args: DPArgs | None = None, track: str = "project",
                        names=cycles_mod.PAPER_CYCLES) -> dict:
     """Solve the paper cycles ``names`` with both Eq. (29) readings; write dp_<cycle>.npz of ``track``'s physics
     (``params_for``) and dp_summary.json (both readings) into out_dir, only after every solve succeeded, each
     file atomically. Returns the summary dict."""
-    out_dir = Path(out_dir)
-    base = args or DPArgs()
-    results, rows = {}, {}
+    out_dir, base, results, rows = Path(out_dir), args or DPArgs(), {}, {}
     for name in names:
-        row = {"paper_fuel_kg": PAPER_FUEL_KG.get(name)}
+        paper = PAPER_FUEL_KG.get(name)
+        rows[name] = {"paper_fuel_kg": paper}
         for key, reading in (("loss_on_regen", "project"), ("paper_eq29", "paper")):
-            p = params_for(reading)
-            res = solve(DPArgs(**{**asdict(base), "cycle": name}), p)
-            check = replay(res, p)
-            paper = PAPER_FUEL_KG.get(name)
-            row[key] = {**summary(res), "value_kg": round(res.value_kg, 6),
-                        "diff_vs_paper_pct": None if paper is None else round(100.0 * (res.fuel_kg / paper - 1), 2),
-                        "replay_fuel_kg": round(check["fuel_kg"], 6), "replay_violations": check["violations"],
-                        "holes": res.holes}
-            if reading == track:
-                results[res.cycle] = res
-        rows[name] = row
+            res = solve(DPArgs(**{**asdict(base), "cycle": name}), params_for(reading))
+            check = replay(res, params_for(reading))
+            rows[name][key] = {**summary(res), "value_kg": round(res.value_kg, 6), "holes": res.holes,
+                               "diff_vs_paper_pct": paper and round(100.0 * (res.fuel_kg / paper - 1.0), 2),
+                               "replay_fuel_kg": round(check["fuel_kg"], 6), "replay_violations": check["violations"]}
+            results.update({res.cycle: res} if reading == track else {})
     out = {"track": track, "args": {k: v for k, v in asdict(base).items() if k != "cycle"}, "cycles": rows,
            "note": "loss_on_regen: hev_model default (losses in the direction of power flow); paper_eq29: "
-                   f"HEVParams(loss_on_regen=False), Eq. (29) as printed. npz files hold the {track} track: "
-                   f"{'paper_eq29' if track == 'paper' else 'loss_on_regen'}."}
+                   f"HEVParams(loss_on_regen=False), Eq. (29) as printed. npz files hold the {track} track."}
     out_dir.mkdir(parents=True, exist_ok=True)
     for name, res in results.items():
         res.save(out_dir / f"dp_{name}.npz")
-    fd, tmp = tempfile.mkstemp(suffix=".json", dir=out_dir)
-    with os.fdopen(fd, "w") as f:
-        f.write(json.dumps(out, indent=2) + "\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, out_dir / "dp_summary.json")
+    _atomic_write(out_dir / "dp_summary.json", lambda tmp: Path(tmp).write_text(json.dumps(out, indent=2) + "\n"))
     return out
 
 
@@ -682,14 +632,11 @@ def solve_paper_cycles(out_dir: str | Path, args: DPArgs | None = None, track: s
 
 def _writable(path: Path, force: bool, what: str) -> None:
     """Refuse a target that is a folder, whose folder is missing or read-only, or that exists without --force."""
-    if path.is_dir():
-        raise ValueError(f"{what} {path} is a folder, not a file")
-    if not path.parent.is_dir():
-        raise ValueError(f"{what} {path}: folder {path.parent} does not exist")
-    if not os.access(path.parent, os.W_OK):
-        raise ValueError(f"{what} {path}: folder {path.parent} is not writable")
-    if path.exists() and not force:
-        raise ValueError(f"{what} {path} exists; pass --force to overwrite it")
+    for bad, why in ((path.is_dir(), " is a folder, not a file"), (not path.parent.is_dir(), ": no folder "
+                     f"{path.parent}"), (not os.access(path.parent, os.W_OK), f": folder {path.parent} is not "
+                     "writable"), (path.exists() and not force, " exists; pass --force to overwrite it")):
+        if bad:
+            raise ValueError(f"{what} {path}{why}")
 
 
 def parser() -> cli.Parser:
@@ -697,10 +644,9 @@ def parser() -> cli.Parser:
                                              "(paper Sec. 5.1). User errors exit 2 with one line.")
     cli.add_fields(p, DPArgs)
     p.add_argument("--preset", choices=sorted(RESULTS), default="project",
-                   help="physics of the track: 'project' = HEVParams() (losses in the direction of power flow); "
-                        "'paper' = Eq. (29) as printed, HEVParams(loss_on_regen=False), on the paper's grid (the "
-                        "defaults: 400 SOC points, 5 Nm). With --paper-cycles the default folder is results/ or "
-                        "results/paper/ (default: project)")
+                   help="the track: 'project' = HEVParams() (losses in the direction of power flow), 'paper' = Eq. "
+                        "(29) as printed (HEVParams(loss_on_regen=False)) on the paper's grid, the defaults above; "
+                        "results in results/ or results/paper/ (default: project)")
     p.add_argument("--paper-eq29", action="store_true", help="alias of --preset paper (kept for old commands)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.add_argument("--save", type=Path, default=None, metavar="PATH.npz",
@@ -723,16 +669,13 @@ def main(argv: list[str] | None = None) -> None:
         out_dir = results_dir(track) if ns.paper_cycles is True else ns.paper_cycles
         if out_dir.exists() and not out_dir.is_dir():
             raise ValueError(f"--paper-cycles {out_dir} is a file, not a folder")
-        if out_dir.is_dir():
-            for path in paper_cycles_files(out_dir):
-                _writable(path, ns.force, "--paper-cycles")
+        for name in [f"dp_{c}.npz" for c in cycles_mod.PAPER_CYCLES] + ["dp_summary.json"] if out_dir.is_dir() else ():
+            _writable(out_dir / name, ns.force, "--paper-cycles")
         print(json.dumps(solve_paper_cycles(out_dir, args, track), indent=2))
         return
     cycles_mod.load(args.cycle)  # an unknown cycle or a bad file fails here, before any work
-    if ns.save is not None:
-        _writable(ns.save, ns.force, "--save")
-        if ns.save.suffix != ".npz":
-            raise ValueError(f"--save {ns.save}: the file name must end in .npz")
+    if ns.save is not None and (_writable(ns.save, ns.force, "--save") or ns.save.suffix != ".npz"):
+        raise ValueError(f"--save {ns.save}: the file name must end in .npz")
     res = solve(args, params)
     if ns.save is not None:
         res.save(ns.save)

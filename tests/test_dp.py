@@ -454,7 +454,7 @@ def test_cli_user_errors_exit_2_with_one_line(capsys, argv, match):
 def test_cli_save_checked_before_the_solve(capsys, tmp_path, monkeypatch):
     monkeypatch.setattr(dp, "solve", lambda *a: pytest.fail("solved before checking --save"))
     (tmp_path / "old.npz").write_bytes(b"earlier result")
-    for target, match in ((tmp_path, "is a folder"), (tmp_path / "no" / "x.npz", "does not exist"),
+    for target, match in ((tmp_path, "is a folder"), (tmp_path / "no" / "x.npz", ": no folder"),
                           (tmp_path / "old.npz", "pass --force"), (tmp_path / "x.txt", "must end in .npz")):
         code, _, err = _run(capsys, TINY + ["--save", str(target)])
         assert code == 2 and match in err, target
