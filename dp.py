@@ -74,6 +74,8 @@ RESULTS = {"project": Path(__file__).resolve().parent / "results",
            "paper": Path(__file__).resolve().parent / "results" / "paper"}
 #: Our limit on the SOC grid: J is stored as (steps + 1) x 6 x n_soc float64 (HHDDT at 10,000: 0.9 GB).
 MAX_N_SOC = 10_000
+#: Steps per ``hev_model.drivetrain`` call in ``stage_tables``: bounds its temporaries (our choice).
+STEP_BLOCK = 64
 
 # Our choice: "+inf" is a large finite number, so that linear interpolation with weight exactly 0 on an
 # infeasible node stays exact (0 * BIG = 0, where 0 * inf would be NaN) and any positive weight still gives a
@@ -201,18 +203,20 @@ def input_grid(params: hm.HEVParams, te_step: float = 5.0) -> tuple[np.ndarray, 
 
 
 def stage_tables(params: hm.HEVParams, cycle: cycles_mod.Cycle | str, te_step: float = 5.0) -> StageTables:
-    """One ``hev_model.drivetrain`` call on broadcast arrays (K, 6, U): fuel, battery power, feasibility.
-
-    ``cycle``: a ``cycles.Cycle`` or anything ``cycles.load`` takes; intervals as ``hev_model.Cursor`` defines
-    them, K = cycle.n_steps. Grid torques above T_e,max(omega_e) are infeasible (viol_te)."""
+    """``hev_model.drivetrain`` on broadcast arrays (K, 6, U), ``STEP_BLOCK`` steps at a time: fuel, battery power,
+    feasibility (grid torques above T_e,max(omega_e) are viol_te). ``cycle``: a ``cycles.Cycle`` or anything
+    ``cycles.load`` takes; intervals as ``hev_model.Cursor`` defines them, K = cycle.n_steps."""
     cycle = cycles_mod.load(cycle) if isinstance(cycle, (str, Path)) else cycle
     cursor = hm.Cursor(cycle)
     t_e, clutch = input_grid(params, te_step)
-    d = hm.drivetrain(params, cursor.v[:, None, None], cursor.a[:, None, None], np.arange(hm.N_GEARS)[None, :, None],
-                      clutch[None, None, :], t_e[None, None, :])
-    feasible = ~(d.viol_omega | d.viol_tm | d.viol_te)
-    return StageTables(fuel=d.fuel_rate * cursor.dt, p_batt=d.p_batt, feasible=feasible, t_e=t_e, clutch=clutch,
-                       v=cursor.v, a=cursor.a, dt=cursor.dt, te_step=float(te_step), cycle=cycle.name)
+    parts = []
+    for k in range(0, cursor.n_steps, STEP_BLOCK):
+        d = hm.drivetrain(params, cursor.v[k:k + STEP_BLOCK, None, None], cursor.a[k:k + STEP_BLOCK, None, None],
+                          np.arange(hm.N_GEARS)[None, :, None], clutch[None, None, :], t_e[None, None, :])
+        parts.append((d.fuel_rate * cursor.dt, d.p_batt, ~(d.viol_omega | d.viol_tm | d.viol_te)))
+    fuel, p_batt, feasible = (np.concatenate(x) for x in zip(*parts))
+    return StageTables(fuel=fuel, p_batt=p_batt, feasible=feasible, t_e=t_e, clutch=clutch, v=cursor.v, a=cursor.a,
+                       dt=cursor.dt, te_step=float(te_step), cycle=cycle.name)
 
 
 class Candidates(NamedTuple):
@@ -421,8 +425,7 @@ def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
 
 
 def interior_holes(ctg: CostToGo, grid: np.ndarray) -> int:
-    """Number of infeasible grid nodes strictly inside a boundary interval (0 when the interval assumption of
-    ``_boundary_lines`` holds)."""
+    """Infeasible grid nodes strictly inside a boundary interval (0: the assumption of ``_boundary_soc`` held)."""
     inside = (grid[None, None, :] > ctg.lo[:, :, None]) & (grid[None, None, :] < ctg.hi[:, :, None])
     return int(np.sum(inside & (ctg.j >= INFEASIBLE)))
 
@@ -443,10 +446,8 @@ def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVPara
     if candidates is None:
         candidates = [stage_candidates(tables, k) for k in range(n_steps)]
     grid = soc_grid(params, args.n_soc)
-    soc = np.empty(n_steps + 1)
-    soc[0] = args.soc0
+    soc, g_prev = np.full(n_steps + 1, float(args.soc0)), args.gear0
     gear, u = np.empty(n_steps, dtype=np.intp), np.empty(n_steps, dtype=np.intp)
-    g_prev = args.gear0
     for k in range(n_steps):
         c = candidates[k]
         near = slice(*np.searchsorted(c.gear, (g_prev - 1, g_prev + 2)))  # one shift command at most
@@ -679,8 +680,7 @@ def main(argv: list[str] | None = None) -> None:
     res = solve(args, params)
     if ns.save is not None:
         res.save(ns.save)
-    line = summary(res)
-    print(json.dumps(line) if ns.json else "\n".join(f"{k:>14}: {v}" for k, v in line.items()))
+    print(json.dumps(summary(res)) if ns.json else "\n".join(f"{k:>14}: {v}" for k, v in summary(res).items()))
 
 
 if __name__ == "__main__":
