@@ -206,7 +206,7 @@ def stage_tables(params: hm.HEVParams, cycle: cycles_mod.Cycle | str, te_step: f
     """``hev_model.drivetrain`` on broadcast arrays (K, 6, U), ``STEP_BLOCK`` steps at a time: fuel, battery power,
     feasibility (grid torques above T_e,max(omega_e) are viol_te). ``cycle``: a ``cycles.Cycle`` or anything
     ``cycles.load`` takes; intervals as ``hev_model.Cursor`` defines them, K = cycle.n_steps."""
-    cycle = cycles_mod.load(cycle) if isinstance(cycle, (str, Path)) else cycle
+    cycle = cycles_mod.load(str(cycle)) if isinstance(cycle, (str, Path)) else cycle
     cursor = hm.Cursor(cycle)
     t_e, clutch = input_grid(params, te_step)
     parts = []
