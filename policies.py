@@ -2,6 +2,7 @@
 
     python policies.py --checkpoint checkpoints/pasac-lag_seed0.pt --cycle whvc --json
     python policies.py --baseline ecms --cycle hd_udds
+    python policies.py --checkpoint checkpoints/pasac-lag_seed0.pt --cycle je05 --shield
 
 A module of its own because loading "a checkpoint path or 'ecms' / 'rule'" needs both algorithms and the
 evaluation: it sits above ``baselines`` and ``pasac_lag``, so ``evaluation`` imports neither.
@@ -10,6 +11,9 @@ Two tracks (Sec. 5 as printed, and ours): a checkpoint's ``meta["track"]`` ('pap
 when absent) says which; its args' ``loss_on_regen`` (True when absent) says which physics it was trained on,
 and it is evaluated on exactly that physics against a DP solved on the same (``results/dp_<cycle>.npz`` for
 Eq. 29 with losses in the direction of power flow, ``results/paper/dp_<cycle>.npz`` for Eq. 29 as printed).
+
+``--shield`` (beyond the paper) puts ``shield.py``'s safety layer between the policy and the truck; the row then
+says ``shield: true`` and ``infeasible_steps``, the nominal run's steps where no admissible action existed.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ import cycles as cycles_mod
 import evaluation as ev
 import hev_model as hm
 import pasac_lag
+import shield
 
 TRACKS = ("project", "paper")
 
@@ -78,6 +83,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--results-dir", default=None, help="folder holding dp_<cycle>.npz (default: results/ "
                         "for the default physics, results/paper/ for Eq. 29 as printed)")
     parser.add_argument("--json", action="store_true", help="print the result dict as JSON (NaN as null)")
+    parser.add_argument("--shield", action="store_true", help="apply the safety layer of shield.py to every action "
+                        "(the nearest admissible one; the row counts the steps where none existed)")
     args = parser.parse_args(argv)
     try:
         cycles_mod.load(args.cycle)
@@ -91,10 +98,13 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--checkpoint {args.checkpoint}: {exc}")
     results = args.results_dir or results_dir(loaded.params.loss_on_regen)
     dp_result = ev.load_dp(args.cycle, results)  # FileNotFoundError / ValueError: one line (cli.guard)
-    row = ev.evaluate(loaded.policy, args.cycle, dp_result, algo=loaded.algo, seed=loaded.seed,
-                      params=loaded.params)
-    row["track"] = loaded.track
-    print(json.dumps(ev.jsonable(row), indent=2) if args.json else ev.format_row(row).splitlines()[0])
+    policy = shield.shielded(loaded.policy, loaded.params) if args.shield else loaded.policy
+    row = ev.evaluate(policy, args.cycle, dp_result, algo=loaded.algo, seed=loaded.seed, params=loaded.params)
+    # the first env is the 7-run batch (the timing copy repeats its nominal run 0): its run 0's count
+    infeasible = int(next(iter(policy.infeasible.values()))[0]) if args.shield else None
+    row.update(track=loaded.track, shield=args.shield, infeasible_steps=infeasible)
+    line = ev.format_row(row).splitlines()[0] + (f" shield=true infeasible={infeasible}" if args.shield else "")
+    print(json.dumps(ev.jsonable(row), indent=2) if args.json else line)
     if not row["valid"]:
         print(ev.invalid_warning(row), file=sys.stderr)
 

@@ -53,6 +53,24 @@ def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):
     assert ("warning: invalid SOC correction" in err) == (not row["valid"])
     policies.main(["--checkpoint", str(checkpoint), "--cycle", "tiny", "--results-dir", str(tmp_path)])
     assert capsys.readouterr().out.startswith("tiny     pasac-lag")
+    assert row["shield"] is False and row["infeasible_steps"] is None
+
+
+def test_cli_shield_wraps_any_policy_and_counts_steps_without_an_admissible_action(tmp_path, capsys, checkpoint):
+    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
+    for source in (["--checkpoint", str(checkpoint)], ["--baseline", "rule"]):
+        policies.main([*source, "--cycle", "tiny", "--results-dir", str(tmp_path), "--json", "--shield"])
+        row = json.loads(capsys.readouterr().out)
+        assert row["shield"] is True and row["infeasible_steps"] >= 0
+        # with the shield, a step violates only where no admissible action existed
+        assert row["psi"] >= row["infeasible_steps"] and (row["psi"] == 0) == (row["infeasible_steps"] == 0)
+    rows = []
+    for flags in ([], ["--shield"]):  # ECMS never violates: the shield keeps every one of its actions
+        policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json", *flags])
+        rows.append(json.loads(capsys.readouterr().out))
+    assert rows[0]["psi"] == 0 and rows[0]["fit_fuel_kg"] == rows[1]["fit_fuel_kg"]
+    policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--shield"])
+    assert capsys.readouterr().out.rstrip().endswith("shield=true infeasible=0")
 
 
 def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
