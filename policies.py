@@ -13,7 +13,8 @@ and it is evaluated on exactly that physics against a DP solved on the same (``r
 Eq. 29 with losses in the direction of power flow, ``results/paper/dp_<cycle>.npz`` for Eq. 29 as printed).
 
 ``--shield`` (beyond the paper) puts ``shield.py``'s safety layer between the policy and the truck; the row then
-says ``shield: true`` and ``infeasible_steps``, the nominal run's steps where no admissible action existed.
+says ``shield: true``, ``infeasible_steps`` (the nominal run's steps where no admissible action existed) and
+``shield_changed_steps`` (its steps whose action the shield replaced); without it both are null.
 """
 from __future__ import annotations
 
@@ -100,9 +101,10 @@ def main(argv: list[str] | None = None) -> None:
     dp_result = ev.load_dp(args.cycle, results)  # FileNotFoundError / ValueError: one line (cli.guard)
     policy = shield.shielded(loaded.policy, loaded.params) if args.shield else loaded.policy
     row = ev.evaluate(policy, args.cycle, dp_result, algo=loaded.algo, seed=loaded.seed, params=loaded.params)
-    # the first env is the 7-run batch (the timing copy repeats its nominal run 0): its run 0's count
-    infeasible = int(next(iter(policy.infeasible.values()))[0]) if args.shield else None
-    row.update(track=loaded.track, shield=args.shield, infeasible_steps=infeasible)
+    # the first env is the 7-run batch (the timing copy repeats its nominal run 0): its run 0's counts
+    infeasible, changed = ((int(next(iter(counts.values()))[0]) for counts in (policy.infeasible, policy.changed))
+                           if args.shield else (None, None))
+    row.update(track=loaded.track, shield=args.shield, infeasible_steps=infeasible, shield_changed_steps=changed)
     line = ev.format_row(row).splitlines()[0] + (f" shield=true infeasible={infeasible}" if args.shield else "")
     print(json.dumps(ev.jsonable(row), indent=2) if args.json else line)
     if not row["valid"]:

@@ -53,7 +53,7 @@ def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):
     assert ("warning: invalid SOC correction" in err) == (not row["valid"])
     policies.main(["--checkpoint", str(checkpoint), "--cycle", "tiny", "--results-dir", str(tmp_path)])
     assert capsys.readouterr().out.startswith("tiny     pasac-lag")
-    assert row["shield"] is False and row["infeasible_steps"] is None
+    assert row["shield"] is False and row["infeasible_steps"] is None is row["shield_changed_steps"]
 
 
 def test_cli_shield_wraps_any_policy_and_counts_steps_without_an_admissible_action(tmp_path, capsys, checkpoint):
@@ -61,7 +61,7 @@ def test_cli_shield_wraps_any_policy_and_counts_steps_without_an_admissible_acti
     for source in (["--checkpoint", str(checkpoint)], ["--baseline", "rule"]):
         policies.main([*source, "--cycle", "tiny", "--results-dir", str(tmp_path), "--json", "--shield"])
         row = json.loads(capsys.readouterr().out)
-        assert row["shield"] is True and row["infeasible_steps"] >= 0
+        assert row["shield"] is True and row["infeasible_steps"] >= 0 and row["shield_changed_steps"] >= 0
         # with the shield, a step violates only where no admissible action existed
         assert row["psi"] >= row["infeasible_steps"] and (row["psi"] == 0) == (row["infeasible_steps"] == 0)
     rows = []
