@@ -19,17 +19,20 @@ in [-1, 1] (Eq. 35 maps it to T_e,d in [0, T_e,max - T_e,i]).
 Definitions
 -----------
 admissible: decoded from the observed state and stepped through ``step_physics``, I(omega) = I(T_m) = I(SOC) = 0.
-nearest: the least (violated indicators, rank of the choice in the actor's scores, |u - u_actor|), compared in
-    that order: the actor's own choice whenever some torque makes it admissible, with the torque closest to its
-    own; else its next-ranked choice. Why: argmax makes the scores a ranking, so their order is all the actor says
-    about the discrete part; u is the one continuous coordinate it chose.
-infeasible: no candidate is admissible; the action returned is then the nearest one with the fewest violations.
+nearest: the least (violated indicators, distance of the next SOC outside its window, rank of the choice in the
+    actor's scores, |u - u_actor|), compared in that order: the actor's own choice whenever some torque makes it
+    admissible, with the torque closest to its own; else its next-ranked choice. Why: argmax makes the scores a
+    ranking, so their order is all the actor says about the discrete part; u is the one continuous coordinate it
+    chose. The SOC distance is 0 for every admissible action; it matters only where none exists, and SOC is the
+    one constraint whose violation carries over to the next interval, so there the way back into the window wins.
+infeasible: no candidate is admissible; the action returned is then the nearest one (fewest violations first).
 
 Method: the candidates are the 6 choices x (``n_grid`` values of u evenly on [-1, 1], plus the actor's own u);
 a declutched choice takes only the actor's u (its engine idles, the torque is ignored). The least candidate is
 then refined towards the actor's u: ``rounds`` times, ``n_refine`` points between it and its neighbour towards
 u_actor, keeping the one nearest u_actor that is no worse. A clipped torque thus ends within
-2 / (n_grid - 1) / (n_refine + 1)^rounds of the edge of its admissible interval (about 0.07 Nm by default).
+2 / (n_grid - 1) / (n_refine + 1)^rounds of the edge of its admissible interval (about 0.07 Nm by default); the
+way back into the SOC window is found to the grid's resolution.
 Candidates only propose: every action returned is one that ``step_physics`` checked on the observed state.
 """
 from __future__ import annotations
@@ -92,11 +95,14 @@ class Shield:
             raise ValueError(f"obs: row {i}: i_g = {obs[i, 4]} is none of the gear ratios {ratios.tolist()}")
         return obs[:, 0] + 0.5 * obs[:, 1] * self.dt, obs[:, 1], gear, obs[:, 3]
 
-    def cost(self, state: tuple, actions: np.ndarray) -> np.ndarray:
-        """Violated Eq. (38) indicators (0..3) of candidate actions (N, M, 7) from ``state`` (N,): (N, M)."""
+    def predict(self, state: tuple, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Of candidate actions (N, M, 7) from ``state`` (N,): the violated Eq. (38) indicators (0..3) and the
+        distance of the next SOC outside [SOC_min, SOC_max] [-], both (N, M)."""
+        p = self.params
         v, a, gear, soc = (x[:, None] for x in state)
-        new_gear, clutch, _, t_e = hm.decode_action(self.params, actions, gear, v)
-        return hm.step_physics(self.params, v, a, new_gear, clutch, t_e, soc, self.dt).cost
+        new_gear, clutch, _, t_e = hm.decode_action(p, actions, gear, v)
+        res = hm.step_physics(p, v, a, new_gear, clutch, t_e, soc, self.dt)
+        return res.cost, np.maximum(p.soc_min - res.soc_next, 0.0) + np.maximum(res.soc_next - p.soc_max, 0.0)
 
     @staticmethod
     def with_choice(action: np.ndarray, choice: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -116,7 +122,7 @@ class Shield:
     def __call__(self, obs: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, dict]:
         state = self.state(obs)
         action = hm.check_action(action, (len(state[0]),))
-        out, cost = action.copy(), self.cost(state, action[:, None])[:, 0]
+        out, cost = action.copy(), self.predict(state, action[:, None])[0][:, 0]
         rows = np.flatnonzero(cost > 0)  # the search runs only where the actor's own action is not admissible
         if rows.size:
             out[rows], cost[rows] = self.nearest(tuple(x[rows] for x in state), action[rows])
@@ -132,25 +138,26 @@ class Shield:
         choice_a, u_a = np.argmax(scores, axis=1), np.clip(action[:, hm.N_DISCRETE], -1.0, 1.0)
         rank = np.argsort(np.argsort(-scores, axis=1, kind="stable"), axis=1)  # (N, 6) 0 = the actor's argmax
 
-        # all candidates in one physics call; the least (cost, rank, |u - u_a|) wins (cost <= 3, rank <= 5, |du| <= 2)
+        # all candidates in one physics call; the least (cost, SOC outside, rank, |u - u_a|) wins
         choice = np.broadcast_to(self._choice, (n, len(self._choice)))
         u = np.where(self._grid_index >= 0, self.grid[self._grid_index], u_a[:, None])
-        cost = self.cost(state, self.with_choice(action, choice, u))
-        key = (cost * hm.N_DISCRETE + rank[rows, choice]) * 4.0 + np.abs(u - u_a[:, None])
-        best = np.argmin(key, axis=1)[:, None]
-        choice_s, u_s, cost_s = choice[rows, best], u[rows, best], cost[rows, best]  # (N, 1)
+        cost, outside = self.predict(state, self.with_choice(action, choice, u))
+        best = np.lexsort((np.abs(u - u_a[:, None]), rank[rows, choice], outside, cost), axis=1)[:, :1]
+        choice_s, u_s, cost_s, outside_s = (np.take_along_axis(x, best, axis=1) for x in (choice, u, cost, outside))
 
         # refine towards u_a: the bound (the next grid value towards u_a, or u_a itself) is known to be worse
         step = 2.0 / (self.config.n_grid - 1)
         bound = u_s + np.clip(u_a[:, None] - u_s, -step, step)
         frac = np.arange(1, self.config.n_refine + 1) / (self.config.n_refine + 1)
+        nearer = np.broadcast_to(-np.arange(len(frac) + 1), (n, len(frac) + 1))  # the current u first, u_a last
         for _ in range(self.config.rounds if np.any(bound != u_s) else 0):
-            points = u_s + (bound - u_s) * frac  # (N, R), from the chosen u towards the bound
-            ok = self.cost(state, self.with_choice(action, np.repeat(choice_s, len(frac), 1), points)) <= cost_s
-            found = ok.any(axis=1, keepdims=True)
-            last = len(frac) - 1 - np.argmax(ok[:, ::-1], axis=1)[:, None]  # the no-worse point nearest u_a
-            bound = np.take_along_axis(np.concatenate([points, bound], 1), np.where(found, last + 1, 0), axis=1)
-            u_s = np.where(found, np.take_along_axis(points, last, axis=1), u_s)
+            points = np.concatenate([u_s, u_s + (bound - u_s) * frac, bound], axis=1)  # (N, R + 2) towards u_a
+            cost_p, outside_p = self.predict(state, self.with_choice(action, np.repeat(choice_s, len(frac), 1),
+                                                                     points[:, 1:-1]))
+            cost_p, outside_p = np.concatenate([cost_s, cost_p], 1), np.concatenate([outside_s, outside_p], 1)
+            w = np.lexsort((nearer, outside_p, cost_p), axis=1)[:, :1]  # the next point (w + 1) is worse
+            u_s, bound = np.take_along_axis(points, w, axis=1), np.take_along_axis(points, w + 1, axis=1)
+            cost_s, outside_s = np.take_along_axis(cost_p, w, axis=1), np.take_along_axis(outside_p, w, axis=1)
 
         same = (choice_s[:, 0] == choice_a) & (u_s[:, 0] == u_a)
         return np.where(same[:, None], action, self.with_choice(action, choice_s, u_s)[:, 0]), cost_s[:, 0]

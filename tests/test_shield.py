@@ -23,34 +23,46 @@ def random_states(cycle: str, n: int, seed: int):
     return env, state, env.restore(state), rng.uniform(-1.2, 1.2, (n, hm.ACTION_DIM))
 
 
-def env_cost(env, state, action):
-    """Eq. (37) cost of each row's action, by the environment's own step from ``state``."""
+def outside(soc):
+    """Distance of SOC outside [SOC_min, SOC_max] [-]."""
+    return np.maximum(P.soc_min - soc, 0.0) + np.maximum(soc - P.soc_max, 0.0)
+
+
+def env_cost(env, state, action, with_outside=False):
+    """Eq. (37) cost of each row's action, by the environment's own step from ``state`` (and the next SOC's
+    distance outside the window)."""
     env.restore(state)
-    _, _, cost, *_ = env.step(action)
-    return cost
+    _, _, cost, *_, info = env.step(action)
+    return (cost, outside(info["soc"])) if with_outside else cost
 
 
-def brute_force(env, state):
-    """Cost (N, 6, N_BRUTE) of every choice x torque fraction (encode_action), on the env's own interval data."""
+def brute_force(env, state, n_frac=N_BRUTE, with_outside=False):
+    """Cost (N, 6, n_frac) of every choice x torque fraction (encode_action), on the env's own interval data."""
     j, c = state["start"], env.cursor
-    frac = np.linspace(0.0, 1.0, N_BRUTE)
+    frac = np.linspace(0.0, 1.0, n_frac)
     action = hm.encode_action(P, hm.SHIFTS[:, None], hm.CLUTCHES[:, None], frac[None, :])  # (6, F, 7)
     v, a, gear, soc = (np.asarray(x)[:, None, None] for x in (c.v[j], c.a[j], state["gear"], state["soc"]))
     new_gear, clutch, _, t_e = hm.decode_action(P, action[None], gear, v)
-    return hm.step_physics(P, v, a, new_gear, clutch, t_e, soc, c.dt).cost, 2.0 * frac - 1.0
+    res = hm.step_physics(P, v, a, new_gear, clutch, t_e, soc, c.dt)
+    return (res.cost, outside(res.soc_next)) if with_outside else (res.cost, 2.0 * frac - 1.0)
 
 
 @pytest.mark.parametrize("cycle", list(cycles.CYCLES))
 def test_shielded_action_never_violates_where_an_admissible_action_exists(cycle):
     env, state, obs, action = random_states(cycle, N_STATES, seed=sorted(cycles.CYCLES).index(cycle))
     out, info = shield.Shield(P, env.cursor.dt)(obs, action)
-    cost = env_cost(env, state, out)
+    cost, out_soc = env_cost(env, state, out, with_outside=True)
     brute, _ = brute_force(env, state)
     exists = (brute == 0).any(axis=(1, 2))
     assert np.all(cost[exists] == 0)  # never violates where an admissible action exists
     assert np.array_equal(info["infeasible"], ~exists)  # flagged exactly where none exists
     assert np.array_equal(info["cost"], cost)  # the predicted violations are the env's
-    assert np.all(info["cost"][~exists] <= brute[~exists].min(axis=(1, 2)))  # the fewest violations
+    assert np.all(info["cost"][~exists] == brute[~exists].min(axis=(1, 2)))  # the fewest violations
+    # and among those the next SOC nearest the window, at least as near as on the shield's own torque grid
+    brute33, brute_out = brute_force(env, state, n_frac=shield.ShieldConfig.n_grid, with_outside=True)
+    least = brute33.min(axis=(1, 2), keepdims=True)
+    best_out = np.where(brute33 == least, brute_out, np.inf).min(axis=(1, 2))
+    assert np.all(out_soc[~exists] <= best_out[~exists] + 1e-12) and np.any(out_soc[~exists] > 0)
     kept = env_cost(env, state, action) == 0
     assert kept.sum() > N_STATES // 2 and np.array_equal(out[kept], action[kept]) and not info["changed"][kept].any()
     assert np.all(info["changed"][~kept & exists])  # a violating action with an admissible alternative is replaced
