@@ -149,7 +149,7 @@ class Shield:
         step = 2.0 / (self.config.n_grid - 1)
         bound = u_s + np.clip(u_a[:, None] - u_s, -step, step)
         frac = np.arange(1, self.config.n_refine + 1) / (self.config.n_refine + 1)
-        nearer = np.broadcast_to(-np.arange(len(frac) + 1), (n, len(frac) + 1))  # the current u first, u_a last
+        nearer = np.broadcast_to(-np.arange(len(frac) + 1), (n, len(frac) + 1))  # sort key: later points lie nearer u_a
         for _ in range(self.config.rounds if np.any(bound != u_s) else 0):
             points = np.concatenate([u_s, u_s + (bound - u_s) * frac, bound], axis=1)  # (N, R + 2) towards u_a
             cost_p, outside_p = self.predict(state, self.with_choice(action, np.repeat(choice_s, len(frac), 1),
