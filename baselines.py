@@ -80,7 +80,7 @@ class ECMSParams:
     """Equivalence factor at the target SOC [-] (calibrated on WHVC by ``calibrate_ecms``)."""
     k_p: float = 5.0
     """Proportional SOC feedback gain [1 per unit SOC] (calibrated on WHVC by ``calibrate_ecms``)."""
-    soc_target: float = 0.6
+    soc_target: float = hm.SOC_0
     """Target SOC [-] (our choice: the nominal SOC_0 of Table 3, so a charge-sustaining run ends near it)."""
     lhv: float = 42.5e6
     """Diesel lower heating value Q_lhv [J/kg] (Ferguson & Kirkpatrick fuel table; only sets the unit of s)."""

@@ -60,7 +60,7 @@ Policy = Callable[[np.ndarray, hm.HEVVecEnv], np.ndarray]
 class EvalConfig:
     """Settings of the Sec. 5.3 evaluation."""
 
-    soc0: float = 0.6
+    soc0: float = hm.SOC_0
     """Nominal initial SOC SOC_0 [-] (Table 3 caption)."""
     n_side: int = 3
     """Runs per side of SOC_0 for the correction (Sec. 5.3: three in [SOC_0, SOC_max], three in [SOC_min, SOC_0])."""
@@ -277,8 +277,8 @@ def correction_validity(corr: SOCCorrection, soc_initial, soc_final, params: hm.
 # ----------------------------------------------------------------------------------------------------------
 
 def dp_path(cycle_name: str, results_dir: str | Path = RESULTS_DIR) -> Path:
-    """Where DP's result for a cycle lives: ``results/dp_<cycle>.npz``."""
-    return Path(results_dir) / f"dp_{cycle_name}.npz"
+    """Where DP's result for a cycle lives: ``results/dp_<cycle>.npz`` (the cycle's canonical name: any case)."""
+    return Path(results_dir) / f"dp_{cycles_mod.load(cycle_name).name}.npz"
 
 
 def load_dp(cycle_name: str, results_dir: str | Path = RESULTS_DIR):

@@ -71,6 +71,7 @@ import torch.nn.functional as F
 import cli
 import cycles as cycles_mod
 import hev_model as hm
+import shield as shield_mod
 
 ALGOS = ("pasac", "pasac-lag")
 #: The paper track: Alg. 1, Eq. 36 / Eq. 40 and Eq. 29 as printed. Where the paper is silent the value is the SAC
@@ -160,6 +161,9 @@ class Args:
     """Observation scale for the networks: v [m/s], a [m/s^2], T_w [Nm], SOC, i_g, clutch (our choice)."""
     obs_offset: tuple = hm.OBS_OFFSET
     """Observation offset, subtracted before scaling (our choice)."""
+    shield: bool = False
+    """Beyond the paper (our variant): every action, in training and validation, passes the one-step model-based
+    safety layer of ``shield.py`` before the truck; D stores the action the truck executed."""
     checkpoint_every: int = 5
     """Save a resumable checkpoint every this many rounds of num_envs episodes."""
     run_dir: str = ""
@@ -427,7 +431,8 @@ class Replay:
 # ----------------------------------------------------------------------------------------------------------
 
 LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fuel_kg", "soc_final",
-              "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "val_fuel_kg", "val_cost", "val_score")
+              "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "val_fuel_kg", "val_cost", "val_score", "infeasible")
+LOG_DEFAULTS = {"infeasible": 0.0}  # a column a log may lack: steps without an admissible action (shielded runs)
 FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir")  # a resume may change these unasked
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
 
@@ -506,6 +511,7 @@ class Run:
     buffer: Replay
     gen: torch.Generator  # replay sampling and the actor's noise
     rng: np.random.Generator  # uniform warm-up actions
+    shield: shield_mod.Shield | None = None  # the safety layer (Args.shield)
     obs: np.ndarray = None
     round: int = 0
     env_steps: int = 0
@@ -549,7 +555,8 @@ def _open_run(args: Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
     env = hm.HEVVectorEnv(args.num_envs, config=hm.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale),
                           params=params, autoreset_mode="same_step")
     run = Run(args, run_dir, params, env, Agent(args), Replay(args.buffer_size),
-              torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed))
+              torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed),
+              shield_mod.Shield(params, env.dt) if args.shield else None)
     if not resume:
         if any((run_dir / f).exists() for f in ("manifest.json", "state.pt", "log.csv")):
             raise FileExistsError(f"{run_dir} already holds a run; pass --resume (resume=True) or another run_dir")
@@ -618,13 +625,19 @@ def claimed(run_dir: Path):
         yield
 
 
-def _select_action(run: Run) -> np.ndarray:
-    """Alg. 1, l.4: a_t ~ pi_theta(.|s_t); uniform random during the first ``learning_starts`` transitions."""
+def _select_action(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """Alg. 1, l.4: a_t ~ pi_theta(.|s_t); uniform random during the first ``learning_starts`` transitions. With the
+    shield, the nearest admissible action; also returns where none existed (N,)."""
     if run.env_steps < run.args.learning_starts:
-        return run.rng.uniform(-1.0, 1.0, (run.args.num_envs, hm.ACTION_DIM))
-    with torch.no_grad():
-        act, _ = run.agent.actor.sample(torch.as_tensor(run.obs, dtype=torch.float32), run.gen)
-    return act.numpy().astype(np.float64)
+        act = run.rng.uniform(-1.0, 1.0, (run.args.num_envs, hm.ACTION_DIM))
+    else:
+        with torch.no_grad():
+            act = run.agent.actor.sample(torch.as_tensor(run.obs, dtype=torch.float32), run.gen)[0]
+        act = act.numpy().astype(np.float64)
+    if run.shield is None:
+        return act, np.zeros(run.args.num_envs)
+    act, info = run.shield(run.obs, act)
+    return act, info["infeasible"]
 
 
 def _updates_due(run: Run) -> int:
@@ -660,9 +673,9 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
         t0 = time.perf_counter() - run.wall_s
         while run.round < end_round:  # Alg. 1, l.3: t = 1..T, a round of num_envs episodes at a time
             episode = {k: np.zeros(args.num_envs) for k in ("return", "cost", "fuel_kg", "psi_tm", "psi_omega",
-                                                            "psi_soc")}
+                                                            "psi_soc", "infeasible")}
             for _ in range(env.env.cursor.n_steps):
-                act = _select_action(run)  # Alg. 1, l.4
+                act, infeasible = _select_action(run)  # Alg. 1, l.4
                 obs_next, rew, _, trunc, info = env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
                 step = info.get("final_info", info)  # at the time limit: this step's info (the top one is the reset's)
                 # l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
@@ -672,6 +685,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
                 for _ in range(_updates_due(run)):  # l.8-14: sample B transitions, one gradient step
                     agent.update(*buffer.sample(args.batch_size, run.gen), run.gen)
                 _accumulate(episode, rew, step, dt)
+                episode["infeasible"] += infeasible
             run.wall_s = time.perf_counter() - t0
             _end_round(run, episode, step["soc"])
     return _finish(run, rounds)
@@ -689,7 +703,8 @@ def _end_round(run: Run, episode: dict, soc_final: np.ndarray) -> None:
     """After each round: validation score (and the best round's actor), log rows, progress line, checkpoint."""
     args, agent = run.args, run.agent
     run.round += 1
-    val = validate(agent.actor.act, args.cycle, run.params)
+    actor = agent.actor.act if run.shield is None else lambda obs: run.shield(obs, agent.actor.act(obs))[0]
+    val = validate(actor, args.cycle, run.params)
     if val["score"] < run.best_score:  # our choice (select_best): the best round on validation episodes
         run.best_score, run.best_round = val["score"], run.round
         export_policy(agent, args, run.dir / "policy_best.pt", {"round": run.round, "val_score": val["score"]})

@@ -26,24 +26,13 @@ from typing import NamedTuple
 import baselines
 import cli
 import cycles as cycles_mod
+import dp
 import evaluation as ev
 import hev_model as hm
 import pasac_lag
 import shield
 
 TRACKS = ("project", "paper")
-
-
-def track_params(track: str) -> hm.HEVParams:
-    """The physics of a track's DP: the default (project), Eq. 29 as printed (paper)."""
-    if track not in TRACKS:
-        raise ValueError(f"track: expected one of {TRACKS}, got {track!r}")
-    return hm.HEVParams(loss_on_regen=track == "project")
-
-
-def results_dir(loss_on_regen: bool, root: Path = ev.RESULTS_DIR) -> Path:
-    """Where the DP results of a physics live: results/ (default physics), results/paper/ (Eq. 29 as printed)."""
-    return Path(root) if loss_on_regen else Path(root) / "paper"
 
 
 class Loaded(NamedTuple):
@@ -97,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
         loaded = load(args.checkpoint or args.baseline)
     except pasac_lag.CheckpointError as exc:
         parser.error(f"--checkpoint {args.checkpoint}: {exc}")
-    results = args.results_dir or results_dir(loaded.params.loss_on_regen)
+    results = args.results_dir or dp.results_dir("project" if loaded.params.loss_on_regen else "paper")
     dp_result = ev.load_dp(args.cycle, results)  # FileNotFoundError / ValueError: one line (cli.guard)
     policy = shield.shielded(loaded.policy, loaded.params) if args.shield else loaded.policy
     row = ev.evaluate(policy, args.cycle, dp_result, algo=loaded.algo, seed=loaded.seed, params=loaded.params)

@@ -15,7 +15,7 @@ installed, else one after another in this process. Resumable: rerunning the comm
 continues the unfinished runs from their last checkpoint in ``runs/`` and exports the finished ones (a finished
 run folder is exported again, not retrained: move it away to train anew). The checkpoints are tracked files:
 ``--retrain`` names every one it would overwrite and needs ``--force``.
-It never re-solves DP (``python dp.py --paper-cycles results`` does; a missing DP result is solved in memory).
+It never re-solves DP (``python dp.py [--preset paper] --paper-cycles --force`` does; a missing DP result is solved in memory).
 
 This module is the command line and the orchestration only: ``tables.py`` gathers the rows and builds Tables
 2-4, ``figures.py`` draws Figs. 6-9, ``policies.py`` loads a policy with its physics.
@@ -151,7 +151,7 @@ def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)
                 f"{show_path(config.checkpoints)} yet; train them with `python reproduce.py --retrain --preset paper`"}
     logs, missing_logs = find_logs(config.checkpoints, config.seeds)
     dps, dp_source = dp_references(config.cycles, config.results, config.solve_missing_dp,
-                                   policies.track_params(config.track))
+                                   dp.params_for(config.track))
     keep = tuple(set(keep_trajectories) | {"whvc"})
     rows, trajs, problems = evaluate_checkpoints(found, dps, config.cycles, keep_trajectories=keep,
                                                  track=config.track)

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Callable, NamedTuple
 
 import cli
+import dp
 import evaluation as ev
 import pasac_lag
 import policies
@@ -269,7 +270,7 @@ def train_all(jobs: list[Job], config: SweepConfig, say: Callable[[str], None] =
 def evaluate_all(jobs: list[Job], config: SweepConfig) -> dict:
     """Every export of ``jobs`` on every cycle as tasks, gathered into Tables 3-4 and the means (the report)."""
     _, _, results = track_dirs(config)
-    dps, dp_source = tables.dp_references(config.cycles, results, True, policies.track_params(config.preset))
+    dps, dp_source = tables.dp_references(config.cycles, results, True, dp.params_for(config.preset))
     exported = [j for j in jobs if j.export.is_file()]
     calls = [(tables.show_path(j.export), j.export.read_bytes(), j.args.algo, j.args.seed, cycle, dps[cycle],
               config.preset) for j in exported for cycle in config.cycles if cycle in dps]

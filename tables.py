@@ -184,7 +184,8 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
     try:
         with path.open(newline="") as f:
             reader = csv.DictReader(f)
-            absent = [k for k in pasac_lag.LOG_FIELDS if k not in (reader.fieldnames or [])]
+            absent = [k for k in pasac_lag.LOG_FIELDS if k not in (reader.fieldnames or [])
+                      and k not in pasac_lag.LOG_DEFAULTS]
             if absent:
                 raise ValueError(f"training log {name}: missing columns {absent}")
             rows = list(reader)
@@ -193,6 +194,7 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
     if not rows:
         raise ValueError(f"training log {name}: no episodes")
     for i, r in enumerate(rows):  # row i + 2 of the file (the header is row 1)
+        r.update({k: v for k, v in pasac_lag.LOG_DEFAULTS.items() if k not in r})
         bad = next((k for k in pasac_lag.LOG_FIELDS if not _is_float(r[k])), None)
         if bad is not None:
             what = "cut short" if r[bad] is None else f"{r[bad]!r} is not a number"

@@ -352,3 +352,15 @@ def test_time_limit_transitions_store_the_true_last_state(tmp_path):
     buf = torch.load(tmp_path / "run" / "state.pt", weights_only=True)["buffer"]
     # SOC moves by well under 0.02 per 1 s step; a reset observation stored as s_{t+1} would jump up to 0.4
     assert float((buf["obs_next"][:, 3] - buf["obs"][:, 3]).abs().max()) < 0.02
+
+
+def test_shielded_training_stores_only_admissible_actions(tmp_path):
+    rows = pl.train(tiny_args(tmp_path, total_episodes=16, shield=True))["log"]
+    buf = torch.load(tmp_path / "run" / "state.pt", weights_only=True)["buffer"]
+    plain = tiny_args(tmp_path / "plain", total_episodes=16)
+    pl.train(plain)
+    plain_buf = torch.load(tmp_path / "plain" / "run" / "state.pt", weights_only=True)["buffer"]
+    assert float(plain_buf["cost"].sum()) > 0  # the warm-up's random actions violate without the shield
+    infeasible = sum(float(r["infeasible"]) for r in rows)  # steps where no admissible action existed
+    assert float(buf["cost"].sum()) <= 3 * infeasible < float(plain_buf["cost"].sum())  # <= 3 indicators a step
+    assert set(_rows(tmp_path / "plain" / "run" / "log.csv")[0]) >= {"infeasible"}

@@ -37,7 +37,6 @@ def test_checkpoint_track_and_physics_come_from_its_file(checkpoint, tmp_path):
     torch.save(ckpt, tmp_path / "bad.pt")
     with pytest.raises(pasac_lag.CheckpointError, match="track 'other'"):
         policies.load(tmp_path / "bad.pt")
-    assert policies.results_dir(False, tmp_path) == tmp_path / "paper"
 
 
 def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):
