@@ -20,7 +20,11 @@ TRUE, FALSE = ("true", "1", "yes"), ("false", "0", "no")
 
 
 class Parser(argparse.ArgumentParser):
-    """``argparse.ArgumentParser`` whose errors are one line (``prog: error: ...``, exit 2), usage left to --help."""
+    """``argparse.ArgumentParser`` whose errors are one line (``prog: error: ...``, exit 2), usage left to --help,
+    and no abbreviated flags (``explicit`` must see every flag as typed)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **{"allow_abbrev": False, **kwargs})
 
     def error(self, message: str):
         fail(f"{message} (see --help)", self.prog)

@@ -177,7 +177,8 @@ class Args:
         return self.hidden or (64 if self.algo == "pasac-lag" else 128)
 
     def resolved_run_dir(self) -> Path:
-        return Path(self.run_dir or f"runs/{self.algo}_{self.cycle}_seed{self.seed}")
+        track = "paper/" if self.preset == "paper" else ""
+        return Path(self.run_dir or f"runs/{track}{self.algo}_{cycles_mod.load(self.cycle).name}_seed{self.seed}")
 
     def validate(self) -> None:
         """Raise ValueError naming the first setting outside its range."""
@@ -367,7 +368,8 @@ class Agent:
         # measure old behaviour, and with eps = 0 they keep lam rising while the buffer remembers early violations.
         qc_mean = 0.0
         if self.lagrangian:
-            qc_mean = float(qc_pi.mean() if cfg.lam_on_policy else q[2].detach().mean())
+            qc = qc_pi if cfg.lam_on_policy else self.critics(self.critic_input(obs, act), detach=True)[2]  # after l.11
+            qc_mean = float(qc.mean())
             self.lam = torch.clamp(self.lam - cfg.lam_lr * (cfg.cost_limit - qc_mean), min=0.0)
         return {"critic_loss": float(critic_loss.detach()), "qc": qc_mean}
 
@@ -688,7 +690,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
                 episode["infeasible"] += infeasible
             run.wall_s = time.perf_counter() - t0
             _end_round(run, episode, step["soc"])
-    return _finish(run, rounds)
+        return _finish(run, rounds)
 
 
 def _accumulate(episode: dict, rew, info: dict, dt: float) -> None:
@@ -705,7 +707,7 @@ def _end_round(run: Run, episode: dict, soc_final: np.ndarray) -> None:
     run.round += 1
     actor = agent.actor.act if run.shield is None else lambda obs: run.shield(obs, agent.actor.act(obs))[0]
     val = validate(actor, args.cycle, run.params)
-    if val["score"] < run.best_score:  # our choice (select_best): the best round on validation episodes
+    if args.select_best and val["score"] < run.best_score:  # our choice: the best round on validation episodes
         run.best_score, run.best_round = val["score"], run.round
         export_policy(agent, args, run.dir / "policy_best.pt", {"round": run.round, "val_score": val["score"]})
     for i in range(args.num_envs):

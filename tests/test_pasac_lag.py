@@ -3,6 +3,7 @@ import copy
 import csv
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -325,7 +326,7 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
         for t, o in zip(ref.critics_target.parameters(), ref.critics.parameters()):
             t.copy_(0.1 * o + 0.9 * t)
     if lag:  # l.14: lam <- max(0, lam - eta (eps - mean Q_phi)), Q_phi at the buffer's a_i or (ours) the policy's a~_i
-        qc = (q_new[2] if lam_on_policy else q[2]).detach().mean()
+        qc = (q_new[2] if lam_on_policy else _q(ref.critics, 2, x(obs, act))).detach().mean()  # phi after l.11
         lam = max(0.0, lam - 0.05 * (0.1 - float(qc)))
 
     for mine, theirs in ((agent.critics, ref.critics), (agent.critics_target, ref.critics_target),
@@ -364,3 +365,15 @@ def test_shielded_training_stores_only_admissible_actions(tmp_path):
     infeasible = sum(float(r["infeasible"]) for r in rows)  # steps where no admissible action existed
     assert float(buf["cost"].sum()) <= 3 * infeasible < float(plain_buf["cost"].sum())  # <= 3 indicators a step
     assert set(_rows(tmp_path / "plain" / "run" / "log.csv")[0]) >= {"infeasible"}
+
+
+def test_paper_preset_is_algorithm_1_as_printed():
+    paper, project = pl.args_for("paper", seed=2), pl.args_for()
+    assert (paper.soc_value, paper.lam_on_policy, paper.learning_starts, paper.select_best, paper.loss_on_regen,
+            paper.preset, paper.seed) == (0.0, False, 0, False, False, "paper", 2)
+    assert paper.total_episodes == 3000 == math.ceil(paper.total_episodes / paper.num_envs) * paper.num_envs
+    assert (project.soc_value, project.lam_on_policy, project.select_best, project.loss_on_regen) == (
+        hm.K_EQ, True, True, True)
+    assert paper.resolved_run_dir() == Path("runs/paper/pasac-lag_whvc_seed2")
+    with pytest.raises(ValueError, match="preset"):
+        pl.args_for("papr")
