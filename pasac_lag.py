@@ -79,10 +79,11 @@ ALGOS = ("pasac", "pasac-lag")
 PRESETS = {
     "project": {},
     "paper": {
-        "soc_value": 0.0,  # Eq. (36) (PASAC: Eq. 40) as printed: no SOC price
+        "soc_value": 0.0,  # Eq. (36) (PASAC: Eq. 40 with README decision 16's indicators): no SOC price
         "lam_on_policy": False,  # Alg. 1, l.14: Q_phi at the buffer's actions a_i
         "learning_starts": 0,  # Alg. 1, l.4: a_t ~ pi_theta from the first step, no uniform warm-up
-        "total_episodes": 3000, "num_envs": 20,  # Sec. 5.1: 3000 episodes (150 rounds of 20)
+        "total_episodes": 3000,  # Sec. 5.1: 3000 episodes
+        "num_envs": 20,  # our choice: 20 divides 3000 (150 rounds)
         "select_best": False,  # the last policy, no selection
         "loss_on_regen": False,  # Eq. (29) as printed
         "gamma": 0.99,  # silent: the SAC convention
@@ -542,7 +543,8 @@ class Run:
         self.rng.bit_generator.state = json.loads(ckpt["np_rng"])
         for r, s in zip(self.env.env._rngs, json.loads(ckpt["env_rngs"])):
             r.bit_generator.state = s
-        self.obs = self.env.env.restore({k: v.numpy() for k, v in ckpt["env_state"].items()})  # mid-cycle episodes
+        obs = self.env.env.restore({k: v.numpy() for k, v in ckpt["env_state"].items()})  # mid-cycle episodes
+        self.obs = obs.astype(np.float32)  # as HEVVectorEnv gives it, so a resumed run equals an uninterrupted one
         for k in ("round", "env_steps", "updates", "update_credit", "wall_s", "best_score", "best_round"):
             setattr(self, k, ckpt[k])
         self.rows = list(ckpt["rows"])
@@ -561,7 +563,8 @@ def _open_run(args: Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
               shield_mod.Shield(params, env.dt) if args.shield else None)
     if not resume:
         if any((run_dir / f).exists() for f in ("manifest.json", "state.pt", "log.csv")):
-            raise FileExistsError(f"{run_dir} already holds a run; pass --resume (resume=True) or another run_dir")
+            hint = "pass --resume (resume=True)" if state_path.exists() else "it stopped in its first round: move it away"
+            raise FileExistsError(f"{run_dir} already holds a run; {hint} or use another run_dir")
         _write_json(run_dir / "manifest.json", {"args": asdict(args), "changes": []})
         run.obs, _ = env.reset(seed=args.seed * 1000)
         return run
@@ -724,7 +727,7 @@ def _end_round(run: Run, episode: dict, soc_final: np.ndarray) -> None:
               f"cost {episode['cost'].mean():.1f} lam {float(agent.lam):.3f} alpha {agent.alpha:.4f} | validation "
               f"fuel {val['fuel_kg']:.4f} psi {val['cost']:.2f} score {val['score']:.4f}", file=sys.stderr, flush=True)
     rounds = math.ceil(args.total_episodes / args.num_envs)
-    if run.round % args.checkpoint_every == 0 or run.round == rounds:
+    if run.round % args.checkpoint_every == 0 or run.round in (1, rounds):  # round 1: resumable from the start
         _save_atomic(run.state_dict(), run.dir / "state.pt")
 
 
@@ -822,14 +825,16 @@ def main(argv: list[str] | None = None) -> None:
     ns = parser.parse_args(argv)
     if ns.allow_change and not ns.resume:
         raise ValueError("--allow-change: only with --resume")
-    given = cli.explicit(argv, Args) - {"preset"}
+    given = cli.explicit(argv, Args)
     chosen = {k: v for k, v in vars(cli.build(Args, ns)).items() if k in given}
     if ns.resume:  # the run's own settings, changed only where a flag says so (checked by train)
-        run_dir = Path(chosen.get("run_dir") or args_for(ns.preset, **chosen).resolved_run_dir())
-        saved = _read_json(run_dir / "manifest.json")["args"]
+        run_dir = Path(chosen.get("run_dir") or args_for(**chosen).resolved_run_dir())
+        saved = _read_json(run_dir / "manifest.json").get("args")
+        if not isinstance(saved, dict):
+            raise CheckpointError(f"{run_dir / 'manifest.json'}: holds no settings ('args')")
         args = _args_from_dict({**saved, **chosen})
     else:
-        args = args_for(ns.preset, **chosen)
+        args = args_for(**chosen)
     export = Path(ns.export) if ns.export else None
     if export is not None:  # checked before any training
         for path in (export, export.with_name(export.stem + "_log.csv")):

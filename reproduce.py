@@ -197,8 +197,9 @@ def format_report(report: dict) -> str:
     L += [f"  problem: {p}" for p in ck["problems"]]
     for name, meta in ck.get("policy_meta", {}).items():
         if "round" in meta and "final_round" in meta:
-            L.append(f"  {name}: the shipped actor is round {meta['round']} of {meta['final_round']} "
-                     f"(best greedy WHVC score {meta.get('score', float('nan')):.4f})")
+            on = (f"best validation score {meta['val_score']:.4f}" if "val_score" in meta else
+                  f"best score {meta['score']:.4f} on the nominal WHVC run, i.e. selected in-sample")
+            L.append(f"  {name}: the shipped actor is round {meta['round']} of {meta['final_round']} ({on})")
     lg = report["logs"]
     L.append(f"Training logs: {len(lg['found'])} found"
              + (f"; MISSING: {', '.join(lg['missing'])}" if lg["missing"] else ""))

@@ -149,8 +149,12 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
 
 def settings_differ(args: pasac_lag.Args, saved: dict) -> str | None:
     """The first setting (besides ``pasac_lag.FREE_ON_RESUME``) where a saved run's args differ from ``args``, as
-    'name saved != ours'; fields one of them lacks (an older version's) are not compared."""
-    changed = pasac_lag.changed_settings(dataclasses.asdict(args), saved)
+    'name saved != ours'; a setting the saved run lacks differs too (a run of an older version is never reused)."""
+    ours = dataclasses.asdict(args)
+    absent = [k for k in ours if k not in saved and k not in pasac_lag.FREE_ON_RESUME]
+    if absent:  # saved by an older version, e.g. selected on another rule: never mixed into a sweep
+        return f"{absent[0]} absent from the saved run's settings"
+    changed = pasac_lag.changed_settings(ours, saved)
     return next((f"{k} {old!r} != {new!r}" for k, (old, new) in changed.items() if k not in pasac_lag.FREE_ON_RESUME),
                 None)
 

@@ -73,7 +73,7 @@ PAPER_TABLE2 = {"dp": {"train_h": None, "exec_ms": 592077.0},
                 "pasac": {"train_h": 3.89, "exec_ms": 0.91}}
 
 
-PAPER_SOC_E = 0.5858  #: [-] the paper's DP final SOC on WHVC from SOC_0 = 0.6 (Table 3), SOC_e of every row
+PAPER_SOC_E = dp.PAPER_SOC_FINAL  #: [-] the paper's DP final SOC on WHVC (Table 3), SOC_e of every row
 
 
 def _t3(soc_o, fuel_o, fuel_e, gap_pct, psi, soc_e=PAPER_SOC_E):
@@ -270,7 +270,8 @@ def evaluate_checkpoints(found: dict, dps: dict, cycle_names=TABLE_CYCLES, time_
                 problems.append(f"checkpoint {show_path(path)} on {name}: {exc}; skipped")
                 continue
             row["train_cycle"] = meta.get("cycle")
-            row["policy_meta"] = {k: meta[k] for k in ("round", "final_round", "score", "wall_s") if k in meta}
+            row["policy_meta"] = {k: meta[k] for k in ("round", "final_round", "score", "val_score", "wall_s")
+                                  if k in meta}
             rows.append(row)
             if name in keep_trajectories:
                 trajs[algo, seed, name] = traj
