@@ -458,7 +458,7 @@ def load_checkpoint(path: str | Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for a corrupt file
-        raise CheckpointError(f"checkpoint {path}: cannot be read ({type(exc).__name__}: {exc})") from None
+        raise CheckpointError(f"checkpoint {path}: not a readable torch checkpoint ({type(exc).__name__})") from None
     if not isinstance(ckpt, dict) or "args" not in ckpt or "actor" not in ckpt:
         raise CheckpointError(f"checkpoint {path}: not a checkpoint of this project (no 'args'/'actor')")
     return ckpt
@@ -829,6 +829,8 @@ def main(argv: list[str] | None = None) -> None:
     chosen = {k: v for k, v in vars(cli.build(Args, ns)).items() if k in given}
     if ns.resume:  # the run's own settings, changed only where a flag says so (checked by train)
         run_dir = Path(chosen.get("run_dir") or args_for(**chosen).resolved_run_dir())
+        if not (run_dir / "manifest.json").is_file():
+            raise CheckpointError(f"--resume: {run_dir} holds no run to resume (no manifest.json)")
         saved = _read_json(run_dir / "manifest.json").get("args")
         if not isinstance(saved, dict):
             raise CheckpointError(f"{run_dir / 'manifest.json'}: holds no settings ('args')")

@@ -48,6 +48,7 @@ CASES = [
     ("run folders", "--resume with nothing to resume", TINY_TRAIN + ["--resume", "--run-dir", "empty"], "clear", None),
     ("run folders", "a second run into a used folder", TINY_TRAIN + ["--run-dir", "done"], "clear", "done/log.csv"),
     ("run folders", "--resume --gamma 0.9 on a gamma-0.5 run", TINY_TRAIN + ["--resume", "--gamma", "0.9",
+                                                                             "--total-episodes", "16",
                                                                              "--run-dir", "half"], "clear",
      "half/log.csv"),
     ("run folders", "--resume --total-episodes below what is done",
@@ -101,9 +102,7 @@ def _prepare(tmp: Path) -> None:
     (tmp / "own.csv").write_text("time_s,speed_kmh\n" + "".join(f"{t},{v}\n" for t, v in
                                                                  enumerate([0, 3, 8, 12, 14, 12, 8, 4, 0, 0])))
     (tmp / "ship.pt").write_bytes(b"an earlier result")
-    (tmp / "badresults").mkdir()
-    for f in (ROOT / "results").iterdir():
-        shutil.copy2(f, tmp / "badresults" / f.name)
+    shutil.copytree(ROOT / "results", tmp / "badresults")
     whvc = tmp / "badresults" / "dp_whvc.npz"
     whvc.write_bytes(whvc.read_bytes()[:1000])  # truncated
     env = {**os.environ, "PYTHONPATH": str(tmp)}

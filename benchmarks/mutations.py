@@ -90,9 +90,10 @@ def run_one(src: str, old: str, new: str, tests: str) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print the table as JSON")
+    parser.add_argument("--only", default="", help="run only the mutations whose description contains this text")
     ns = parser.parse_args()
     rows = [{"mutation": what, "file": src, "result": run_one(src, old, new, tests)}
-            for what, src, old, new, tests in MUTATIONS]
+            for what, src, old, new, tests in MUTATIONS if ns.only in what]
     if ns.json:
         print(json.dumps(rows, indent=1))
     else:

@@ -89,5 +89,5 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
                                                   str(tmp_path)])
     assert "missing.pt: file not found" in error(["--checkpoint", str(tmp_path / "missing.pt"), "--cycle", "tiny"])
     (tmp_path / "junk.pt").write_bytes(b"junk")
-    assert "cannot be read" in error(["--checkpoint", str(tmp_path / "junk.pt"), "--cycle", "tiny"])
+    assert "not a readable torch checkpoint" in error(["--checkpoint", str(tmp_path / "junk.pt"), "--cycle", "tiny"])
     assert "invalid choice" in error(["--baseline", "mpc"])

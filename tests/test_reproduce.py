@@ -92,7 +92,7 @@ def test_corrupt_checkpoint_is_reported_not_raised(shipped, tmp_path):
                                                 time_cycles=())
     assert [(r["algo"], r["seed"]) for r in rows] == [("pasac-lag", 0)]
     assert len(problems) == 2
-    assert any("pasac_seed1.pt" in p and "cannot be read" in p for p in problems)
+    assert any("pasac_seed1.pt" in p and "not a readable torch checkpoint" in p for p in problems)
     assert any("pasac_seed2.pt" in p and "not what its name says" in p for p in problems)
 
 
