@@ -68,33 +68,31 @@ def bench_scalar(args: Args) -> list[float]:
     return rates
 
 
-def bench_vector(args: Args) -> list[float]:
-    """Env-steps per second of ``HEVVecEnv(num_envs, autoreset=True)``, one value per repeat."""
-    env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle), autoreset=True)
-    rng = np.random.default_rng(args.seed)
-    actions = [rng.uniform(-1.0, 1.0, (args.num_envs, hm.ACTION_DIM)) for _ in range(8)]  # cycled through
+def _rates(env, actions: list, steps: int, num_envs: int, args: Args) -> list[float]:
+    """Env-steps per second of ``steps`` vector steps through ``actions`` (cycled), one value per repeat."""
     rates = []
     for _ in range(args.repeats):
         env.reset(seed=args.seed)
         start = time.perf_counter()
-        for k in range(args.vector_steps):
+        for k in range(steps):
             env.step(actions[k % len(actions)])
-        rates.append(args.vector_steps * args.num_envs / (time.perf_counter() - start))
+        rates.append(steps * num_envs / (time.perf_counter() - start))
     return rates
+
+
+def bench_vector(args: Args) -> list[float]:
+    """Env-steps per second of ``HEVVecEnv(num_envs, autoreset=True)``, one value per repeat."""
+    env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle), autoreset=True)
+    rng = np.random.default_rng(args.seed)
+    actions = [rng.uniform(-1.0, 1.0, (args.num_envs, hm.ACTION_DIM)) for _ in range(8)]
+    return _rates(env, actions, args.vector_steps, args.num_envs, args)
 
 
 def bench_gym_vector(args: Args, env: gym.vector.VectorEnv) -> list[float]:
     """Env-steps per second of a Gymnasium vector env (NEXT_STEP autoreset), one value per repeat."""
     rng = np.random.default_rng(args.seed)
     actions = [rng.uniform(-1.0, 1.0, (args.gym_num_envs, hm.ACTION_DIM)).astype(np.float32) for _ in range(8)]
-    rates = []
-    for _ in range(args.repeats):
-        env.reset(seed=args.seed)
-        start = time.perf_counter()
-        for k in range(args.gym_steps):
-            env.step(actions[k % len(actions)])
-        rates.append(args.gym_steps * args.gym_num_envs / (time.perf_counter() - start))
-    return rates
+    return _rates(env, actions, args.gym_steps, args.gym_num_envs, args)
 
 
 def run(args: Args) -> dict:
