@@ -523,6 +523,7 @@ class Run:
     wall_s: float = 0.0
     rows: list = field(default_factory=list)
     best_score: float = math.inf
+    best: dict | None = None  # the best round's exported policy (select_best), kept so a resume rewrites it
     best_round: int = 0
 
     def state_dict(self) -> dict:
@@ -533,7 +534,7 @@ class Run:
                 "env_state": {k: torch.as_tensor(v) for k, v in self.env.env.snapshot().items()},
                 "actor": self.agent.actor.state_dict(), "rows": self.rows,
                 **{k: getattr(self, k) for k in ("round", "env_steps", "updates", "update_credit", "wall_s",
-                                                  "best_score", "best_round")}}
+                                                  "best_score", "best_round", "best")}}
 
     def load_state_dict(self, ckpt: dict) -> None:
         self.agent.load_state_dict(ckpt["agent"])
@@ -547,6 +548,7 @@ class Run:
         self.obs = obs.astype(np.float32)  # as HEVVectorEnv gives it, so a resumed run equals an uninterrupted one
         for k in ("round", "env_steps", "updates", "update_credit", "wall_s", "best_score", "best_round"):
             setattr(self, k, ckpt[k])
+        self.best = ckpt.get("best")
         self.rows = list(ckpt["rows"])
 
 
@@ -583,6 +585,8 @@ def _open_run(args: Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
         manifest["args"] = asdict(args)
         _write_json(run_dir / "manifest.json", manifest)
     _write_log(run_dir / "log.csv", run.rows)  # the log is the checkpoint's: no row missing, none twice
+    if run.best is not None:  # the best round up to the checkpoint, not one of the abandoned rounds after it
+        _save_atomic(run.best, run_dir / "policy_best.pt")
     return run
 
 
@@ -712,7 +716,8 @@ def _end_round(run: Run, episode: dict, soc_final: np.ndarray) -> None:
     val = validate(actor, args.cycle, run.params)
     if args.select_best and val["score"] < run.best_score:  # our choice: the best round on validation episodes
         run.best_score, run.best_round = val["score"], run.round
-        export_policy(agent, args, run.dir / "policy_best.pt", {"round": run.round, "val_score": val["score"]})
+        run.best = export_policy(agent, args, run.dir / "policy_best.pt", {"round": run.round,
+                                                                           "val_score": val["score"]})
     for i in range(args.num_envs):
         run.rows.append({
             "episode": (run.round - 1) * args.num_envs + i + 1, "env_steps": run.env_steps, "updates": run.updates,
@@ -756,12 +761,14 @@ def _write_log(path: Path, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
-def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> None:
-    """Write the small shipped checkpoint: actor weights, args and metadata, loadable with weights_only."""
-    _save_atomic({"args": asdict(args), "actor": agent.actor.state_dict(), "lam": float(agent.lam),
-                  "alpha": agent.alpha, "meta": {"algo": args.algo, "seed": args.seed, "cycle": args.cycle,
-                                                 "track": args.preset, "selected_on": "validation" if
-                                                 args.select_best else "last round", **meta}}, Path(path))
+def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> dict:
+    """Write the small shipped checkpoint (actor weights, args and metadata, loadable with weights_only); returns it."""
+    ckpt = {"args": asdict(args), "actor": {k: v.clone() for k, v in agent.actor.state_dict().items()},
+            "lam": float(agent.lam), "alpha": agent.alpha,
+            "meta": {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
+                     "selected_on": "validation" if args.select_best else "last round", **meta}}
+    _save_atomic(ckpt, Path(path))
+    return ckpt
 
 
 def export_selected(ckpt: dict, log_text: str, export: Path, command: str) -> None:

@@ -376,3 +376,13 @@ def test_paper_preset_is_algorithm_1_as_printed():
     assert paper.resolved_run_dir() == Path("runs/paper/pasac-lag_whvc_seed2")
     with pytest.raises(ValueError, match="preset"):
         pl.args_for("papr")
+
+
+def test_resume_rewrites_the_best_policy_of_the_checkpoint(tmp_path):
+    args = tiny_args(tmp_path, total_episodes=24)
+    pl.train(args, max_rounds=2)
+    best = tmp_path / "run" / "policy_best.pt"
+    saved = torch.load(tmp_path / "run" / "state.pt", weights_only=True)["best"]
+    best.write_bytes(b"a best policy of rounds after the checkpoint")  # what an abandoned continuation leaves
+    pl.train(args, max_rounds=0, resume=True)
+    torch.testing.assert_close(torch.load(best, weights_only=True)["actor"], saved["actor"])
