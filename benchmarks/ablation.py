@@ -1,0 +1,257 @@
+"""What each piece of the method buys, at equal training budget, selected on validation only (3 seeds).
+
+Every variant trains on the project track's settings and budget (WHVC urban, 1024 episodes = 921,600
+transitions, 1/8 gradient step per transition, warm-up, gamma 0.5, SOC price, 64 x 64 networks where the variant
+has no size of its own) and ships the round with the best score on ``pasac_lag.validate``'s episodes; Table 3's
+nominal run, its correction runs and the other cycles are only reported.
+
+    pasac-lag         Alg. 1 with the project's departures: checkpoints/pasac-lag_seed<k>.pt
+    pasac             the penalty (Eq. 40) instead of the Lagrangian (128 x 128, Sec. 5.1): checkpoints/pasac_seed<k>.pt
+    sac               plain SAC of Stable-Baselines3 on the same 7-dim box and reward: no cost critic, no multiplier,
+                      no penalty (the cost is never seen); its own implementation of everything else
+    pasac-lag+shield  PASAC-Lag trained behind ``shield.py`` (``--shield true``): the agent only ever executes
+                      admissible actions, and D stores what it executed
+
+Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
+hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics.
+
+    python benchmarks/ablation.py train --variant sac --seed 0      # a finished run is skipped; pasac-lag+shield
+                                                                    # resumes from its state.pt
+    python benchmarks/ablation.py evaluate                          # every trained run -> runs/ablation/eval/
+    python benchmarks/ablation.py table [--json results/ablation.json]
+
+Stable-Baselines3 (``pip install -r requirements-sb3.txt``) is needed for the ``sac`` variant only. An interrupted
+``sac`` run starts again from its first step (SB3 keeps no resumable state of our vector env); its folder is
+moved aside, not overwritten.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import cli  # noqa: E402
+import cycles as cycles_mod  # noqa: E402
+import dp  # noqa: E402
+import evaluation as ev  # noqa: E402
+import hev_model as hm  # noqa: E402
+import pasac_lag  # noqa: E402
+import policies  # noqa: E402
+import shield  # noqa: E402
+
+VARIANTS = ("pasac-lag", "pasac", "sac", "pasac-lag+shield")
+SEEDS = (0, 1, 2)
+CYCLES = cycles_mod.PAPER_CYCLES + ("whvc_full", "hhddt_transient")
+BASELINES = ("ecms", "rule")
+RUNS = ROOT / "runs" / "ablation"
+SHIPPED = ROOT / "checkpoints" / "ablation"
+
+
+def policy_file(variant: str, seed: int) -> Path:
+    """Where a variant's selected policy lives (the shipped checkpoints for the two of the main tables)."""
+    if variant in ("pasac-lag", "pasac"):
+        return ROOT / "checkpoints" / f"{variant}_seed{seed}.pt"
+    return SHIPPED / f"{variant.replace('+', '-')}_seed{seed}{'.zip' if variant == 'sac' else '.pt'}"
+
+
+def train(variant: str, seed: int) -> Path:
+    """Train one run of ``variant`` (skipped when its policy exists); returns the policy's path."""
+    out = policy_file(variant, seed)
+    if out.exists():
+        print(f"{out.relative_to(ROOT)} exists: skipped", file=sys.stderr)
+        return out
+    run_dir = RUNS / f"{variant.replace('+', '-')}_seed{seed}"
+    if variant == "pasac-lag+shield":
+        resume = ["--resume"] if (run_dir / "state.pt").is_file() else []
+        pasac_lag.main(["train", "--shield", "true", "--seed", str(seed), "--run-dir", str(run_dir),
+                        "--export", str(out), *resume])
+    elif variant == "sac":
+        train_sac(seed, run_dir, out)
+    else:
+        raise ValueError(f"--variant: {variant} is a shipped checkpoint (python pasac_lag.py train --algo {variant})")
+    return out
+
+
+def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
+    """Stable-Baselines3 SAC with the project track's budget and the settings SAC shares with PASAC-Lag
+    (``overrides``: other ``pasac_lag.Args`` values, for a short check)."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    a = pasac_lag.Args(seed=seed, **overrides)
+    torch.set_num_threads(a.threads)
+    if run_dir.exists():  # an interrupted run: kept aside, never overwritten
+        os.replace(run_dir, run_dir.with_name(f"{run_dir.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))
+    run_dir.mkdir(parents=True)
+    params = hm.HEVParams()
+    venv = DummyVecEnv([lambda: hm.ScaleObservation(gym.make("HEVTruck-v0", cycle=a.cycle, reward="soc_price"))
+                        for _ in range(a.num_envs)])
+    venv.seed(seed)  # env i: seed + i
+    model = SAC("MlpPolicy", venv, learning_rate=a.lr, buffer_size=a.buffer_size, learning_starts=a.learning_starts,
+                batch_size=a.batch_size, tau=a.tau, gamma=a.gamma, train_freq=1,
+                gradient_steps=round(a.updates_per_transition * a.num_envs), ent_coef=f"auto_{a.alpha_init}",
+                target_entropy=a.target_entropy, policy_kwargs={"net_arch": [64, 64]}, seed=seed, verbose=0)
+    steps = cycles_mod.load(a.cycle).n_steps
+    rows, best, t0 = [], np.inf, time.perf_counter()
+
+    class Validate(BaseCallback):  # after each round of num_envs episodes: the validation score, the best round
+        def _on_step(self) -> bool:
+            nonlocal best
+            if self.n_calls % steps == 0:
+                val = pasac_lag.validate(sb3_actor(self.model), a.cycle, params)
+                rows.append({"round": len(rows) + 1, "env_steps": self.num_timesteps, "updates": self.model._n_updates,
+                             "wall_s": round(time.perf_counter() - t0, 1), "val_fuel_kg": round(val["fuel_kg"], 5),
+                             "val_cost": val["cost"], "val_score": round(val["score"], 6)})
+                if val["score"] < best:
+                    best = val["score"]
+                    self.model.save(run_dir / "best.zip")
+                with (run_dir / "log.csv").open("w", newline="") as f:
+                    w = csv.DictWriter(f, fieldnames=list(rows[0]))
+                    w.writeheader()
+                    w.writerows(rows)
+            return True
+
+    model.learn(total_timesteps=a.total_episodes * steps, callback=Validate())
+    meta = {"variant": "sac", "seed": seed, "wall_s": round(time.perf_counter() - t0, 1), "best_val_score": best,
+            "best_round": min(rows, key=lambda r: r["val_score"])["round"], "updates": model._n_updates,
+            "env_steps": model.num_timesteps, "command": f"python benchmarks/ablation.py train --variant sac --seed {seed}"}
+    (run_dir / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for src, dst in ((run_dir / "log.csv", out.with_name(out.stem + "_log.csv")),
+                     (run_dir / "meta.json", out.with_suffix(".json")), (run_dir / "best.zip", out)):
+        tmp = dst.with_name(dst.name + ".tmp")
+        tmp.write_bytes(src.read_bytes())
+        os.replace(tmp, dst)
+
+
+def sb3_actor(model):
+    """An SB3 model as an actor on raw observations (N, 6) -> actions (N, 7)."""
+    return lambda obs: model.predict(hm.scale_observation(obs), deterministic=True)[0].astype(np.float64)
+
+
+def load(variant: str, seed: int) -> tuple[ev.Policy, dict]:
+    """(policy, metadata with wall_s) of one trained run or a baseline."""
+    if variant in BASELINES:
+        return policies.load(variant).policy, {}
+    path = policy_file(variant, seed)
+    if variant == "sac":
+        from stable_baselines3 import SAC
+        return ev.rl_policy(sb3_actor(SAC.load(path, device="cpu"))), json.loads(path.with_suffix(".json").read_text())
+    loaded = policies.load(path)
+    return loaded.policy, loaded.meta
+
+
+def dp_reference(cycle: str):
+    """DP on the project's physics: results/dp_<cycle>.npz, solved and saved first where missing."""
+    path = ev.dp_path(cycle)
+    if not path.is_file():
+        print(f"solving DP for {cycle} -> {path.relative_to(ROOT)}", file=sys.stderr)
+        dp.solve(dp.DPArgs(cycle=cycle)).save(path)
+    return ev.load_dp(cycle)
+
+
+def evaluate_all() -> None:
+    """Evaluate every trained run (and the baselines), without and with the shield, on the seven cycles; one JSON per
+    policy in runs/ablation/eval/ (existing ones are kept, so an interrupted evaluation resumes)."""
+    out_dir = RUNS / "eval"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dps = {c: dp_reference(c) for c in CYCLES}
+    jobs = [(b, None) for b in BASELINES] + [(v, s) for v in VARIANTS for s in SEEDS]
+    for variant, seed in jobs:
+        path = out_dir / f"{variant.replace('+', '-')}_seed{seed}.json"
+        if path.is_file() or (variant not in BASELINES and not policy_file(variant, seed).is_file()):
+            continue
+        policy, meta = load(variant, seed)
+        rows = []
+        for use_shield in (False, True):
+            for c in CYCLES:
+                pol = shield.shielded(policy) if use_shield else policy
+                row = ev.evaluate(pol, c, dps[c], algo=variant, seed=seed)
+                infeasible = int(next(iter(pol.infeasible.values()))[0]) if use_shield else 0
+                rows.append(ev.jsonable({**{k: row[k] for k in ("cycle", "gap", "psi", "violations", "valid",
+                                                                "exec_ms_per_step", "fuel_e_kg", "soc_o")},
+                                         "shield": use_shield, "infeasible": infeasible}))
+                print(f"{variant} s{seed} {c} shield={use_shield} gap {row['gap']:+.2%} psi {row['psi']}",
+                      file=sys.stderr)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"variant": variant, "seed": seed, "wall_s": meta.get("wall_s"), "rows": rows}))
+        os.replace(tmp, path)
+
+
+def gather() -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted((RUNS / "eval").glob("*.json"))]
+
+
+def summary(results: list[dict]) -> list[dict]:
+    """Per (variant, shield): seeds, mean WHVC gap, mean Table 4 gap, violations on the seven cycles, training time."""
+    out = []
+    for variant in BASELINES + VARIANTS:
+        runs = [r for r in results if r["variant"] == variant]
+        for use_shield in (False, True):
+            if not runs:
+                continue
+            rows = [[x for x in r["rows"] if x["shield"] == use_shield] for r in runs]
+            gap = lambda names: float(np.mean([x["gap"] for rs in rows for x in rs if x["cycle"] in names]))  # noqa
+            psi = {k: int(sum(x["violations"][k] for rs in rows for x in rs)) for k in ("tm", "omega", "soc")}
+            out.append({"variant": variant, "shield": use_shield, "seeds": [r["seed"] for r in runs],
+                        "whvc_gap": gap(("whvc",)), "table4_gap": gap(cycles_mod.PAPER_CYCLES[1:]),
+                        "extra_gap": gap(("whvc_full", "hhddt_transient")),
+                        "psi_per_seed": sum(psi.values()) / len(runs), "psi": psi,
+                        "infeasible": int(sum(x["infeasible"] for rs in rows for x in rs)),
+                        "all_valid": all(x["valid"] for rs in rows for x in rs),
+                        "train_s": float(np.mean([r["wall_s"] for r in runs])) if runs[0]["wall_s"] else None})
+    return out
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = ["| variant | shield | seeds | WHVC gap | Table 4 gap | whvc_full + hhddt_transient gap | "
+             "violations per seed, 7 cycles (T_m/omega/SOC) | no admissible action | train s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        p = r["psi"]
+        lines.append(f"| {r['variant']} | {'yes' if r['shield'] else 'no'} | {len(r['seeds'])} | "
+                     f"{r['whvc_gap']:.2%} | {r['table4_gap']:.2%} | {r['extra_gap']:.2%} | {r['psi_per_seed']:.1f} "
+                     f"({p['tm']}/{p['omega']}/{p['soc']}) | {r['infeasible']} | "
+                     f"{'' if r['train_s'] is None else round(r['train_s'])} |" + ("" if r["all_valid"] else " *"))
+    return "\n".join(lines + ["gaps: means over seeds and cycles, SOC-corrected against DP; * some SOC correction "
+                              "invalid; violations: nominal runs, summed over cycles"])
+
+
+@cli.guard
+def main(argv: list[str] | None = None) -> None:
+    parser = cli.Parser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    tr = sub.add_parser("train", help="train one run of a variant")
+    tr.add_argument("--variant", required=True, choices=("sac", "pasac-lag+shield"))
+    tr.add_argument("--seed", type=int, required=True)
+    sub.add_parser("evaluate", help="evaluate every trained run on the seven cycles")
+    tb = sub.add_parser("table", help="print the ablation table")
+    tb.add_argument("--json", default="", help="also write the table's rows to this file (refuses to overwrite)")
+    ns = parser.parse_args(argv)
+    if ns.command == "train":
+        train(ns.variant, ns.seed)
+    elif ns.command == "evaluate":
+        evaluate_all()
+    else:
+        rows = summary(gather())
+        print(format_table(rows))
+        if ns.json:
+            path = Path(ns.json)
+            if path.exists():
+                raise FileExistsError(f"--json: {path} exists; remove it first")
+            path.write_text(json.dumps(rows, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
