@@ -177,7 +177,7 @@ def evaluate_all() -> None:
         for use_shield in (False, True):
             for c in CYCLES:
                 pol = shield.shielded(policy) if use_shield else policy
-                row = ev.evaluate(pol, c, dps[c], algo=variant, seed=seed)
+                row = ev.evaluate(pol, c, dps[c], algo=variant, seed=seed, time_policy=c == "whvc")  # Table 2 times WHVC
                 infeasible = int(next(iter(pol.infeasible.values()))[0]) if use_shield else 0
                 rows.append(ev.jsonable({**{k: row[k] for k in ("cycle", "gap", "psi", "violations", "valid",
                                                                 "exec_ms_per_step", "fuel_e_kg", "soc_o")},
@@ -237,20 +237,22 @@ def main(argv: list[str] | None = None) -> None:
     tr.add_argument("--seed", type=int, required=True)
     sub.add_parser("evaluate", help="evaluate every trained run on the seven cycles")
     tb = sub.add_parser("table", help="print the ablation table")
-    tb.add_argument("--json", default="", help="also write the table's rows to this file (refuses to overwrite)")
+    tb.add_argument("--json", default="", help="also write the table's rows and every run's per-cycle rows to this "
+                    "file (refuses to overwrite)")
     ns = parser.parse_args(argv)
     if ns.command == "train":
         train(ns.variant, ns.seed)
     elif ns.command == "evaluate":
         evaluate_all()
     else:
-        rows = summary(gather())
+        results = gather()
+        rows = summary(results)
         print(format_table(rows))
         if ns.json:
             path = Path(ns.json)
             if path.exists():
                 raise FileExistsError(f"--json: {path} exists; remove it first")
-            path.write_text(json.dumps(rows, indent=1) + "\n")
+            path.write_text(json.dumps({"summary": rows, "runs": results}) + "\n")
 
 
 if __name__ == "__main__":
