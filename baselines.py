@@ -164,7 +164,7 @@ class ECMS:
         res = hm.step_physics(p, tab.v[i], tab.a[i], gears[:, None], tab.clutch[None, :], tab.t_e[None, :],
                               env.soc[i], tab.dt)
         cost = np.where(res.drive.viol_te, np.inf, res.cost)  # (3, U); T_e beyond its maximum cannot be encoded
-        outside = np.abs(res.soc_next - np.clip(res.soc_next, p.soc_min, p.soc_max))  # [-] distance to the window
+        outside = hm.soc_outside(p, res.soc_next)  # [-] distance to the window
         order = np.lexsort((h.ravel(), outside.ravel(), cost.ravel()))  # last key first: cost, outside, H
         return int(order[0])
 

@@ -126,10 +126,11 @@ def _check_soc0(soc0) -> np.ndarray:
 
 
 def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None = None,
-            time_policy: bool = True) -> Trajectory:
-    """Drive ``cycle_name`` once from its start for each initial SOC in ``soc0``, all in one ``HEVVecEnv``.
+            time_policy: bool = True, start=0) -> Trajectory:
+    """Drive ``cycle_name`` once from ``start`` for each initial SOC in ``soc0``, all in one ``HEVVecEnv``.
 
     policy: ``policy(obs (N, 6), env) -> action (N, 7)``. soc0: a float or a sequence of N initial SOCs.
+    start: the interval each run starts at, an int or N of them (0: the cycle's start, Sec. 5.3).
     time_policy: also time the policy on a single observation at every step (Table 2). With N = 1 the real
     calls are timed; with N > 1 a one-environment copy of the first run is driven alongside (same policy,
     same physics) and only its calls are timed, so the batch does not flatter the per-step time.
@@ -139,11 +140,11 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
     soc0 = _check_soc0(soc0)
     config = hm.EnvConfig(cycle=cycle_name, random_reset=False)
     env = hm.HEVVecEnv(len(soc0), config, params)
-    obs, _ = env.reset(options={"soc0": soc0, "start": 0})
+    obs, _ = env.reset(options={"soc0": soc0, "start": start})
     shadow = None
     if time_policy and len(soc0) > 1:
         shadow = hm.HEVVecEnv(1, config, params)
-        obs1, _ = shadow.reset(options={"soc0": soc0[:1], "start": 0})
+        obs1, _ = shadow.reset(options={"soc0": soc0[:1], "start": np.asarray(start).reshape(-1)[:1]})
     n_steps = env.cursor.n_steps
     step_ms = np.zeros(n_steps if time_policy else 0)
     records: dict[str, list[np.ndarray]] = {}

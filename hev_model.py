@@ -156,29 +156,12 @@ class HEVParams:
     maps: dict = field(default_factory=_maps, repr=False, compare=False)
     """Component maps (Figs. 3-4) and driveline data (gear ratios, idle point, cell count, capacity)."""
 
-    # derived conveniences
-    @property
-    def gear_ratios(self) -> np.ndarray:
-        return self.maps["gear_ratios"]
-
-    @property
-    def t_e_idle(self) -> float:
-        """Engine idle torque T_e,i [Nm]: always produced, it powers the auxiliaries (Sec. 4.1)."""
-        return self.maps["t_e_idle"]
-
-    @property
-    def omega_e_idle(self) -> float:
-        """Engine idle speed omega_e,i [rad/s] (Eq. 30)."""
-        return self.maps["omega_e_idle"]
-
-    @property
-    def q_max(self) -> float:
-        """Battery capacity Q_max [Ah] (Table 1)."""
-        return self.maps["q_max"]
-
-    @property
-    def n_cells(self) -> int:
-        return self.maps["n_cells"]
+    # the driveline data of the maps, by name
+    gear_ratios = property(lambda self: self.maps["gear_ratios"])  # i_g of gears 1..6 [-]
+    t_e_idle = property(lambda self: self.maps["t_e_idle"])  # T_e,i [Nm]: always produced, it runs the auxiliaries (Sec. 4.1)
+    omega_e_idle = property(lambda self: self.maps["omega_e_idle"])  # omega_e,i [rad/s] (Eq. 30)
+    q_max = property(lambda self: self.maps["q_max"])  # Q_max [Ah] (Table 1)
+    n_cells = property(lambda self: self.maps["n_cells"])  # cells in series [-]
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -363,16 +346,20 @@ def step_physics(p: HEVParams, v: np.ndarray, a: np.ndarray, gear: np.ndarray, c
                       cost_soc.astype(float))
 
 
-def penalty(p: HEVParams, res: StepResult, p_ref: float) -> np.ndarray:
+def soc_outside(p: HEVParams, soc: np.ndarray) -> np.ndarray:
+    """How far SOC lies outside [SOC_min, SOC_max] [-]; 0 inside (I(SOC) of Eq. 38 is soc_outside > 0)."""
+    return np.maximum(p.soc_min - soc, 0.0) + np.maximum(soc - p.soc_max, 0.0)
+
+
+def penalty(p: HEVParams, soc: np.ndarray, cost_omega: np.ndarray, cost_tm: np.ndarray, p_ref: float) -> np.ndarray:
     """Eqs. (40)-(43): p_omega + p_Tm + p_SOC [kg/s], to be subtracted from -m_f dot for PASAC.
 
-    Our choices: Eqs. (41)-(42) are applied to the same two-sided indicators as the cost (Eq. 38), and the
-    SOC term uses the SOC reached at the end of the interval.
+    Our choices: Eqs. (41)-(42) are applied to the same two-sided indicators as the cost (Eq. 38, ``StepResult``
+    or the env's ``info``), and the SOC term uses the SOC reached at the end of the interval (``soc``).
     """
-    soc = res.soc_next
     p_soc = np.where(soc > p.soc_max, 10.0 * p_ref * np.abs(soc - p.soc_max) / (1.0 - p.soc_max),
                      np.where(soc < p.soc_min, 10.0 * p_ref * np.abs(soc - p.soc_min) / p.soc_min, 0.0))
-    return 10.0 * p_ref * res.cost_omega + 10.0 * p_ref * res.cost_tm + p_soc
+    return 10.0 * p_ref * cost_omega + 10.0 * p_ref * cost_tm + p_soc
 
 
 def reference_penalty(p: HEVParams) -> float:
@@ -509,13 +496,11 @@ class HEVVecEnv:
     """N independent episodes in lockstep on numpy arrays (same physics calls as the scalar env).
 
     ``step`` returns ``(obs, reward, cost, terminated, truncated, info)`` with leading dimension N. All episodes
-    have the cycle's length, so all end together; the next ``step`` after the end needs a ``reset`` unless
-    ``autoreset`` is set, in which case the ended episodes restart at once and ``info["final_obs"]`` holds the
-    last observation of the old ones.
+    have the cycle's length, so all end together; the next ``step`` after the end needs a ``reset``
+    (``HEVVectorEnv`` resets by itself).
     """
 
-    def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None,
-                 autoreset: bool = False):
+    def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = num_envs
@@ -523,7 +508,6 @@ class HEVVecEnv:
         self.params = params or HEVParams()
         self.cycle = cycles_mod.load(self.config.cycle)
         self.cursor = Cursor(self.cycle)
-        self.autoreset = autoreset
         self._rngs = [np.random.default_rng() for _ in range(num_envs)]
         self._needs_reset = True
 
@@ -624,11 +608,7 @@ class HEVVecEnv:
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = np.full(self.num_envs, self.t >= c.n_steps)
         obs = self._obs()
-        if self.t >= c.n_steps:
-            self._needs_reset = True
-            if self.autoreset:
-                info["final_obs"] = obs
-                obs, _ = self.reset()
+        self._needs_reset = self.t >= c.n_steps
         return obs, reward, cost, terminated, truncated, info
 
 
@@ -839,11 +819,6 @@ class EpisodeCost(gym.Wrapper):
         if terminated or truncated:
             info = {**info, **self._sums}
         return obs, reward, terminated, truncated, info
-
-
-def make_gymnasium_env(config: EnvConfig | None = None, params: HEVParams | None = None) -> GymHEVEnv:
-    """``GymHEVEnv(config=config, params=params)`` (kept for older callers; ``gymnasium.make`` is the usual way)."""
-    return GymHEVEnv(config=config, params=params)
 
 
 ENV_ID, SAFE_ENV_ID = "HEVTruck-v0", "HEVTruckSafe-v0"

@@ -70,6 +70,7 @@ import torch.nn.functional as F
 
 import cli
 import cycles as cycles_mod
+import evaluation as ev
 import hev_model as hm
 import shield as shield_mod
 
@@ -478,16 +479,12 @@ def validate(actor, cycle: str, params: hm.HEVParams, n: int = N_VALIDATION, see
     Sec. 5.1) drawn from ``seed``, never Table 3's nominal run (cycle start, SOC 0.6), its correction runs or a
     Table 4 cycle. Means over the episodes: fuel [kg], violation steps, and the selection score [kg] = 1 kg per
     violation step + fuel + K_EQ x (SOC_start - SOC_end)."""
-    env = hm.HEVVecEnv(n, hm.EnvConfig(cycle=cycle), params)
-    obs, info = env.reset(seed=seed)
-    soc_start, fuel, psi = info["soc"], np.zeros(n), np.zeros(n)
-    for _ in range(env.cursor.n_steps):
-        obs, _, cost, _, _, info = env.step(actor(obs))
-        fuel += info["fuel_rate"] * env.cursor.dt
-        psi += cost
-    score = psi + fuel + hm.K_EQ * (soc_start - info["soc"])
-    return {"fuel_kg": float(fuel.mean()), "cost": float(psi.mean()), "score": float(score.mean()),
-            "start": env.start.tolist(), "soc_start": soc_start.tolist()}
+    _, drawn = hm.HEVVecEnv(n, hm.EnvConfig(cycle=cycle), params).reset(seed=seed)
+    traj = ev.rollout(ev.rl_policy(actor), cycle, drawn["soc"], params, time_policy=False, start=drawn["start"])
+    fuel = np.cumsum(traj.steps["fuel_rate"] * traj.dt, axis=1)[:, -1]  # [kg] summed in step order
+    score = traj.psi + fuel + hm.K_EQ * (traj.soc0 - traj.soc_final)
+    return {"fuel_kg": float(fuel.mean()), "cost": float(traj.psi.mean()), "score": float(score.mean()),
+            "start": drawn["start"].tolist(), "soc_start": traj.soc0.tolist()}
 
 
 def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParams, p_ref: float,
@@ -497,8 +494,8 @@ def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParam
     train_rew = hm.soc_price_reward(params, rew, info["soc_prev"], info["soc"], dt, args.reward_scale,
                                     args.soc_value, args.soc_slope)
     if args.algo == "pasac":  # Eq. (40): the penalty enters PASAC's reward
-        res = hm.StepResult(None, info["soc"], None, info["cost_omega"], info["cost_tm"], info["cost_soc"])
-        train_rew = train_rew - hm.penalty(params, res, p_ref) * args.reward_scale
+        penalty = hm.penalty(params, info["soc"], info["cost_omega"], info["cost_tm"], p_ref)  # [kg/s]
+        train_rew = train_rew - penalty * args.reward_scale
     return train_rew
 
 

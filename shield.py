@@ -102,7 +102,7 @@ class Shield:
         v, a, gear, soc = (x[:, None] for x in state)
         new_gear, clutch, _, t_e = hm.decode_action(p, actions, gear, v)
         res = hm.step_physics(p, v, a, new_gear, clutch, t_e, soc, self.dt)
-        return res.cost, np.maximum(p.soc_min - res.soc_next, 0.0) + np.maximum(res.soc_next - p.soc_max, 0.0)
+        return res.cost, hm.soc_outside(p, res.soc_next)
 
     @staticmethod
     def with_choice(action: np.ndarray, choice: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -41,7 +41,7 @@ class Args:
     scalar_steps: int = 3000
     """Our choice: scalar steps per repeat (crosses episode ends, so resets are included)."""
     vector_steps: int = 900
-    """Our choice: vectorized steps per repeat (one WHVC episode; the autoreset at its end is included)."""
+    """Our choice: vectorized steps per repeat (one WHVC episode; the reset at its end is included)."""
     gym_num_envs: int = 16
     """Environments of the Gymnasium vector comparison (the trainer runs 16)."""
     gym_steps: int = 900
@@ -68,24 +68,26 @@ def bench_scalar(args: Args) -> list[float]:
     return rates
 
 
-def _rates(env, actions: list, steps: int, num_envs: int, args: Args) -> list[float]:
-    """Env-steps per second of ``steps`` vector steps through ``actions`` (cycled), one value per repeat."""
+def _rates(env, actions: list, steps: int, num_envs: int, args: Args, ended=lambda out: False) -> list[float]:
+    """Env-steps per second of ``steps`` vector steps through ``actions`` (cycled), one value per repeat; ``env``
+    is reset where ``ended(step's output)`` (a Gymnasium vector env resets by itself)."""
     rates = []
     for _ in range(args.repeats):
         env.reset(seed=args.seed)
         start = time.perf_counter()
         for k in range(steps):
-            env.step(actions[k % len(actions)])
+            if ended(env.step(actions[k % len(actions)])):
+                env.reset()
         rates.append(steps * num_envs / (time.perf_counter() - start))
     return rates
 
 
 def bench_vector(args: Args) -> list[float]:
-    """Env-steps per second of ``HEVVecEnv(num_envs, autoreset=True)``, one value per repeat."""
-    env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle), autoreset=True)
+    """Env-steps per second of ``HEVVecEnv(num_envs)``, reset at each episode's end, one value per repeat."""
+    env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle))
     rng = np.random.default_rng(args.seed)
     actions = [rng.uniform(-1.0, 1.0, (args.num_envs, hm.ACTION_DIM)) for _ in range(8)]
-    return _rates(env, actions, args.vector_steps, args.num_envs, args)
+    return _rates(env, actions, args.vector_steps, args.num_envs, args, ended=lambda out: out[4][0])
 
 
 def bench_gym_vector(args: Args, env: gym.vector.VectorEnv) -> list[float]:

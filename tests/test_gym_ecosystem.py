@@ -40,7 +40,6 @@ def test_make_registered_env_float32_and_pickle():
         out, out_twin = env.step(a), twin.step(a)
         np.testing.assert_array_equal(out[0], out_twin[0])
         assert out[1:4] == out_twin[1:4] and out[4]["cost"] == out_twin[4]["cost"]
-    assert hm.make_gymnasium_env(hm.EnvConfig(cycle="tiny")).spec is None  # the old entry point still works
 
 
 @pytest.mark.parametrize("reward", ["eq36", "soc_price"])

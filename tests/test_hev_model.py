@@ -353,7 +353,7 @@ def test_soc_change_is_the_integrated_current():
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Vectorized == scalar, reset, episode length, autoreset
+# Vectorized == scalar, reset, episode length
 # ---------------------------------------------------------------------------------------------------------
 
 def test_vector_env_equals_scalar_envs():
@@ -479,31 +479,6 @@ def test_episode_length_truncation_and_step_after_end():
         env.step(np.zeros(hm.ACTION_DIM))
     env.reset(seed=1)
     env.step(np.zeros(hm.ACTION_DIM))  # usable again
-
-
-def test_autoreset_gives_final_obs():
-    cfg = hm.EnvConfig(cycle="tiny")
-    auto, plain = hm.HEVVecEnv(3, cfg, autoreset=True), hm.HEVVecEnv(3, cfg)
-    auto.reset(seed=0)
-    plain.reset(seed=0)
-    n = auto.cursor.n_steps
-    act = np.zeros((3, hm.ACTION_DIM))
-    for _ in range(n - 1):
-        o_a, *_, info_a = auto.step(act)
-        o_p, *_, info_p = plain.step(act)
-        np.testing.assert_array_equal(o_a, o_p)
-        assert "final_obs" not in info_a
-    o_a, _, _, _, trunc_a, info_a = auto.step(act)
-    o_p, _, _, _, trunc_p, _ = plain.step(act)
-    assert trunc_a.all() and trunc_p.all()
-    np.testing.assert_array_equal(info_a["final_obs"], o_p)
-    # the returned obs is a fresh episode from the same generators: a plain env reset now gives the same
-    o_new, info_new = plain.reset()
-    np.testing.assert_array_equal(o_a, o_new)
-    assert auto.t == 0
-    auto.step(act)  # no reset needed
-    with pytest.raises(RuntimeError, match="reset"):  # a fresh env still needs its first reset
-        hm.HEVVecEnv(1, cfg, autoreset=True).step(act[:1])
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -663,13 +638,6 @@ def test_cost_is_the_sum_of_indicators():
 # PASAC penalty (Eqs. 40-43)
 # ---------------------------------------------------------------------------------------------------------
 
-def fake_result(soc, c_omega=0.0, c_tm=0.0):
-    soc = np.asarray(soc, float)
-    zero = np.zeros_like(soc)
-    c_soc = ((soc < 0.4) | (soc > 0.8)).astype(float)
-    return hm.StepResult(None, soc, zero, zero + c_omega, zero + c_tm, c_soc)
-
-
 @pytest.mark.parametrize("soc, c_omega, c_tm, expected", [
     (0.6, 0, 0, 0.0),  # Eq. (43) first branch, nothing violated
     (0.8, 0, 0, 0.0),  # the window is closed: SOC_max itself is allowed
@@ -683,14 +651,18 @@ def fake_result(soc, c_omega=0.0, c_tm=0.0):
 ])
 def test_pasac_penalty_by_hand(soc, c_omega, c_tm, expected):
     p_ref = hm.reference_penalty(P)
-    close(hm.penalty(P, fake_result(soc, c_omega, c_tm), p_ref), expected, rel=1e-9, atol=1e-15)
+    soc = np.asarray(soc, float)
+    close(hm.penalty(P, soc, c_omega + 0 * soc, c_tm + 0 * soc, p_ref), expected, rel=1e-9, atol=1e-15)
 
 
 def test_pasac_penalty_on_real_step_and_scaling():
     r = physics(20.0, 2.0, 0, 0, 0.0, 0.4 + 1e-4)  # all three violated, SOC ends below 0.4
     soc_excess = (0.4 - r.soc_next) / 0.4
-    close(hm.penalty(P, r, 0.0047), 0.047 * (2.0 + soc_excess))
-    close(hm.penalty(P, r, 0.0094), 2.0 * hm.penalty(P, r, 0.0047))  # linear in p~
+    def pen(p_ref):
+        return hm.penalty(P, r.soc_next, r.cost_omega, r.cost_tm, p_ref)
+
+    close(pen(0.0047), 0.047 * (2.0 + soc_excess))
+    close(pen(0.0094), 2.0 * pen(0.0047))  # linear in p~
 
 
 def test_snapshot_restore_replays_the_episode():
