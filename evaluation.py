@@ -51,8 +51,7 @@ import cycles as cycles_mod
 import dp
 import hev_model as hm
 
-REPO = Path(__file__).resolve().parent
-RESULTS_DIR = REPO / "results"
+RESULTS_DIR = dp.results_dir("project")
 Policy = Callable[[np.ndarray, hm.HEVVecEnv], np.ndarray]
 
 
@@ -286,14 +285,15 @@ def load_dp(cycle_name: str, results_dir: str | Path = RESULTS_DIR):
     """Load DP's result for ``cycle_name``. A missing file is a FileNotFoundError, an unreadable one a
     ValueError; both say how to make it."""
     path = dp_path(cycle_name, results_dir)
+    solve = f"python dp.py --cycle {cycle_name}{' --preset paper' * (path.parent.name == 'paper')} --save {path}"
     if not path.is_file():
-        raise FileNotFoundError(f"DP result {path} not found: solve it first with `python dp.py --cycle "
-                                f"{cycle_name} --save {path}` (the gap to DP needs DP's fuel and final SOC)")
+        raise FileNotFoundError(f"DP result {path} not found: solve it first with `{solve}` (the gap to DP needs "
+                                "DP's fuel and final SOC)")
     try:
         return dp.DPResult.load(path)
     except (ValueError, TypeError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:  # corrupt or old
         raise ValueError(f"DP result {path} cannot be read ({type(exc).__name__}: {exc}); re-solve it with "
-                         f"`python dp.py --cycle {cycle_name} --save {path}`") from None
+                         f"`{solve}`") from None
 
 
 def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=None,

@@ -53,12 +53,11 @@ def load(spec: str | Path) -> Loaded:
     """
     if str(spec) in baselines.NAMES:
         return Loaded(baselines.make(str(spec)), str(spec), None, "project", hm.HEVParams(), {})
-    args = pasac_lag.load_checkpoint(spec)["args"]
     actor, meta = pasac_lag.load_policy(spec)
     track = meta.get("track", "project")
     if track not in TRACKS:
         raise pasac_lag.CheckpointError(f"checkpoint {spec}: meta track {track!r} is not one of {TRACKS}")
-    params = hm.HEVParams(loss_on_regen=bool(args.get("loss_on_regen", True)))
+    params = hm.HEVParams(loss_on_regen=bool(meta["loss_on_regen"]))
     return Loaded(ev.rl_policy(actor), str(meta.get("algo", "")), meta.get("seed"), track, params, meta)
 
 

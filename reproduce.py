@@ -34,13 +34,12 @@ import dp
 import evaluation as ev
 import policies
 import sweep
-from figures import plot_fig6, selected_episodes, trailing_mean, write_figures  # noqa: F401 (notebooks use rp.*)
+from figures import plot_fig6, selected_episodes, trailing_mean, write_figures  # noqa: F401 (notebook 03: rp.*)
 from tables import (ALGOS, CHECKPOINTS, GENERALIZATION_CYCLES, LABELS, RESULTS, ROOT, SEEDS,  # noqa: F401
                     TABLE_CYCLES, baseline_rows, checkpoint_path, dp_references, evaluate_checkpoints,
                     find_checkpoints, find_logs, format_means, format_sec53, format_table2, format_table3,
                     format_table4, log_path, means, read_log, sec53_check, show_path, table2, table3, table4)
 
-RUNS = ROOT / "runs"
 FIGURES = ROOT / "figures"
 TRACK_NOTES = {
     "project": "Project track: checkpoints/<algo>_seed<k>.pt against results/dp_<cycle>.npz, default physics "
@@ -84,7 +83,7 @@ class ReproduceConfig:
 # ----------------------------------------------------------------------------------------------------------
 
 def retrain_plan(track: str = "project", missing_only: bool = False, force: bool = False,
-                 checkpoints: Path = CHECKPOINTS, runs: Path = RUNS, parallel: int = 2) -> list[sweep.Job]:
+                 checkpoints: Path = CHECKPOINTS, runs: Path = sweep.RUNS, parallel: int = 2) -> list[sweep.Job]:
     """The runs of ``--retrain`` (every run of the track) or ``--retrain-missing`` (runs without a checkpoint).
 
     Overwriting an existing (tracked) checkpoint needs ``force``; without it a ValueError names the files.
@@ -99,7 +98,7 @@ def retrain_plan(track: str = "project", missing_only: bool = False, force: bool
     return todo
 
 
-def retrain_config(track: str, force: bool, checkpoints: Path = CHECKPOINTS, runs: Path = RUNS,
+def retrain_config(track: str, force: bool, checkpoints: Path = CHECKPOINTS, runs: Path = sweep.RUNS,
                    parallel: int = 2) -> sweep.SweepConfig:
     """The sweep of a track's 3 seeds x 2 algorithms, training only: on Ray (``parallel`` runs at a time) when it
     is installed, else one after another in this process."""
@@ -111,7 +110,7 @@ def retrain_config(track: str, force: bool, checkpoints: Path = CHECKPOINTS, run
 
 
 def train_all(parallel: int = 2, track: str = "project", missing_only: bool = True, force: bool = False,
-              checkpoints: Path = CHECKPOINTS, runs: Path = RUNS) -> dict:
+              checkpoints: Path = CHECKPOINTS, runs: Path = sweep.RUNS) -> dict:
     """Train ``retrain_plan`` with ``sweep.train_all``: resumable, each export written as its run ends.
     -> {run name: status}; a failed run is a SystemExit naming it once the others are done."""
     config = retrain_config(track, force, checkpoints, runs, parallel)
@@ -264,7 +263,7 @@ def main(argv: list[str] | None = None) -> None:
         if ns.retrain and ns.retrain_missing:
             parser.error("--retrain and --retrain-missing: choose one")
         train_all(ns.parallel, track=ns.preset or "project", missing_only=ns.retrain_missing, force=ns.force,
-                  checkpoints=ns.checkpoints, runs=RUNS)
+                  checkpoints=ns.checkpoints, runs=sweep.RUNS)
         return
     for flag, path in (("--checkpoints", ns.checkpoints), ("--results", ns.results)):
         if path.exists() and not path.is_dir():

@@ -38,28 +38,13 @@ import pasac_lag
 import policies
 
 ROOT = Path(__file__).resolve().parent
-
 SEEDS = (0, 1, 2)
-
-
 ALGOS = ("pasac-lag", "pasac")
-
-
 CHECKPOINTS = ROOT / "checkpoints"
-
-
-RESULTS = ROOT / "results"
-
-
+RESULTS = ev.RESULTS_DIR
 GENERALIZATION_CYCLES = ("hd_udds", "chtc_lt", "je05", "hhddt")  # Table 4, Sec. 5.4
-
-
 TABLE_CYCLES = ("whvc",) + GENERALIZATION_CYCLES
-
-
 BASELINES = baselines.NAMES
-
-
 LABELS = {"dp": "DP", "pasac-lag": "PASAC-Lag", "pasac": "PASAC", "ecms": "ECMS*", "rule": "Rule-based*"}
 
 
@@ -68,7 +53,7 @@ LABELS = {"dp": "DP", "pasac-lag": "PASAC-Lag", "pasac": "PASAC", "ecms": "ECMS*
 # ----------------------------------------------------------------------------------------------------------
 
 #: Table 2: training time [h] and execution time [ms] (DP: one whole-cycle solve; RL: per step).
-PAPER_TABLE2 = {"dp": {"train_h": None, "exec_ms": 592077.0},
+PAPER_TABLE2 = {"dp": {"train_h": None, "exec_ms": dp.PAPER_SOLVE_S * 1e3},
                 "pasac-lag": {"train_h": 4.90, "exec_ms": 0.94},
                 "pasac": {"train_h": 3.89, "exec_ms": 0.91}}
 

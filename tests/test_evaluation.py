@@ -209,3 +209,10 @@ def test_load_dp_names_a_truncated_file(tmp_path):
     (tmp_path / "dp_tiny.npz").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="dp_tiny.npz cannot be read"):
         ev.load_dp("tiny", tmp_path)
+
+
+def test_load_dp_hint_solves_the_folders_track(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"python dp.py --cycle tiny --save"):
+        ev.load_dp("tiny", tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"python dp.py --cycle tiny --preset paper --save"):
+        ev.load_dp("tiny", tmp_path / "paper")
