@@ -22,26 +22,9 @@ P_ch = E(SOC) * I_b -> p_chem [W] (battery chemical power, > 0 discharging); Q_l
 s -> s [-] equivalence factor, s = s0 + k_p * (soc_target - SOC) (A-ECMS, proportional SOC feedback);
 omega -> omega [rad/s] shaft speed; T_e,d -> t_e [Nm]; T_m -> t_m [Nm]; SOC -> soc [-].
 
-Decisions (also listed in the README)
--------------------------------------
-- ECMS weighs the battery's chemical power E * I_b, not its terminal power: E * I_b * dt = -E * Q_max * dSOC
-  exactly (Eq. 31), so s prices the SOC change itself and the battery's resistive loss is charged to the
-  candidate that causes it.
-- Q_lhv = 42.5 MJ/kg, the diesel (C14.4H24.9) lower heating value of Ferguson & Kirkpatrick, *Internal
-  Combustion Engines: Applied Thermosciences*, fuel property table. It only fixes the unit of s (the product
-  s / Q_lhv is what is calibrated).
-- ECMS candidate set = DP's input grid for the three gears reachable in one step; infeasible candidates (DP's
-  ``feasible`` False, battery over-power, or a SOC after the step outside [SOC_min, SOC_max]) are excluded; if
-  none is left, the candidate with the fewest Eq. (37) violations (``hev_model.step_physics``), then the SOC
-  after the step closest to the window, then the lowest H is taken. Ties go to "no shift", then to the lower
-  input index.
-- ECMS computes DP's stage tables online for the interval about to be driven only, from the current demand
-  (v0, a) of the observation (a one-interval cycle for ``dp.stage_tables``): causal, and the per-step execution
-  time includes the candidate physics.
-- Calibration of (s0, k_p) on WHVC only (``calibrate_ecms``): 7 x 5 grid, admissible = no violation and every
-  one of the 7 correction runs ends within 0.03 of soc_target; least WHVC gap to DP wins. Result shipped as the
-  ``ECMSParams`` defaults (s0 = 1.9, k_p = 5; ``results/baselines_ecms_calibration.json``). The four
-  generalization cycles stay unseen.
+Our choices (README decisions 32-33) stand where they are made: the chemical power in H (``hamiltonian``), Q_lhv
+(``ECMSParams.lhv``), the candidates, their fallback and tie-breaks (``choose``, ``_least_violating``,
+``SHIFT_ORDER``), the online stage tables (``stage``) and the WHVC-only calibration (``calibrate_ecms``).
 
 CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``python policies.py --baseline ecms``.
 """
@@ -83,7 +66,8 @@ class ECMSParams:
     soc_target: float = hm.SOC_0
     """Target SOC [-] (our choice: the nominal SOC_0 of Table 3, so a charge-sustaining run ends near it)."""
     lhv: float = 42.5e6
-    """Diesel lower heating value Q_lhv [J/kg] (Ferguson & Kirkpatrick fuel table; only sets the unit of s)."""
+    """Diesel (C14.4H24.9) lower heating value Q_lhv [J/kg] (Ferguson & Kirkpatrick, *Internal Combustion Engines:
+    Applied Thermosciences*, fuel property table); it only sets the unit of s (s / Q_lhv is what is calibrated)."""
     te_step: float = 5.0
     """Engine torque grid step [Nm] (Sec. 5.1, DP's discretization, so ECMS chooses from DP's input grid)."""
 
@@ -136,7 +120,8 @@ class ECMS:
         soc = env.soc[:, None, None]
         soc_next, i_b, over_power = hm.battery(p, soc, p_batt, tab.dt)  # Eq. (31)
         ocv, _ = hm.battery_ocv_r(p, soc)
-        p_chem = ocv * i_b  # [W] chemical power E * I_b
+        p_chem = ocv * i_b  # [W] chemical power E * I_b: E * I_b * dt = -E * Q_max * dSOC exactly (Eq. 31),
+        # so s prices the SOC change itself and the resistive loss is charged to the candidate that causes it
         s = self.equivalence_factor(soc)
         h = fuel + s * p_chem * tab.dt / self.params.lhv  # [kg] fuel + equivalent fuel of the SOC change
         admissible = tab.feasible[rows, gears] & ~over_power & (soc_next >= p.soc_min) & (soc_next <= p.soc_max)
@@ -144,7 +129,8 @@ class ECMS:
 
     def choose(self, obs: np.ndarray, env: hm.HEVVecEnv
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The ECMS decision: (new gear index, shift, clutch, t_e [Nm]), each (N,)."""
+        """The ECMS decision: (new gear index, shift, clutch, t_e [Nm]), each (N,). Candidates: DP's input grid in the
+        three gears reachable in one step; ties go to "no shift", then to the lower input index."""
         tab = self.stage(obs, env)
         h, admissible, gears = self.hamiltonian(obs, env, tab)
         n, _, n_u = h.shape

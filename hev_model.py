@@ -175,12 +175,8 @@ def _interp2(x: np.ndarray, y: np.ndarray, xs: np.ndarray, ys: np.ndarray, table
     fy = np.minimum(np.maximum((y - ys[0]) / (ys[1] - ys[0]), 0.0), len(ys) - 1.0)
     ix = np.minimum(fx.astype(np.intp), len(xs) - 2)
     iy = np.minimum(fy.astype(np.intp), len(ys) - 2)
-    wx = fx - ix
-    wy = fy - iy
-    v00 = table[ix, iy]
-    v01 = table[ix, iy + 1]
-    v10 = table[ix + 1, iy]
-    v11 = table[ix + 1, iy + 1]
+    wx, wy = fx - ix, fy - iy
+    v00, v01, v10, v11 = table[ix, iy], table[ix, iy + 1], table[ix + 1, iy], table[ix + 1, iy + 1]
     return (v00 * (1 - wy) + v01 * wy) * (1 - wx) + (v10 * (1 - wy) + v11 * wy) * wx
 
 
