@@ -386,3 +386,17 @@ def test_resume_rewrites_the_best_policy_of_the_checkpoint(tmp_path):
     best.write_bytes(b"a best policy of rounds after the checkpoint")  # what an abandoned continuation leaves
     pl.train(args, max_rounds=0, resume=True)
     torch.testing.assert_close(torch.load(best, weights_only=True)["actor"], saved["actor"])
+
+
+def test_validation_score_against_a_plain_loop():
+    params = hm.HEVParams()
+    actor = lambda obs: hm.encode_action(params, np.zeros(len(obs), int), np.ones(len(obs), int), np.full(len(obs), 0.3))
+    env = hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny"), params)  # the oracle: the episodes driven by hand
+    obs, info = env.reset(seed=7)
+    soc_start, fuel, psi = info["soc"], np.zeros(3), np.zeros(3)
+    for _ in range(env.cursor.n_steps):
+        obs, _, cost, _, _, info = env.step(actor(obs))
+        fuel, psi = fuel + info["fuel_rate"] * env.cursor.dt, psi + cost
+    val = pl.validate(actor, "tiny", params, n=3, seed=7)
+    assert val["fuel_kg"] == fuel.mean() and val["cost"] == psi.mean()
+    assert val["score"] == (psi + fuel + hm.K_EQ * (soc_start - info["soc"])).mean()
