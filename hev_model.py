@@ -510,11 +510,8 @@ class HEVVecEnv:
     # --- state -------------------------------------------------------------------------------------------
     def _obs(self) -> np.ndarray:
         """Eq. (34): s = [v, a, T_w, SOC, i_g, clutch] with v, a, T_w of the interval about to be driven."""
-        c, p = self.cursor, self.params
-        j = self.idx
-        v_mean = c.v[j]
-        a = c.a[j]
-        return np.stack([c.v0[j], a, wheel_torque(p, v_mean, a), self.soc, p.gear_ratios[self.gear],
+        c, p, j = self.cursor, self.params, self.idx
+        return np.stack([c.v0[j], c.a[j], wheel_torque(p, c.v[j], c.a[j]), self.soc, p.gear_ratios[self.gear],
                          self.clutch.astype(float)], axis=-1)
 
     def reset(self, seed: int | list | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
