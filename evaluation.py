@@ -51,8 +51,7 @@ import cycles as cycles_mod
 import dp
 import hev_model as hm
 
-REPO = Path(__file__).resolve().parent
-RESULTS_DIR = REPO / "results"
+RESULTS_DIR = dp.results_dir("project")
 Policy = Callable[[np.ndarray, hm.HEVVecEnv], np.ndarray]
 
 
@@ -126,10 +125,11 @@ def _check_soc0(soc0) -> np.ndarray:
 
 
 def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None = None,
-            time_policy: bool = True) -> Trajectory:
-    """Drive ``cycle_name`` once from its start for each initial SOC in ``soc0``, all in one ``HEVVecEnv``.
+            time_policy: bool = True, start=0) -> Trajectory:
+    """Drive ``cycle_name`` once from ``start`` for each initial SOC in ``soc0``, all in one ``HEVVecEnv``.
 
     policy: ``policy(obs (N, 6), env) -> action (N, 7)``. soc0: a float or a sequence of N initial SOCs.
+    start: the interval each run starts at, an int or N of them (0: the cycle's start, Sec. 5.3).
     time_policy: also time the policy on a single observation at every step (Table 2). With N = 1 the real
     calls are timed; with N > 1 a one-environment copy of the first run is driven alongside (same policy,
     same physics) and only its calls are timed, so the batch does not flatter the per-step time.
@@ -139,11 +139,11 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
     soc0 = _check_soc0(soc0)
     config = hm.EnvConfig(cycle=cycle_name, random_reset=False)
     env = hm.HEVVecEnv(len(soc0), config, params)
-    obs, _ = env.reset(options={"soc0": soc0, "start": 0})
+    obs, _ = env.reset(options={"soc0": soc0, "start": start})
     shadow = None
     if time_policy and len(soc0) > 1:
         shadow = hm.HEVVecEnv(1, config, params)
-        obs1, _ = shadow.reset(options={"soc0": soc0[:1], "start": 0})
+        obs1, _ = shadow.reset(options={"soc0": soc0[:1], "start": np.asarray(start).reshape(-1)[:1]})
     n_steps = env.cursor.n_steps
     step_ms = np.zeros(n_steps if time_policy else 0)
     records: dict[str, list[np.ndarray]] = {}
@@ -285,14 +285,15 @@ def load_dp(cycle_name: str, results_dir: str | Path = RESULTS_DIR):
     """Load DP's result for ``cycle_name``. A missing file is a FileNotFoundError, an unreadable one a
     ValueError; both say how to make it."""
     path = dp_path(cycle_name, results_dir)
+    solve = f"python dp.py --cycle {cycle_name}{' --preset paper' * (path.parent.name == 'paper')} --save {path}"
     if not path.is_file():
-        raise FileNotFoundError(f"DP result {path} not found: solve it first with `python dp.py --cycle "
-                                f"{cycle_name} --save {path}` (the gap to DP needs DP's fuel and final SOC)")
+        raise FileNotFoundError(f"DP result {path} not found: solve it first with `{solve}` (the gap to DP needs "
+                                "DP's fuel and final SOC)")
     try:
         return dp.DPResult.load(path)
     except (ValueError, TypeError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:  # corrupt or old
         raise ValueError(f"DP result {path} cannot be read ({type(exc).__name__}: {exc}); re-solve it with "
-                         f"`python dp.py --cycle {cycle_name} --save {path}`") from None
+                         f"`{solve}`") from None
 
 
 def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=None,
