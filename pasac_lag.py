@@ -235,15 +235,19 @@ class Actor(nn.Module):
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """a~ = tanh(mu + sigma * delta), delta ~ N(0, 1) (Eq. 17), and log pi(a~|s) (B,)."""
         mu, log_std = self(obs)
-        delta = torch.randn(mu.shape, generator=generator)
-        u = mu + log_std.exp() * delta
-        return torch.tanh(u), squashed_log_prob(mu, log_std, u)
+        return squash(mu, log_std, torch.randn(mu.shape, generator=generator))
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action tanh(mu(s)) for evaluation; obs (N, 6) -> action (N, 7)."""
         mu, _ = self(torch.as_tensor(obs, dtype=torch.float32))
         return torch.tanh(mu).numpy().astype(np.float64)
+
+
+def squash(mu: torch.Tensor, log_std: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """a~ = tanh(mu + sigma * delta) for pre-drawn noise delta (Eq. 17), and log pi(a~|s); any leading axes."""
+    u = mu + log_std.exp() * delta
+    return torch.tanh(u), squashed_log_prob(mu, log_std, u)
 
 
 def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -315,64 +319,23 @@ class Agent:
     def critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.actor.normalize(obs), act], dim=-1)
 
-    def actor_loss(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-(1/(1+lam)) * mean(min_j Q_wj(s, a~) - alpha log pi(a~|s) - lam (Q_phi(s, a~) - eps)), Eqs. (23), (25).
+    def policy(self, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """a~ ~ pi_theta(.|s) for pre-drawn noise delta, and log pi(a~|s) (Eq. 17)."""
+        return squash(*self.actor(obs), delta)
 
-        Returns (loss, log pi(a~|s), Q_phi(s, a~) of the current policy, 0 for PASAC). The critics are evaluated
-        with detached weights: this loss moves the actor only. Adam divides by the gradient's running RMS, so the
-        factor 1/(1+lam) mostly cancels in the step; what it keeps is the objective as a convex mix of the soft Q
-        and the cost terms (weights 1/(1+lam), lam/(1+lam)).
-        """
-        act_new, logp = self.actor.sample(obs, gen)
-        q1, q2, *qc = self.critics(self.critic_input(obs, act_new), detach=True)
-        objective = torch.min(q1, q2) - self.log_alpha.detach().exp() * logp  # Eq. (17)
-        if not self.lagrangian:
-            return -objective.mean(), logp, torch.zeros(())
-        objective = objective - self.lam * (qc[0] - self.args.cost_limit)  # Eq. (23)
-        return -objective.mean() / (1.0 + self.lam), logp, qc[0].detach()  # Eq. (25)
+    def q(self, obs: torch.Tensor, act: torch.Tensor, target: bool = False, detach: bool = False) -> torch.Tensor:
+        """(Q_w1, Q_w2[, Q_phi])(s, a) of the online (or target) critics: (E, B)."""
+        return (self.critics_target if target else self.critics)(self.critic_input(obs, act), detach=detach)
+
+    def actor_loss(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``actor_loss`` (Eqs. 17, 23, 25) with the noise drawn from ``gen``."""
+        return actor_loss(self, obs, torch.randn((obs.shape[0], hm.ACTION_DIM), generator=gen))
 
     def update(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
         """One gradient step of Alg. 1 (l.9-14) on a minibatch (s_i, a_i, r_i, c_i, s_{i+1}); returns log scalars."""
-        cfg = self.args
-        alpha = self.log_alpha.detach().exp()
-        # Alg. 1, l.9 (and the cost target of l.11): a_{i+1} ~ pi(.|s_{i+1}) from the current policy
-        with torch.no_grad():
-            act_next, logp_next = self.actor.sample(obs_next, gen)
-            q1_next, q2_next, *qc_next = self.critics_target(self.critic_input(obs_next, act_next))
-            y = rew + cfg.gamma * (torch.min(q1_next, q2_next) - alpha * logp_next)  # Eq. (15)
-            targets = [y, y]
-            if self.lagrangian:
-                targets.append(cost + cfg.gamma * qc_next[0])  # Alg. 1, l.11 target: no entropy term on cost
-        # Alg. 1, l.10-11: one step on Q_w1, Q_w2 (and Q_phi), evaluated as one batched network
-        q = self.critics(self.critic_input(obs, act))
-        critic_loss = ((q - torch.stack(targets)) ** 2).mean(dim=1).sum()  # Eq. (13), summed over critics
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
-        # Alg. 1, l.12: actor step on the Lagrangian (Eq. 23), rescaled by 1/(1+lam) (Eq. 25)
-        actor_loss, logp, qc_pi = self.actor_loss(obs, gen)
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
-        if self.alpha_opt is not None:  # our choice: tune alpha towards the target entropy
-            alpha_loss = -(self.log_alpha * (logp.detach() + cfg.target_entropy)).mean()
-            self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
-            self.alpha_opt.step()
-
-        # Alg. 1, l.13: soft target update of w1-, w2- (and phi-)
-        with torch.no_grad():
-            torch._foreach_lerp_(self._target, self._online, cfg.tau)
-        # Alg. 1, l.14 / Eq. (26): lam <- max(0, lam - eta * mean(eps - Q_phi)). Q_phi at the buffer's a_i as
-        # printed (lam_on_policy=False), or (our choice) at the current policy's a~_i: the buffer's actions
-        # measure old behaviour, and with eps = 0 they keep lam rising while the buffer remembers early violations.
-        qc_mean = 0.0
-        if self.lagrangian:
-            qc = qc_pi if cfg.lam_on_policy else self.critics(self.critic_input(obs, act), detach=True)[2]  # after l.11
-            qc_mean = float(qc.mean())
-            self.lam = torch.clamp(self.lam - cfg.lam_lr * (cfg.cost_limit - qc_mean), min=0.0)
-        return {"critic_loss": float(critic_loss.detach()), "qc": qc_mean}
+        delta_next = torch.randn((obs_next.shape[0], hm.ACTION_DIM), generator=gen)  # a_{i+1} of l.9, then a~_i
+        delta = torch.randn((obs.shape[0], hm.ACTION_DIM), generator=gen)
+        return {k: float(v) for k, v in gradient_step(self, obs, act, rew, cost, obs_next, delta_next, delta).items()}
 
     # --- checkpoints (plain dicts of tensors and numbers) ------------------------------------------------
     def state_dict(self) -> dict:
@@ -394,6 +357,68 @@ class Agent:
         if self.alpha_opt is not None:
             self.alpha_opt.load_state_dict(sd["alpha_opt"])
         self.lam = sd["lam"].clone()
+
+
+def actor_loss(net, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-(1/(1+lam)) * mean(min_j Q_wj(s, a~) - alpha log pi(a~|s) - lam (Q_phi(s, a~) - eps)), Eqs. (23), (25).
+
+    ``net`` is an ``Agent`` (obs (B, 6), the loss a scalar) or an ``Ensemble`` (a leading run axis: obs (K, B, 6),
+    one loss per run). Returns (loss, log pi(a~|s), Q_phi(s, a~) of the current policy, 0 for PASAC). The critics
+    are evaluated with detached weights: this loss moves the actor only. Adam divides by the gradient's running
+    RMS, so the factor 1/(1+lam) mostly cancels in the step; what it keeps is the objective as a convex mix of the
+    soft Q and the cost terms (weights 1/(1+lam), lam/(1+lam)).
+    """
+    act_new, logp = net.policy(obs, delta)
+    q1, q2, *qc = net.q(obs, act_new, detach=True).unbind(-2)
+    objective = torch.min(q1, q2) - net.log_alpha.detach().exp()[..., None] * logp  # Eq. (17)
+    if not net.lagrangian:
+        return -objective.mean(-1), logp, torch.zeros(())
+    objective = objective - net.lam[..., None] * (qc[0] - net.args.cost_limit)  # Eq. (23)
+    return -objective.mean(-1) / (1.0 + net.lam), logp, qc[0].detach()  # Eq. (25)
+
+
+def _descend(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One optimizer step on ``loss`` (one per run: their parameters are disjoint, so the sum steps each alone)."""
+    opt.zero_grad(set_to_none=True)
+    loss.sum().backward()
+    opt.step()
+
+
+def gradient_step(net, obs, act, rew, cost, obs_next, delta_next, delta) -> dict:
+    """One gradient step of Alg. 1 (l.9-14) of an ``Agent`` or, with a leading run axis, an ``Ensemble``, on a
+    minibatch (s_i, a_i, r_i, c_i, s_{i+1}) and the pre-drawn noise of a_{i+1} and a~_i; returns log tensors."""
+    cfg = net.args
+    alpha = net.log_alpha.detach().exp()[..., None]
+    # Alg. 1, l.9 (and the cost target of l.11): a_{i+1} ~ pi(.|s_{i+1}) from the current policy
+    with torch.no_grad():
+        act_next, logp_next = net.policy(obs_next, delta_next)
+        q1_next, q2_next, *qc_next = net.q(obs_next, act_next, target=True).unbind(-2)
+        y = rew + cfg.gamma * (torch.min(q1_next, q2_next) - alpha * logp_next)  # Eq. (15)
+        targets = [y, y]
+        if net.lagrangian:
+            targets.append(cost + cfg.gamma * qc_next[0])  # Alg. 1, l.11 target: no entropy term on cost
+    # Alg. 1, l.10-11: one step on Q_w1, Q_w2 (and Q_phi), evaluated as one batched network
+    critic_loss = ((net.q(obs, act) - torch.stack(targets, -2)) ** 2).mean(-1).sum(-1)  # Eq. (13), summed
+    _descend(net.critic_opt, critic_loss)
+
+    # Alg. 1, l.12: actor step on the Lagrangian (Eq. 23), rescaled by 1/(1+lam) (Eq. 25)
+    loss, logp, qc_pi = actor_loss(net, obs, delta)
+    _descend(net.actor_opt, loss)
+    if net.alpha_opt is not None:  # our choice: tune alpha towards the target entropy
+        _descend(net.alpha_opt, -(net.log_alpha[..., None] * (logp.detach() + cfg.target_entropy)).mean(-1))
+
+    # Alg. 1, l.13: soft target update of w1-, w2- (and phi-)
+    with torch.no_grad():
+        torch._foreach_lerp_(net._target, net._online, cfg.tau)
+    # Alg. 1, l.14 / Eq. (26): lam <- max(0, lam - eta * mean(eps - Q_phi)). Q_phi at the buffer's a_i as
+    # printed (lam_on_policy=False), or (our choice) at the current policy's a~_i: the buffer's actions
+    # measure old behaviour, and with eps = 0 they keep lam rising while the buffer remembers early violations.
+    qc_mean = torch.zeros(())
+    if net.lagrangian:
+        qc = qc_pi if cfg.lam_on_policy else net.q(obs, act, detach=True)[..., 2, :]  # after l.11
+        qc_mean = qc.mean(-1).double()  # the step in float64, rounded once to float32
+        net.lam = torch.clamp(net.lam - (cfg.lam_lr * (cfg.cost_limit - qc_mean)).float(), min=0.0)
+    return {"critic_loss": critic_loss.detach(), "qc": qc_mean}
 
 
 class Replay:
