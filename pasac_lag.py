@@ -273,6 +273,16 @@ class Critics(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(n_members, n_in, n_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(n_members, 1, n_out).uniform_(-bound, bound)))
 
+    @classmethod
+    def joined(cls, parts: list[Critics]) -> Critics:
+        """One Critics of the members of all ``parts`` in order (copies of their weights)."""
+        whole = cls.__new__(cls)
+        nn.Module.__init__(whole)
+        for name in ("weights", "biases"):
+            setattr(whole, name, nn.ParameterList([torch.cat([p.detach() for p in ps])
+                                                   for ps in zip(*(getattr(c, name) for c in parts))]))
+        return whole
+
     def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """x: (B, in) shared by all members, or (E, B, in). Returns (E, B). ``detach``: no grad to weights."""
         n = len(self.weights)
@@ -357,6 +367,83 @@ class Agent:
         if self.alpha_opt is not None:
             self.alpha_opt.load_state_dict(sd["alpha_opt"])
         self.lam = sd["lam"].clone()
+
+
+class Ensemble:
+    """K runs of one setting (seeds) stepped as one batched network: the same ``gradient_step`` with a leading run
+    axis. The actors' weights are stacked (K, ...), the critics' members concatenated (K x E members); Adam is
+    elementwise, so one optimizer over stacked weights steps each run as its own would. Holds copies: ``pull``
+    writes the state back into the runs' own ``Agent`` objects (actors for acting, all of it for checkpoints)."""
+
+    def __init__(self, agents: list[Agent]):
+        self.agents, self.args, self.lagrangian, k = agents, agents[0].args, agents[0].lagrangian, len(agents)
+        self.normalize = agents[0].actor.normalize  # the same obs scale in every run
+        self.actor = [torch.stack(ps).detach().requires_grad_() for ps in zip(*(a.actor.parameters() for a in agents))]
+        self.critics, self.critics_target = (Critics.joined([getattr(a, n) for a in agents])
+                                             for n in ("critics", "critics_target"))
+        self.critics_target.requires_grad_(False)
+        self.log_alpha = torch.stack([a.log_alpha.detach() for a in agents]).requires_grad_(self.args.autotune_alpha)
+        self.lam = torch.stack([a.lam for a in agents])
+        self.actor_opt = torch.optim.Adam(self.actor, lr=self.args.lr, foreach=True)
+        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=self.args.lr, foreach=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.args.lr) if self.args.autotune_alpha else None
+        self._online, self._target = list(self.critics.parameters()), list(self.critics_target.parameters())
+        self.n_members = self.critics.weights[0].shape[0] // k
+        for whole, part_name in self._optimizers():  # a resumed run's Adam moments, joined
+            parts = [getattr(a, part_name) for a in agents]
+            for w, ps in zip(whole.param_groups[0]["params"], zip(*(p.param_groups[0]["params"] for p in parts))):
+                if ps[0] in parts[0].state:
+                    whole.state[w] = {n: v.clone() if n == "step" else torch.cat([
+                        o.state[p][n].reshape(-1, *w.shape[1:]) for o, p in zip(parts, ps)]) for n, v in parts[0].state[ps[0]].items()}
+
+    def _optimizers(self):
+        return [(o, n) for o, n in ((self.actor_opt, "actor_opt"), (self.critic_opt, "critic_opt"),
+                                    (self.alpha_opt, "alpha_opt")) if o is not None]
+
+    def critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.normalize(obs), act], dim=-1)
+
+    def policy(self, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``Agent.policy`` of every run: obs (K, B, 6) -> a~, log pi (K, B, 7), (K, B); ``Actor.forward`` stacked."""
+        w0, b0, w1, b1, w_mu, b_mu, w_std, b_std = self.actor
+        linear = lambda x, w, b: torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))  # noqa: E731
+        h = F.relu(linear(F.relu(linear(self.normalize(obs), w0, b0)), w1, b1))
+        return squash(linear(h, w_mu, b_mu), linear(h, w_std, b_std).clamp(LOG_STD_MIN, LOG_STD_MAX), delta)
+
+    def q(self, obs: torch.Tensor, act: torch.Tensor, target: bool = False, detach: bool = False) -> torch.Tensor:
+        """``Agent.q`` of every run: (K, E, B)."""
+        x = self.critic_input(obs, act)
+        k, e = x.shape[0], self.n_members
+        x = x.unsqueeze(1).expand(k, e, *x.shape[1:]).reshape(k * e, *x.shape[1:])
+        return (self.critics_target if target else self.critics)(x, detach=detach).view(k, e, -1)
+
+    def update(self, buffers: list[Replay], gens: list[torch.Generator], batch_size: int) -> dict:
+        """One gradient step of every run, each on its own minibatch and noise, drawn in ``Agent.update``'s order."""
+        draws = []
+        for buffer, gen in zip(buffers, gens):
+            batch = buffer.sample(batch_size, gen)
+            draws.append((*batch, *(torch.randn((batch_size, hm.ACTION_DIM), generator=gen) for _ in range(2))))
+        return gradient_step(self, *(torch.stack(x) for x in zip(*draws)))
+
+    @torch.no_grad()
+    def pull(self, actors_only: bool = False) -> None:
+        """Write the ensemble's state into the runs' own agents: the actors, or (checkpoints) everything."""
+        k = len(self.agents)
+        member = lambda whole, i, like: whole.unflatten(0, (k, -1))[i].view_as(like)  # noqa: E731
+        for i, agent in enumerate(self.agents):
+            pairs = list(zip(self.actor, agent.actor.parameters()))
+            if not actors_only:
+                pairs += [*zip(self._online, agent._online), *zip(self._target, agent._target),
+                          (self.log_alpha, agent.log_alpha)]
+                agent.lam = self.lam[i].clone()
+                for whole, part_name in self._optimizers():
+                    part = getattr(agent, part_name)
+                    for w, p in zip(whole.param_groups[0]["params"], part.param_groups[0]["params"]):
+                        if w in whole.state:
+                            part.state[p] = {n: v.clone() if n == "step" else member(v, i, p).clone()
+                                             for n, v in whole.state[w].items()}
+            for whole, part in pairs:
+                part.copy_(member(whole, i, part))
 
 
 def actor_loss(net, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -696,33 +783,85 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
     overwritten; ``resume=True`` continues it exactly and refuses a change of settings not in ``allow_changes``.
     ``max_rounds`` stops this call after that many rounds (checkpointed, resumable) as an interruption would.
     """
-    args.validate()
+    return train_many([args], resume, max_rounds, allow_changes)[0]
+
+
+def train_many(runs_args: list[Args], resume: bool = False, max_rounds: int | None = None,
+               allow_changes: tuple[str, ...] = ()) -> list[dict]:
+    """``train`` for K runs of one setting that differ only in ``seed`` and ``run_dir``, in one process: their
+    environments step in lockstep and their gradient steps run batched as one ``Ensemble``. Each run keeps its own
+    networks, optimizers, buffer, generators, folder, log, checkpoint and exported policies, and ends exactly as
+    trained alone (bit for bit: tests/test_ensemble.py). Returns ``train``'s result per run."""
+    for args in runs_args:
+        args.validate()
+    dirs = _check_ensemble(runs_args, resume)
+    args = runs_args[0]
     torch.set_num_threads(args.threads)
-    with claimed(args.resolved_run_dir()):
-        run = _open_run(args, resume, allow_changes)
-        env, agent, buffer, dt = run.env, run.agent, run.buffer, run.env.dt
-        p_ref = hm.reference_penalty(run.params)
+    with contextlib.ExitStack() as held:
+        for run_dir in dirs:
+            held.enter_context(claimed(run_dir))
+        runs, torch_rngs = [], []
+        for run_args in runs_args:
+            runs.append(_open_run(run_args, resume, allow_changes))
+            torch_rngs.append(torch.get_rng_state())  # each run's own, as its state.pt holds it alone
+        if len({(run.round, run.env_steps) for run in runs}) > 1:
+            raise CheckpointError("--resume: the runs stand at different rounds "
+                                  f"{[run.round for run in runs]}; resume them one by one")
+        ensemble = Ensemble([run.agent for run in runs]) if len(runs) > 1 else None
+        p_ref = hm.reference_penalty(runs[0].params)
         rounds = math.ceil(args.total_episodes / args.num_envs)
-        end_round = rounds if max_rounds is None else min(rounds, run.round + max_rounds)
-        t0 = time.perf_counter() - run.wall_s
-        while run.round < end_round:  # Alg. 1, l.3: t = 1..T, a round of num_envs episodes at a time
-            episode = {k: np.zeros(args.num_envs) for k in ("return", "cost", "fuel_kg", "psi_tm", "psi_omega",
-                                                            "psi_soc", "infeasible")}
-            for _ in range(env.env.cursor.n_steps):
-                act, infeasible = _select_action(run)  # Alg. 1, l.4
-                obs_next, rew, _, trunc, info = env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
-                step = info.get("final_info", info)  # at the time limit: this step's info (the top one is the reset's)
-                # l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
-                buffer.add(obs=run.obs, act=act, rew=training_reward(args, rew, step, run.params, p_ref, dt),
-                           cost=step["cost"], obs_next=np.stack(info["final_obs"]) if trunc[0] else obs_next)
-                run.obs = obs_next  # l.7: the env (SAME_STEP autoreset) has already reset at the end of the cycle
-                for _ in range(_updates_due(run)):  # l.8-14: sample B transitions, one gradient step
-                    agent.update(*buffer.sample(args.batch_size, run.gen), run.gen)
-                _accumulate(episode, rew, step, dt)
-                episode["infeasible"] += infeasible
-            run.wall_s = time.perf_counter() - t0
-            _end_round(run, episode, step["soc"])
-        return _finish(run, rounds)
+        end_round = rounds if max_rounds is None else min(rounds, runs[0].round + max_rounds)
+        t0 = [time.perf_counter() - run.wall_s for run in runs]
+        while runs[0].round < end_round:  # Alg. 1, l.3: t = 1..T, a round of num_envs episodes at a time
+            episodes = [{k: np.zeros(args.num_envs) for k in ("return", "cost", "fuel_kg", "psi_tm", "psi_omega",
+                                                              "psi_soc", "infeasible")} for _ in runs]
+            soc_final = [None] * len(runs)
+            for _ in range(runs[0].env.env.cursor.n_steps):
+                for k, (run, episode) in enumerate(zip(runs, episodes)):
+                    act, infeasible = _select_action(run)  # Alg. 1, l.4
+                    obs_next, rew, _, trunc, info = run.env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
+                    step = info.get("final_info", info)  # at the time limit: this step's info (the top one: the reset's)
+                    # l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
+                    run.buffer.add(obs=run.obs, act=act, rew=training_reward(run.args, rew, step, run.params, p_ref,
+                                                                             run.env.dt),
+                                   cost=step["cost"], obs_next=np.stack(info["final_obs"]) if trunc[0] else obs_next)
+                    run.obs = obs_next  # l.7: the env (SAME_STEP autoreset) has already reset at the end of the cycle
+                    _accumulate(episode, rew, step, run.env.dt)
+                    episode["infeasible"] += infeasible
+                    soc_final[k] = step["soc"]
+                due = [_updates_due(run) for run in runs][0]  # the same in every run: one setting, in lockstep
+                for _ in range(due):  # l.8-14: sample B transitions, one gradient step
+                    if ensemble is None:
+                        runs[0].agent.update(*runs[0].buffer.sample(args.batch_size, runs[0].gen), runs[0].gen)
+                    else:
+                        ensemble.update([run.buffer for run in runs], [run.gen for run in runs], args.batch_size)
+                if ensemble is not None and due:
+                    ensemble.pull(actors_only=True)  # the runs act with their updated actors
+            if ensemble is not None:
+                ensemble.pull()  # all of it, for validation, checkpoint and export
+            for run, episode, soc, start, rng in zip(runs, episodes, soc_final, t0, torch_rngs):
+                run.wall_s = time.perf_counter() - start
+                torch.set_rng_state(rng)
+                _end_round(run, episode, soc)
+        return [_finish(run, rounds) for run in runs]
+
+
+def _check_ensemble(runs_args: list[Args], resume: bool) -> list[Path]:
+    """The runs' folders; refuses runs that differ beyond seed and run_dir, share a folder, or (a fresh ensemble)
+    find a run already in a folder, before any run writes its manifest."""
+    for other in runs_args[1:]:
+        differ = [k for k in changed_settings(asdict(other), asdict(runs_args[0])) if k not in ("seed", "run_dir")]
+        if differ:
+            k = differ[0]
+            raise ValueError(f"{k}: the runs of one ensemble differ only in seed and run_dir, got "
+                             f"{getattr(runs_args[0], k)!r} and {getattr(other, k)!r}")
+    dirs = [args.resolved_run_dir() for args in runs_args]
+    if len({d.resolve() for d in dirs}) < len(dirs):
+        raise ValueError(f"run_dir: the runs of one ensemble need a folder each, got {[str(d) for d in dirs]}")
+    held = [d for d in dirs if not resume and any((d / f).exists() for f in ("manifest.json", "state.pt", "log.csv"))]
+    if held and len(dirs) > 1:
+        raise FileExistsError(f"{held[0]} already holds a run; pass --resume (resume=True) or use another run_dir")
+    return dirs
 
 
 def _accumulate(episode: dict, rew, info: dict, dt: float) -> None:
