@@ -843,7 +843,11 @@ def train_many(runs_args: list[Args], resume: bool = False, max_rounds: int | No
                 run.wall_s = time.perf_counter() - start
                 torch.set_rng_state(rng)
                 _end_round(run, episode, soc)
-        return [_finish(run, rounds) for run in runs]
+        results = []
+        for run, rng in zip(runs, torch_rngs):
+            torch.set_rng_state(rng)  # the run's own global generator state goes into its state.pt
+            results.append(_finish(run, rounds))
+        return results
 
 
 def _check_ensemble(runs_args: list[Args], resume: bool) -> list[Path]:
@@ -993,12 +997,46 @@ def main(argv: list[str] | None = None) -> None:
     tr.add_argument("--export", default="", help="copy the selected policy and its log to this path "
                     "(e.g. checkpoints/X.pt; X_log.csv beside it)")
     tr.add_argument("--force", action="store_true", help="let --export overwrite an existing file")
+    tr.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                    help="train these seeds in one process, their gradient steps batched (each run as trained "
+                    "alone); --run-dir and --export may hold {seed}, and must with more than one seed")
     ns = parser.parse_args(argv)
     if ns.allow_change and not ns.resume:
         raise ValueError("--allow-change: only with --resume")
     given = cli.explicit(argv, Args)
+    if ns.seeds is not None and "seed" in given:
+        raise ValueError("--seeds: give --seed or --seeds, not both")
+    seeds = ns.seeds or [None]
+    for name in ("run_dir", "export"):
+        template = getattr(ns, name)
+        if len(seeds) > 1 and template and "{seed}" not in template:
+            raise ValueError(f"{cli.flag(name)}: with several --seeds it must hold {{seed}}, got {template!r}")
+    if len(set(seeds)) < len(seeds):
+        raise ValueError(f"--seeds: each seed once, got {seeds}")
     chosen = {k: v for k, v in vars(cli.build(Args, ns)).items() if k in given}
-    if ns.resume:  # the run's own settings, changed only where a flag says so (checked by train)
+    runs = []
+    for seed in seeds:
+        fill = lambda text: text.replace("{seed}", str(seed)) if seed is not None else text  # noqa: E731
+        mine = {**chosen, **({"seed": seed} if seed is not None else {}),
+                **({"run_dir": fill(chosen["run_dir"])} if "run_dir" in chosen else {})}
+        runs.append((_cli_args(mine, ns.resume), Path(fill(ns.export)) if ns.export else None))
+    for _, export in runs:  # checked before any training
+        for path in (export, export.with_name(export.stem + "_log.csv")) if export is not None else ():
+            if path.exists() and not ns.force:
+                raise FileExistsError(f"--export: {path} exists; pass --force to overwrite it")
+            if path.is_dir():
+                raise IsADirectoryError(f"--export: {path} is a folder")
+    results = train_many([args for args, _ in runs], resume=ns.resume, allow_changes=tuple(ns.allow_change))
+    for (args, export), result in zip(runs, results):
+        if export is not None:
+            export_selected(load_checkpoint(result["selected"]), (args.resolved_run_dir() / "log.csv").read_text(),
+                            export, "python pasac_lag.py " + " ".join(argv))
+        print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
+
+
+def _cli_args(chosen: dict, resume: bool) -> Args:
+    """A run's settings from the flags typed (``chosen``): the preset's, or with ``resume`` the run's manifest's."""
+    if resume:  # the run's own settings, changed only where a flag says so (checked by train)
         run_dir = Path(chosen.get("run_dir") or args_for(**chosen).resolved_run_dir())
         if not (run_dir / "manifest.json").is_file():
             raise CheckpointError(f"--resume: {run_dir} holds no run to resume (no manifest.json)")
@@ -1008,19 +1046,8 @@ def main(argv: list[str] | None = None) -> None:
         args = _args_from_dict({**saved, **chosen})
     else:
         args = args_for(**chosen)
-    export = Path(ns.export) if ns.export else None
-    if export is not None:  # checked before any training
-        for path in (export, export.with_name(export.stem + "_log.csv")):
-            if path.exists() and not ns.force:
-                raise FileExistsError(f"--export: {path} exists; pass --force to overwrite it")
-            if path.is_dir():
-                raise IsADirectoryError(f"--export: {path} is a folder")
     args.validate()
-    result = train(args, resume=ns.resume, allow_changes=tuple(ns.allow_change))
-    if export is not None:
-        export_selected(load_checkpoint(result["selected"]), (args.resolved_run_dir() / "log.csv").read_text(),
-                        export, "python pasac_lag.py " + " ".join(argv))
-    print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
+    return args
 
 
 if __name__ == "__main__":
