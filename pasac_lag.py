@@ -217,7 +217,9 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, obs_offset, obs_scale):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        # in-place ReLUs: the same values, less memory traffic (the layers' backward never needs their output)
+        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
+                                 nn.ReLU(inplace=True))
         self.mu = nn.Linear(hidden, act_dim)
         self.log_std = nn.Linear(hidden, act_dim)
         self.register_buffer("obs_offset", torch.tensor(obs_offset, dtype=torch.float32))
@@ -291,7 +293,7 @@ class Critics(nn.Module):
                 w, b = w.detach(), b.detach()
             x = torch.baddbmm(b, x.expand(w.shape[0], *x.shape[-2:]), w) if x.dim() == 2 else torch.baddbmm(b, x, w)
             if k < n - 1:
-                x = F.relu(x)
+                x = F.relu(x, inplace=True)
         return x.squeeze(-1)
 
 
@@ -407,7 +409,7 @@ class Ensemble:
         """``Agent.policy`` of every run: obs (K, B, 6) -> a~, log pi (K, B, 7), (K, B); ``Actor.forward`` stacked."""
         w0, b0, w1, b1, w_mu, b_mu, w_std, b_std = self.actor
         linear = lambda x, w, b: torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))  # noqa: E731
-        h = F.relu(linear(F.relu(linear(self.normalize(obs), w0, b0)), w1, b1))
+        h = F.relu(linear(F.relu(linear(self.normalize(obs), w0, b0), inplace=True), w1, b1), inplace=True)
         return squash(linear(h, w_mu, b_mu), linear(h, w_std, b_std).clamp(LOG_STD_MIN, LOG_STD_MAX), delta)
 
     def q(self, obs: torch.Tensor, act: torch.Tensor, target: bool = False, detach: bool = False) -> torch.Tensor:
