@@ -2,15 +2,15 @@
 
 Paper map
 ---------
-Sec. 3.2.1, Eqs. (13)-(15)  twin soft Q critics, min-target             -> ``update`` (critic block)
-Sec. 3.2.2, Eqs. (16)-(17)  entropy-regularized actor, reparameterized  -> ``update`` (actor block)
+Sec. 3.2.1, Eqs. (13)-(15)  twin soft Q critics, min-target             -> ``gradient_step`` (critic block)
+Sec. 3.2.2, Eqs. (16)-(17)  entropy-regularized actor, reparameterized  -> ``actor_loss``, ``squash``
 Sec. 3.2.3, Eqs. (18)-(20)  composite action: 6 joint scores + torque   -> ``Actor``, ``hev_model.decode_action``
 Sec. 3.3,  Eqs. (21)-(26)   Lagrangian: cost critic, rescaled actor
-                            step, multiplier step                       -> ``update`` (cost/actor/lambda blocks)
+                            step, multiplier step                       -> ``gradient_step``, ``actor_loss``
 Sec. 5.1,  Eqs. (40)-(43)   PASAC baseline: penalty reward              -> ``hev_model.penalty``
 
-Algorithm 1 (PASAC-Lag), as implemented in ``train`` / ``update``
------------------------------------------------------------------
+Algorithm 1 (PASAC-Lag), as implemented in ``train_many`` / ``gradient_step``
+----------------------------------------------------------------------------
  1  initialize Q_w1, Q_w2, actor pi_theta, cost critic Q_phi
  2  initialize targets w1- <- w1, w2- <- w2, phi- <- phi
  3  for t = 1..T:
@@ -46,9 +46,11 @@ eta -> ``lam_lr``; beta = zeta = lr -> ``lr``; tau -> ``tau``; gamma -> ``gamma`
 Implementation choices for speed (this runs on a 2-core CPU): experience from ``num_envs`` environments in
 lockstep (``hev_model.HEVVectorEnv``), the two or three critics evaluated as one batched (ensemble) network, one
 Adam over all critics (Adam is elementwise, so this equals separate optimizers), a preallocated replay buffer,
-and one torch thread per process.
+and one torch thread per process. Several seeds can train in one process (``train_many``, ``--seeds``): the same
+``gradient_step`` with a leading run axis over an ``Ensemble`` of stacked weights, each run as trained alone.
 
-CLI: ``python pasac_lag.py train [--preset paper] --algo pasac-lag --seed 0 [--run-dir runs/X] [--resume]``.
+CLI: ``python pasac_lag.py train [--preset paper] --algo pasac-lag --seed 0 [--run-dir runs/X] [--resume]``;
+``--seeds 0 1 2 --run-dir 'runs/X_seed{seed}'`` for several in one process.
 """
 from __future__ import annotations
 
@@ -386,17 +388,20 @@ class Ensemble:
         self.critics_target.requires_grad_(False)
         self.log_alpha = torch.stack([a.log_alpha.detach() for a in agents]).requires_grad_(self.args.autotune_alpha)
         self.lam = torch.stack([a.lam for a in agents])
+        # foreach: on CPU the same per-tensor kernels as Agent's Adam (the same bits), with fewer Python calls
         self.actor_opt = torch.optim.Adam(self.actor, lr=self.args.lr, foreach=True)
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=self.args.lr, foreach=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.args.lr) if self.args.autotune_alpha else None
         self._online, self._target = list(self.critics.parameters()), list(self.critics_target.parameters())
         self.n_members = self.critics.weights[0].shape[0] // k
-        for whole, part_name in self._optimizers():  # a resumed run's Adam moments, joined
-            parts = [getattr(a, part_name) for a in agents]
-            for w, ps in zip(whole.param_groups[0]["params"], zip(*(p.param_groups[0]["params"] for p in parts))):
-                if ps[0] in parts[0].state:
-                    whole.state[w] = {n: v.clone() if n == "step" else torch.cat([
-                        o.state[p][n].reshape(-1, *w.shape[1:]) for o, p in zip(parts, ps)]) for n, v in parts[0].state[ps[0]].items()}
+        for whole, name in self._optimizers():  # a resumed run's Adam moments (the step count is common), joined
+            parts = [getattr(a, name) for a in agents]
+            for w, ps in zip(whole.param_groups[0]["params"], zip(*(o.param_groups[0]["params"] for o in parts))):
+                states = [o.state[p] for o, p in zip(parts, ps) if p in o.state]
+                if states:
+                    whole.state[w] = {n: v.clone() if n == "step" else torch.cat([s[n].reshape(-1, *w.shape[1:])
+                                                                                  for s in states])
+                                      for n, v in states[0].items()}
 
     def _optimizers(self):
         return [(o, n) for o, n in ((self.actor_opt, "actor_opt"), (self.critic_opt, "critic_opt"),
@@ -822,7 +827,7 @@ def train_many(runs_args: list[Args], resume: bool = False, max_rounds: int | No
                 for k, (run, episode) in enumerate(zip(runs, episodes)):
                     act, infeasible = _select_action(run)  # Alg. 1, l.4
                     obs_next, rew, _, trunc, info = run.env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
-                    step = info.get("final_info", info)  # at the time limit: this step's info (the top one: the reset's)
+                    step = info.get("final_info", info)  # at the time limit: this step's info, not the reset's
                     # l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
                     run.buffer.add(obs=run.obs, act=act, rew=training_reward(run.args, rew, step, run.params, p_ref,
                                                                              run.env.dt),
@@ -990,8 +995,9 @@ def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     parser = cli.Parser(description="Train PASAC-Lag (Alg. 1) or PASAC on an HEV driving cycle.")
     sub = parser.add_subparsers(dest="command", required=True)
-    tr = sub.add_parser("train", help="train one run", description="Train one run. Flags typed here override the "
-                        "preset's values; with --resume the settings come from the run's manifest.json.")
+    tr = sub.add_parser("train", help="train one run (or, with --seeds, several in one process)",
+                        description="Train one run. Flags typed here override the preset's values; with --resume the "
+                        "settings come from the run's manifest.json.")
     cli.add_fields(tr, Args)
     tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir exactly from its state.pt")
     tr.add_argument("--allow-change", nargs="+", default=(), metavar="NAME",
