@@ -2,15 +2,15 @@
 
 Paper map
 ---------
-Sec. 3.2.1, Eqs. (13)-(15)  twin soft Q critics, min-target             -> ``update`` (critic block)
-Sec. 3.2.2, Eqs. (16)-(17)  entropy-regularized actor, reparameterized  -> ``update`` (actor block)
+Sec. 3.2.1, Eqs. (13)-(15)  twin soft Q critics, min-target             -> ``gradient_step`` (critic block)
+Sec. 3.2.2, Eqs. (16)-(17)  entropy-regularized actor, reparameterized  -> ``actor_loss``, ``squash``
 Sec. 3.2.3, Eqs. (18)-(20)  composite action: 6 joint scores + torque   -> ``Actor``, ``hev_model.decode_action``
 Sec. 3.3,  Eqs. (21)-(26)   Lagrangian: cost critic, rescaled actor
-                            step, multiplier step                       -> ``update`` (cost/actor/lambda blocks)
+                            step, multiplier step                       -> ``gradient_step``, ``actor_loss``
 Sec. 5.1,  Eqs. (40)-(43)   PASAC baseline: penalty reward              -> ``hev_model.penalty``
 
-Algorithm 1 (PASAC-Lag), as implemented in ``train`` / ``update``
------------------------------------------------------------------
+Algorithm 1 (PASAC-Lag), as implemented in ``train_many`` / ``gradient_step``
+----------------------------------------------------------------------------
  1  initialize Q_w1, Q_w2, actor pi_theta, cost critic Q_phi
  2  initialize targets w1- <- w1, w2- <- w2, phi- <- phi
  3  for t = 1..T:
@@ -46,9 +46,11 @@ eta -> ``lam_lr``; beta = zeta = lr -> ``lr``; tau -> ``tau``; gamma -> ``gamma`
 Implementation choices for speed (this runs on a 2-core CPU): experience from ``num_envs`` environments in
 lockstep (``hev_model.HEVVectorEnv``), the two or three critics evaluated as one batched (ensemble) network, one
 Adam over all critics (Adam is elementwise, so this equals separate optimizers), a preallocated replay buffer,
-and one torch thread per process.
+and one torch thread per process. Several seeds can train in one process (``train_many``, ``--seeds``): the same
+``gradient_step`` with a leading run axis over an ``Ensemble`` of stacked weights, each run as trained alone.
 
-CLI: ``python pasac_lag.py train [--preset paper] --algo pasac-lag --seed 0 [--run-dir runs/X] [--resume]``.
+CLI: ``python pasac_lag.py train [--preset paper] --algo pasac-lag --seed 0 [--run-dir runs/X] [--resume]``;
+``--seeds 0 1 2 --run-dir 'runs/X_seed{seed}'`` for several in one process.
 """
 from __future__ import annotations
 
@@ -218,7 +220,9 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, obs_offset, obs_scale):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        # in-place ReLUs: the same values, less memory traffic (the layers' backward never needs their output)
+        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
+                                 nn.ReLU(inplace=True))
         self.mu = nn.Linear(hidden, act_dim)
         self.log_std = nn.Linear(hidden, act_dim)
         self.register_buffer("obs_offset", torch.tensor(obs_offset, dtype=torch.float32))
@@ -236,15 +240,19 @@ class Actor(nn.Module):
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """a~ = tanh(mu + sigma * delta), delta ~ N(0, 1) (Eq. 17), and log pi(a~|s) (B,)."""
         mu, log_std = self(obs)
-        delta = torch.randn(mu.shape, generator=generator)
-        u = mu + log_std.exp() * delta
-        return torch.tanh(u), squashed_log_prob(mu, log_std, u)
+        return squash(mu, log_std, torch.randn(mu.shape, generator=generator))
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action tanh(mu(s)) for evaluation; obs (N, 6) -> action (N, 7)."""
         mu, _ = self(torch.as_tensor(obs, dtype=torch.float32))
         return torch.tanh(mu).numpy().astype(np.float64)
+
+
+def squash(mu: torch.Tensor, log_std: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """a~ = tanh(mu + sigma * delta) for pre-drawn noise delta (Eq. 17), and log pi(a~|s); any leading axes."""
+    u = mu + log_std.exp() * delta
+    return torch.tanh(u), squashed_log_prob(mu, log_std, u)
 
 
 def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -270,6 +278,16 @@ class Critics(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(n_members, n_in, n_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(n_members, 1, n_out).uniform_(-bound, bound)))
 
+    @classmethod
+    def joined(cls, parts: list[Critics]) -> Critics:
+        """One Critics of the members of all ``parts`` in order (copies of their weights)."""
+        whole = cls.__new__(cls)
+        nn.Module.__init__(whole)
+        for name in ("weights", "biases"):
+            setattr(whole, name, nn.ParameterList([torch.cat([p.detach() for p in ps])
+                                                   for ps in zip(*(getattr(c, name) for c in parts))]))
+        return whole
+
     def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """x: (B, in) shared by all members, or (E, B, in). Returns (E, B). ``detach``: no grad to weights."""
         n = len(self.weights)
@@ -278,7 +296,7 @@ class Critics(nn.Module):
                 w, b = w.detach(), b.detach()
             x = torch.baddbmm(b, x.expand(w.shape[0], *x.shape[-2:]), w) if x.dim() == 2 else torch.baddbmm(b, x, w)
             if k < n - 1:
-                x = F.relu(x)
+                x = F.relu(x, inplace=True)
         return x.squeeze(-1)
 
 
@@ -316,64 +334,23 @@ class Agent:
     def critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return torch.cat([self.actor.normalize(obs), act], dim=-1)
 
-    def actor_loss(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-(1/(1+lam)) * mean(min_j Q_wj(s, a~) - alpha log pi(a~|s) - lam (Q_phi(s, a~) - eps)), Eqs. (23), (25).
+    def policy(self, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """a~ ~ pi_theta(.|s) for pre-drawn noise delta, and log pi(a~|s) (Eq. 17)."""
+        return squash(*self.actor(obs), delta)
 
-        Returns (loss, log pi(a~|s), Q_phi(s, a~) of the current policy, 0 for PASAC). The critics are evaluated
-        with detached weights: this loss moves the actor only. Adam divides by the gradient's running RMS, so the
-        factor 1/(1+lam) mostly cancels in the step; what it keeps is the objective as a convex mix of the soft Q
-        and the cost terms (weights 1/(1+lam), lam/(1+lam)).
-        """
-        act_new, logp = self.actor.sample(obs, gen)
-        q1, q2, *qc = self.critics(self.critic_input(obs, act_new), detach=True)
-        objective = torch.min(q1, q2) - self.log_alpha.detach().exp() * logp  # Eq. (17)
-        if not self.lagrangian:
-            return -objective.mean(), logp, torch.zeros(())
-        objective = objective - self.lam * (qc[0] - self.args.cost_limit)  # Eq. (23)
-        return -objective.mean() / (1.0 + self.lam), logp, qc[0].detach()  # Eq. (25)
+    def q(self, obs: torch.Tensor, act: torch.Tensor, target: bool = False, detach: bool = False) -> torch.Tensor:
+        """(Q_w1, Q_w2[, Q_phi])(s, a) of the online (or target) critics: (E, B)."""
+        return (self.critics_target if target else self.critics)(self.critic_input(obs, act), detach=detach)
+
+    def actor_loss(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``actor_loss`` (Eqs. 17, 23, 25) with the noise drawn from ``gen``."""
+        return actor_loss(self, obs, torch.randn((obs.shape[0], hm.ACTION_DIM), generator=gen))
 
     def update(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
         """One gradient step of Alg. 1 (l.9-14) on a minibatch (s_i, a_i, r_i, c_i, s_{i+1}); returns log scalars."""
-        cfg = self.args
-        alpha = self.log_alpha.detach().exp()
-        # Alg. 1, l.9 (and the cost target of l.11): a_{i+1} ~ pi(.|s_{i+1}) from the current policy
-        with torch.no_grad():
-            act_next, logp_next = self.actor.sample(obs_next, gen)
-            q1_next, q2_next, *qc_next = self.critics_target(self.critic_input(obs_next, act_next))
-            y = rew + cfg.gamma * (torch.min(q1_next, q2_next) - alpha * logp_next)  # Eq. (15)
-            targets = [y, y]
-            if self.lagrangian:
-                targets.append(cost + cfg.gamma * qc_next[0])  # Alg. 1, l.11 target: no entropy term on cost
-        # Alg. 1, l.10-11: one step on Q_w1, Q_w2 (and Q_phi), evaluated as one batched network
-        q = self.critics(self.critic_input(obs, act))
-        critic_loss = ((q - torch.stack(targets)) ** 2).mean(dim=1).sum()  # Eq. (13), summed over critics
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
-        # Alg. 1, l.12: actor step on the Lagrangian (Eq. 23), rescaled by 1/(1+lam) (Eq. 25)
-        actor_loss, logp, qc_pi = self.actor_loss(obs, gen)
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
-        if self.alpha_opt is not None:  # our choice: tune alpha towards the target entropy
-            alpha_loss = -(self.log_alpha * (logp.detach() + cfg.target_entropy)).mean()
-            self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
-            self.alpha_opt.step()
-
-        # Alg. 1, l.13: soft target update of w1-, w2- (and phi-)
-        with torch.no_grad():
-            torch._foreach_lerp_(self._target, self._online, cfg.tau)
-        # Alg. 1, l.14 / Eq. (26): lam <- max(0, lam - eta * mean(eps - Q_phi)). Q_phi at the buffer's a_i as
-        # printed (lam_on_policy=False), or (our choice) at the current policy's a~_i: the buffer's actions
-        # measure old behaviour, and with eps = 0 they keep lam rising while the buffer remembers early violations.
-        qc_mean = 0.0
-        if self.lagrangian:
-            qc = qc_pi if cfg.lam_on_policy else self.critics(self.critic_input(obs, act), detach=True)[2]  # after l.11
-            qc_mean = float(qc.mean())
-            self.lam = torch.clamp(self.lam - cfg.lam_lr * (cfg.cost_limit - qc_mean), min=0.0)
-        return {"critic_loss": float(critic_loss.detach()), "qc": qc_mean}
+        delta_next = torch.randn((obs_next.shape[0], hm.ACTION_DIM), generator=gen)  # a_{i+1} of l.9, then a~_i
+        delta = torch.randn((obs.shape[0], hm.ACTION_DIM), generator=gen)
+        return {k: float(v) for k, v in gradient_step(self, obs, act, rew, cost, obs_next, delta_next, delta).items()}
 
     # --- checkpoints (plain dicts of tensors and numbers) ------------------------------------------------
     def state_dict(self) -> dict:
@@ -395,6 +372,148 @@ class Agent:
         if self.alpha_opt is not None:
             self.alpha_opt.load_state_dict(sd["alpha_opt"])
         self.lam = sd["lam"].clone()
+
+
+class Ensemble:
+    """K runs of one setting (seeds) stepped as one batched network: the same ``gradient_step`` with a leading run
+    axis. The actors' weights are stacked (K, ...), the critics' members concatenated (K x E members); Adam is
+    elementwise, so one optimizer over stacked weights steps each run as its own would. Holds copies: ``pull``
+    writes the state back into the runs' own ``Agent`` objects (actors for acting, all of it for checkpoints)."""
+
+    def __init__(self, agents: list[Agent]):
+        self.agents, self.args, self.lagrangian, k = agents, agents[0].args, agents[0].lagrangian, len(agents)
+        self.normalize = agents[0].actor.normalize  # the same obs scale in every run
+        self.actor = [torch.stack(ps).detach().requires_grad_() for ps in zip(*(a.actor.parameters() for a in agents))]
+        self.critics, self.critics_target = (Critics.joined([getattr(a, n) for a in agents])
+                                             for n in ("critics", "critics_target"))
+        self.critics_target.requires_grad_(False)
+        self.log_alpha = torch.stack([a.log_alpha.detach() for a in agents]).requires_grad_(self.args.autotune_alpha)
+        self.lam = torch.stack([a.lam for a in agents])
+        # foreach: on CPU the same per-tensor kernels as Agent's Adam (the same bits), with fewer Python calls
+        self.actor_opt = torch.optim.Adam(self.actor, lr=self.args.lr, foreach=True)
+        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=self.args.lr, foreach=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.args.lr) if self.args.autotune_alpha else None
+        self._online, self._target = list(self.critics.parameters()), list(self.critics_target.parameters())
+        self.n_members = self.critics.weights[0].shape[0] // k
+        for whole, name in self._optimizers():  # a resumed run's Adam moments (the step count is common), joined
+            parts = [getattr(a, name) for a in agents]
+            for w, ps in zip(whole.param_groups[0]["params"], zip(*(o.param_groups[0]["params"] for o in parts))):
+                states = [o.state[p] for o, p in zip(parts, ps) if p in o.state]
+                if states:
+                    whole.state[w] = {n: v.clone() if n == "step" else torch.cat([s[n].reshape(-1, *w.shape[1:])
+                                                                                  for s in states])
+                                      for n, v in states[0].items()}
+
+    def _optimizers(self):
+        return [(o, n) for o, n in ((self.actor_opt, "actor_opt"), (self.critic_opt, "critic_opt"),
+                                    (self.alpha_opt, "alpha_opt")) if o is not None]
+
+    def critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.normalize(obs), act], dim=-1)
+
+    def policy(self, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``Agent.policy`` of every run: obs (K, B, 6) -> a~, log pi (K, B, 7), (K, B); ``Actor.forward`` stacked."""
+        w0, b0, w1, b1, w_mu, b_mu, w_std, b_std = self.actor
+        linear = lambda x, w, b: torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))  # noqa: E731
+        h = F.relu(linear(F.relu(linear(self.normalize(obs), w0, b0), inplace=True), w1, b1), inplace=True)
+        return squash(linear(h, w_mu, b_mu), linear(h, w_std, b_std).clamp(LOG_STD_MIN, LOG_STD_MAX), delta)
+
+    def q(self, obs: torch.Tensor, act: torch.Tensor, target: bool = False, detach: bool = False) -> torch.Tensor:
+        """``Agent.q`` of every run: (K, E, B)."""
+        x = self.critic_input(obs, act)
+        k, e = x.shape[0], self.n_members
+        x = x.unsqueeze(1).expand(k, e, *x.shape[1:]).reshape(k * e, *x.shape[1:])
+        return (self.critics_target if target else self.critics)(x, detach=detach).view(k, e, -1)
+
+    def update(self, buffers: list[Replay], gens: list[torch.Generator], batch_size: int) -> dict:
+        """One gradient step of every run, each on its own minibatch and noise, drawn in ``Agent.update``'s order."""
+        draws = []
+        for buffer, gen in zip(buffers, gens):
+            batch = buffer.sample(batch_size, gen)
+            draws.append((*batch, *(torch.randn((batch_size, hm.ACTION_DIM), generator=gen) for _ in range(2))))
+        return gradient_step(self, *(torch.stack(x) for x in zip(*draws)))
+
+    @torch.no_grad()
+    def pull(self, actors_only: bool = False) -> None:
+        """Write the ensemble's state into the runs' own agents: the actors, or (checkpoints) everything."""
+        k = len(self.agents)
+        member = lambda whole, i, like: whole.unflatten(0, (k, -1))[i].view_as(like)  # noqa: E731
+        for i, agent in enumerate(self.agents):
+            pairs = list(zip(self.actor, agent.actor.parameters()))
+            if not actors_only:
+                pairs += [*zip(self._online, agent._online), *zip(self._target, agent._target),
+                          (self.log_alpha, agent.log_alpha)]
+                agent.lam = self.lam[i].clone()
+                for whole, part_name in self._optimizers():
+                    part = getattr(agent, part_name)
+                    for w, p in zip(whole.param_groups[0]["params"], part.param_groups[0]["params"]):
+                        if w in whole.state:
+                            part.state[p] = {n: v.clone() if n == "step" else member(v, i, p).clone()
+                                             for n, v in whole.state[w].items()}
+            for whole, part in pairs:
+                part.copy_(member(whole, i, part))
+
+
+def actor_loss(net, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-(1/(1+lam)) * mean(min_j Q_wj(s, a~) - alpha log pi(a~|s) - lam (Q_phi(s, a~) - eps)), Eqs. (23), (25).
+
+    ``net`` is an ``Agent`` (obs (B, 6), the loss a scalar) or an ``Ensemble`` (a leading run axis: obs (K, B, 6),
+    one loss per run). Returns (loss, log pi(a~|s), Q_phi(s, a~) of the current policy, 0 for PASAC). The critics
+    are evaluated with detached weights: this loss moves the actor only. Adam divides by the gradient's running
+    RMS, so the factor 1/(1+lam) mostly cancels in the step; what it keeps is the objective as a convex mix of the
+    soft Q and the cost terms (weights 1/(1+lam), lam/(1+lam)).
+    """
+    act_new, logp = net.policy(obs, delta)
+    q1, q2, *qc = net.q(obs, act_new, detach=True).unbind(-2)
+    objective = torch.min(q1, q2) - net.log_alpha.detach().exp()[..., None] * logp  # Eq. (17)
+    if not net.lagrangian:
+        return -objective.mean(-1), logp, torch.zeros(())
+    objective = objective - net.lam[..., None] * (qc[0] - net.args.cost_limit)  # Eq. (23)
+    return -objective.mean(-1) / (1.0 + net.lam), logp, qc[0].detach()  # Eq. (25)
+
+
+def _descend(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One optimizer step on ``loss`` (one per run: their parameters are disjoint, so the sum steps each alone)."""
+    opt.zero_grad(set_to_none=True)
+    loss.sum().backward()
+    opt.step()
+
+
+def gradient_step(net, obs, act, rew, cost, obs_next, delta_next, delta) -> dict:
+    """One gradient step of Alg. 1 (l.9-14) of an ``Agent`` or, with a leading run axis, an ``Ensemble``, on a
+    minibatch (s_i, a_i, r_i, c_i, s_{i+1}) and the pre-drawn noise of a_{i+1} and a~_i; returns log tensors."""
+    cfg = net.args
+    alpha = net.log_alpha.detach().exp()[..., None]
+    # Alg. 1, l.9 (and the cost target of l.11): a_{i+1} ~ pi(.|s_{i+1}) from the current policy
+    with torch.no_grad():
+        act_next, logp_next = net.policy(obs_next, delta_next)
+        q1_next, q2_next, *qc_next = net.q(obs_next, act_next, target=True).unbind(-2)
+        y = rew + cfg.gamma * (torch.min(q1_next, q2_next) - alpha * logp_next)  # Eq. (15)
+        targets = [y, y]
+        if net.lagrangian:
+            targets.append(cost + cfg.gamma * qc_next[0])  # Alg. 1, l.11 target: no entropy term on cost
+    # Alg. 1, l.10-11: one step on Q_w1, Q_w2 (and Q_phi), evaluated as one batched network
+    critic_loss = ((net.q(obs, act) - torch.stack(targets, -2)) ** 2).mean(-1).sum(-1)  # Eq. (13), summed
+    _descend(net.critic_opt, critic_loss)
+
+    # Alg. 1, l.12: actor step on the Lagrangian (Eq. 23), rescaled by 1/(1+lam) (Eq. 25)
+    loss, logp, qc_pi = actor_loss(net, obs, delta)
+    _descend(net.actor_opt, loss)
+    if net.alpha_opt is not None:  # our choice: tune alpha towards the target entropy
+        _descend(net.alpha_opt, -(net.log_alpha[..., None] * (logp.detach() + cfg.target_entropy)).mean(-1))
+
+    # Alg. 1, l.13: soft target update of w1-, w2- (and phi-)
+    with torch.no_grad():
+        torch._foreach_lerp_(net._target, net._online, cfg.tau)
+    # Alg. 1, l.14 / Eq. (26): lam <- max(0, lam - eta * mean(eps - Q_phi)). Q_phi at the buffer's a_i as
+    # printed (lam_on_policy=False), or (our choice) at the current policy's a~_i: the buffer's actions
+    # measure old behaviour, and with eps = 0 they keep lam rising while the buffer remembers early violations.
+    qc_mean = torch.zeros(())
+    if net.lagrangian:
+        qc = qc_pi if cfg.lam_on_policy else net.q(obs, act, detach=True)[..., 2, :]  # after l.11
+        qc_mean = qc.mean(-1).double()  # the step in float64, rounded once to float32
+        net.lam = torch.clamp(net.lam - (cfg.lam_lr * (cfg.cost_limit - qc_mean)).float(), min=0.0)
+    return {"critic_loss": critic_loss.detach(), "qc": qc_mean}
 
 
 class Replay:
@@ -668,33 +787,89 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
     overwritten; ``resume=True`` continues it exactly and refuses a change of settings not in ``allow_changes``.
     ``max_rounds`` stops this call after that many rounds (checkpointed, resumable) as an interruption would.
     """
-    args.validate()
+    return train_many([args], resume, max_rounds, allow_changes)[0]
+
+
+def train_many(runs_args: list[Args], resume: bool = False, max_rounds: int | None = None,
+               allow_changes: tuple[str, ...] = ()) -> list[dict]:
+    """``train`` for K runs of one setting that differ only in ``seed`` and ``run_dir``, in one process: their
+    environments step in lockstep and their gradient steps run batched as one ``Ensemble``. Each run keeps its own
+    networks, optimizers, buffer, generators, folder, log, checkpoint and exported policies, and ends exactly as
+    trained alone (bit for bit: tests/test_ensemble.py). Returns ``train``'s result per run."""
+    for args in runs_args:
+        args.validate()
+    dirs = _check_ensemble(runs_args, resume)
+    args = runs_args[0]
     torch.set_num_threads(args.threads)
-    with claimed(args.resolved_run_dir()):
-        run = _open_run(args, resume, allow_changes)
-        env, agent, buffer, dt = run.env, run.agent, run.buffer, run.env.dt
-        p_ref = hm.reference_penalty(run.params)
+    with contextlib.ExitStack() as held:
+        for run_dir in dirs:
+            held.enter_context(claimed(run_dir))
+        runs, torch_rngs = [], []
+        for run_args in runs_args:
+            runs.append(_open_run(run_args, resume, allow_changes))
+            torch_rngs.append(torch.get_rng_state())  # each run's own, as its state.pt holds it alone
+        if len({(run.round, run.env_steps) for run in runs}) > 1:
+            raise CheckpointError("--resume: the runs stand at different rounds "
+                                  f"{[run.round for run in runs]}; resume them one by one")
+        ensemble = Ensemble([run.agent for run in runs]) if len(runs) > 1 else None
+        p_ref = hm.reference_penalty(runs[0].params)
         rounds = math.ceil(args.total_episodes / args.num_envs)
-        end_round = rounds if max_rounds is None else min(rounds, run.round + max_rounds)
-        t0 = time.perf_counter() - run.wall_s
-        while run.round < end_round:  # Alg. 1, l.3: t = 1..T, a round of num_envs episodes at a time
-            episode = {k: np.zeros(args.num_envs) for k in ("return", "cost", "fuel_kg", "psi_tm", "psi_omega",
-                                                            "psi_soc", "infeasible")}
-            for _ in range(env.env.cursor.n_steps):
-                act, infeasible = _select_action(run)  # Alg. 1, l.4
-                obs_next, rew, _, trunc, info = env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
-                step = info.get("final_info", info)  # at the time limit: this step's info (the top one is the reset's)
-                # l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
-                buffer.add(obs=run.obs, act=act, rew=training_reward(args, rew, step, run.params, p_ref, dt),
-                           cost=step["cost"], obs_next=np.stack(info["final_obs"]) if trunc[0] else obs_next)
-                run.obs = obs_next  # l.7: the env (SAME_STEP autoreset) has already reset at the end of the cycle
-                for _ in range(_updates_due(run)):  # l.8-14: sample B transitions, one gradient step
-                    agent.update(*buffer.sample(args.batch_size, run.gen), run.gen)
-                _accumulate(episode, rew, step, dt)
-                episode["infeasible"] += infeasible
-            run.wall_s = time.perf_counter() - t0
-            _end_round(run, episode, step["soc"])
-        return _finish(run, rounds)
+        end_round = rounds if max_rounds is None else min(rounds, runs[0].round + max_rounds)
+        t0 = [time.perf_counter() - run.wall_s for run in runs]
+        while runs[0].round < end_round:  # Alg. 1, l.3: t = 1..T, a round of num_envs episodes at a time
+            episodes = [{k: np.zeros(args.num_envs) for k in ("return", "cost", "fuel_kg", "psi_tm", "psi_omega",
+                                                              "psi_soc", "infeasible")} for _ in runs]
+            soc_final = [None] * len(runs)
+            for _ in range(runs[0].env.env.cursor.n_steps):
+                for k, (run, episode) in enumerate(zip(runs, episodes)):
+                    act, infeasible = _select_action(run)  # Alg. 1, l.4
+                    obs_next, rew, _, trunc, info = run.env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
+                    step = info.get("final_info", info)  # at the time limit: this step's info, not the reset's
+                    # l.6: store; at the time limit s_{t+1} is the true last state (bootstrapped, not terminal)
+                    run.buffer.add(obs=run.obs, act=act, rew=training_reward(run.args, rew, step, run.params, p_ref,
+                                                                             run.env.dt),
+                                   cost=step["cost"], obs_next=np.stack(info["final_obs"]) if trunc[0] else obs_next)
+                    run.obs = obs_next  # l.7: the env (SAME_STEP autoreset) has already reset at the end of the cycle
+                    _accumulate(episode, rew, step, run.env.dt)
+                    episode["infeasible"] += infeasible
+                    soc_final[k] = step["soc"]
+                due = [_updates_due(run) for run in runs][0]  # the same in every run: one setting, in lockstep
+                for _ in range(due):  # l.8-14: sample B transitions, one gradient step
+                    if ensemble is None:
+                        runs[0].agent.update(*runs[0].buffer.sample(args.batch_size, runs[0].gen), runs[0].gen)
+                    else:
+                        ensemble.update([run.buffer for run in runs], [run.gen for run in runs], args.batch_size)
+                if ensemble is not None and due:
+                    ensemble.pull(actors_only=True)  # the runs act with their updated actors
+            if ensemble is not None:
+                ensemble.pull()  # all of it, for validation, checkpoint and export
+            for run, episode, soc, start, rng in zip(runs, episodes, soc_final, t0, torch_rngs):
+                run.wall_s = time.perf_counter() - start
+                torch.set_rng_state(rng)
+                _end_round(run, episode, soc)
+        results = []
+        for run, rng in zip(runs, torch_rngs):
+            torch.set_rng_state(rng)  # the run's own global generator state goes into its state.pt
+            results.append(_finish(run, rounds))
+        return results
+
+
+def _check_ensemble(runs_args: list[Args], resume: bool) -> list[Path]:
+    """The runs' folders; refuses runs that differ beyond seed and run_dir, share a folder, or (a fresh ensemble)
+    find a run already in a folder, before any run writes its manifest."""
+    for other in runs_args[1:]:
+        differ = [k for k in changed_settings(asdict(other), asdict(runs_args[0])) if k not in ("seed", "run_dir")]
+        if differ:
+            k = differ[0]
+            raise ValueError(f"{k}: the runs of one ensemble differ only in seed and run_dir, got "
+                             f"{getattr(runs_args[0], k)!r} and {getattr(other, k)!r}")
+    dirs = [args.resolved_run_dir() for args in runs_args]
+    if len({d.resolve() for d in dirs}) < len(dirs):
+        raise ValueError(f"run_dir: the runs of one ensemble need a folder each, got {[str(d) for d in dirs]}")
+    held = [d for d in dirs if not resume and any((d / f).exists() for f in ("manifest.json", "state.pt", "log.csv"))]
+    if held and len(dirs) > 1:
+        raise FileExistsError(f"{held[0]} already holds a run; pass --resume (resume=True) or use another run_dir")
+    return dirs
 
 
 def _accumulate(episode: dict, rew, info: dict, dt: float) -> None:
@@ -817,8 +992,9 @@ def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     parser = cli.Parser(description="Train PASAC-Lag (Alg. 1) or PASAC on an HEV driving cycle.")
     sub = parser.add_subparsers(dest="command", required=True)
-    tr = sub.add_parser("train", help="train one run", description="Train one run. Flags typed here override the "
-                        "preset's values; with --resume the settings come from the run's manifest.json.")
+    tr = sub.add_parser("train", help="train one run (or, with --seeds, several in one process)",
+                        description="Train one run. Flags typed here override the preset's values; with --resume the "
+                        "settings come from the run's manifest.json.")
     cli.add_fields(tr, Args)
     tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir exactly from its state.pt")
     tr.add_argument("--allow-change", nargs="+", default=(), metavar="NAME",
@@ -826,12 +1002,46 @@ def main(argv: list[str] | None = None) -> None:
     tr.add_argument("--export", default="", help="copy the selected policy and its log to this path "
                     "(e.g. checkpoints/X.pt; X_log.csv beside it)")
     tr.add_argument("--force", action="store_true", help="let --export overwrite an existing file")
+    tr.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                    help="train these seeds in one process, their gradient steps batched (each run as trained "
+                    "alone); --run-dir and --export may hold {seed}, and must with more than one seed")
     ns = parser.parse_args(argv)
     if ns.allow_change and not ns.resume:
         raise ValueError("--allow-change: only with --resume")
     given = cli.explicit(argv, Args)
+    if ns.seeds is not None and "seed" in given:
+        raise ValueError("--seeds: give --seed or --seeds, not both")
+    seeds = ns.seeds or [None]
+    for name in ("run_dir", "export"):
+        template = getattr(ns, name)
+        if len(seeds) > 1 and template and "{seed}" not in template:
+            raise ValueError(f"{cli.flag(name)}: with several --seeds it must hold {{seed}}, got {template!r}")
+    if len(set(seeds)) < len(seeds):
+        raise ValueError(f"--seeds: each seed once, got {seeds}")
     chosen = {k: v for k, v in vars(cli.build(Args, ns)).items() if k in given}
-    if ns.resume:  # the run's own settings, changed only where a flag says so (checked by train)
+    runs = []
+    for seed in seeds:
+        fill = lambda text: text.replace("{seed}", str(seed)) if seed is not None else text  # noqa: E731
+        mine = {**chosen, **({"seed": seed} if seed is not None else {}),
+                **({"run_dir": fill(chosen["run_dir"])} if "run_dir" in chosen else {})}
+        runs.append((_cli_args(mine, ns.resume), Path(fill(ns.export)) if ns.export else None))
+    for _, export in runs:  # checked before any training
+        for path in (export, export.with_name(export.stem + "_log.csv")) if export is not None else ():
+            if path.exists() and not ns.force:
+                raise FileExistsError(f"--export: {path} exists; pass --force to overwrite it")
+            if path.is_dir():
+                raise IsADirectoryError(f"--export: {path} is a folder")
+    results = train_many([args for args, _ in runs], resume=ns.resume, allow_changes=tuple(ns.allow_change))
+    for (args, export), result in zip(runs, results):
+        if export is not None:
+            export_selected(load_checkpoint(result["selected"]), (args.resolved_run_dir() / "log.csv").read_text(),
+                            export, "python pasac_lag.py " + " ".join(argv))
+        print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
+
+
+def _cli_args(chosen: dict, resume: bool) -> Args:
+    """A run's settings from the flags typed (``chosen``): the preset's, or with ``resume`` the run's manifest's."""
+    if resume:  # the run's own settings, changed only where a flag says so (checked by train)
         run_dir = Path(chosen.get("run_dir") or args_for(**chosen).resolved_run_dir())
         if not (run_dir / "manifest.json").is_file():
             raise CheckpointError(f"--resume: {run_dir} holds no run to resume (no manifest.json)")
@@ -841,19 +1051,8 @@ def main(argv: list[str] | None = None) -> None:
         args = _args_from_dict({**saved, **chosen})
     else:
         args = args_for(**chosen)
-    export = Path(ns.export) if ns.export else None
-    if export is not None:  # checked before any training
-        for path in (export, export.with_name(export.stem + "_log.csv")):
-            if path.exists() and not ns.force:
-                raise FileExistsError(f"--export: {path} exists; pass --force to overwrite it")
-            if path.is_dir():
-                raise IsADirectoryError(f"--export: {path} is a folder")
     args.validate()
-    result = train(args, resume=ns.resume, allow_changes=tuple(ns.allow_change))
-    if export is not None:
-        export_selected(load_checkpoint(result["selected"]), (args.resolved_run_dir() / "log.csv").read_text(),
-                        export, "python pasac_lag.py " + " ".join(argv))
-    print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
+    return args
 
 
 if __name__ == "__main__":
