@@ -15,8 +15,8 @@ nominal run, its correction runs and the other cycles are only reported.
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
 hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics.
 
-    python benchmarks/ablation.py train --variant sac --seed 0      # a finished run is skipped; pasac-lag+shield
-                                                                    # resumes from its state.pt
+    python benchmarks/ablation.py train --variant sac [--seeds 0 1 2]   # a finished run is skipped
+    python benchmarks/ablation.py train --variant pasac-lag+shield     # the seeds in one process; resumes
     python benchmarks/ablation.py evaluate                          # every trained run -> runs/ablation/eval/
     python benchmarks/ablation.py table [--json results/ablation.json]
 
@@ -62,22 +62,23 @@ def policy_file(variant: str, seed: int) -> Path:
     return SHIPPED / f"{variant.replace('+', '-')}_seed{seed}{'.zip' if variant == 'sac' else '.pt'}"
 
 
-def train(variant: str, seed: int) -> Path:
-    """Train one run of ``variant`` (skipped when its policy exists); returns the policy's path."""
-    out = policy_file(variant, seed)
-    if out.exists():
-        print(f"{out.relative_to(ROOT)} exists: skipped", file=sys.stderr)
-        return out
-    run_dir = RUNS / f"{variant.replace('+', '-')}_seed{seed}"
-    if variant == "pasac-lag+shield":
-        resume = ["--resume"] if (run_dir / "state.pt").is_file() else []
-        pasac_lag.main(["train", "--shield", "true", "--seed", str(seed), "--run-dir", str(run_dir),
-                        "--export", str(out), *resume])
-    elif variant == "sac":
-        train_sac(seed, run_dir, out)
-    else:
+def train(variant: str, seeds) -> None:
+    """Train the runs of ``variant`` whose policy does not exist yet (PASAC-Lag with the shield: all of them in one
+    process, ``pasac_lag.py train --seeds``, each run bit-identical to training it alone)."""
+    if variant not in ("sac", "pasac-lag+shield"):
         raise ValueError(f"--variant: {variant} is a shipped checkpoint (python pasac_lag.py train --algo {variant})")
-    return out
+    todo = [s for s in seeds if not policy_file(variant, s).exists()]
+    for s in sorted(set(seeds) - set(todo)):
+        print(f"{policy_file(variant, s).relative_to(ROOT)} exists: skipped", file=sys.stderr)
+    run_dir = str(RUNS / f"{variant.replace('+', '-')}_seed{{seed}}")
+    if variant == "sac":
+        for s in todo:
+            train_sac(s, Path(run_dir.format(seed=s)), policy_file(variant, s))
+    elif todo:
+        resume = ["--resume"] if all(Path(run_dir.format(seed=s), "state.pt").is_file() for s in todo) else []
+        export = str(SHIPPED / "pasac-lag-shield_seed{seed}.pt")
+        pasac_lag.main(["train", "--shield", "true", "--seeds", *map(str, todo), "--run-dir", run_dir,
+                        "--export", export, *resume])
 
 
 def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
@@ -125,7 +126,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
     model.learn(total_timesteps=a.total_episodes * steps, callback=Validate())
     meta = {"variant": "sac", "seed": seed, "wall_s": round(time.perf_counter() - t0, 1), "best_val_score": best,
             "best_round": min(rows, key=lambda r: r["val_score"])["round"], "updates": model._n_updates,
-            "env_steps": model.num_timesteps, "command": f"python benchmarks/ablation.py train --variant sac --seed {seed}"}
+            "env_steps": model.num_timesteps, "command": f"python benchmarks/ablation.py train --variant sac --seeds {seed}"}
     (run_dir / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     out.parent.mkdir(parents=True, exist_ok=True)
     for src, dst in ((run_dir / "log.csv", out.with_name(out.stem + "_log.csv")),
@@ -234,14 +235,14 @@ def main(argv: list[str] | None = None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     tr = sub.add_parser("train", help="train one run of a variant")
     tr.add_argument("--variant", required=True, choices=("sac", "pasac-lag+shield"))
-    tr.add_argument("--seed", type=int, required=True)
+    tr.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     sub.add_parser("evaluate", help="evaluate every trained run on the seven cycles")
     tb = sub.add_parser("table", help="print the ablation table")
     tb.add_argument("--json", default="", help="also write the table's rows and every run's per-cycle rows to this "
                     "file (refuses to overwrite)")
     ns = parser.parse_args(argv)
     if ns.command == "train":
-        train(ns.variant, ns.seed)
+        train(ns.variant, ns.seeds)
     elif ns.command == "evaluate":
         evaluate_all()
     else:

@@ -1,0 +1,34 @@
+"""benchmarks/ablation.py's table: means over seeds and cycles, violations summed, nothing dropped."""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import ablation  # noqa: E402
+
+
+def _run(variant, seed, gap, tm=0, valid=True, wall=100.0):
+    rows = [{"cycle": c, "gap": gap + 0.01 * i, "psi": tm, "violations": {"tm": tm, "omega": 0, "soc": 0},
+             "valid": valid, "shield": s, "infeasible": int(s)}
+            for s in (False, True) for i, c in enumerate(ablation.CYCLES)]
+    return {"variant": variant, "seed": seed, "wall_s": wall, "rows": rows}
+
+
+def test_summary_means_and_sums():
+    results = [_run("pasac-lag", 0, 0.02, tm=1), _run("pasac-lag", 1, 0.04, tm=2, wall=300.0)]
+    rows = {(r["variant"], r["shield"]): r for r in ablation.summary(results)}
+    r = rows[("pasac-lag", False)]
+    assert r["seeds"] == [0, 1]
+    assert abs(r["whvc_gap"] - 0.03) < 1e-12  # mean of the seeds' WHVC gaps (whvc is the first cycle)
+    assert abs(r["table4_gap"] - (0.03 + 0.025)) < 1e-12  # the four Table 4 cycles: offsets 0.01..0.04
+    assert abs(r["extra_gap"] - (0.03 + 0.055)) < 1e-12  # whvc_full and hhddt_transient: offsets 0.05, 0.06
+    assert r["psi"] == {"tm": 3 * len(ablation.CYCLES), "omega": 0, "soc": 0}
+    assert r["psi_per_seed"] == 1.5 * len(ablation.CYCLES)
+    assert r["train_s"] == 200.0 and r["infeasible"] == 0
+    assert rows[("pasac-lag", True)]["infeasible"] == 2 * len(ablation.CYCLES)
+    assert ("sac", False) not in rows  # a variant without runs gets no row
+
+
+def test_table_marks_invalid_corrections():
+    table = ablation.format_table(ablation.summary([_run("sac", 0, 0.1, valid=False)]))
+    assert "| sac | no | 1 | 10.00% |" in table and table.splitlines()[2].endswith(" *")
