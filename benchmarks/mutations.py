@@ -20,7 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = "tests/test_pasac_lag.py"
 
-#: (what the mutation does, file, the exact source text, its replacement, the tests that must catch it)
+#: (what the mutation does, file, the exact source text, its replacement, the tests that must catch it); a tuple
+#: of texts and one of replacements make one mutation of several edits
 MUTATIONS = [
     ("l.11: entropy term added to the cost target", "pasac_lag.py",
      "targets.append(cost + cfg.gamma * qc_next[0])",
@@ -31,26 +32,27 @@ MUTATIONS = [
     ("l.9: no entropy term in the Q target", "pasac_lag.py",
      "(torch.min(q1_next, q2_next) - alpha * logp_next)", "(torch.min(q1_next, q2_next))", TESTS),
     ("l.9/l.11: no target networks (targets = online critics)", "pasac_lag.py",
-     "self.critics_target(self.critic_input(obs_next, act_next))",
-     "self.critics(self.critic_input(obs_next, act_next), detach=True)", TESTS),
+     "net.q(obs_next, act_next, target=True)",
+     "net.q(obs_next, act_next, detach=True)", TESTS),
     ("l.11: no gamma in the cost target", "pasac_lag.py",
      "cost + cfg.gamma * qc_next[0]", "cost + qc_next[0]", TESTS),
     ("temperature loss with its sign flipped", "pasac_lag.py",
-     "alpha_loss = -(self.log_alpha", "alpha_loss = (self.log_alpha", TESTS),
+     "_descend(net.alpha_opt, -(net.log_alpha", "_descend(net.alpha_opt, (net.log_alpha", TESTS),
     ("l.14: multiplier step ignores Q_phi", "pasac_lag.py",
-     "self.lam - cfg.lam_lr * (cfg.cost_limit - qc_mean)", "self.lam - cfg.lam_lr * cfg.cost_limit", TESTS),
+     "(cfg.cost_limit - qc_mean)", "(cfg.cost_limit - 0 * qc_mean)", TESTS),
     ("l.14: buffer actions and policy actions swapped", "pasac_lag.py",
      "qc = qc_pi if cfg.lam_on_policy else", "qc = qc_pi if not cfg.lam_on_policy else", TESTS),
     ("l.14: Q_phi of the buffer's actions before the l.11 step", "pasac_lag.py",
-     "else self.critics(self.critic_input(obs, act), detach=True)[2]", "else q[2].detach()", TESTS),
+     ("critic_loss = ((net.q(obs, act) - ", "else net.q(obs, act, detach=True)[..., 2, :]"),
+     ("critic_loss = (((q_pre := net.q(obs, act)) - ", "else q_pre.detach()[..., 2, :]"), TESTS),
     ("Eq. 26: multiplier not projected onto lam >= 0", "pasac_lag.py", "min=0.0)", "min=-1e9)", TESTS),
     ("Eq. 23: actor objective without the cost term", "pasac_lag.py",
-     "objective = objective - self.lam * (qc[0] - self.args.cost_limit)", "objective = objective", TESTS),
+     "objective = objective - net.lam[..., None] * (qc[0] - net.args.cost_limit)", "objective = objective", TESTS),
     ("Eq. 25: actor step not rescaled by 1/(1+lam)", "pasac_lag.py",
-     "return -objective.mean() / (1.0 + self.lam), logp", "return -objective.mean(), logp", TESTS),
+     "return -objective.mean(-1) / (1.0 + net.lam), logp", "return -objective.mean(-1), logp", TESTS),
     ("l.13: soft update with 1 - tau", "pasac_lag.py",
-     "torch._foreach_lerp_(self._target, self._online, cfg.tau)",
-     "torch._foreach_lerp_(self._target, self._online, 1.0 - cfg.tau)", TESTS),
+     "torch._foreach_lerp_(net._target, net._online, cfg.tau)",
+     "torch._foreach_lerp_(net._target, net._online, 1.0 - cfg.tau)", TESTS),
     ("Eq. 17: log-probability without the tanh correction", "pasac_lag.py",
      "return (log_normal - log_det).sum(-1)", "return log_normal.sum(-1)", TESTS),
     ("l.6: the reset observation stored as s_{t+1} at the time limit", "pasac_lag.py",
@@ -62,7 +64,8 @@ MUTATIONS = [
     ("shielded training ignores the shield", "pasac_lag.py",
      "    if run.shield is None:\n        return act", "    if True:\n        return act", TESTS),
     ("selection scored on the nominal run instead of validation episodes", "pasac_lag.py",
-     "obs, info = env.reset(seed=seed)", 'obs, info = env.reset(options={"soc0": 0.6, "start": 0})', TESTS),
+     'drawn["soc"], params, time_policy=False, start=drawn["start"])',
+     "np.full(n, 0.6), params, time_policy=False, start=np.zeros(n, int))", TESTS),
     ("Sec. 5.3: SOC fit on 6 instead of 7 points", "evaluation.py",
      "keep = np.ones(len(dsoc), bool)", "keep = np.arange(len(dsoc)) > 0", "tests/test_evaluation.py"),
 ]
@@ -77,9 +80,11 @@ def run_one(src: str, old: str, new: str, tests: str) -> str:
                 shutil.copy2(ROOT / rel, Path(tmp) / rel)
         path = Path(tmp) / src
         text = path.read_text()
-        if text.count(old) != 1:
-            return f"NOT APPLIED ({old!r} found {text.count(old)} times)"
-        path.write_text(text.replace(old, new))
+        for o, n in zip(*((old, new) if isinstance(old, tuple) else ((old,), (new,)))):  # one or several edits
+            if text.count(o) != 1:
+                return f"NOT APPLIED ({o!r} found {text.count(o)} times)"
+            text = text.replace(o, n)
+        path.write_text(text)
         out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", tests],
                              cwd=tmp, capture_output=True, text=True, env={**os.environ, "HEV_QUICK": "1"})
         failed = [line.split("::")[-1].split(" ")[0] for line in out.stdout.splitlines() if line.startswith("FAILED")]
