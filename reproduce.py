@@ -7,18 +7,13 @@
 
 Two tracks: the project track (``checkpoints/<algo>_seed<k>.pt`` against ``results/dp_<cycle>.npz``, default
 physics, the README's training choices) and the paper track (``checkpoints/paper/``, ``results/paper/``,
-Eq. 29 as printed and Algorithm 1 as printed: ``pasac_lag.py train --preset paper``). Every checkpoint is
-evaluated on the physics its own args say (``policies.load``); every table names its track.
+Eq. 29 and Algorithm 1 as printed). Every checkpoint is evaluated on the physics its own args say
+(``policies.load``); every table names its track. Retraining is a sweep (``sweep.py``, training only, resumable:
+rerun after an interruption); overwriting a (tracked) checkpoint needs ``--force``. DP is never re-solved here
+(``python dp.py [--preset paper] --paper-cycles --force`` does; a missing DP result is solved in memory).
 
-Retraining is a sweep (``sweep.py``, training only): on a local Ray, ``--parallel`` runs at a time, when Ray is
-installed, else one after another in this process. Resumable: rerunning the command after an interruption
-continues the unfinished runs from their last checkpoint in ``runs/`` and exports the finished ones (a finished
-run folder is exported again, not retrained: move it away to train anew). The checkpoints are tracked files:
-``--retrain`` names every one it would overwrite and needs ``--force``.
-It never re-solves DP (``python dp.py [--preset paper] --paper-cycles --force`` does; a missing DP result is solved in memory).
-
-This module is the command line and the orchestration only: ``tables.py`` gathers the rows and builds Tables
-2-4, ``figures.py`` draws Figs. 6-9, ``policies.py`` loads a policy with its physics.
+This module is the command line and the orchestration: ``tables.py`` builds Tables 2-4, ``figures.py`` draws
+Figs. 6-9.
 """
 from __future__ import annotations
 
@@ -34,11 +29,10 @@ import dp
 import evaluation as ev
 import policies
 import sweep
+import tables as tb
 from figures import plot_fig6, selected_episodes, trailing_mean, write_figures  # noqa: F401 (notebook 03: rp.*)
-from tables import (ALGOS, CHECKPOINTS, GENERALIZATION_CYCLES, LABELS, RESULTS, ROOT, SEEDS,  # noqa: F401
-                    TABLE_CYCLES, baseline_rows, checkpoint_path, dp_references, evaluate_checkpoints,
-                    find_checkpoints, find_logs, format_means, format_sec53, format_table2, format_table3,
-                    format_table4, log_path, means, read_log, sec53_check, show_path, table2, table3, table4)
+from tables import (ALGOS, CHECKPOINTS, LABELS, RESULTS, ROOT, SEEDS, TABLE_CYCLES, checkpoint_path,  # noqa: F401
+                    dp_references, find_logs, read_log, show_path)
 
 FIGURES = ROOT / "figures"
 TRACK_NOTES = {
@@ -144,7 +138,7 @@ def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)
     config = config or ReproduceConfig()
     t0 = time.perf_counter()
     torch.set_num_threads(config.threads)
-    found, missing = find_checkpoints(config.checkpoints, config.seeds)
+    found, missing = tb.find_checkpoints(config.checkpoints, config.seeds)
     if config.track == "paper" and not found:
         return {"track": "paper", "note": f"{TRACK_NOTES['paper']}: no checkpoints in "
                 f"{show_path(config.checkpoints)} yet; train them with `python reproduce.py --retrain --preset paper`"}
@@ -152,27 +146,23 @@ def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)
     dps, dp_source = dp_references(config.cycles, config.results, config.solve_missing_dp,
                                    dp.params_for(config.track))
     keep = tuple(set(keep_trajectories) | {"whvc"})
-    rows, trajs, problems = evaluate_checkpoints(found, dps, config.cycles, keep_trajectories=keep,
-                                                 track=config.track)
-    extra, missing_baselines = baseline_rows(dps, config.results, config.cycles) if config.baselines else ([], [])
-    t3 = table3(rows + extra, dps["whvc"]) if "whvc" in dps else []
-    t4 = table4(rows + extra, dps, [c for c in GENERALIZATION_CYCLES if c in config.cycles])
+    rows, trajs, problems = tb.evaluate_checkpoints(found, dps, config.cycles, keep_trajectories=keep,
+                                                    track=config.track)
+    extra, missing_baselines = tb.baseline_rows(dps, config.results, config.cycles) if config.baselines else ([], [])
     report = {
         "track": config.track,
         "checkpoints": {"found": [show_path(p) for p in found.values()], "missing": missing, "problems": problems,
                         "policy_meta": {f"{r['algo']}_seed{r['seed']}": r["policy_meta"] for r in rows
                                         if r["cycle"] == config.cycles[0]}},
-        "logs": {"found": [show_path(log_path(a, s, config.checkpoints)) for a, s in logs], "missing": missing_logs},
+        "logs": {"found": [show_path(tb.log_path(a, s, config.checkpoints)) for a, s in logs], "missing": missing_logs},
         "dp": {name: {"fuel_kg": float(d.fuel_kg), "soc_final": float(d.soc_final), "solve_s": float(d.solve_s),
                       "source": dp_source[name], "paper_fuel_kg": dp.PAPER_FUEL_KG.get(name)}
                for name, d in dps.items()},
         "dp_missing": {name: s for name, s in dp_source.items() if name not in dps},
         "baselines_missing": missing_baselines,
-        "table2": table2(logs, rows, dps.get("whvc"), dp_source.get("whvc", "")),
-        "table3": t3,
-        "table4": t4,
-        "means": means(t3, t4),
-        "sec53_check": sec53_check(),
+        "table2": tb.table2(logs, rows, dps.get("whvc"), dp_source.get("whvc", "")),
+        **tb.tables34(rows + extra, dps),
+        "sec53_check": tb.sec53_check(),
         "rows": rows + extra,
     }
     if config.figures is not None:
@@ -206,13 +196,8 @@ def format_report(report: dict) -> str:
              + "; ".join(f"{n} {d['source']}" for n, d in report["dp"].items()))
     L += [f"  DP missing for {n}: {s}" for n, s in report["dp_missing"].items()]
     L += [f"  baseline missing: {m}" for m in report["baselines_missing"]]
-    L += ["", format_table2(report["table2"], track)]
-    if report["table3"]:
-        L += ["", format_table3(report["table3"], track)]
-    if report["table4"]:
-        L += ["", format_table4(report["table4"], track)]
-    L += ["", format_means(report["means"], track), "",
-          format_sec53(report["sec53_check"], report["means"]["table3"])]
+    L += ["", tb.format_table2(report["table2"], track), *tb.format_tables34(report, track), "",
+          tb.format_sec53(report["sec53_check"], report["means"]["table3"])]
     if any(r["algo"] in ("ecms", "rule") for r in report["rows"]):
         L += ["", "* extra rows, not in the paper: stored runs of results/baselines_<cycle>.json, re-corrected to "
                   "our DP."]

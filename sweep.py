@@ -8,18 +8,14 @@ Tables 3-4 with the mean over seeds, its bootstrap 95 % interval and the interqu
     python sweep.py --local --seeds ...                          # no Ray: the same tasks one after another, here
     python sweep.py --preset paper --checkpoints sweeps/ckpt --total-episodes 64 ...   # any pasac_lag.Args flag
 
-One Ray task per run (``train_run``: ``pasac_lag.train`` on one torch thread), then one task per (policy, cycle)
-(``evaluate_run``: ``tables.evaluate_checkpoints``). A task returns bytes, never writes a shared file: the driver
-alone writes each export (``<checkpoints>/<algo>_seed<k>.pt`` and its ``_log.csv``, atomically, the log first)
-as soon as its run ends, and prints the tables. Resumable: rerun the same command and a run whose export exists
-is skipped (its settings checked against the sweep's), one whose run folder holds a finished run is exported
-without training, one whose folder holds ``state.pt`` continues from it (``pasac_lag.train(args, resume=True)``),
-and a folder killed before its first checkpoint is set aside as ``<run_dir>.unfinished-<k>``, never deleted.
-A failed run is reported and the others go on. An existing export is overwritten only with ``--force``.
-Table 2 is not printed: a policy timed beside busy workers does not measure Table 2's execution time.
-
-On a cluster the code travels as Ray's ``working_dir``; ``--runs`` must be a path the nodes can write (resuming
-an interrupted run on another node needs it shared). The DP references are loaded (or solved) on the driver.
+One task per run (``train_run``), then one per (policy, cycle) (``evaluate_run``). A task returns bytes and never
+writes a shared file: the driver alone writes each export (``<checkpoints>/<algo>_seed<k>.pt`` and its
+``_log.csv``, atomically, the log first) as its run ends. Resumable: rerun the same command and a run whose export
+exists is skipped (its settings checked), a finished run folder is exported without training, a ``state.pt`` is
+resumed, and a folder killed before its first checkpoint is set aside (``<run_dir>.unfinished-<k>``), never
+deleted. A failed run is reported and the others go on; an export is overwritten only with ``--force``. No
+Table 2: a policy timed beside busy workers does not measure its execution time. On a cluster the code travels
+as Ray's ``working_dir`` and ``--runs`` must be writable by the nodes; DP is loaded (or solved) on the driver.
 """
 from __future__ import annotations
 
@@ -32,6 +28,7 @@ import os
 import sys
 import tempfile
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -120,6 +117,8 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
     if set(overrides or {}) & set(PER_RUN):
         raise ValueError(f"settings: {sorted(set(overrides) & set(PER_RUN))} are set per run by the sweep")
     checkpoints, runs, _ = track_dirs(config)
+    flags = [f"{cli.flag(k)} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
+             for k, v in sorted((overrides or {}).items())]
     todo, skipped = [], []
     for seed in dict.fromkeys(config.seeds):  # a seed or algorithm named twice is one run
         for algo in dict.fromkeys(config.algos):
@@ -128,8 +127,6 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
             folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
             args = dataclasses.replace(args, run_dir=str(runs / folder))
             args.validate()
-            flags = [f"{cli.flag(k)} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
-                     for k, v in sorted((overrides or {}).items())]
             job = Job(args, tables.checkpoint_path(algo, seed, checkpoints), " ".join(
                 ["python pasac_lag.py train --preset", config.preset, "--algo", algo, "--seed", str(seed),
                  "--run-dir", tables.show_path(args.run_dir), *flags]))
@@ -289,10 +286,7 @@ def evaluate_all(jobs: list[Job], config: SweepConfig) -> dict:
 
     run_tasks(evaluate_run, calls, config, done)
     extra, _ = tables.baseline_rows(dps, results, config.cycles) if config.preset == "project" else ([], [])
-    t3 = tables.table3(rows + extra, dps["whvc"]) if "whvc" in dps else []
-    t4 = tables.table4(rows + extra, dps, [c for c in tables.GENERALIZATION_CYCLES if c in dps])
-    return {"dp": dp_source, "problems": problems, "table3": t3, "table4": t4, "means": tables.means(t3, t4),
-            "rows": rows}
+    return {"dp": dp_source, "problems": problems, **tables.tables34(rows + extra, dps), "rows": rows}
 
 
 def sweep(config: SweepConfig, overrides: dict | None = None, say: Callable[[str], None] = print) -> dict:
@@ -311,20 +305,12 @@ def sweep(config: SweepConfig, overrides: dict | None = None, say: Callable[[str
 
 def format_report(report: dict) -> str:
     """The runs' statuses, then Tables 3-4 and the means with their intervals (``tables`` layout)."""
-    counts = {}
-    for status in report["runs"].values():
-        counts[status.split(":")[0]] = counts.get(status.split(":")[0], 0) + 1
+    counts = Counter(status.split(":")[0] for status in report["runs"].values())
     L = [f"Sweep ({report['track']} track): {len(report['runs'])} runs ("
          + ", ".join(f"{n} {s}" for s, n in counts.items()) + f") in {report['wall_s']:.1f} s"]
     L += [f"  {name}: {s}" for name, s in report["runs"].items() if s.startswith("failed")]
     L += [f"  problem: {p}" for p in report.get("problems", [])]
-    if report.get("table3"):
-        L += ["", tables.format_table3(report["table3"], report["track"])]
-    if report.get("table4"):
-        L += ["", tables.format_table4(report["table4"], report["track"])]
-    if "means" in report:
-        L += ["", tables.format_means(report["means"], report["track"])]
-    return "\n".join(L)
+    return "\n".join(L + tables.format_tables34(report, report["track"]))
 
 
 @cli.guard

@@ -11,16 +11,12 @@ Symbols (paper -> code, unit): SOC_o -> soc_o [-]; Fuel_o -> fuel_o_kg [kg]; SOC
 SOC); Fuel_e -> fuel_e_kg [kg]; Gap -> gap [-] = Fuel_e / Fuel_DP - 1; psi_Tm, psi_omega, psi_soc ->
 violations["tm"], ["omega"], ["soc"] [steps]; psi -> psi [steps].
 
-What is compared with what
---------------------------
-Every gap is against OUR DP (``results/dp_<cycle>.npz``, solved by ``dp.py`` on this project's physics); the
-paper's DP fuel (``dp.PAPER_FUEL_KG``) is printed beside it for reference only, so compare gaps, not kilograms.
-Rows come from ``evaluation.evaluate`` (seven runs per policy, GB/T 19754 SOC correction to DP's final SOC);
-a row whose correction is invalid (``evaluation.correction_validity``) is marked ``!``. The ECMS and
-rule-based rows are extra (not in the paper): their stored runs (``results/baselines_<cycle>.json``) are
-re-corrected here against the current DP's final SOC. Every input is checked where it is read: a missing or
-unreadable checkpoint, log or baseline file is listed and skipped; a missing or unreadable DP result is solved
-in memory (a few seconds per cycle) and reported as such.
+Every gap is against OUR DP (``results/dp_<cycle>.npz``, this project's physics); the paper's DP fuel
+(``dp.PAPER_FUEL_KG``) stands beside it for reference only: compare gaps, not kilograms. Rows come from
+``evaluation.evaluate`` (seven runs per policy, SOC-corrected to DP's final SOC); a row whose correction is
+invalid (``evaluation.correction_validity``) is marked ``!``. The ECMS and rule-based rows (not in the paper)
+are their stored runs (``results/baselines_<cycle>.json``) re-corrected to the current DP. A missing or
+unreadable input is listed and skipped; a missing DP result is solved in memory and reported as such.
 """
 from __future__ import annotations
 
@@ -46,6 +42,7 @@ GENERALIZATION_CYCLES = ("hd_udds", "chtc_lt", "je05", "hhddt")  # Table 4, Sec.
 TABLE_CYCLES = ("whvc",) + GENERALIZATION_CYCLES
 BASELINES = baselines.NAMES
 LABELS = {"dp": "DP", "pasac-lag": "PASAC-Lag", "pasac": "PASAC", "ecms": "ECMS*", "rule": "Rule-based*"}
+VIOLATIONS = ("tm", "omega", "soc")  # psi_Tm, psi_omega, psi_soc
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -123,6 +120,10 @@ def iqm(values) -> float:
     return float(weight @ x / (0.5 * n))
 
 
+def _mean(rows, key: str) -> float:
+    return float(np.mean([r[key] for r in rows]))
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Inputs: shipped checkpoints, their training logs, DP results, stored baseline runs
 # ----------------------------------------------------------------------------------------------------------
@@ -178,13 +179,16 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"training log {name}: not a CSV text file ({type(exc).__name__})") from None
     if not rows:
         raise ValueError(f"training log {name}: no episodes")
+    out = {k: np.empty(len(rows)) for k in pasac_lag.LOG_FIELDS}
     for i, r in enumerate(rows):  # row i + 2 of the file (the header is row 1)
-        r.update({k: v for k, v in pasac_lag.LOG_DEFAULTS.items() if k not in r})
-        bad = next((k for k in pasac_lag.LOG_FIELDS if not _is_float(r[k])), None)
-        if bad is not None:
-            what = "cut short" if r[bad] is None else f"{r[bad]!r} is not a number"
-            raise ValueError(f"training log {name}: row {i + 2}, column {bad!r}: {what}")
-    return {k: np.array([float(r[k]) for r in rows]) for k in pasac_lag.LOG_FIELDS}
+        for k in pasac_lag.LOG_FIELDS:
+            value = r.get(k, pasac_lag.LOG_DEFAULTS.get(k))  # None: the row is cut short
+            try:
+                out[k][i] = float(value)
+            except (TypeError, ValueError):
+                what = "cut short" if value is None else f"{value!r} is not a number"
+                raise ValueError(f"training log {name}: row {i + 2}, column {k!r}: {what}") from None
+    return out
 
 
 def find_logs(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict, list[str]]:
@@ -236,18 +240,15 @@ def evaluate_checkpoints(found: dict, dps: dict, cycle_names=TABLE_CYCLES, time_
         except pasac_lag.CheckpointError as exc:
             problems.append(str(exc))
             continue
-        meta = loaded.meta
+        meta, why = loaded.meta, None
         if meta.get("algo") != algo or int(meta.get("seed", -1)) != seed:
-            problems.append(f"checkpoint {show_path(path)}: holds algo={meta.get('algo')!r} seed={meta.get('seed')!r}, "
-                            f"not what its name says; skipped")
+            why = f"holds algo={meta.get('algo')!r} seed={meta.get('seed')!r}, not what its name says"
+        elif track is not None and loaded.track != track:
+            why = f"belongs to the {loaded.track} track, not the {track} track of its folder"
+        if why:
+            problems.append(f"checkpoint {show_path(path)}: {why}; skipped")
             continue
-        if track is not None and loaded.track != track:
-            problems.append(f"checkpoint {show_path(path)}: belongs to the {loaded.track} track, not the {track} "
-                            "track of its folder; skipped")
-            continue
-        for name in cycle_names:
-            if name not in dps:
-                continue
+        for name in (c for c in cycle_names if c in dps):
             try:
                 row, traj = ev.evaluate(loaded.policy, name, dps[name], algo=algo, seed=seed, params=loaded.params,
                                         time_policy=name in time_cycles, return_trajectory=True)
@@ -271,10 +272,8 @@ def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) 
     its reason]): a file that is not JSON or lacks a field is named and skipped (notebook 06 recomputes it).
     """
     rows, missing = [], []
-    for name in cycle_names:
+    for name in (c for c in cycle_names if c in dps):
         path = Path(results) / f"baselines_{name}.json"
-        if name not in dps:
-            continue
         if not path.is_file():
             missing.append(show_path(path))
             continue
@@ -289,7 +288,7 @@ def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) 
                 soc0, dsoc = np.asarray(r["fit_soc0"], float), np.asarray(r["fit_dsoc"], float)
                 corr = ev.soc_correction(soc0, soc0 + dsoc, r["fit_fuel_kg"], float(dps[name].soc_final))
                 v = r["violations"]
-                r.update(violations={k: int(v[k]) for k in ("tm", "omega", "soc")}, soc_o=float(r["soc_o"]),
+                r.update(violations={k: int(v[k]) for k in VIOLATIONS}, soc_o=float(r["soc_o"]),
                          fuel_o_kg=float(r["fuel_o_kg"]))
             except (KeyError, TypeError, ValueError) as exc:
                 missing.append(f"{show_path(path)}: invalid {algo!r} entry ({type(exc).__name__}: {exc}); skipped")
@@ -310,7 +309,7 @@ def _table_row(r: dict, paper: dict | None) -> dict:
     v = r["violations"]
     return {"strategy": r["algo"], "seed": r["seed"], "cycle": r["cycle"], "soc_o": r["soc_o"],
             "fuel_o_kg": r["fuel_o_kg"], "soc_e": r["soc_e"], "fuel_e_kg": r["fuel_e_kg"], "gap": r["gap"],
-            "violations": {k: v[k] for k in ("tm", "omega", "soc")}, "psi": v["tm"] + v["omega"] + v["soc"],
+            "violations": {k: v[k] for k in VIOLATIONS}, "psi": v["tm"] + v["omega"] + v["soc"],
             "k_eq_kg_per_soc": r.get("k_eq_kg_per_soc"), "flag": None if r.get("valid", True) else r["reason"],
             "paper": paper}
 
@@ -319,9 +318,8 @@ def _mean_row(rows: list[dict], paper: dict | None) -> dict:
     """Mean over seeds of the per-seed table rows (violations become mean counts)."""
     out = {"strategy": rows[0]["strategy"], "seed": "mean", "cycle": rows[0]["cycle"],
            "seeds": [r["seed"] for r in rows], "paper": paper}
-    for k in ("soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "psi", "k_eq_kg_per_soc"):
-        out[k] = float(np.mean([r[k] for r in rows]))
-    out["violations"] = {k: float(np.mean([r["violations"][k] for r in rows])) for k in ("tm", "omega", "soc")}
+    out.update({k: _mean(rows, k) for k in ("soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "psi", "k_eq_kg_per_soc")})
+    out["violations"] = {k: _mean([r["violations"] for r in rows], k) for k in VIOLATIONS}
     out["ci95"] = {k: list(bootstrap_ci([r[k] for r in rows])) for k in SPREAD_KEYS}
     out["iqm"] = {k: iqm([r[k] for r in rows]) for k in SPREAD_KEYS}
     flagged = [str(r["seed"]) for r in rows if r.get("flag")]
@@ -331,10 +329,9 @@ def _mean_row(rows: list[dict], paper: dict | None) -> dict:
 
 def _dp_row(name: str, dp_result, paper: dict | None) -> dict:
     """DP as a table row: its own final SOC is the reference, so SOC_o = SOC_e and Fuel_o = Fuel_e."""
-    return {"strategy": "dp", "seed": None, "cycle": name, "flag": None, "soc_o": float(dp_result.soc_final),
-            "fuel_o_kg": float(dp_result.fuel_kg), "soc_e": float(dp_result.soc_final),
-            "fuel_e_kg": float(dp_result.fuel_kg), "gap": 0.0, "psi": 0,
-            "violations": {"tm": 0, "omega": 0, "soc": 0}, "paper": paper}
+    soc, fuel = float(dp_result.soc_final), float(dp_result.fuel_kg)
+    return {"strategy": "dp", "seed": None, "cycle": name, "flag": None, "soc_o": soc, "fuel_o_kg": fuel, "soc_e": soc,
+            "fuel_e_kg": fuel, "gap": 0.0, "psi": 0, "violations": dict.fromkeys(VIOLATIONS, 0), "paper": paper}
 
 
 def _algo_rows(rows: list[dict], name: str, algo: str) -> list[dict]:
@@ -344,37 +341,39 @@ def _algo_rows(rows: list[dict], name: str, algo: str) -> list[dict]:
 def _paper_mean3(algo: str, seeds) -> dict:
     """Mean of the paper's Table 3 rows over the same seeds as ours."""
     rows = [PAPER_TABLE3[algo][s] for s in seeds if s in PAPER_TABLE3[algo]]
-    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else None
+    return {k: _mean(rows, k) for k in rows[0]} if rows else None
+
+
+def _cycle_table(rows: list[dict], name: str, dp_row: dict, paper_seed, paper_mean) -> list[dict]:
+    """One cycle: DP, each seed of both algorithms and their seed mean (paper rows from ``paper_seed(algo, seed)``
+    and ``paper_mean(algo, seeds)``), then the baselines."""
+    out = [dp_row]
+    for algo in ALGOS:
+        per_seed = [_table_row(r, paper_seed(algo, r["seed"])) for r in _algo_rows(rows, name, algo)]
+        out += per_seed + ([_mean_row(per_seed, paper_mean(algo, [r["seed"] for r in per_seed]))] if per_seed else [])
+    return out + [_table_row(r, None) for algo in BASELINES for r in _algo_rows(rows, name, algo)]
 
 
 def table3(rows: list[dict], dp_whvc) -> list[dict]:
     """Table 3 (WHVC, SOC_0 = 0.6): DP, each seed and the seed mean of both algorithms, then the baselines."""
-    out = [_dp_row("whvc", dp_whvc, PAPER_TABLE3["dp"])]
-    for algo in ALGOS:
-        per_seed = [_table_row(r, PAPER_TABLE3[algo].get(r["seed"])) for r in _algo_rows(rows, "whvc", algo)]
-        out += per_seed
-        if per_seed:
-            out.append(_mean_row(per_seed, _paper_mean3(algo, [r["seed"] for r in per_seed])))
-    out += [_table_row(r, None) for algo in BASELINES for r in _algo_rows(rows, "whvc", algo)]
-    return out
+    return _cycle_table(rows, "whvc", _dp_row("whvc", dp_whvc, PAPER_TABLE3["dp"]),
+                        lambda algo, seed: PAPER_TABLE3[algo].get(seed), _paper_mean3)
 
 
 def table4(rows: list[dict], dps: dict, cycle_names=GENERALIZATION_CYCLES) -> dict[str, list[dict]]:
-    """Table 4 per cycle: DP, each seed and the seed mean (the paper's row stands beside the mean), baselines."""
-    out = {}
-    for name in cycle_names:
-        if name not in dps:
-            continue
-        paper = PAPER_TABLE4[name]
-        table = [_dp_row(name, dps[name], {"fuel_e_kg": paper["dp"], "gap": 0.0, "violations": None})]
-        for algo in ALGOS:
-            per_seed = [_table_row(r, None) for r in _algo_rows(rows, name, algo)]
-            table += per_seed
-            if per_seed:  # our choice: the paper names no seed for Table 4, so its row stands beside our mean
-                table.append(_mean_row(per_seed, paper[algo]))
-        table += [_table_row(r, None) for algo in BASELINES for r in _algo_rows(rows, name, algo)]
-        out[name] = table
-    return out
+    """Table 4 per cycle: DP, each seed and the seed mean, baselines. Our choice: the paper names no seed for
+    Table 4, so its row stands beside our seed mean."""
+    return {name: _cycle_table(rows, name, _dp_row(name, dps[name], {"fuel_e_kg": PAPER_TABLE4[name]["dp"], "gap": 0.0,
+                                                                      "violations": None}),
+                               lambda algo, seed: None, lambda algo, seeds: PAPER_TABLE4[name][algo])
+            for name in cycle_names if name in dps}
+
+
+def tables34(rows: list[dict], dps: dict) -> dict:
+    """Tables 3 and 4 of ``rows`` on the cycles of ``dps`` and their per-algorithm means."""
+    t3 = table3(rows, dps["whvc"]) if "whvc" in dps else []
+    t4 = table4(rows, dps)
+    return {"table3": t3, "table4": t4, "means": means(t3, t4)}
 
 
 def table2(logs: dict, rows: list[dict], dp_whvc, dp_source: str = "") -> list[dict]:
@@ -383,11 +382,11 @@ def table2(logs: dict, rows: list[dict], dp_whvc, dp_source: str = "") -> list[d
     out = [{"strategy": "dp", "train_h": None, "exec_ms": float(dp_whvc.solve_s) * 1e3 if dp_whvc else None,
             "what": "one whole-cycle DP solve of WHVC", "source": dp_source, "paper": PAPER_TABLE2["dp"]}]
     for algo in ALGOS:
-        train_h = {s: float(log["wall_s"][-1]) / 3600.0 for (a, s), log in sorted(logs.items()) if a == algo}
-        episodes = {s: int(log["episode"][-1]) for (a, s), log in sorted(logs.items()) if a == algo}
+        mine = {s: log for (a, s), log in sorted(logs.items()) if a == algo}
+        train_h = {s: float(log["wall_s"][-1]) / 3600.0 for s, log in mine.items()}
         exec_ms = {r["seed"]: r["exec_ms_per_step"] for r in _algo_rows(rows, "whvc", algo)}
         out.append({"strategy": algo, "train_h": float(np.mean(list(train_h.values()))) if train_h else None,
-                    "train_h_per_seed": train_h, "episodes_per_seed": episodes,
+                    "train_h_per_seed": train_h, "episodes_per_seed": {s: int(log["episode"][-1]) for s, log in mine.items()},
                     "exec_ms": float(np.mean(list(exec_ms.values()))) if exec_ms else None,
                     "exec_ms_per_seed": exec_ms, "what": "policy forward pass per step, one observation",
                     "paper": PAPER_TABLE2[algo]})
@@ -401,10 +400,8 @@ def sec53_check(paper_table3: dict = PAPER_TABLE3, text_gap: dict = PAPER_TEXT_M
     mean(Fuel_e) / Fuel_DP - 1}, "text_gap": the text's numbers, "text_swaps_them": True if the text's number
     for each algorithm is the table's mean of the other (to 0.05 %)}.
     """
-    fuel_dp = paper_table3["dp"]["fuel_e_kg"]
-    means = {a: float(np.mean([r["gap"] for r in paper_table3[a].values()])) for a in ALGOS}
-    from_fuel = {a: float(np.mean([r["fuel_e_kg"] for r in paper_table3[a].values()])) / fuel_dp - 1.0
-                 for a in ALGOS}
+    means = {a: _mean(paper_table3[a].values(), "gap") for a in ALGOS}
+    from_fuel = {a: _mean(paper_table3[a].values(), "fuel_e_kg") / paper_table3["dp"]["fuel_e_kg"] - 1.0 for a in ALGOS}
     lag, pasac = ALGOS
     swapped = (abs(text_gap[lag] - means[pasac]) < 5e-4 and abs(text_gap[pasac] - means[lag]) < 5e-4
                and abs(means[lag] - means[pasac]) >= 5e-4)
@@ -419,35 +416,31 @@ def means(t3: list[dict], t4: dict[str, list[dict]]) -> dict:
     out = {"table3": {}, "table4": {}}
     for algo in ALGOS + BASELINES:
         rows3 = [r for r in t3 if r["strategy"] == algo and r["seed"] != "mean"]
+        rows4 = [r for table in t4.values() for r in table if r["strategy"] == algo and r["seed"] != "mean"]
         if rows3:
             paper = _paper_mean3(algo, [r["seed"] for r in rows3]) if algo in ALGOS else None
-            out["table3"][algo] = {"gap": float(np.mean([r["gap"] for r in rows3])),
-                                   "psi": float(np.mean([r["psi"] for r in rows3])), "n_rows": len(rows3),
+            out["table3"][algo] = {"gap": _mean(rows3, "gap"), "psi": _mean(rows3, "psi"), "n_rows": len(rows3),
                                    "n_flagged": sum(bool(r.get("flag")) for r in rows3),
-                                   "paper_gap": paper["gap"] if paper else None,
-                                   "paper_psi": paper["psi"] if paper else None, **_spread(rows3)}
-        rows4 = [r for name, table in t4.items() for r in table if r["strategy"] == algo and r["seed"] != "mean"]
+                                   "paper_gap": paper and paper["gap"], "paper_psi": paper and paper["psi"],
+                                   **_spread([r["gap"] for r in rows3])}
         if rows4:
             names = sorted({r["cycle"] for r in rows4})
-            valid = [r["gap"] for r in rows4 if not r.get("flag")]
-            entry = {"gap": float(np.mean([r["gap"] for r in rows4])), "n_rows": len(rows4), "cycles": names,
-                     "n_flagged": sum(bool(r.get("flag")) for r in rows4),
-                     "gap_valid": float(np.mean(valid)) if valid else None,
-                     "violations": {k: float(np.mean([r["violations"][k] for r in rows4]))
-                                    for k in ("tm", "omega", "soc")}}
+            valid = [r for r in rows4 if not r.get("flag")]
+            entry = out["table4"][algo] = {
+                "gap": _mean(rows4, "gap"), "n_rows": len(rows4), "cycles": names,
+                "n_flagged": len(rows4) - len(valid), "gap_valid": _mean(valid, "gap") if valid else None,
+                "violations": {k: _mean([r["violations"] for r in rows4], k) for k in VIOLATIONS}}
             if algo in ALGOS:  # the seeds are the independent draws: each seed's gap averaged over the cycles first
-                seeds = sorted({r["seed"] for r in rows4})
-                entry.update(_spread([{"gap": np.mean([r["gap"] for r in rows4 if r["seed"] == s])} for s in seeds]))
-                entry["paper_gap"] = float(np.mean([PAPER_TABLE4[n][algo]["gap"] for n in names]))
-                entry["paper_violations"] = {k: float(np.mean([PAPER_TABLE4[n][algo]["violations"][k]
-                                                                for n in names])) for k in ("tm", "omega", "soc")}
-            out["table4"][algo] = entry
+                entry.update(_spread([_mean([r for r in rows4 if r["seed"] == s], "gap")
+                                      for s in sorted({r["seed"] for r in rows4})]))
+                paper = [PAPER_TABLE4[n][algo] for n in names]
+                entry["paper_gap"] = _mean(paper, "gap")
+                entry["paper_violations"] = {k: _mean([p["violations"] for p in paper], k) for k in VIOLATIONS}
     return out
 
 
-def _spread(rows: list[dict]) -> dict:
-    """The gap's bootstrap 95 % interval and IQM over ``rows`` (one per seed) and their count."""
-    gaps = [r["gap"] for r in rows]
+def _spread(gaps: list[float]) -> dict:
+    """The bootstrap 95 % interval and IQM of the per-seed ``gaps`` and their count."""
     return {"gap_ci95": list(bootstrap_ci(gaps)), "gap_iqm": iqm(gaps), "n_seeds": len(gaps)}
 
 
@@ -455,15 +448,38 @@ def _spread(rows: list[dict]) -> dict:
 # Printing
 # ----------------------------------------------------------------------------------------------------------
 
-def _pair(ours, paper, spec: str, width: int = 18) -> str:
-    """'ours (paper)' with '-' for a missing value."""
-    a = "-" if ours is None else format(ours, spec)
-    b = "" if paper is None else f" ({format(paper, spec)})"
-    return f"{a + b:<{width}}"
+def _pair(ours, paper, spec, width: int = 18) -> str:
+    """'ours (paper)' left-aligned in ``width``, '-' for a missing value; ``spec``: a format spec or a function."""
+    f = spec if callable(spec) else lambda x: format(x, spec)
+    return f"{('-' if ours is None else f(ours)) + ('' if paper is None else f' ({f(paper)})'):<{width}}"
 
 
-def _seed_label(row: dict) -> str:
-    return "-" if row["seed"] is None else str(row["seed"])
+def _num(x) -> str:
+    """A violation count: integer as is, a mean over seeds with one decimal."""
+    return str(int(x)) if float(x).is_integer() else f"{x:.1f}"
+
+
+def _lines(rows: list[dict], lead, cells, indent: int) -> list[str]:
+    """One line per row: ``lead(i, row)``, ``cells(row, paper row)``, its flag; below a mean row its spread."""
+    L = []
+    for i, r in enumerate(rows):
+        L.append(f"{lead(i, r)}{cells(r, r['paper'] or {})}{'  ! ' + r['flag'] if r.get('flag') else ''}".rstrip())
+        if "ci95" in r:  # the bootstrap 95 % interval of the mean and the IQM over its seeds (not in the paper)
+            (g0, g1), (p0, p1) = r["ci95"]["gap"], r["ci95"]["psi"]
+            L.append(f"{'':<{indent}}over {len(r['seeds'])} seed(s): Gap 95 % CI [{g0:.2%}, {g1:.2%}], IQM "
+                     f"{r['iqm']['gap']:.2%}; psi 95 % CI [{_num(p0)}, {_num(p1)}], IQM {_num(r['iqm']['psi'])} "
+                     "(bootstrap over seeds)")
+    return L
+
+
+def _flag_note(rows: list[dict]) -> list[str]:
+    return ["! Fuel_e of this row is not a valid SOC correction (evaluation.correction_validity: a non-positive "
+            "slope, a poor fit, or a run that ended outside the SOC window): read its Fuel_o and psi, not its gap"
+            ] if any(r.get("flag") for r in rows) else []
+
+
+def _lead(i: int, r: dict) -> str:
+    return f"{LABELS[r['strategy']]:<12}{'-' if r['seed'] is None else str(r['seed']):<6}"
 
 
 def format_table2(t2: list[dict], track: str = "project") -> str:
@@ -487,88 +503,64 @@ def format_table2(t2: list[dict], track: str = "project") -> str:
 
 def format_table3(t3: list[dict], track: str = "project") -> str:
     """Table 3 in the paper's layout, cells 'ours (paper)', psi split as [Tm/omega/soc]."""
-    L = [f"Table 3 ({track} track). WHVC (SOC_0 = 0.6); cells: ours (paper); Gap = Fuel_e / Fuel_DP(ours) - 1",
-         f"{'Strategy':<12}{'Seed':<6}{'SOC_o':<18}{'Fuel_o [kg]':<18}{'SOC_e':<18}{'Fuel_e [kg]':<18}"
-         f"{'Gap':<18}psi [Tm/omega/soc]"]
-    for r in t3:
-        p = r["paper"] or {}
-        v = r["violations"]
-        vs = "/".join(_num(v[k]) for k in ("tm", "omega", "soc"))
-        L.append(f"{LABELS[r['strategy']]:<12}{_seed_label(r):<6}{_pair(r['soc_o'], p.get('soc_o'), '.4f')}"
-                 f"{_pair(r['fuel_o_kg'], p.get('fuel_o_kg'), '.4f')}{_pair(r['soc_e'], p.get('soc_e'), '.4f')}"
-                 f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}{_pair(r['gap'], p.get('gap'), '.2%')}"
-                 f"{_num(r['psi'])}{'' if p.get('psi') is None else ' (' + _num(p['psi']) + ')'}  [{vs}]"
-                 f"{'  ! ' + r['flag'] if r.get('flag') else ''}")
-        L += [_spread_line(r, 18)] if "ci95" in r else []
-    return "\n".join(L + _flag_note(t3))
+    def cells(r, p):
+        return ("".join(_pair(r[k], p.get(k), ".4f") for k in ("soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg"))
+                + _pair(r["gap"], p.get("gap"), ".2%") + _pair(r["psi"], p.get("psi"), _num, 0)
+                + f"  [{'/'.join(_num(r['violations'][k]) for k in VIOLATIONS)}]")
 
-
-def _spread_line(r: dict, indent: int) -> str:
-    """Below a mean row: the bootstrap 95 % interval of the mean and the IQM over its seeds (not in the paper)."""
-    (g0, g1), (p0, p1) = r["ci95"]["gap"], r["ci95"]["psi"]
-    return (f"{'':<{indent}}over {len(r['seeds'])} seed(s): Gap 95 % CI [{g0:.2%}, {g1:.2%}], IQM {r['iqm']['gap']:.2%}; "
-            f"psi 95 % CI [{_num(p0)}, {_num(p1)}], IQM {_num(r['iqm']['psi'])} (bootstrap over seeds)")
-
-
-def _flag_note(rows: list[dict]) -> list[str]:
-    if not any(r.get("flag") for r in rows):
-        return []
-    return ["! Fuel_e of this row is not a valid SOC correction (evaluation.correction_validity: a non-positive "
-            "slope, a poor fit, or a run that ended outside the SOC window): read its Fuel_o and psi, not its gap"]
+    head = "".join(f"{h:<18}" for h in ("SOC_o", "Fuel_o [kg]", "SOC_e", "Fuel_e [kg]", "Gap"))
+    return "\n".join([f"Table 3 ({track} track). WHVC (SOC_0 = 0.6); cells: ours (paper); Gap = Fuel_e / "
+                      f"Fuel_DP(ours) - 1", f"{'Strategy':<12}{'Seed':<6}{head}psi [Tm/omega/soc]",
+                      *_lines(t3, _lead, cells, 18), *_flag_note(t3)])
 
 
 def format_table4(t4: dict[str, list[dict]], track: str = "project") -> str:
     """Table 4 in the paper's layout, cells 'ours (paper)'; the paper's row stands beside our seed mean."""
+    def cells(r, p):
+        pv = p.get("violations") or {}
+        return (_pair(r["fuel_e_kg"], p.get("fuel_e_kg"), ".4f") + _pair(r["gap"], p.get("gap"), ".2%")
+                + "".join(f"{'-':<{w}}" if r["strategy"] == "dp" else _pair(r["violations"][k], pv.get(k), _num, w)
+                          for k, w in zip(VIOLATIONS, (13, 13, 15))))
+
     L = [f"Table 4 ({track} track). Generalization (trained on WHVC); cells: ours (paper); the paper's row is "
          "beside our seed mean",
-         f"{'Cycle':<9}{'Strategy':<12}{'Seed':<6}{'Fuel_e [kg]':<18}{'Gap':<18}"
-         f"{'psi_Tm':<13}{'psi_omega':<13}psi_soc"]
-    for name, table in t4.items():
-        for i, r in enumerate(table):
-            p = r["paper"] or {}
-            pv = p.get("violations") or {}
-            cells = "".join(f"{_num(r['violations'][k]) + ('' if k not in pv else ' (' + str(pv[k]) + ')'):<13}"
-                            for k in ("tm", "omega"))
-            soc = r["violations"]["soc"]
-            cells += f"{_num(soc) + ('' if 'soc' not in pv else ' (' + str(pv['soc']) + ')'):<15}"
-            if r["strategy"] == "dp":
-                cells = f"{'-':<13}{'-':<13}{'-':<15}"
-            L.append(f"{(name if i == 0 else ''):<9}{LABELS[r['strategy']]:<12}{_seed_label(r):<6}"
-                     f"{_pair(r['fuel_e_kg'], p.get('fuel_e_kg'), '.4f')}"
-                     f"{_pair(r['gap'], p.get('gap'), '.2%')}{cells}{'  ! ' + r['flag'] if r.get('flag') else ''}"
-                     .rstrip())
-            L += [_spread_line(r, 27)] if "ci95" in r else []
+         f"{'Cycle':<9}{'Strategy':<12}{'Seed':<6}{'Fuel_e [kg]':<18}{'Gap':<18}{'psi_Tm':<13}{'psi_omega':<13}psi_soc"]
+    for table in t4.values():
+        L += _lines(table, lambda i, r: f"{r['cycle'] if i == 0 else '':<9}{_lead(i, r)}", cells, 27)
     return "\n".join(L + _flag_note([r for table in t4.values() for r in table]))
+
+
+def format_tables34(report: dict, track: str) -> list[str]:
+    """Tables 3 and 4 where they have rows, then the means where given, each after a blank line."""
+    L = ["", format_table3(report["table3"], track)] if report.get("table3") else []
+    L += ["", format_table4(report["table4"], track)] if report.get("table4") else []
+    return L + (["", format_means(report["means"], track)] if "means" in report else [])
 
 
 def format_means(m: dict, track: str = "project") -> str:
     """The per-algorithm means of gap and violations, ours (paper)."""
     L = [f"Per-algorithm means ({track} track); ours (paper)"]
-    for algo, e in m["table3"].items():
-        L.append(f"  Table 3 {LABELS[algo]:<12} gap {_pair(e['gap'], e['paper_gap'], '.2%', 18)}"
-                 f"psi {_pair(e['psi'], e['paper_psi'], '.2f', 12)} over {e['n_rows']} seed(s)"
-                 f"{_flagged(e)}{_ci_text(e)}")
-    for algo, e in m["table4"].items():
-        pv = e.get("paper_violations") or {}
-        vs = ", ".join(f"{k} {_pair(e['violations'][k], pv.get(k), '.1f', 0)}" for k in ("tm", "omega", "soc"))
-        L.append(f"  Table 4 {LABELS[algo]:<12} gap {_pair(e['gap'], e.get('paper_gap'), '.2%', 18)}"
-                 f"violations per cycle: {vs}; over {e['n_rows']} (cycle, seed) rows"
-                 f"{_flagged(e)}{_ci_text(e)}")
+    for n in ("3", "4"):
+        for algo, e in m["table" + n].items():
+            pv = e.get("paper_violations") or {}
+            what = (f"psi {_pair(e['psi'], e['paper_psi'], '.2f', 12)} over {e['n_rows']} seed(s)" if n == "3" else
+                    "violations per cycle: " + ", ".join(f"{k} {_pair(e['violations'][k], pv.get(k), '.1f', 0)}"
+                                                         for k in VIOLATIONS) + f"; over {e['n_rows']} (cycle, seed) rows")
+            L.append(f"  Table {n} {LABELS[algo]:<12} gap {_pair(e['gap'], e.get('paper_gap'), '.2%')}{what}"
+                     f"{_notes(e)}")
     return "\n".join(L)
 
 
-def _ci_text(entry: dict) -> str:
-    if "gap_ci95" not in entry or entry["n_seeds"] < 2:
-        return ""
-    lo, hi = entry["gap_ci95"]
-    return f"; gap 95 % CI [{lo:.2%}, {hi:.2%}], IQM {entry['gap_iqm']:.2%} over {entry['n_seeds']} seeds"
-
-
-def _flagged(entry: dict) -> str:
-    if not entry.get("n_flagged"):
-        return ""
-    valid = entry.get("gap_valid")
-    return (f" ({entry['n_flagged']} flagged !" + ("" if valid is None else f"; gap without them {valid:.2%}") + ")")
+def _notes(entry: dict) -> str:
+    """The flagged rows and the gap without them; the gap's 95 % interval and IQM over two or more seeds."""
+    out = ""
+    if entry.get("n_flagged"):
+        valid = entry.get("gap_valid")
+        out += f" ({entry['n_flagged']} flagged !" + ("" if valid is None else f"; gap without them {valid:.2%}") + ")"
+    if entry.get("n_seeds", 0) >= 2:
+        (lo, hi), n = entry["gap_ci95"], entry["n_seeds"]
+        out += f"; gap 95 % CI [{lo:.2%}, {hi:.2%}], IQM {entry['gap_iqm']:.2%} over {n} seeds"
+    return out
 
 
 def format_sec53(check: dict, ours: dict | None = None) -> str:
@@ -598,18 +590,5 @@ def show_path(path: Path) -> str:
         return str(path)
 
 
-def _is_float(s) -> bool:
-    try:
-        float(s)
-        return True
-    except (TypeError, ValueError):
-        return False
-
-
 def seeds_text(seeds) -> str:
     return ",".join(str(s) for s in seeds)
-
-
-def _num(x) -> str:
-    """A violation count: integer as is, a mean over seeds with one decimal."""
-    return str(int(x)) if float(x).is_integer() else f"{x:.1f}"
