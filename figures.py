@@ -28,11 +28,9 @@ COLORS = {"dp": "black", "pasac-lag": "tab:blue", "pasac": "tab:orange"}
 
 def trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
     """Mean of x[max(0, i - window + 1) : i + 1] for every i (the first points average what exists)."""
-    x = np.asarray(x, dtype=float)
     if window < 1:
         raise ValueError(f"window: must be >= 1, got {window}")
-    c = np.concatenate([[0.0], np.cumsum(x)])
-    i = np.arange(1, len(x) + 1)
+    c, i = np.concatenate([[0.0], np.cumsum(np.asarray(x, dtype=float))]), np.arange(1, len(x) + 1)
     lo = np.maximum(i - window, 0)
     return (c[i] - c[lo]) / (i - lo)
 
@@ -80,13 +78,12 @@ def plot_fig6(logs: dict, window: int = 50, selected: dict | None = None):
                      transform=axes[0].get_xaxis_transform())  # at the bottom edge of the axes
     axes[1].set_yscale("symlog", linthresh=10.0)
     axes[1].set_ylim(bottom=0.0)
-    ax = axes[2]
     for (algo, seed), log in sorted(logs.items()):
         if algo == "pasac-lag":
-            ax.plot(log["episode"], log["lam"], lw=1.2, label=f"seed {seed}")
-    ax.set(xlabel="episode", ylabel="lambda", title="PASAC-Lag multiplier (Eq. 26)")
-    if ax.lines:
-        ax.legend(fontsize=8)
+            axes[2].plot(log["episode"], log["lam"], lw=1.2, label=f"seed {seed}")
+    axes[2].set(xlabel="episode", ylabel="lambda", title="PASAC-Lag multiplier (Eq. 26)")
+    if axes[2].lines:
+        axes[2].legend(fontsize=8)
     fig.suptitle(f"Fig. 6: training on WHVC, {window}-episode moving average, mean +- std over seeds"
                  + ("; triangles: round of the shipped actor" if selected else ""), fontsize=10)
     fig.tight_layout()
@@ -95,12 +92,8 @@ def plot_fig6(logs: dict, window: int = 50, selected: dict | None = None):
 
 def figure_seeds(trajs: dict, seed: int = 0, cycle: str = "whvc") -> dict:
     """The seed shown per algorithm: ``seed`` if its trajectory exists, else the lowest available one."""
-    out = {}
-    for algo in ALGOS:
-        have = sorted(s for (a, s, c) in trajs if a == algo and c == cycle)
-        if have:
-            out[algo] = seed if seed in have else have[0]
-    return out
+    have = {algo: sorted(s for (a, s, c) in trajs if a == algo and c == cycle) for algo in ALGOS}
+    return {algo: seed if seed in seeds else seeds[0] for algo, seeds in have.items() if seeds}
 
 
 def plot_fig7(trajs: dict, dp_result, seeds: dict, cycle: str = "whvc"):
@@ -150,15 +143,14 @@ def plot_fig9(traj, dp_result, label: str):
     """Fig. 9: (a) engine torque T_e,d, (b) motor torque T_m, (c) gear, (d) clutch; RL nominal run vs DP."""
     fig, axes = plt.subplots(4, 1, figsize=(10, 8), sharex=True)
     t = np.arange(len(dp_result.gear)) * traj.dt  # [s]
-    rl = {k: traj.steps[k][0] for k in ("t_e", "t_m", "gear", "clutch")}
-    dpv = {"t_e": dp_result.t_e, "t_m": dp_result.t_m, "gear": dp_result.gear, "clutch": dp_result.clutch}
     panels = (("t_e", "(a) engine torque T_e,d [Nm]", False), ("t_m", "(b) motor torque T_m [Nm]", False),
               ("gear", "(c) gear [-]", True), ("clutch", "(d) clutch (0 open, 1 engaged)", True))
     for ax, (key, title, step) in zip(axes, panels):
         draw = ax.step if step else ax.plot
         kw = {"where": "post"} if step else {}
-        draw(t, dpv[key], color=COLORS["dp"], lw=1.0, label="DP", **kw)
-        draw(np.arange(len(rl[key])) * traj.dt, rl[key], color="tab:red", lw=0.9, alpha=0.8, label=label, **kw)
+        draw(t, getattr(dp_result, key), color=COLORS["dp"], lw=1.0, label="DP", **kw)
+        rl = traj.steps[key][0]  # the nominal run
+        draw(np.arange(len(rl)) * traj.dt, rl, color="tab:red", lw=0.9, alpha=0.8, label=label, **kw)
         ax.set_ylabel(title, fontsize=8)
     axes[2].set_yticks(range(1, 7))
     axes[3].set_yticks([0, 1])

@@ -127,12 +127,9 @@ def train_all(parallel: int = 2, track: str = "project", missing_only: bool = Tr
 # ----------------------------------------------------------------------------------------------------------
 
 def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)) -> dict:
-    """Evaluate one track's shipped policies and build Tables 2-4, the means, the Sec. 5.3 check and Figs. 6-9.
-
-    Returns the report dict (``format_report`` prints it; ``--json`` dumps it) with the evaluated 7-run
-    trajectories under "trajectories" {(algo, seed, cycle): evaluation.Trajectory} for ``keep_trajectories``.
-    A paper track without checkpoints gives only a "note" with the command that trains them.
-    """
+    """Evaluate one track's shipped policies; build Tables 2-4, the means, the Sec. 5.3 check and Figs. 6-9 -> the
+    report (``format_report``, ``to_json``), with the 7-run trajectories {(algo, seed, cycle): Trajectory} of
+    ``keep_trajectories`` under "trajectories". A paper track without checkpoints: a "note" saying how to train."""
     import torch
 
     config = config or ReproduceConfig()
@@ -179,26 +176,22 @@ def format_report(report: dict) -> str:
     track = report.get("track", "project")
     if "note" in report:
         return report["note"]
-    L = [TRACK_NOTES[track]]
-    ck = report["checkpoints"]
-    L.append(f"Checkpoints: {len(ck['found'])} of {len(ck['found']) + len(ck['missing'])} found"
-             + (f"; MISSING: {', '.join(ck['missing'])}" if ck["missing"] else ""))
-    L += [f"  problem: {p}" for p in ck["problems"]]
+    ck, lg = report["checkpoints"], report["logs"]
+    L = [TRACK_NOTES[track], f"Checkpoints: {len(ck['found'])} of {len(ck['found']) + len(ck['missing'])} found"
+         + _missing(ck["missing"])] + [f"  problem: {p}" for p in ck["problems"]]
     for name, meta in ck.get("policy_meta", {}).items():
         if "round" in meta and "final_round" in meta:
             on = (f"best validation score {meta['val_score']:.4f}" if "val_score" in meta else
                   f"best score {meta['score']:.4f} on the nominal WHVC run, i.e. selected in-sample")
             L.append(f"  {name}: the shipped actor is round {meta['round']} of {meta['final_round']} ({on})")
-    lg = report["logs"]
-    L.append(f"Training logs: {len(lg['found'])} found"
-             + (f"; MISSING: {', '.join(lg['missing'])}" if lg["missing"] else ""))
+    L.append(f"Training logs: {len(lg['found'])} found{_missing(lg['missing'])}")
     L.append("DP references (every gap is against OUR DP; the paper's numbers stand in parentheses): "
              + "; ".join(f"{n} {d['source']}" for n, d in report["dp"].items()))
     L += [f"  DP missing for {n}: {s}" for n, s in report["dp_missing"].items()]
     L += [f"  baseline missing: {m}" for m in report["baselines_missing"]]
     L += ["", tb.format_table2(report["table2"], track), *tb.format_tables34(report, track), "",
           tb.format_sec53(report["sec53_check"], report["means"]["table3"])]
-    if any(r["algo"] in ("ecms", "rule") for r in report["rows"]):
+    if any(r["algo"] in tb.BASELINES for r in report["rows"]):
         L += ["", "* extra rows, not in the paper: stored runs of results/baselines_<cycle>.json, re-corrected to "
                   "our DP."]
     if "figures" in report:
@@ -207,6 +200,10 @@ def format_report(report: dict) -> str:
         L += [f"  skipped {s}" for s in report["figures_skipped"]]
     L.append(f"Reproduced in {report['wall_s']:.1f} s")
     return "\n".join(L)
+
+
+def _missing(paths: list[str]) -> str:
+    return f"; MISSING: {', '.join(paths)}" if paths else ""
 
 
 def to_json(report: dict) -> str:

@@ -103,27 +103,25 @@ def track_dirs(config: SweepConfig) -> tuple[Path, Path, Path]:
 
 
 def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job], list[Job]]:
-    """(jobs to train, jobs skipped because their export exists with the sweep's settings), seed-major.
-
-    ``overrides``: ``pasac_lag.Args`` fields on top of the preset (one torch thread unless it says otherwise).
-    Every setting is checked here, before any training: a bad one, an export that is a folder, or an existing
-    export trained with other settings (and no ``force``) is a ValueError / OSError naming it.
-    """
+    """(jobs to train, jobs skipped because their export exists with the sweep's settings), seed-major;
+    ``overrides``: ``pasac_lag.Args`` fields on top of the preset (one torch thread unless they say otherwise).
+    Checked before any training: a bad setting, an export that is a folder, or one trained with other settings
+    (without ``force``) is a ValueError / OSError naming it."""
+    overrides = overrides or {}
     if config.preset not in pasac_lag.PRESETS:
         raise ValueError(f"--preset: expected one of {tuple(pasac_lag.PRESETS)}, got {config.preset!r}")
     bad = [a for a in config.algos if a not in pasac_lag.ALGOS]
     if bad:
         raise ValueError(f"--algos: expected some of {pasac_lag.ALGOS}, got {bad[0]!r}")
-    if set(overrides or {}) & set(PER_RUN):
+    if set(overrides) & set(PER_RUN):
         raise ValueError(f"settings: {sorted(set(overrides) & set(PER_RUN))} are set per run by the sweep")
     checkpoints, runs, _ = track_dirs(config)
     flags = [f"{cli.flag(k)} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
-             for k, v in sorted((overrides or {}).items())]
+             for k, v in sorted(overrides.items())]
     todo, skipped = [], []
     for seed in dict.fromkeys(config.seeds):  # a seed or algorithm named twice is one run
         for algo in dict.fromkeys(config.algos):
-            args = pasac_lag.args_for(config.preset, **{"threads": 1, **(overrides or {})}, algo=algo, seed=seed,
-                                      progress=False)
+            args = pasac_lag.args_for(config.preset, **{"threads": 1, **overrides}, algo=algo, seed=seed, progress=False)
             folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
             args = dataclasses.replace(args, run_dir=str(runs / folder))
             args.validate()
@@ -272,9 +270,8 @@ def evaluate_all(jobs: list[Job], config: SweepConfig) -> dict:
     """Every export of ``jobs`` on every cycle as tasks, gathered into Tables 3-4 and the means (the report)."""
     _, _, results = track_dirs(config)
     dps, dp_source = tables.dp_references(config.cycles, results, True, dp.params_for(config.preset))
-    exported = [j for j in jobs if j.export.is_file()]
     calls = [(tables.show_path(j.export), j.export.read_bytes(), j.args.algo, j.args.seed, cycle, dps[cycle],
-              config.preset) for j in exported for cycle in config.cycles if cycle in dps]
+              config.preset) for j in jobs if j.export.is_file() for cycle in config.cycles if cycle in dps]
     rows, problems = [], []
 
     def done(i: int, result) -> None:

@@ -161,11 +161,8 @@ def find_checkpoints(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:
-    """One training log (pasac_lag.LOG_FIELDS, one row per episode) as float arrays.
-
-    A malformed log (missing columns, no rows, a row cut short or holding a non-number, undecodable bytes) is a
-    ValueError naming the file, and the row and column where it is bad.
-    """
+    """One training log (pasac_lag.LOG_FIELDS, one row per episode) as float arrays; a malformed one is a
+    ValueError naming the file and, where it is bad, the row and column."""
     path, name = Path(path), show_path(path)
     try:
         with path.open(newline="") as f:
@@ -198,12 +195,9 @@ def find_logs(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict, list[
 
 def dp_references(cycle_names, results: Path = RESULTS, solve_missing: bool = True,
                   params: hm.HEVParams | None = None) -> tuple[dict, dict]:
-    """DP's result per cycle on the physics ``params`` -> ({cycle: dp.DPResult}, {cycle: where it came from}).
-
-    A missing or unreadable results/dp_<cycle>.npz, or one solved on other physics (``loss_on_regen``), is
-    solved in memory when ``solve_missing`` (a few seconds per cycle, not written), else the cycle is left out
-    and its reason recorded.
-    """
+    """DP's result per cycle on the physics ``params`` -> ({cycle: dp.DPResult}, {cycle: where it came from}). A
+    missing or unreadable dp_<cycle>.npz, or one on other physics, is solved in memory (not written) when
+    ``solve_missing``, else left out with its reason."""
     params = params or hm.HEVParams()
     out, source = {}, {}
     for name in cycle_names:
@@ -225,14 +219,10 @@ def dp_references(cycle_names, results: Path = RESULTS, solve_missing: bool = Tr
 
 def evaluate_checkpoints(found: dict, dps: dict, cycle_names=TABLE_CYCLES, time_cycles=("whvc",),
                          keep_trajectories=("whvc",), track: str | None = None) -> tuple[list[dict], dict, list[str]]:
-    """``evaluation.evaluate`` for every shipped policy on every cycle with a DP reference, on the physics its
-    args say (``policies.load``).
-
-    found: {(algo, seed): checkpoint path}; dps: {cycle: DPResult}. The policy is timed (Table 2) only on
-    ``time_cycles``. Returns (rows, {(algo, seed, cycle): Trajectory of the 7 runs} for ``keep_trajectories``,
-    [problems: checkpoints that could not be loaded, do not match their file name or ``track``, or whose
-    physics differs from DP's]).
-    """
+    """``evaluation.evaluate`` of every policy in ``found`` {(algo, seed): path} on every cycle of ``dps``, on the
+    physics its args say (``policies.load``), timed (Table 2) only on ``time_cycles`` -> (rows, {(algo, seed,
+    cycle): Trajectory} for ``keep_trajectories``, [problems: a checkpoint unreadable, not matching its file name
+    or ``track``, or on other physics than DP])."""
     rows, trajs, problems = [], {}, []
     for (algo, seed), path in sorted(found.items()):
         try:
@@ -265,12 +255,8 @@ def evaluate_checkpoints(found: dict, dps: dict, cycle_names=TABLE_CYCLES, time_
 
 
 def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) -> tuple[list[dict], list[str]]:
-    """ECMS and rule-based rows from results/baselines_<cycle>.json, re-corrected to the current DP's final SOC.
-
-    The stored seven runs (fit_soc0, fit_dsoc, fit_fuel_kg) go through ``evaluation.soc_correction`` again, so
-    a re-solved DP moves Fuel_e and the gap consistently. Returns (rows, [missing or invalid files, each with
-    its reason]): a file that is not JSON or lacks a field is named and skipped (notebook 06 recomputes it).
-    """
+    """ECMS and rule-based rows from results/baselines_<cycle>.json, their seven stored runs re-corrected
+    (``evaluation.soc_correction``) to the current DP's final SOC -> (rows, [missing or invalid files, why])."""
     rows, missing = [], []
     for name in (c for c in cycle_names if c in dps):
         path = Path(results) / f"baselines_{name}.json"
