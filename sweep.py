@@ -315,8 +315,8 @@ def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     parser = cli.Parser(description="Train (algorithm, seed) runs and evaluate them as Ray tasks; Tables 3-4 over seeds.")
     cli.add_fields(parser, SweepConfig, skip=("local", "force", "evaluate"))
-    parser.add_argument("--local", action="store_true", help=cli.field_docs(SweepConfig)["local"])
-    parser.add_argument("--force", action="store_true", help=cli.field_docs(SweepConfig)["force"])
+    for name in ("local", "force"):
+        parser.add_argument(cli.flag(name), action="store_true", help=cli.field_docs(SweepConfig)[name])
     parser.add_argument("--train-only", action="store_true", help="train and export; no evaluation, no tables")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     settings = parser.add_argument_group("training settings (pasac_lag.Args, on top of the preset)")

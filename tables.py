@@ -380,12 +380,9 @@ def table2(logs: dict, rows: list[dict], dp_whvc, dp_source: str = "") -> list[d
 
 
 def sec53_check(paper_table3: dict = PAPER_TABLE3, text_gap: dict = PAPER_TEXT_MEAN_GAP) -> dict:
-    """The Sec. 5.3 text against the paper's own Table 3: the seed means of the gap (and of Fuel_e / DP - 1).
-
-    Returns {"table_mean_gap": {algo: mean of the printed gaps}, "table_mean_gap_from_fuel": {algo:
-    mean(Fuel_e) / Fuel_DP - 1}, "text_gap": the text's numbers, "text_swaps_them": True if the text's number
-    for each algorithm is the table's mean of the other (to 0.05 %)}.
-    """
+    """The Sec. 5.3 text against the paper's own Table 3 -> {"table_mean_gap": {algo: mean printed gap},
+    "table_mean_gap_from_fuel": {algo: mean(Fuel_e) / Fuel_DP - 1}, "text_gap", "text_swaps_them": whether the
+    text's number for each algorithm is the table's mean of the other (to 0.05 %)}."""
     means = {a: _mean(paper_table3[a].values(), "gap") for a in ALGOS}
     from_fuel = {a: _mean(paper_table3[a].values(), "fuel_e_kg") / paper_table3["dp"]["fuel_e_kg"] - 1.0 for a in ALGOS}
     lag, pasac = ALGOS
@@ -473,17 +470,14 @@ def format_table2(t2: list[dict], track: str = "project") -> str:
     L = [f"Table 2 ({track} track). Training time and execution time; cells: ours (paper)",
          f"{'Strategy':<12}{'Training time [h]':<20}{'Execution time [ms]':<22}note"]
     for r in t2:
-        name = LABELS[r["strategy"]]
+        p, name = r["paper"], LABELS[r["strategy"]]
         if r["strategy"] == "dp":
-            ex = _pair(r["exec_ms"], r["paper"]["exec_ms"], ",.0f", 22)
-            L.append(f"{name:<12}{'N/A (N/A)':<20}{ex}{r['what']} ({r['source']})")
-        else:
-            seeds = seeds_text(sorted(r["train_h_per_seed"]))
-            eps = sorted(set(r["episodes_per_seed"].values()))
-            note = (f"logged wall_s, seeds {seeds}, {'/'.join(map(str, eps))} episodes (paper 3000); "
-                    f"exec: {r['what']}, seeds {seeds_text(sorted(r['exec_ms_per_seed']))}") if r["train_h"] else r["what"]
-            L.append(f"{name:<12}{_pair(r['train_h'], r['paper']['train_h'], '.2f', 20)}"
-                     f"{_pair(r['exec_ms'], r['paper']['exec_ms'], '.3f', 22)}{note}")
+            L.append(f"{name:<12}{'N/A (N/A)':<20}{_pair(r['exec_ms'], p['exec_ms'], ',.0f', 22)}{r['what']} ({r['source']})")
+            continue
+        eps = "/".join(map(str, sorted(set(r["episodes_per_seed"].values()))))
+        note = (f"logged wall_s, seeds {seeds_text(sorted(r['train_h_per_seed']))}, {eps} episodes (paper 3000); "
+                f"exec: {r['what']}, seeds {seeds_text(sorted(r['exec_ms_per_seed']))}") if r["train_h"] else r["what"]
+        L.append(f"{name:<12}{_pair(r['train_h'], p['train_h'], '.2f', 20)}{_pair(r['exec_ms'], p['exec_ms'], '.3f', 22)}{note}")
     return "\n".join(L)
 
 
