@@ -8,18 +8,14 @@ Tables 3-4 with the mean over seeds, its bootstrap 95 % interval and the interqu
     python sweep.py --local --seeds ...                          # no Ray: the same tasks one after another, here
     python sweep.py --preset paper --checkpoints sweeps/ckpt --total-episodes 64 ...   # any pasac_lag.Args flag
 
-One Ray task per run (``train_run``: ``pasac_lag.train`` on one torch thread), then one task per (policy, cycle)
-(``evaluate_run``: ``tables.evaluate_checkpoints``). A task returns bytes, never writes a shared file: the driver
-alone writes each export (``<checkpoints>/<algo>_seed<k>.pt`` and its ``_log.csv``, atomically, the log first)
-as soon as its run ends, and prints the tables. Resumable: rerun the same command and a run whose export exists
-is skipped (its settings checked against the sweep's), one whose run folder holds a finished run is exported
-without training, one whose folder holds ``state.pt`` continues from it (``pasac_lag.train(args, resume=True)``),
-and a folder killed before its first checkpoint is set aside as ``<run_dir>.unfinished-<k>``, never deleted.
-A failed run is reported and the others go on. An existing export is overwritten only with ``--force``.
-Table 2 is not printed: a policy timed beside busy workers does not measure Table 2's execution time.
-
-On a cluster the code travels as Ray's ``working_dir``; ``--runs`` must be a path the nodes can write (resuming
-an interrupted run on another node needs it shared). The DP references are loaded (or solved) on the driver.
+One task per run (``train_run``), then one per (policy, cycle) (``evaluate_run``). A task returns bytes and never
+writes a shared file: the driver alone writes each export (``<checkpoints>/<algo>_seed<k>.pt`` and its
+``_log.csv``, atomically, the log first) as its run ends. Resumable: rerun the same command and a run whose export
+exists is skipped (its settings checked), a finished run folder is exported without training, a ``state.pt`` is
+resumed, and a folder killed before its first checkpoint is set aside (``<run_dir>.unfinished-<k>``), never
+deleted. A failed run is reported and the others go on; an export is overwritten only with ``--force``. No
+Table 2: a policy timed beside busy workers does not measure its execution time. On a cluster the code travels
+as Ray's ``working_dir`` and ``--runs`` must be writable by the nodes; DP is loaded (or solved) on the driver.
 """
 from __future__ import annotations
 
@@ -32,6 +28,7 @@ import os
 import sys
 import tempfile
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -106,30 +103,28 @@ def track_dirs(config: SweepConfig) -> tuple[Path, Path, Path]:
 
 
 def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job], list[Job]]:
-    """(jobs to train, jobs skipped because their export exists with the sweep's settings), seed-major.
-
-    ``overrides``: ``pasac_lag.Args`` fields on top of the preset (one torch thread unless it says otherwise).
-    Every setting is checked here, before any training: a bad one, an export that is a folder, or an existing
-    export trained with other settings (and no ``force``) is a ValueError / OSError naming it.
-    """
+    """(jobs to train, jobs skipped because their export exists with the sweep's settings), seed-major;
+    ``overrides``: ``pasac_lag.Args`` fields on top of the preset (one torch thread unless they say otherwise).
+    Checked before any training: a bad setting, an export that is a folder, or one trained with other settings
+    (without ``force``) is a ValueError / OSError naming it."""
+    overrides = overrides or {}
     if config.preset not in pasac_lag.PRESETS:
         raise ValueError(f"--preset: expected one of {tuple(pasac_lag.PRESETS)}, got {config.preset!r}")
     bad = [a for a in config.algos if a not in pasac_lag.ALGOS]
     if bad:
         raise ValueError(f"--algos: expected some of {pasac_lag.ALGOS}, got {bad[0]!r}")
-    if set(overrides or {}) & set(PER_RUN):
+    if set(overrides) & set(PER_RUN):
         raise ValueError(f"settings: {sorted(set(overrides) & set(PER_RUN))} are set per run by the sweep")
     checkpoints, runs, _ = track_dirs(config)
+    flags = [f"{cli.flag(k)} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
+             for k, v in sorted(overrides.items())]
     todo, skipped = [], []
     for seed in dict.fromkeys(config.seeds):  # a seed or algorithm named twice is one run
         for algo in dict.fromkeys(config.algos):
-            args = pasac_lag.args_for(config.preset, **{"threads": 1, **(overrides or {})}, algo=algo, seed=seed,
-                                      progress=False)
+            args = pasac_lag.args_for(config.preset, **{"threads": 1, **overrides}, algo=algo, seed=seed, progress=False)
             folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
             args = dataclasses.replace(args, run_dir=str(runs / folder))
             args.validate()
-            flags = [f"{cli.flag(k)} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
-                     for k, v in sorted((overrides or {}).items())]
             job = Job(args, tables.checkpoint_path(algo, seed, checkpoints), " ".join(
                 ["python pasac_lag.py train --preset", config.preset, "--algo", algo, "--seed", str(seed),
                  "--run-dir", tables.show_path(args.run_dir), *flags]))
@@ -275,9 +270,8 @@ def evaluate_all(jobs: list[Job], config: SweepConfig) -> dict:
     """Every export of ``jobs`` on every cycle as tasks, gathered into Tables 3-4 and the means (the report)."""
     _, _, results = track_dirs(config)
     dps, dp_source = tables.dp_references(config.cycles, results, True, dp.params_for(config.preset))
-    exported = [j for j in jobs if j.export.is_file()]
     calls = [(tables.show_path(j.export), j.export.read_bytes(), j.args.algo, j.args.seed, cycle, dps[cycle],
-              config.preset) for j in exported for cycle in config.cycles if cycle in dps]
+              config.preset) for j in jobs if j.export.is_file() for cycle in config.cycles if cycle in dps]
     rows, problems = [], []
 
     def done(i: int, result) -> None:
@@ -289,10 +283,7 @@ def evaluate_all(jobs: list[Job], config: SweepConfig) -> dict:
 
     run_tasks(evaluate_run, calls, config, done)
     extra, _ = tables.baseline_rows(dps, results, config.cycles) if config.preset == "project" else ([], [])
-    t3 = tables.table3(rows + extra, dps["whvc"]) if "whvc" in dps else []
-    t4 = tables.table4(rows + extra, dps, [c for c in tables.GENERALIZATION_CYCLES if c in dps])
-    return {"dp": dp_source, "problems": problems, "table3": t3, "table4": t4, "means": tables.means(t3, t4),
-            "rows": rows}
+    return {"dp": dp_source, "problems": problems, **tables.tables34(rows + extra, dps), "rows": rows}
 
 
 def sweep(config: SweepConfig, overrides: dict | None = None, say: Callable[[str], None] = print) -> dict:
@@ -311,20 +302,12 @@ def sweep(config: SweepConfig, overrides: dict | None = None, say: Callable[[str
 
 def format_report(report: dict) -> str:
     """The runs' statuses, then Tables 3-4 and the means with their intervals (``tables`` layout)."""
-    counts = {}
-    for status in report["runs"].values():
-        counts[status.split(":")[0]] = counts.get(status.split(":")[0], 0) + 1
+    counts = Counter(status.split(":")[0] for status in report["runs"].values())
     L = [f"Sweep ({report['track']} track): {len(report['runs'])} runs ("
          + ", ".join(f"{n} {s}" for s, n in counts.items()) + f") in {report['wall_s']:.1f} s"]
     L += [f"  {name}: {s}" for name, s in report["runs"].items() if s.startswith("failed")]
     L += [f"  problem: {p}" for p in report.get("problems", [])]
-    if report.get("table3"):
-        L += ["", tables.format_table3(report["table3"], report["track"])]
-    if report.get("table4"):
-        L += ["", tables.format_table4(report["table4"], report["track"])]
-    if "means" in report:
-        L += ["", tables.format_means(report["means"], report["track"])]
-    return "\n".join(L)
+    return "\n".join(L + tables.format_tables34(report, report["track"]))
 
 
 @cli.guard
@@ -332,8 +315,8 @@ def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     parser = cli.Parser(description="Train (algorithm, seed) runs and evaluate them as Ray tasks; Tables 3-4 over seeds.")
     cli.add_fields(parser, SweepConfig, skip=("local", "force", "evaluate"))
-    parser.add_argument("--local", action="store_true", help=cli.field_docs(SweepConfig)["local"])
-    parser.add_argument("--force", action="store_true", help=cli.field_docs(SweepConfig)["force"])
+    for name in ("local", "force"):
+        parser.add_argument(cli.flag(name), action="store_true", help=cli.field_docs(SweepConfig)[name])
     parser.add_argument("--train-only", action="store_true", help="train and export; no evaluation, no tables")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     settings = parser.add_argument_group("training settings (pasac_lag.Args, on top of the preset)")
