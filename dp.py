@@ -335,6 +335,45 @@ def _values(params: hm.HEVParams, c: Candidates, rows: slice, soc: np.ndarray, k
     return value, soc_next
 
 
+class Nodes(NamedTuple):
+    """The SOC-only factors of Eq. (31) on the grid nodes, computed once per solve (``hev_model.battery_ocv_r``)."""
+
+    soc: np.ndarray  # (S,) [-] the grid
+    ocv: np.ndarray  # (S,) [V] E
+    ocv2: np.ndarray  # (S,) [V^2] E^2
+    r4: np.ndarray  # (S,) [Ohm] 4 R_b
+    scale: np.ndarray  # (S,) [1/A] dt / (2 R_b Q_max)
+    p_safe: float  # [W] below the smallest E^2 / (4 R_b): no P_b up to it can be over-power, rounding included
+
+
+def nodes_for(params: hm.HEVParams, grid: np.ndarray, dt: float) -> Nodes:
+    """``Nodes`` of the SOC grid for intervals of dt [s]."""
+    ocv, r_b = hm.battery_ocv_r(params, grid)
+    return Nodes(grid, ocv, ocv * ocv, 4.0 * r_b, dt / (2.0 * r_b * params.q_max * 3600.0),
+                 0.99 * float(np.min(ocv * ocv / (4.0 * r_b))))  # 1 % margin: an ulp cannot hide an over-power
+
+
+def _node_values(nodes: Nodes, c: Candidates, rows: slice, knots: tuple, out: np.ndarray) -> np.ndarray:
+    """``_values`` on the grid nodes, six passes over ``out`` (rows x S) to SOC': Eq. (31) as
+    ``hev_model.battery`` writes it, SOC' = SOC - (E - sqrt(E^2 - 4 R_b P_b)) dt / (2 R_b Q_max), with the
+    SOC-only factors of ``nodes``; SOC' agrees with ``hev_model.battery`` to a few ulps (tested)."""
+    p_batt = c.p_batt[rows, None]
+    np.multiply(p_batt, nodes.r4, out=out)
+    np.subtract(nodes.ocv2, out, out=out)  # discriminant [V^2]; < 0: over-power
+    over = (out < 0.0) if p_batt.max(initial=-np.inf) > nodes.p_safe else None
+    if over is not None:
+        np.maximum(out, 0.0, out=out)  # the current is held at E / (2 R_b), as in hev_model.battery
+    np.sqrt(out, out=out)
+    np.subtract(nodes.ocv, out, out=out)
+    out *= nodes.scale
+    np.subtract(nodes.soc, out, out=out)  # SOC' [-]
+    value = np.interp(out, *knots, left=BIG, right=BIG)
+    value += c.fuel[rows, None]
+    if over is not None and over.any():
+        np.putmask(value, over, BIG)
+    return value
+
+
 def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, dt: float,
                  side: np.ndarray) -> np.ndarray:
     """SOC s with SOC'(s, P_b) = target (Eq. 31 inverted by the fixed-point step s += target - SOC'(s), which
@@ -379,18 +418,23 @@ def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float) ->
     return _min_over_shift(lo_g, np.inf), -_min_over_shift(hi_g, np.inf)  # over the reachable gears
 
 
-def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float) -> Stage:
-    """The Bellman step J_{k+1} -> J_k: Q_k per new gear on the grid nodes and at the boundary points of stage k
-    (one battery call per gear for both), then the 3-way min over the shift."""
+def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float,
+           nodes: Nodes | None = None, out: np.ndarray | None = None) -> Stage:
+    """The Bellman step J_{k+1} -> J_k: Q_k per new gear on the grid nodes (``_node_values``) and at the boundary
+    points of stage k (``hev_model.battery`` itself, so that SOC' there is the one ``_inverse_soc`` made safe),
+    then the 3-way min over the shift. nodes, out: ``nodes_for(params, grid, dt)`` and a (>= P, S) buffer."""
     n_g, n_soc = hm.N_GEARS, len(grid)
+    nodes = nodes_for(params, grid, dt) if nodes is None else nodes
+    out = np.empty((len(c.gear), n_soc)) if out is None else out
     lo, hi = _boundary_soc(params, c, nxt, dt)
     points = np.concatenate([lo, hi])
-    soc = np.concatenate([grid, np.where(np.isfinite(points), points, params.soc_min)])
-    q = np.full((n_g, len(soc)), BIG)
+    points = np.where(np.isfinite(points), points, params.soc_min)
+    q = np.full((n_g, n_soc + len(points)), BIG)
     for g, rows in _blocks(c):
         knots = _knots(nxt, g, grid)
-        if knots is not None:
-            q[g] = _values(params, c, rows, soc, knots, dt)[0].min(axis=0)  # min over the inputs
+        if knots is not None:  # min over the inputs
+            q[g, :n_soc] = _node_values(nodes, c, rows, knots, out[:rows.stop - rows.start]).min(axis=0)
+            q[g, n_soc:] = _values(params, c, rows, points, knots, dt)[0].min(axis=0)
     j = _min_over_shift(q)
     np.putmask(j, j >= INFEASIBLE, BIG)
     gears = np.arange(n_g)
@@ -416,11 +460,12 @@ def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
         candidates = [stage_candidates(tables, k) for k in range(n_steps)]
     ctg = CostToGo(np.empty((n_steps + 1, n_g, args.n_soc)), *(np.empty((n_steps + 1, n_g)) for _ in range(4)))
     stage = final_stage(params, grid, args.soc_final_bound)
+    nodes, out = nodes_for(params, grid, tables.dt), np.empty((max((len(c.gear) for c in candidates), default=0), args.n_soc))
     for k in range(n_steps, -1, -1):
         for field_, value in zip(ctg, stage):
             field_[k] = value
         if k:
-            stage = _stage(params, candidates[k - 1], stage, grid, tables.dt)
+            stage = _stage(params, candidates[k - 1], stage, grid, tables.dt, nodes, out)
     return ctg
 
 
