@@ -322,56 +322,53 @@ def _blocks(c: Candidates):
     return [(g, slice(a, b)) for g, a, b in zip(c.gears.tolist(), ends[:-1], ends[1:])]
 
 
-def _values(params: hm.HEVParams, c: Candidates, rows: slice, soc: np.ndarray, knots: tuple, dt: float
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """fuel + J_{k+1}(SOC', g) [kg] for the candidates ``rows`` of one new gear x each SOC, and SOC'; BIG where
-    infeasible. Eq. (33) on the exact SOC': I(SOC) because lo, hi of every stage lie in [soc_min, soc_max]
-    (``_knots``), and the battery over-power that the env counts in I(T_m)."""
-    soc_next, _, over = hm.battery(params, soc[None, :], c.p_batt[rows, None], dt)  # Eq. (31)
-    value = np.interp(soc_next, *knots, left=BIG, right=BIG)
-    value += c.fuel[rows, None]
-    if over.any():
-        np.putmask(value, over, BIG)
-    return value, soc_next
-
-
 class Nodes(NamedTuple):
-    """The SOC-only factors of Eq. (31) on the grid nodes, computed once per solve (``hev_model.battery_ocv_r``)."""
+    """Eq. (31) on the grid nodes with its SOC-only factors computed once per solve: E - sqrt(E^2 - 4 R_b P_b) =
+    E - sqrt(4 R_b) sqrt(P_max - P_b) with P_max = E^2 / (4 R_b), so SOC' = base + gain sqrt(P_max - P_b)."""
 
-    soc: np.ndarray  # (S,) [-] the grid
-    ocv: np.ndarray  # (S,) [V] E
-    ocv2: np.ndarray  # (S,) [V^2] E^2
-    r4: np.ndarray  # (S,) [Ohm] 4 R_b
-    scale: np.ndarray  # (S,) [1/A] dt / (2 R_b Q_max)
-    p_safe: float  # [W] below the smallest E^2 / (4 R_b): no P_b up to it can be over-power, rounding included
+    p_max: np.ndarray  # (S,) [W] E^2 / (4 R_b), the pack's maximum power: P_b above it is over-power
+    gain: np.ndarray  # (S,) [1/sqrt(W)] sqrt(4 R_b) dt / (2 R_b Q_max)
+    base: np.ndarray  # (S,) [-] SOC - E dt / (2 R_b Q_max)
+    p_safe: float  # [W] 1 % below the least p_max: no P_b up to it can be over-power
 
 
 def nodes_for(params: hm.HEVParams, grid: np.ndarray, dt: float) -> Nodes:
-    """``Nodes`` of the SOC grid for intervals of dt [s]."""
+    """``Nodes`` of the SOC grid (E, R_b from ``hev_model.battery_ocv_r``) for intervals of dt [s]."""
     ocv, r_b = hm.battery_ocv_r(params, grid)
-    return Nodes(grid, ocv, ocv * ocv, 4.0 * r_b, dt / (2.0 * r_b * params.q_max * 3600.0),
-                 0.99 * float(np.min(ocv * ocv / (4.0 * r_b))))  # 1 % margin: an ulp cannot hide an over-power
+    scale = dt / (2.0 * r_b * params.q_max * 3600.0)  # [1/A] Q_max in As
+    p_max = ocv * ocv / (4.0 * r_b)
+    return Nodes(p_max, np.sqrt(4.0 * r_b) * scale, grid - ocv * scale, 0.99 * float(np.min(p_max)))
 
 
-def _node_values(nodes: Nodes, c: Candidates, rows: slice, knots: tuple, out: np.ndarray) -> np.ndarray:
-    """``_values`` on the grid nodes, six passes over ``out`` (rows x S) to SOC': Eq. (31) as
-    ``hev_model.battery`` writes it, SOC' = SOC - (E - sqrt(E^2 - 4 R_b P_b)) dt / (2 R_b Q_max), with the
-    SOC-only factors of ``nodes``; SOC' agrees with ``hev_model.battery`` to a few ulps (tested)."""
-    p_batt = c.p_batt[rows, None]
-    np.multiply(p_batt, nodes.r4, out=out)
-    np.subtract(nodes.ocv2, out, out=out)  # discriminant [V^2]; < 0: over-power
+def soc_next_nodes(nodes: Nodes, p_batt: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """SOC' [-] of Eq. (31) for P_b (n, 1) [W] x the grid nodes into out (n, S) in four passes (equal to
+    ``hev_model.battery`` to a few ulps, tested), and the over-power mask (None when no P_b can be over-power)."""
+    np.subtract(nodes.p_max, p_batt, out=out)  # [W] < 0: over-power
     over = (out < 0.0) if p_batt.max(initial=-np.inf) > nodes.p_safe else None
     if over is not None:
         np.maximum(out, 0.0, out=out)  # the current is held at E / (2 R_b), as in hev_model.battery
     np.sqrt(out, out=out)
-    np.subtract(nodes.ocv, out, out=out)
-    out *= nodes.scale
-    np.subtract(nodes.soc, out, out=out)  # SOC' [-]
-    value = np.interp(out, *knots, left=BIG, right=BIG)
-    value += c.fuel[rows, None]
-    if over is not None and over.any():
-        np.putmask(value, over, BIG)
-    return value
+    out *= nodes.gain
+    out += nodes.base
+    return out, over
+
+
+def _values(nodes: Nodes, c: Candidates, rows: slice, knots: tuple, points_next: np.ndarray,
+            points_over: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """fuel + J_{k+1}(SOC', g) [kg] for the candidates ``rows`` of one new gear x the grid nodes, and x the points
+    whose SOC' and over-power flags are given (n, M); BIG where infeasible. Eq. (33) on the exact SOC': I(SOC)
+    because lo, hi of every stage lie in [soc_min, soc_max] (``_knots``), and the battery over-power that the env
+    counts in I(T_m). out: a flat buffer of at least n (S + M); one ``np.interp`` for nodes and points."""
+    (n, n_pts), n_soc = points_next.shape, len(nodes.base)
+    _, over = soc_next_nodes(nodes, c.p_batt[rows, None], out[:n * n_soc].reshape(n, n_soc))
+    out[n * n_soc:n * (n_soc + n_pts)] = points_next.reshape(-1)
+    value = np.interp(out[:n * (n_soc + n_pts)], *knots, left=BIG, right=BIG)
+    at_nodes, at_points = value[:n * n_soc].reshape(n, n_soc), value[n * n_soc:].reshape(n, n_pts)
+    for part, mask in ((at_nodes, over), (at_points, points_over)):
+        part += c.fuel[rows, None]
+        if mask is not None and mask.any():
+            np.putmask(part, mask, BIG)
+    return at_nodes, at_points
 
 
 def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, dt: float,
@@ -395,46 +392,58 @@ def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, d
     raise RuntimeError("DP boundary line: SOC inversion did not reach the safe side")
 
 
-def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float, p_safe: float = -np.inf
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) of stage k per previous gear [-]. Each input keeps the state feasible for SOC in [a, b] with
     SOC'(a) = lo_{k+1}, SOC'(b) = hi_{k+1} (SOC' increases with SOC); lo_k = min a and hi_k = max b over the inputs
     of the reachable gears. A gap in the union of the [a, b] would show as an infeasible node inside (lo, hi):
-    ``interior_holes`` counts them."""
-    p, n_c, n_g = params, len(c.gear), hm.N_GEARS
-    if n_c == 0:
-        return np.full(n_g, np.inf), np.full(n_g, -np.inf)
+    ``interior_holes`` counts them. With no P_b above p_safe [W] (no over-power anywhere) a and b grow with P_b,
+    so only the least and the largest P_b of each gear that reach [lo_{k+1}, hi_{k+1}] from within the window are
+    inverted (all inputs again if one of them fails a check after its inversion)."""
+    p, n_g = params, hm.N_GEARS
     lo_next, hi_next = nxt.lo[c.gear], nxt.hi[c.gear]
-    ok = lo_next <= hi_next
-    p_b = np.concatenate([c.p_batt, c.p_batt])
+    ok, sel = lo_next <= hi_next, slice(None)
+    if len(c.gear) and c.p_batt.max() <= p_safe:
+        ok &= hm.battery(p, p.soc_max, c.p_batt, dt)[0] >= lo_next  # a full battery reaches lo_{k+1}
+        ok &= hm.battery(p, p.soc_min, c.p_batt, dt)[0] <= hi_next  # an empty one stays below hi_{k+1}
+        sel = np.flatnonzero(ok)
+        new = np.diff(c.gear[sel]) != 0
+        sel = sel[np.concatenate(([True], new)) | np.concatenate((new, [True]))] if len(sel) else sel  # 1st, last
+    g, p_b, lo_next, hi_next, ok = c.gear[sel], c.p_batt[sel], lo_next[sel], hi_next[sel], ok[sel]
+    n_c = len(g)
     target = np.concatenate([np.where(ok, lo_next, p.soc_min), np.where(ok, hi_next, p.soc_max)])
+    p_b = np.concatenate([p_b, p_b])
     ends = np.clip(_inverse_soc(p, p_b, target, dt, np.repeat([1.0, -1.0], n_c)), p.soc_min, p.soc_max)
     soc_next, _, over = hm.battery(p, ends, p_b, dt)
     a, b = ends[:n_c], ends[n_c:]
     # a clipped end must still reach the target interval, and neither end may ask for over-power
-    ok &= (a <= b) & (soc_next[:n_c] >= lo_next) & (soc_next[n_c:] <= hi_next) & ~over[:n_c] & ~over[n_c:]
+    good = ok & (a <= b) & (soc_next[:n_c] >= lo_next) & (soc_next[n_c:] <= hi_next) & ~over[:n_c] & ~over[n_c:]
+    if isinstance(sel, np.ndarray) and not good.all():
+        return _boundary_soc(params, c, nxt, dt)
     lo_g, hi_g = np.full(n_g, np.inf), np.full(n_g, np.inf)
-    lo_g[c.gears] = np.minimum.reduceat(np.where(ok, a, np.inf), c.starts)
-    hi_g[c.gears] = np.minimum.reduceat(np.where(ok, -b, np.inf), c.starts)
+    np.minimum.at(lo_g, g, np.where(good, a, np.inf))
+    np.minimum.at(hi_g, g, np.where(good, -b, np.inf))
     return _min_over_shift(lo_g, np.inf), -_min_over_shift(hi_g, np.inf)  # over the reachable gears
 
 
 def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float,
            nodes: Nodes | None = None, out: np.ndarray | None = None) -> Stage:
-    """The Bellman step J_{k+1} -> J_k: Q_k per new gear on the grid nodes (``_node_values``) and at the boundary
-    points of stage k (``hev_model.battery`` itself, so that SOC' there is the one ``_inverse_soc`` made safe),
-    then the 3-way min over the shift. nodes, out: ``nodes_for(params, grid, dt)`` and a (>= P, S) buffer."""
+    """The Bellman step J_{k+1} -> J_k: Q_k per new gear on the grid nodes and at the boundary points of stage k
+    (SOC' there from ``hev_model.battery`` itself: the value ``_inverse_soc`` made safe), then the 3-way min over
+    the shift. nodes, out: ``nodes_for(params, grid, dt)`` and a flat buffer of at least P (S + 12)."""
     n_g, n_soc = hm.N_GEARS, len(grid)
     nodes = nodes_for(params, grid, dt) if nodes is None else nodes
-    out = np.empty((len(c.gear), n_soc)) if out is None else out
-    lo, hi = _boundary_soc(params, c, nxt, dt)
+    out = np.empty(len(c.gear) * (n_soc + 2 * n_g)) if out is None else out
+    lo, hi = _boundary_soc(params, c, nxt, dt, nodes.p_safe)
     points = np.concatenate([lo, hi])
-    points = np.where(np.isfinite(points), points, params.soc_min)
-    q = np.full((n_g, n_soc + len(points)), BIG)
+    points_next, _, points_over = hm.battery(params, np.where(np.isfinite(points), points, params.soc_min),
+                                             c.p_batt[:, None], dt)
+    q = np.full((n_g, n_soc + 2 * n_g), BIG)
     for g, rows in _blocks(c):
         knots = _knots(nxt, g, grid)
-        if knots is not None:  # min over the inputs
-            q[g, :n_soc] = _node_values(nodes, c, rows, knots, out[:rows.stop - rows.start]).min(axis=0)
-            q[g, n_soc:] = _values(params, c, rows, points, knots, dt)[0].min(axis=0)
+        if knots is not None:
+            at_nodes, at_points = _values(nodes, c, rows, knots, points_next[rows], points_over[rows], out)
+            q[g, :n_soc], q[g, n_soc:] = at_nodes.min(axis=0), at_points.min(axis=0)  # min over the inputs
     j = _min_over_shift(q)
     np.putmask(j, j >= INFEASIBLE, BIG)
     gears = np.arange(n_g)
@@ -460,7 +469,7 @@ def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
         candidates = [stage_candidates(tables, k) for k in range(n_steps)]
     ctg = CostToGo(np.empty((n_steps + 1, n_g, args.n_soc)), *(np.empty((n_steps + 1, n_g)) for _ in range(4)))
     stage = final_stage(params, grid, args.soc_final_bound)
-    nodes, out = nodes_for(params, grid, tables.dt), np.empty((max((len(c.gear) for c in candidates), default=0), args.n_soc))
+    nodes, out = nodes_for(params, grid, tables.dt), np.empty(max((len(c.gear) for c in candidates), default=0) * (args.n_soc + 2 * n_g))
     for k in range(n_steps, -1, -1):
         for field_, value in zip(ctg, stage):
             field_[k] = value
