@@ -373,15 +373,19 @@ def _values(nodes: Nodes, c: Candidates, rows: slice, knots: tuple, points_next:
 
 def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, dt: float,
                  side: np.ndarray) -> np.ndarray:
-    """SOC s with SOC'(s, P_b) = target (Eq. 31 inverted by the fixed-point step s += target - SOC'(s), which
-    contracts by |1 - dSOC'/dSOC|: 1e-3 for the shipped pack), to a residual of a few ulps, then moved by ulps to
-    the safe side: SOC'(s) >= target where side = +1, SOC'(s) <= target where side = -1."""
-    s = target.copy()
+    """SOC s with SOC'(s, P_b) = target (Eq. 31 inverted: one step s += target - SOC'(s), which alone contracts by
+    |1 - dSOC'/dSOC|, 1e-3 for the shipped pack, then secant steps: SOC' is smooth in SOC, two or three steps in
+    all), to a residual of a few ulps, then moved by ulps to the safe side: SOC'(s) >= target where side = +1,
+    SOC'(s) <= target where side = -1."""
+    s, s_prev, resid_prev = target.copy(), None, None
     for _ in range(60):
-        step = target - hm.battery(params, s, p_batt, dt)[0]
-        s += step
-        if np.max(np.abs(step), initial=0.0) <= 4.0 * np.spacing(1.0):
+        resid = target - hm.battery(params, s, p_batt, dt)[0]
+        if np.max(np.abs(resid), initial=0.0) <= 4.0 * np.spacing(1.0):
             break
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope = 1.0 if s_prev is None else (resid_prev - resid) / (s - s_prev)  # dSOC'/dSOC
+        s_prev, resid_prev = s, resid
+        s = s + resid / np.where(slope > 0.5, slope, 1.0)  # a plain step where the secant is undefined
     for i in range(40):
         soc_next = hm.battery(params, s, p_batt, dt)[0]
         bad = (soc_next - target) * side < 0.0
@@ -404,8 +408,8 @@ def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float, p_
     lo_next, hi_next = nxt.lo[c.gear], nxt.hi[c.gear]
     ok, sel = lo_next <= hi_next, slice(None)
     if len(c.gear) and c.p_batt.max() <= p_safe:
-        ok &= hm.battery(p, p.soc_max, c.p_batt, dt)[0] >= lo_next  # a full battery reaches lo_{k+1}
-        ok &= hm.battery(p, p.soc_min, c.p_batt, dt)[0] <= hi_next  # an empty one stays below hi_{k+1}
+        full, empty = hm.battery(p, np.array([[p.soc_max], [p.soc_min]]), c.p_batt, dt)[0]
+        ok &= (full >= lo_next) & (empty <= hi_next)  # a full battery reaches lo_{k+1}, an empty one stays below hi
         sel = np.flatnonzero(ok)
         new = np.diff(c.gear[sel]) != 0
         sel = sel[np.concatenate(([True], new)) | np.concatenate((new, [True]))] if len(sel) else sel  # 1st, last
