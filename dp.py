@@ -353,22 +353,16 @@ def soc_next_nodes(nodes: Nodes, p_batt: np.ndarray, out: np.ndarray) -> tuple[n
     return out, over
 
 
-def _values(nodes: Nodes, c: Candidates, rows: slice, knots: tuple, points_next: np.ndarray,
-            points_over: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """fuel + J_{k+1}(SOC', g) [kg] for the candidates ``rows`` of one new gear x the grid nodes, and x the points
-    whose SOC' and over-power flags are given (n, M); BIG where infeasible. Eq. (33) on the exact SOC': I(SOC)
-    because lo, hi of every stage lie in [soc_min, soc_max] (``_knots``), and the battery over-power that the env
-    counts in I(T_m). out: a flat buffer of at least n (S + M); one ``np.interp`` for nodes and points."""
-    (n, n_pts), n_soc = points_next.shape, len(nodes.base)
-    _, over = soc_next_nodes(nodes, c.p_batt[rows, None], out[:n * n_soc].reshape(n, n_soc))
-    out[n * n_soc:n * (n_soc + n_pts)] = points_next.reshape(-1)
-    value = np.interp(out[:n * (n_soc + n_pts)], *knots, left=BIG, right=BIG)
-    at_nodes, at_points = value[:n * n_soc].reshape(n, n_soc), value[n * n_soc:].reshape(n, n_pts)
-    for part, mask in ((at_nodes, over), (at_points, points_over)):
-        part += c.fuel[rows, None]
-        if mask is not None and mask.any():
-            np.putmask(part, mask, BIG)
-    return at_nodes, at_points
+def _values(c: Candidates, rows: slice, knots: tuple, soc_next: np.ndarray, over: np.ndarray | None
+            ) -> np.ndarray:
+    """fuel + J_{k+1}(SOC', g) [kg] for the candidates ``rows`` of one new gear, given their SOC' and over-power
+    flags (rows x M); BIG where infeasible. Eq. (33) on the exact SOC': I(SOC) because lo, hi of every stage lie
+    in [soc_min, soc_max] (``_knots``), and the battery over-power that the env counts in I(T_m)."""
+    value = np.interp(soc_next, *knots, left=BIG, right=BIG)
+    value += c.fuel[rows, None]
+    if over is not None and over.any():
+        np.putmask(value, over, BIG)
+    return value
 
 
 def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, dt: float,
@@ -432,22 +426,24 @@ def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float, p_
 
 def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float,
            nodes: Nodes | None = None, out: np.ndarray | None = None) -> Stage:
-    """The Bellman step J_{k+1} -> J_k: Q_k per new gear on the grid nodes and at the boundary points of stage k
-    (SOC' there from ``hev_model.battery`` itself: the value ``_inverse_soc`` made safe), then the 3-way min over
-    the shift. nodes, out: ``nodes_for(params, grid, dt)`` and a flat buffer of at least P (S + 12)."""
-    n_g, n_soc = hm.N_GEARS, len(grid)
+    """The Bellman step J_{k+1} -> J_k: Q_k per new gear on the grid nodes (SOC' by ``soc_next_nodes``) and at the
+    boundary points of stage k (SOC' by ``hev_model.battery`` itself: the value ``_inverse_soc`` made safe), then
+    the 3-way min over the shift. nodes, out: ``nodes_for(params, grid, dt)`` and a flat buffer of >= P S."""
+    n_g, n_soc, n_c = hm.N_GEARS, len(grid), len(c.gear)
     nodes = nodes_for(params, grid, dt) if nodes is None else nodes
-    out = np.empty(len(c.gear) * (n_soc + 2 * n_g)) if out is None else out
+    out = np.empty(n_c * n_soc) if out is None else out
     lo, hi = _boundary_soc(params, c, nxt, dt, nodes.p_safe)
     points = np.concatenate([lo, hi])
-    points_next, _, points_over = hm.battery(params, np.where(np.isfinite(points), points, params.soc_min),
-                                             c.p_batt[:, None], dt)
-    q = np.full((n_g, n_soc + 2 * n_g), BIG)
+    at_points = hm.battery(params, np.where(np.isfinite(points), points, params.soc_min), c.p_batt[:, None], dt)
+    at_nodes = soc_next_nodes(nodes, c.p_batt[:, None], out[:n_c * n_soc].reshape(n_c, n_soc))
+    q = np.full((n_g, n_soc + len(points)), BIG)
     for g, rows in _blocks(c):
         knots = _knots(nxt, g, grid)
-        if knots is not None:
-            at_nodes, at_points = _values(nodes, c, rows, knots, points_next[rows], points_over[rows], out)
-            q[g, :n_soc], q[g, n_soc:] = at_nodes.min(axis=0), at_points.min(axis=0)  # min over the inputs
+        if knots is None:
+            continue
+        for cols, (soc_next, *_, over) in ((slice(0, n_soc), at_nodes), (slice(n_soc, None), at_points)):
+            over = None if over is None else over[rows]
+            q[g, cols] = _values(c, rows, knots, soc_next[rows], over).min(axis=0)  # min over the inputs
     j = _min_over_shift(q)
     np.putmask(j, j >= INFEASIBLE, BIG)
     gears = np.arange(n_g)
@@ -473,7 +469,7 @@ def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
         candidates = [stage_candidates(tables, k) for k in range(n_steps)]
     ctg = CostToGo(np.empty((n_steps + 1, n_g, args.n_soc)), *(np.empty((n_steps + 1, n_g)) for _ in range(4)))
     stage = final_stage(params, grid, args.soc_final_bound)
-    nodes, out = nodes_for(params, grid, tables.dt), np.empty(max((len(c.gear) for c in candidates), default=0) * (args.n_soc + 2 * n_g))
+    nodes, out = nodes_for(params, grid, tables.dt), np.empty(max((len(c.gear) for c in candidates), default=0) * args.n_soc)
     for k in range(n_steps, -1, -1):
         for field_, value in zip(ctg, stage):
             field_[k] = value
