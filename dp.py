@@ -396,14 +396,12 @@ def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float, p_
     SOC'(a) = lo_{k+1}, SOC'(b) = hi_{k+1} (SOC' increases with SOC); lo_k = min a and hi_k = max b over the inputs
     of the reachable gears. A gap in the union of the [a, b] would show as an infeasible node inside (lo, hi):
     ``interior_holes`` counts them. With no P_b above p_safe [W] (no over-power anywhere) a and b grow with P_b,
-    so only the least and the largest P_b of each gear that reach [lo_{k+1}, hi_{k+1}] from within the window are
-    inverted (all inputs again if one of them fails a check after its inversion)."""
+    so only the least and the largest P_b of each gear are inverted (all inputs again if one of them fails a check
+    after its inversion, e.g. cannot reach [lo_{k+1}, hi_{k+1}] from within the window)."""
     p, n_g = params, hm.N_GEARS
     lo_next, hi_next = nxt.lo[c.gear], nxt.hi[c.gear]
     ok, sel = lo_next <= hi_next, slice(None)
     if len(c.gear) and c.p_batt.max() <= p_safe:
-        full, empty = hm.battery(p, np.array([[p.soc_max], [p.soc_min]]), c.p_batt, dt)[0]
-        ok &= (full >= lo_next) & (empty <= hi_next)  # a full battery reaches lo_{k+1}, an empty one stays below hi
         sel = np.flatnonzero(ok)
         new = np.diff(c.gear[sel]) != 0
         sel = sel[np.concatenate(([True], new)) | np.concatenate((new, [True]))] if len(sel) else sel  # 1st, last

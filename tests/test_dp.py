@@ -202,6 +202,44 @@ def test_battery_over_power_is_infeasible():
         soc = r.soc_next
 
 
+@pytest.mark.parametrize("n_cells", [None, 12])
+def test_soc_next_nodes_equals_battery(n_cells):
+    # Eq. (31) with the SOC-only factors hoisted (the backward pass's nodes) against hev_model.battery itself:
+    # the same SOC' to a few ulps and the same over-power flags, on the shipped pack and on a 12-cell pack whose
+    # maximum power (about 35 kW) the discharging inputs exceed
+    p = P if n_cells is None else hm.HEVParams(maps=dict(P.maps, n_cells=n_cells))
+    grid = dp.soc_grid(p, 57)
+    p_batt = np.linspace(-120e3, 120e3, 41)[:, None]  # [W]
+    got, over = dp.soc_next_nodes(dp.nodes_for(p, grid, 1.0), p_batt, np.empty((41, 57)))
+    want, _, want_over = hm.battery(p, grid[None, :], p_batt, 1.0)
+    assert np.max(np.abs(got - want) / np.spacing(want)) <= 4.0
+    assert np.array_equal(want_over, np.zeros_like(want_over) if over is None else over)
+    assert want_over.any() == (n_cells == 12)
+
+
+def test_boundary_soc_extreme_inputs_equal_all_inputs(monkeypatch):
+    # with no over-power on offer the boundary lines come from each gear's least and largest P_b only (at most
+    # 2 x 2 x 6 inversions, no fall-back to all inputs, secant steps: at most 6 battery calls); they must equal
+    # the inversion of every input, on real WHVC stages whose lines bind
+    args = dp.DPArgs(n_steps=400)
+    tables = dp.stage_tables(P, dp._prefix(cycles.load("whvc"), args.n_steps), args.te_step)
+    cand = [dp.stage_candidates(tables, k) for k in range(args.n_steps)]
+    ctg = dp.backward(tables, args, P, cand)
+    p_safe = dp.nodes_for(P, dp.soc_grid(P, args.n_soc), tables.dt).p_safe
+    bound = 0
+    inverse, battery, sizes, calls = dp._inverse_soc, hm.battery, [], []
+    monkeypatch.setattr(dp, "_inverse_soc", lambda p, p_b, *a: sizes.append(len(p_b)) or inverse(p, p_b, *a))
+    monkeypatch.setattr(hm, "battery", lambda *a: calls.append(1) or battery(*a))
+    for k in range(0, args.n_steps, 7):
+        sizes.clear(), calls.clear()
+        fast = dp._boundary_soc(P, cand[k], ctg.at(k + 1), tables.dt, p_safe)
+        assert len(sizes) == 1 and sizes[0] <= 24 and len(calls) <= 6 + 1, (sizes, calls)
+        full = dp._boundary_soc(P, cand[k], ctg.at(k + 1), tables.dt)
+        np.testing.assert_allclose(fast, full, rtol=0.0, atol=1e-15)
+        bound += int(np.sum((full[0] > P.soc_min) & np.isfinite(full[0])) + np.sum((full[1] < P.soc_max) & (full[1] > 0)))
+    assert bound > 0
+
+
 def test_boundary_lines_ignore_inputs_that_cannot_reach():
     # J_{k+1} feasible only on [0.600, 0.601]: an input discharging 0.008 per second cannot get there from
     # anywhere in the window [0.595, 0.605]; it must not widen [lo, hi], which come from the charging input alone
