@@ -34,15 +34,18 @@ J_k lives on the SOC grid nodes. Plain interpolation next to an infeasible node 
 infeasible (the feasible region shrinks by a cell per stage: with 100 SOC points WHVC's start becomes
 "infeasible") or extrapolates (plans run into dead ends). So, like the DPM toolbox the paper used (Sundstrom et
 al.), we carry the boundary lines: the exact lowest and highest feasible SOC per (k, g_prev), found by inverting
-Eq. (31) for every input, and J there; J_{k+1}(., g) is the piecewise-linear function through (lo, J(lo)), the
-nodes inside (lo, hi) and (hi, J(hi)), infeasible outside [lo, hi] (``_knots``).
+Eq. (31) for each gear's least and largest P_b (the ends grow with P_b), and J there; J_{k+1}(., g) is the
+piecewise-linear function through (lo, J(lo)), the nodes inside (lo, hi) and (hi, J(hi)), infeasible outside
+[lo, hi] (``_knots``).
 
 Cost: fuel, battery power P_b and the drivetrain limits do not depend on SOC (Eqs. 27-30): ``stage_tables``
 calls ``hev_model.drivetrain`` once on a (step, gear, input) grid, and ``stage_candidates`` drops inputs over a
 drivetrain limit or repeating the P_b of a cheaper input in the same gear (about 310 of 702 per WHVC step remain).
-Per stage and new gear, ``hev_model.battery``, one ``np.interp`` of J_{k+1} and a min run on a block of about
-60 inputs x 412 SOC (nodes and boundary points) that stays in cache. Only fuel is a stage cost; ``replay`` drives
-the DP's actions through ``hev_model.HEVEnv``.
+Per stage, SOC' of every input at the 400 nodes takes four array passes (``soc_next_nodes``: Eq. 31 with its
+SOC-only factors computed once per solve, ``Nodes``), at the 12 boundary points ``hev_model.battery`` itself; per
+new gear one ``np.interp`` of J_{k+1} and a min over about 60 inputs. The interpolation takes most of the time
+(WHVC: 111 M input x node pairs). Only fuel is a stage cost; ``replay`` drives the DP's actions through
+``hev_model.HEVEnv``.
 
 Tracks (``params_for``, ``results_dir``): ``project`` solves ``HEVParams()`` (losses in the direction of power
 flow) into results/; ``paper`` solves Eq. (29) as printed (``loss_on_regen=False``) into results/paper/.
@@ -467,7 +470,8 @@ def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
         candidates = [stage_candidates(tables, k) for k in range(n_steps)]
     ctg = CostToGo(np.empty((n_steps + 1, n_g, args.n_soc)), *(np.empty((n_steps + 1, n_g)) for _ in range(4)))
     stage = final_stage(params, grid, args.soc_final_bound)
-    nodes, out = nodes_for(params, grid, tables.dt), np.empty(max((len(c.gear) for c in candidates), default=0) * args.n_soc)
+    nodes, n_c = nodes_for(params, grid, tables.dt), max((len(c.gear) for c in candidates), default=0)
+    out = np.empty(n_c * args.n_soc)  # SOC' of a stage's inputs x nodes, reused
     for k in range(n_steps, -1, -1):
         for field_, value in zip(ctg, stage):
             field_[k] = value

@@ -236,7 +236,8 @@ def test_boundary_soc_extreme_inputs_equal_all_inputs(monkeypatch):
         assert len(sizes) == 1 and sizes[0] <= 24 and len(calls) <= 6 + 1, (sizes, calls)
         full = dp._boundary_soc(P, cand[k], ctg.at(k + 1), tables.dt)
         np.testing.assert_allclose(fast, full, rtol=0.0, atol=1e-15)
-        bound += int(np.sum((full[0] > P.soc_min) & np.isfinite(full[0])) + np.sum((full[1] < P.soc_max) & (full[1] > 0)))
+        lo, hi = full
+        bound += int(np.sum((lo > P.soc_min) & np.isfinite(lo)) + np.sum((hi < P.soc_max) & np.isfinite(hi)))
     assert bound > 0
 
 
