@@ -79,6 +79,9 @@ RESULTS = {"project": Path(__file__).resolve().parent / "results",
 MAX_N_SOC = 10_000
 #: Steps per ``hev_model.drivetrain`` call in ``stage_tables``: bounds its temporaries (our choice).
 STEP_BLOCK = 64
+#: Our choice: no P_b up to this fraction of the least E^2 / (4 R_b) on the nodes and on this many points of the
+#: SOC window can ask for over-power (the fast paths of ``soc_next_nodes`` and ``_boundary_soc``).
+OVER_POWER_MARGIN, OVER_POWER_POINTS = 0.99, 1001
 
 # Our choice: "+inf" is a large finite number, so that linear interpolation with weight exactly 0 on an
 # infeasible node stays exact (0 * BIG = 0, where 0 * inf would be NaN) and any positive weight still gives a
@@ -332,7 +335,7 @@ class Nodes(NamedTuple):
     p_max: np.ndarray  # (S,) [W] E^2 / (4 R_b), the pack's maximum power: P_b above it is over-power
     gain: np.ndarray  # (S,) [1/sqrt(W)] sqrt(4 R_b) dt / (2 R_b Q_max)
     base: np.ndarray  # (S,) [-] SOC - E dt / (2 R_b Q_max)
-    p_safe: float  # [W] 1 % below the least p_max: no P_b up to it can be over-power
+    p_safe: float  # [W] no P_b up to it can be over-power anywhere in the window (``OVER_POWER_MARGIN``)
 
 
 def nodes_for(params: hm.HEVParams, grid: np.ndarray, dt: float) -> Nodes:
@@ -340,7 +343,9 @@ def nodes_for(params: hm.HEVParams, grid: np.ndarray, dt: float) -> Nodes:
     ocv, r_b = hm.battery_ocv_r(params, grid)
     scale = dt / (2.0 * r_b * params.q_max * 3600.0)  # [1/A] Q_max in As
     p_max = ocv * ocv / (4.0 * r_b)
-    return Nodes(p_max, np.sqrt(4.0 * r_b) * scale, grid - ocv * scale, 0.99 * float(np.min(p_max)))
+    ocv_fine, r_fine = hm.battery_ocv_r(params, np.linspace(params.soc_min, params.soc_max, OVER_POWER_POINTS))
+    p_safe = OVER_POWER_MARGIN * min(float(np.min(p_max)), float(np.min(ocv_fine * ocv_fine / (4.0 * r_fine))))
+    return Nodes(p_max, np.sqrt(4.0 * r_b) * scale, grid - ocv * scale, p_safe)
 
 
 def soc_next_nodes(nodes: Nodes, p_batt: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
