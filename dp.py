@@ -34,15 +34,18 @@ J_k lives on the SOC grid nodes. Plain interpolation next to an infeasible node 
 infeasible (the feasible region shrinks by a cell per stage: with 100 SOC points WHVC's start becomes
 "infeasible") or extrapolates (plans run into dead ends). So, like the DPM toolbox the paper used (Sundstrom et
 al.), we carry the boundary lines: the exact lowest and highest feasible SOC per (k, g_prev), found by inverting
-Eq. (31) for every input, and J there; J_{k+1}(., g) is the piecewise-linear function through (lo, J(lo)), the
-nodes inside (lo, hi) and (hi, J(hi)), infeasible outside [lo, hi] (``_knots``).
+Eq. (31) for each gear's least and largest P_b (the ends grow with P_b), and J there; J_{k+1}(., g) is the
+piecewise-linear function through (lo, J(lo)), the nodes inside (lo, hi) and (hi, J(hi)), infeasible outside
+[lo, hi] (``_knots``).
 
 Cost: fuel, battery power P_b and the drivetrain limits do not depend on SOC (Eqs. 27-30): ``stage_tables``
 calls ``hev_model.drivetrain`` once on a (step, gear, input) grid, and ``stage_candidates`` drops inputs over a
 drivetrain limit or repeating the P_b of a cheaper input in the same gear (about 310 of 702 per WHVC step remain).
-Per stage and new gear, ``hev_model.battery``, one ``np.interp`` of J_{k+1} and a min run on a block of about
-60 inputs x 412 SOC (nodes and boundary points) that stays in cache. Only fuel is a stage cost; ``replay`` drives
-the DP's actions through ``hev_model.HEVEnv``.
+Per stage, SOC' of every input at the 400 nodes takes four array passes (``soc_next_nodes``: Eq. 31 with its
+SOC-only factors computed once per solve, ``Nodes``), at the 12 boundary points ``hev_model.battery`` itself; per
+new gear one ``np.interp`` of J_{k+1} and a min over about 60 inputs. The interpolation takes most of the time
+(WHVC: 111 M input x node pairs). Only fuel is a stage cost; ``replay`` drives the DP's actions through
+``hev_model.HEVEnv``.
 
 Tracks (``params_for``, ``results_dir``): ``project`` solves ``HEVParams()`` (losses in the direction of power
 flow) into results/; ``paper`` solves Eq. (29) as printed (``loss_on_regen=False``) into results/paper/.
@@ -76,6 +79,9 @@ RESULTS = {"project": Path(__file__).resolve().parent / "results",
 MAX_N_SOC = 10_000
 #: Steps per ``hev_model.drivetrain`` call in ``stage_tables``: bounds its temporaries (our choice).
 STEP_BLOCK = 64
+#: Our choice: no P_b up to this fraction of the least E^2 / (4 R_b) on the nodes and on this many points of the
+#: SOC window can ask for over-power (the fast paths of ``soc_next_nodes`` and ``_boundary_soc``).
+OVER_POWER_MARGIN, OVER_POWER_POINTS = 0.99, 1001
 
 # Our choice: "+inf" is a large finite number, so that linear interpolation with weight exactly 0 on an
 # infeasible node stays exact (0 * BIG = 0, where 0 * inf would be NaN) and any positive weight still gives a
@@ -322,30 +328,66 @@ def _blocks(c: Candidates):
     return [(g, slice(a, b)) for g, a, b in zip(c.gears.tolist(), ends[:-1], ends[1:])]
 
 
-def _values(params: hm.HEVParams, c: Candidates, rows: slice, soc: np.ndarray, knots: tuple, dt: float
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """fuel + J_{k+1}(SOC', g) [kg] for the candidates ``rows`` of one new gear x each SOC, and SOC'; BIG where
-    infeasible. Eq. (33) on the exact SOC': I(SOC) because lo, hi of every stage lie in [soc_min, soc_max]
-    (``_knots``), and the battery over-power that the env counts in I(T_m)."""
-    soc_next, _, over = hm.battery(params, soc[None, :], c.p_batt[rows, None], dt)  # Eq. (31)
+class Nodes(NamedTuple):
+    """Eq. (31) on the grid nodes with its SOC-only factors computed once per solve: E - sqrt(E^2 - 4 R_b P_b) =
+    E - sqrt(4 R_b) sqrt(P_max - P_b) with P_max = E^2 / (4 R_b), so SOC' = base + gain sqrt(P_max - P_b)."""
+
+    p_max: np.ndarray  # (S,) [W] E^2 / (4 R_b), the pack's maximum power: P_b above it is over-power
+    gain: np.ndarray  # (S,) [1/sqrt(W)] sqrt(4 R_b) dt / (2 R_b Q_max)
+    base: np.ndarray  # (S,) [-] SOC - E dt / (2 R_b Q_max)
+    p_safe: float  # [W] no P_b up to it can be over-power anywhere in the window (``OVER_POWER_MARGIN``)
+
+
+def nodes_for(params: hm.HEVParams, grid: np.ndarray, dt: float) -> Nodes:
+    """``Nodes`` of the SOC grid (E, R_b from ``hev_model.battery_ocv_r``) for intervals of dt [s]."""
+    ocv, r_b = hm.battery_ocv_r(params, grid)
+    scale = dt / (2.0 * r_b * params.q_max * 3600.0)  # [1/A] Q_max in As
+    p_max = ocv * ocv / (4.0 * r_b)
+    ocv_fine, r_fine = hm.battery_ocv_r(params, np.linspace(params.soc_min, params.soc_max, OVER_POWER_POINTS))
+    p_safe = OVER_POWER_MARGIN * min(float(np.min(p_max)), float(np.min(ocv_fine * ocv_fine / (4.0 * r_fine))))
+    return Nodes(p_max, np.sqrt(4.0 * r_b) * scale, grid - ocv * scale, p_safe)
+
+
+def soc_next_nodes(nodes: Nodes, p_batt: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """SOC' [-] of Eq. (31) for P_b (n, 1) [W] x the grid nodes into out (n, S) in four passes (equal to
+    ``hev_model.battery`` to a few ulps, tested), and the over-power mask (None when no P_b can be over-power)."""
+    np.subtract(nodes.p_max, p_batt, out=out)  # [W] < 0: over-power
+    over = (out < 0.0) if p_batt.max(initial=-np.inf) > nodes.p_safe else None
+    if over is not None:
+        np.maximum(out, 0.0, out=out)  # the current is held at E / (2 R_b), as in hev_model.battery
+    np.sqrt(out, out=out)
+    out *= nodes.gain
+    out += nodes.base
+    return out, over
+
+
+def _values(c: Candidates, rows: slice, knots: tuple, soc_next: np.ndarray, over: np.ndarray | None
+            ) -> np.ndarray:
+    """fuel + J_{k+1}(SOC', g) [kg] for the candidates ``rows`` of one new gear, given their SOC' and over-power
+    flags (rows x M); BIG where infeasible. Eq. (33) on the exact SOC': I(SOC) because lo, hi of every stage lie
+    in [soc_min, soc_max] (``_knots``), and the battery over-power that the env counts in I(T_m)."""
     value = np.interp(soc_next, *knots, left=BIG, right=BIG)
     value += c.fuel[rows, None]
-    if over.any():
+    if over is not None and over.any():
         np.putmask(value, over, BIG)
-    return value, soc_next
+    return value
 
 
 def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, dt: float,
                  side: np.ndarray) -> np.ndarray:
-    """SOC s with SOC'(s, P_b) = target (Eq. 31 inverted by the fixed-point step s += target - SOC'(s), which
-    contracts by |1 - dSOC'/dSOC|: 1e-3 for the shipped pack), to a residual of a few ulps, then moved by ulps to
-    the safe side: SOC'(s) >= target where side = +1, SOC'(s) <= target where side = -1."""
-    s = target.copy()
+    """SOC s with SOC'(s, P_b) = target (Eq. 31 inverted: one step s += target - SOC'(s), which alone contracts by
+    |1 - dSOC'/dSOC|, 1e-3 for the shipped pack, then secant steps: SOC' is smooth in SOC, two or three steps in
+    all), to a residual of a few ulps, then moved by ulps to the safe side: SOC'(s) >= target where side = +1,
+    SOC'(s) <= target where side = -1."""
+    s, s_prev, resid_prev = target.copy(), None, None
     for _ in range(60):
-        step = target - hm.battery(params, s, p_batt, dt)[0]
-        s += step
-        if np.max(np.abs(step), initial=0.0) <= 4.0 * np.spacing(1.0):
+        resid = target - hm.battery(params, s, p_batt, dt)[0]
+        if np.max(np.abs(resid), initial=0.0) <= 4.0 * np.spacing(1.0):
             break
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope = 1.0 if s_prev is None else (resid_prev - resid) / (s - s_prev)  # dSOC'/dSOC
+        s_prev, resid_prev = s, resid
+        s = s + resid / np.where(slope > 0.5, slope, 1.0)  # a plain step where the secant is undefined
     for i in range(40):
         soc_next = hm.battery(params, s, p_batt, dt)[0]
         bad = (soc_next - target) * side < 0.0
@@ -356,41 +398,58 @@ def _inverse_soc(params: hm.HEVParams, p_batt: np.ndarray, target: np.ndarray, d
     raise RuntimeError("DP boundary line: SOC inversion did not reach the safe side")
 
 
-def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def _boundary_soc(params: hm.HEVParams, c: Candidates, nxt: Stage, dt: float, p_safe: float = -np.inf
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) of stage k per previous gear [-]. Each input keeps the state feasible for SOC in [a, b] with
     SOC'(a) = lo_{k+1}, SOC'(b) = hi_{k+1} (SOC' increases with SOC); lo_k = min a and hi_k = max b over the inputs
     of the reachable gears. A gap in the union of the [a, b] would show as an infeasible node inside (lo, hi):
-    ``interior_holes`` counts them."""
-    p, n_c, n_g = params, len(c.gear), hm.N_GEARS
-    if n_c == 0:
-        return np.full(n_g, np.inf), np.full(n_g, -np.inf)
+    ``interior_holes`` counts them. With no P_b above p_safe [W] (no over-power anywhere) a and b grow with P_b,
+    so only the least and the largest P_b of each gear are inverted (all inputs again if one of them fails a check
+    after its inversion, e.g. cannot reach [lo_{k+1}, hi_{k+1}] from within the window)."""
+    p, n_g = params, hm.N_GEARS
     lo_next, hi_next = nxt.lo[c.gear], nxt.hi[c.gear]
-    ok = lo_next <= hi_next
-    p_b = np.concatenate([c.p_batt, c.p_batt])
+    ok, sel = lo_next <= hi_next, slice(None)
+    if len(c.gear) and c.p_batt.max() <= p_safe:
+        sel = np.flatnonzero(ok)
+        new = np.diff(c.gear[sel]) != 0
+        sel = sel[np.concatenate(([True], new)) | np.concatenate((new, [True]))] if len(sel) else sel  # 1st, last
+    g, p_b, lo_next, hi_next, ok = c.gear[sel], c.p_batt[sel], lo_next[sel], hi_next[sel], ok[sel]
+    n_c = len(g)
     target = np.concatenate([np.where(ok, lo_next, p.soc_min), np.where(ok, hi_next, p.soc_max)])
+    p_b = np.concatenate([p_b, p_b])
     ends = np.clip(_inverse_soc(p, p_b, target, dt, np.repeat([1.0, -1.0], n_c)), p.soc_min, p.soc_max)
     soc_next, _, over = hm.battery(p, ends, p_b, dt)
     a, b = ends[:n_c], ends[n_c:]
     # a clipped end must still reach the target interval, and neither end may ask for over-power
-    ok &= (a <= b) & (soc_next[:n_c] >= lo_next) & (soc_next[n_c:] <= hi_next) & ~over[:n_c] & ~over[n_c:]
+    good = ok & (a <= b) & (soc_next[:n_c] >= lo_next) & (soc_next[n_c:] <= hi_next) & ~over[:n_c] & ~over[n_c:]
+    if isinstance(sel, np.ndarray) and not good.all():
+        return _boundary_soc(params, c, nxt, dt)
     lo_g, hi_g = np.full(n_g, np.inf), np.full(n_g, np.inf)
-    lo_g[c.gears] = np.minimum.reduceat(np.where(ok, a, np.inf), c.starts)
-    hi_g[c.gears] = np.minimum.reduceat(np.where(ok, -b, np.inf), c.starts)
+    np.minimum.at(lo_g, g, np.where(good, a, np.inf))
+    np.minimum.at(hi_g, g, np.where(good, -b, np.inf))
     return _min_over_shift(lo_g, np.inf), -_min_over_shift(hi_g, np.inf)  # over the reachable gears
 
 
-def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float) -> Stage:
-    """The Bellman step J_{k+1} -> J_k: Q_k per new gear on the grid nodes and at the boundary points of stage k
-    (one battery call per gear for both), then the 3-way min over the shift."""
-    n_g, n_soc = hm.N_GEARS, len(grid)
-    lo, hi = _boundary_soc(params, c, nxt, dt)
+def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float,
+           nodes: Nodes | None = None, out: np.ndarray | None = None) -> Stage:
+    """The Bellman step J_{k+1} -> J_k: Q_k per new gear on the grid nodes (SOC' by ``soc_next_nodes``) and at the
+    boundary points of stage k (SOC' by ``hev_model.battery`` itself: the value ``_inverse_soc`` made safe), then
+    the 3-way min over the shift. nodes, out: ``nodes_for(params, grid, dt)`` and a flat buffer of >= P S."""
+    n_g, n_soc, n_c = hm.N_GEARS, len(grid), len(c.gear)
+    nodes = nodes_for(params, grid, dt) if nodes is None else nodes
+    out = np.empty(n_c * n_soc) if out is None else out
+    lo, hi = _boundary_soc(params, c, nxt, dt, nodes.p_safe)
     points = np.concatenate([lo, hi])
-    soc = np.concatenate([grid, np.where(np.isfinite(points), points, params.soc_min)])
-    q = np.full((n_g, len(soc)), BIG)
+    at_points = hm.battery(params, np.where(np.isfinite(points), points, params.soc_min), c.p_batt[:, None], dt)
+    at_nodes = soc_next_nodes(nodes, c.p_batt[:, None], out[:n_c * n_soc].reshape(n_c, n_soc))
+    q = np.full((n_g, n_soc + len(points)), BIG)
     for g, rows in _blocks(c):
         knots = _knots(nxt, g, grid)
-        if knots is not None:
-            q[g] = _values(params, c, rows, soc, knots, dt)[0].min(axis=0)  # min over the inputs
+        if knots is None:
+            continue
+        for cols, (soc_next, *_, over) in ((slice(0, n_soc), at_nodes), (slice(n_soc, None), at_points)):
+            over = None if over is None else over[rows]
+            q[g, cols] = _values(c, rows, knots, soc_next[rows], over).min(axis=0)  # min over the inputs
     j = _min_over_shift(q)
     np.putmask(j, j >= INFEASIBLE, BIG)
     gears = np.arange(n_g)
@@ -416,11 +475,13 @@ def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
         candidates = [stage_candidates(tables, k) for k in range(n_steps)]
     ctg = CostToGo(np.empty((n_steps + 1, n_g, args.n_soc)), *(np.empty((n_steps + 1, n_g)) for _ in range(4)))
     stage = final_stage(params, grid, args.soc_final_bound)
+    nodes, n_c = nodes_for(params, grid, tables.dt), max((len(c.gear) for c in candidates), default=0)
+    out = np.empty(n_c * args.n_soc)  # SOC' of a stage's inputs x nodes, reused
     for k in range(n_steps, -1, -1):
         for field_, value in zip(ctg, stage):
             field_[k] = value
         if k:
-            stage = _stage(params, candidates[k - 1], stage, grid, tables.dt)
+            stage = _stage(params, candidates[k - 1], stage, grid, tables.dt, nodes, out)
     return ctg
 
 
