@@ -221,12 +221,41 @@ def format_table(rows: list[dict]) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         p = r["psi"]
-        lines.append(f"| {r['variant']} | {'yes' if r['shield'] else 'no'} | {len(r['seeds'])} | "
+        lines.append(f"| {r['variant']} | {'yes' if r['shield'] else 'no'} | "
+                     f"{'-' if r['variant'] in BASELINES else len(r['seeds'])} | "
                      f"{r['whvc_gap']:.2%} | {r['table4_gap']:.2%} | {r['extra_gap']:.2%} | {r['psi_per_seed']:.1f} "
                      f"({p['tm']}/{p['omega']}/{p['soc']}) | {r['infeasible']} | "
                      f"{'' if r['train_s'] is None else round(r['train_s'])} |" + ("" if r["all_valid"] else " *"))
     return "\n".join(lines + ["gaps: means over seeds and cycles, SOC-corrected against DP; * some SOC correction "
                               "invalid; violations: nominal runs, summed over cycles"])
+
+
+def per_cycle(results: list[dict], variant: str, use_shield: bool) -> dict:
+    """{cycle: (mean gap over seeds, violation steps {tm, omega, soc} summed over seeds, median exec ms or None)}."""
+    rows = [x for r in results if r["variant"] == variant for x in r["rows"] if x["shield"] == use_shield]
+    out = {}
+    for c in CYCLES:
+        here = [x for x in rows if x["cycle"] == c]
+        ms = [x["exec_ms_per_step"] for x in here if x["exec_ms_per_step"] is not None]
+        out[c] = (float(np.mean([x["gap"] for x in here])),
+                  {k: sum(x["violations"][k] for x in here) for k in ("tm", "omega", "soc")},
+                  float(np.median(ms)) if ms else None)
+    return out
+
+
+def format_cycles(results: list[dict]) -> str:
+    """Per variant and cycle: mean gap over seeds and violation steps T_m/omega/SOC summed over seeds."""
+    present = [v for v in BASELINES + VARIANTS if any(r["variant"] == v for r in results)]
+    lines = ["| variant | shield | " + " | ".join(CYCLES) + " | ms/step (WHVC) |", "|---|---|" + "---|" * (len(CYCLES) + 1)]
+    for v in present:
+        for use_shield in (False, True):
+            cells = per_cycle(results, v, use_shield)
+            ms = cells["whvc"][2]
+            lines.append(f"| {v} | {'yes' if use_shield else 'no'} | " + " | ".join(
+                f"{g:.2%} ({p['tm']}/{p['omega']}/{p['soc']})" for g, p, _ in cells.values())
+                + f" | {'' if ms is None else f'{ms:.3f}'} |")
+    return "\n".join(lines + ["cells: mean gap over seeds (violation steps T_m/omega/SOC of the nominal runs, summed "
+                              "over seeds)"])
 
 
 @cli.guard
@@ -249,6 +278,7 @@ def main(argv: list[str] | None = None) -> None:
         results = gather()
         rows = summary(results)
         print(format_table(rows))
+        print(format_cycles(results))
         if ns.json:
             path = Path(ns.json)
             if path.exists():
