@@ -225,7 +225,7 @@ def format_table(rows: list[dict]) -> str:
                      f"{'-' if r['variant'] in BASELINES else len(r['seeds'])} | "
                      f"{r['whvc_gap']:.2%} | {r['table4_gap']:.2%} | {r['extra_gap']:.2%} | {r['psi_per_seed']:.1f} "
                      f"({p['tm']}/{p['omega']}/{p['soc']}) | {r['infeasible']} | "
-                     f"{'' if r['train_s'] is None else round(r['train_s'])} |" + ("" if r["all_valid"] else " *"))
+                     f"{'' if r['train_s'] is None else round(r['train_s'])}{'' if r['all_valid'] else ' *'} |")
     return "\n".join(lines + ["gaps: means over seeds and cycles, SOC-corrected against DP; * some SOC correction "
                               "invalid; violations: nominal runs, summed over cycles"])
 

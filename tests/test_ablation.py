@@ -31,4 +31,4 @@ def test_summary_means_and_sums():
 
 def test_table_marks_invalid_corrections():
     table = ablation.format_table(ablation.summary([_run("sac", 0, 0.1, valid=False)]))
-    assert "| sac | no | 1 | 10.00% |" in table and table.splitlines()[2].endswith(" *")
+    assert "| sac | no | 1 | 10.00% |" in table and table.splitlines()[2].endswith(" * |")
