@@ -96,8 +96,6 @@ PRESETS = {
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
 
 
-
-
 @dataclass
 class Args:
     """Settings of one training run (defaults: Sec. 5.1 where the paper gives them, else our choice)."""
@@ -174,6 +172,10 @@ class Args:
     """Output folder (log CSV, checkpoints); '' = runs/<algo>_<cycle>_seed<seed>."""
     threads: int = 1
     """torch threads (small nets are fastest on one thread; two runs can share the two cores)."""
+    device: str = "cpu"
+    """Where networks, optimizers and the replay buffer live: 'cpu' or a CUDA device ('cuda', 'cuda:1'). The random
+    draws stay on the CPU generators, so a seed gives the same minibatches and noise on either; the float results
+    of a CUDA run differ from the CPU's in the last bits."""
     progress: bool = True
     """Print a progress line per round to stderr (the CLI); notebooks pass False."""
 
@@ -191,6 +193,9 @@ class Args:
         if self.preset not in PRESETS:
             raise ValueError(f"preset: expected one of {tuple(PRESETS)}, got {self.preset!r}")
         cycles_mod.load(self.cycle)  # CycleError (a ValueError) naming the valid cycles
+        if self.device != "cpu" and not (self.device.split(":")[0] == "cuda" and torch.cuda.is_available()):
+            raise ValueError(f"device: expected 'cpu' or a CUDA device torch can see, got {self.device!r} "
+                             f"(CUDA available: {torch.cuda.is_available()})")
         inf = math.inf
         ranges = {  # name: (low, high, brackets); every number must also be finite
             "total_episodes": (1, inf, "[)"), "num_envs": (1, inf, "[)"), "batch_size": (1, inf, "[)"),
@@ -240,13 +245,18 @@ class Actor(nn.Module):
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """a~ = tanh(mu + sigma * delta), delta ~ N(0, 1) (Eq. 17), and log pi(a~|s) (B,)."""
         mu, log_std = self(obs)
-        return squash(mu, log_std, torch.randn(mu.shape, generator=generator))
+        return squash(mu, log_std, noise(mu.shape, generator, mu.device))
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action tanh(mu(s)) for evaluation; obs (N, 6) -> action (N, 7)."""
-        mu, _ = self(torch.as_tensor(obs, dtype=torch.float32))
-        return torch.tanh(mu).numpy().astype(np.float64)
+        mu, _ = self(torch.as_tensor(obs, dtype=torch.float32, device=self.obs_scale.device))
+        return torch.tanh(mu).cpu().numpy().astype(np.float64)
+
+
+def noise(shape, gen: torch.Generator | None, device: torch.device | str) -> torch.Tensor:
+    """delta ~ N(0, 1) drawn on the CPU generator ``gen`` (the same draws on every device), placed on ``device``."""
+    return torch.randn(shape, generator=gen).to(device)
 
 
 def squash(mu: torch.Tensor, log_std: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -319,11 +329,14 @@ class Agent:
         self.critics_target = Critics(3 if self.lagrangian else 2, obs_dim + act_dim, hidden)
         self.critics_target.load_state_dict(self.critics.state_dict())
         self.critics_target.requires_grad_(False)
+        self.device = torch.device(args.device)
+        for net in (self.actor, self.critics, self.critics_target):  # initialized on the CPU, the same on any device
+            net.to(self.device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.lr)
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=args.lr)
-        self.log_alpha = torch.tensor(math.log(args.alpha_init), requires_grad=args.autotune_alpha)
+        self.log_alpha = torch.tensor(math.log(args.alpha_init), device=self.device, requires_grad=args.autotune_alpha)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=args.lr) if args.autotune_alpha else None
-        self.lam = torch.tensor(float(args.lam_init))
+        self.lam = torch.tensor(float(args.lam_init), device=self.device)
         self._online = list(self.critics.parameters())
         self._target = list(self.critics_target.parameters())
 
@@ -344,12 +357,12 @@ class Agent:
 
     def actor_loss(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``actor_loss`` (Eqs. 17, 23, 25) with the noise drawn from ``gen``."""
-        return actor_loss(self, obs, torch.randn((obs.shape[0], hm.ACTION_DIM), generator=gen))
+        return actor_loss(self, obs, noise((obs.shape[0], hm.ACTION_DIM), gen, self.device))
 
     def update(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
         """One gradient step of Alg. 1 (l.9-14) on a minibatch (s_i, a_i, r_i, c_i, s_{i+1}); returns log scalars."""
-        delta_next = torch.randn((obs_next.shape[0], hm.ACTION_DIM), generator=gen)  # a_{i+1} of l.9, then a~_i
-        delta = torch.randn((obs.shape[0], hm.ACTION_DIM), generator=gen)
+        delta_next = noise((obs_next.shape[0], hm.ACTION_DIM), gen, self.device)  # a_{i+1} of l.9, then a~_i
+        delta = noise((obs.shape[0], hm.ACTION_DIM), gen, self.device)
         return {k: float(v) for k, v in gradient_step(self, obs, act, rew, cost, obs_next, delta_next, delta).items()}
 
     # --- checkpoints (plain dicts of tensors and numbers) ------------------------------------------------
@@ -371,7 +384,7 @@ class Agent:
             self.log_alpha.copy_(sd["log_alpha"])
         if self.alpha_opt is not None:
             self.alpha_opt.load_state_dict(sd["alpha_opt"])
-        self.lam = sd["lam"].clone()
+        self.lam = sd["lam"].to(self.device, copy=True)
 
 
 class Ensemble:
@@ -430,7 +443,7 @@ class Ensemble:
         draws = []
         for buffer, gen in zip(buffers, gens):
             batch = buffer.sample(batch_size, gen)
-            draws.append((*batch, *(torch.randn((batch_size, hm.ACTION_DIM), generator=gen) for _ in range(2))))
+            draws.append((*batch, *(noise((batch_size, hm.ACTION_DIM), gen, self.lam.device) for _ in range(2))))
         return gradient_step(self, *(torch.stack(x) for x in zip(*draws)))
 
     @torch.no_grad()
@@ -519,24 +532,24 @@ def gradient_step(net, obs, act, rew, cost, obs_next, delta_next, delta) -> dict
 class Replay:
     """Preallocated FIFO replay buffer D of (s, a, r, c, s') as float32 tensors."""
 
-    def __init__(self, capacity: int):
-        self.capacity = capacity
-        self.data = {"obs": torch.zeros(capacity, hm.OBS_DIM), "act": torch.zeros(capacity, hm.ACTION_DIM),
-                     "rew": torch.zeros(capacity), "cost": torch.zeros(capacity),
-                     "obs_next": torch.zeros(capacity, hm.OBS_DIM)}
+    def __init__(self, capacity: int, device: torch.device | str = "cpu"):
+        self.capacity, self.device = capacity, torch.device(device)
+        zeros = lambda *shape: torch.zeros(capacity, *shape, device=self.device)  # noqa: E731
+        self.data = {"obs": zeros(hm.OBS_DIM), "act": zeros(hm.ACTION_DIM), "rew": zeros(), "cost": zeros(),
+                     "obs_next": zeros(hm.OBS_DIM)}
         self.pos = 0
         self.size = 0
 
     def add(self, **batch: np.ndarray) -> None:
         n = len(batch["rew"])
-        idx = (self.pos + np.arange(n)) % self.capacity
+        idx = torch.as_tensor((self.pos + np.arange(n)) % self.capacity, device=self.device)
         for k, v in batch.items():
-            self.data[k][idx] = torch.as_tensor(v, dtype=torch.float32)
+            self.data[k][idx] = torch.as_tensor(v, dtype=torch.float32).to(self.device)
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
     def sample(self, batch_size: int, gen: torch.Generator) -> tuple[torch.Tensor, ...]:
-        idx = torch.randint(0, self.size, (batch_size,), generator=gen)
+        idx = torch.randint(0, self.size, (batch_size,), generator=gen).to(self.device)
         d = self.data
         return d["obs"][idx], d["act"][idx], d["rew"][idx], d["cost"][idx], d["obs_next"][idx]
 
@@ -676,7 +689,7 @@ def _open_run(args: Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
     params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
     env = hm.HEVVectorEnv(args.num_envs, config=hm.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale),
                           params=params, autoreset_mode="same_step")
-    run = Run(args, run_dir, params, env, Agent(args), Replay(args.buffer_size),
+    run = Run(args, run_dir, params, env, Agent(args), Replay(args.buffer_size, args.device),
               torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed),
               shield_mod.Shield(params, env.dt) if args.shield else None)
     if not resume:
@@ -757,8 +770,9 @@ def _select_action(run: Run) -> tuple[np.ndarray, np.ndarray]:
         act = run.rng.uniform(-1.0, 1.0, (run.args.num_envs, hm.ACTION_DIM))
     else:
         with torch.no_grad():
-            act = run.agent.actor.sample(torch.as_tensor(run.obs, dtype=torch.float32), run.gen)[0]
-        act = act.numpy().astype(np.float64)
+            act = run.agent.actor.sample(torch.as_tensor(run.obs, dtype=torch.float32, device=run.agent.device),
+                                         run.gen)[0]
+        act = act.cpu().numpy().astype(np.float64)
     if run.shield is None:
         return act, np.zeros(run.args.num_envs)
     act, info = run.shield(run.obs, act)
@@ -935,7 +949,7 @@ def _write_log(path: Path, rows: list[dict]) -> None:
 
 def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> dict:
     """Write the small shipped checkpoint (actor weights, args and metadata, loadable with weights_only); returns it."""
-    ckpt = {"args": asdict(args), "actor": {k: v.clone() for k, v in agent.actor.state_dict().items()},
+    ckpt = {"args": asdict(args), "actor": {k: v.to("cpu", copy=True) for k, v in agent.actor.state_dict().items()},
             "lam": float(agent.lam), "alpha": agent.alpha,
             "meta": {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
                      "selected_on": "validation" if args.select_best else "last round", **meta}}

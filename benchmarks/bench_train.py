@@ -8,6 +8,7 @@ Both run in this process on the ``tiny`` cycle (the per-step cost does not depen
 thread, repeated; medians are reported.
 
     python benchmarks/bench_train.py --json
+    python benchmarks/bench_train.py --json --device cuda    # the project loop on a GPU (the reference stays on CPU)
 """
 from __future__ import annotations
 
@@ -112,6 +113,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="repeats; medians are reported (default: 3)")
     parser.add_argument("--reference-steps", type=int, default=500, help="timed steps of the reference loop")
     parser.add_argument("--rounds", type=int, default=4, help="rounds of num_envs episodes of the project loop")
+    parser.add_argument("--device", default="cpu", help="device of the project loop (pasac_lag.Args.device)")
     ns = parser.parse_args()
     torch.set_num_threads(1)
     base = pl.Args()
@@ -120,7 +122,8 @@ def main() -> None:
     for rep in range(ns.repeats):
         for name, upt in (("equal", 1.0), ("shipped", base.updates_per_transition)):
             args = pl.Args(algo="pasac-lag", cycle=CYCLE, updates_per_transition=upt, learning_starts=0,
-                           total_episodes=ns.rounds * base.num_envs, progress=False, seed=rep, checkpoint_every=1000)
+                           total_episodes=ns.rounds * base.num_envs, progress=False, seed=rep, checkpoint_every=1000,
+                           device=ns.device)
             e, u = project_loop(args)
             rates[name][0].append(e)
             rates[name][1].append(u)
@@ -137,7 +140,8 @@ def main() -> None:
                              "updates_per_s": round(med(rates["shipped"][1]), 1),
                              "env_steps_ratio_to_reference_at_one_update_per_step":
                                  round(med(rates["shipped"][0]) / ref, 2)},
-        "num_envs": base.num_envs, "cycle": CYCLE, "repeats": ns.repeats,
+        "num_envs": base.num_envs, "cycle": CYCLE, "repeats": ns.repeats, "device": ns.device,
+        "card": torch.cuda.get_device_name(ns.device) if ns.device.startswith("cuda") else "cpu",
     }
     print(json.dumps(out) if ns.json else json.dumps(out, indent=2))
 

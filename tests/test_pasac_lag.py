@@ -149,6 +149,20 @@ def test_same_seed_same_results(tmp_path):
     assert _rows(tmp_path / "c" / "run" / "log.csv") != _rows(tmp_path / "a" / "run" / "log.csv")
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA: the error is for machines without it")
+def test_device_without_cuda_is_a_clear_error():
+    for device in ("cuda", "cuda:0", "tpu"):
+        with pytest.raises(ValueError, match=r"^device: expected 'cpu' or a CUDA device"):
+            pl.Args(device=device).validate()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the GPU path runs only where one is")
+def test_cuda_run_draws_what_the_cpu_run_draws(tmp_path):
+    cpu, gpu = pl.train(tiny_args(tmp_path / "a")), pl.train(tiny_args(tmp_path / "b", device="cuda"))
+    assert [r["env_steps"] for r in cpu["log"]] == [r["env_steps"] for r in gpu["log"]]
+    assert pl.load_policy(gpu["policy"])[1]["algo"] == "pasac-lag"  # an export loads on a CPU-only machine
+
+
 def test_resume_continues_exactly_and_never_overwrites(tmp_path):
     full = tiny_args(tmp_path / "full", total_episodes=32)
     pl.train(full)
