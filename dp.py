@@ -329,23 +329,21 @@ def _blocks(c: Candidates):
 
 
 class Nodes(NamedTuple):
-    """Eq. (31) on the grid nodes with its SOC-only factors computed once per solve: E - sqrt(E^2 - 4 R_b P_b) =
-    E - sqrt(4 R_b) sqrt(P_max - P_b) with P_max = E^2 / (4 R_b), so SOC' = base + gain sqrt(P_max - P_b)."""
+    """Eq. (31) on the grid nodes, SOC' = base + gain sqrt(P_max - P_b) (``hev_model.battery_factors``), its SOC-only
+    factors computed once per solve."""
 
     p_max: np.ndarray  # (S,) [W] E^2 / (4 R_b), the pack's maximum power: P_b above it is over-power
-    gain: np.ndarray  # (S,) [1/sqrt(W)] sqrt(4 R_b) dt / (2 R_b Q_max)
-    base: np.ndarray  # (S,) [-] SOC - E dt / (2 R_b Q_max)
+    gain: np.ndarray  # (S,) [1/sqrt(W)]
+    base: np.ndarray  # (S,) [-]
     p_safe: float  # [W] no P_b up to it can be over-power anywhere in the window (``OVER_POWER_MARGIN``)
 
 
 def nodes_for(params: hm.HEVParams, grid: np.ndarray, dt: float) -> Nodes:
-    """``Nodes`` of the SOC grid (E, R_b from ``hev_model.battery_ocv_r``) for intervals of dt [s]."""
-    ocv, r_b = hm.battery_ocv_r(params, grid)
-    scale = dt / (2.0 * r_b * params.q_max * 3600.0)  # [1/A] Q_max in As
-    p_max = ocv * ocv / (4.0 * r_b)
-    ocv_fine, r_fine = hm.battery_ocv_r(params, np.linspace(params.soc_min, params.soc_max, OVER_POWER_POINTS))
-    p_safe = OVER_POWER_MARGIN * min(float(np.min(p_max)), float(np.min(ocv_fine * ocv_fine / (4.0 * r_fine))))
-    return Nodes(p_max, np.sqrt(4.0 * r_b) * scale, grid - ocv * scale, p_safe)
+    """``Nodes`` of the SOC grid for intervals of dt [s]."""
+    p_max, gain, base = hm.battery_factors(params, grid, dt)
+    window = np.linspace(params.soc_min, params.soc_max, OVER_POWER_POINTS)
+    p_window = hm.battery_factors(params, window, dt)[0]
+    return Nodes(p_max, gain, base, OVER_POWER_MARGIN * min(float(np.min(p_max)), float(np.min(p_window))))
 
 
 def soc_next_nodes(nodes: Nodes, p_batt: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:

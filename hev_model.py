@@ -7,7 +7,7 @@ Eq. (28)      shaft (motor / transmission) speed       -> ``shaft_speed``
 Eq. (29)      torque balance through clutch and gears  -> ``drivetrain`` (``t_m``, ``t_b``)
 Eq. (30)      engine speed, idling when declutched     -> ``engine_speed_from_shaft``
 Fig. 3a/3b    fuel map, motor efficiency, limits       -> ``fuel_rate``, ``motor_efficiency``
-Eq. (31)      battery current and SOC                  -> ``battery``
+Eq. (31)      battery current and SOC                  -> ``battery`` (``battery_factors``: at fixed SOC)
 Eq. (33)      operating constraints                    -> the ``viol_*`` flags
 Eq. (34)      observation                              -> ``HEVVecEnv._obs``
 Eq. (35), Eqs. (19)-(20)  composite hybrid action      -> ``decode_action``
@@ -314,6 +314,16 @@ def battery(p: HEVParams, soc: np.ndarray, p_batt: np.ndarray, dt: float = 1.0
     i_b = (ocv - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * r_b)  # [A], > 0 discharging
     soc_next = soc - i_b * dt / (p.q_max * 3600.0)  # Eq. (31), Q_max in As
     return soc_next, i_b, over_power
+
+
+def battery_factors(p: HEVParams, soc: np.ndarray, dt: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. (31) at fixed SOC as a function of P_b alone, for many P_b at the same SOC (DP's grid nodes):
+    E - sqrt(E^2 - 4 R_b P_b) = E - sqrt(4 R_b) sqrt(P_max - P_b), so SOC' = base + gain * sqrt(P_max - P_b).
+    Returns (P_max = E^2 / (4 R_b) [W], the pack's maximum power; gain [1/sqrt(W)]; base [-]); equal to ``battery``
+    to a few ulps (tested)."""
+    ocv, r_b = battery_ocv_r(p, soc)
+    scale = dt / (2.0 * r_b * p.q_max * 3600.0)  # [1/A] Q_max in As
+    return ocv * ocv / (4.0 * r_b), np.sqrt(4.0 * r_b) * scale, soc - ocv * scale
 
 
 class StepResult(NamedTuple):

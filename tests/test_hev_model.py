@@ -242,6 +242,17 @@ def test_battery_over_power_is_flagged_and_capped():
     assert not over
 
 
+def test_battery_factors_restate_battery():
+    # Eq. (31) at fixed SOC (DP's form): P_max by hand (432.32 V, 0.14336 Ohm at SOC 0.6), and SOC' within a few
+    # ulps of hev_model.battery for charging and discharging powers below P_max
+    p_max, gain, base = hm.battery_factors(P, np.asarray(0.6), 2.0)
+    close(p_max, 432.32 ** 2 / (4 * 0.14336))
+    p_batt = np.linspace(-100e3, 0.9 * p_max, 11)
+    want = hm.battery(P, np.asarray(0.6), p_batt, 2.0)[0]
+    got = base + gain * np.sqrt(p_max - p_batt)
+    assert np.max(np.abs(got - want) / np.spacing(want)) <= 4.0
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Energy balances
 # ---------------------------------------------------------------------------------------------------------
