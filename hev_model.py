@@ -74,34 +74,28 @@ K_EQ = 0.45
 # Parameters (Table 1 + component maps)
 # ----------------------------------------------------------------------------------------------------------
 
-def _read_table(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read a 2-D map CSV: first row = column axis, first column = row axis. Returns (rows, cols, values)."""
+def _csv(path: Path) -> list[list[str]]:
     with path.open(newline="") as f:
-        rows = list(csv.reader(f))
-    cols = np.array([float(x) for x in rows[0][1:]])
-    axis = np.array([float(r[0]) for r in rows[1:]])
-    values = np.array([[float(x) for x in r[1:]] for r in rows[1:]])
-    return axis, cols, values
-
-
-def _read_columns(path: Path) -> dict[str, np.ndarray]:
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
-
-
-def _read_driveline(path: Path) -> dict[str, float]:
-    with path.open(newline="") as f:
-        return {r["name"]: float(r["value"]) for r in csv.DictReader(f)}
+        return list(csv.reader(f))
 
 
 def _maps(maps_dir: Path = MAPS_DIR) -> dict:
-    te_axis, we_axis, fuel = _read_table(maps_dir / "engine_fuel_rate_kg_s.csv")
-    tm_axis, wm_axis, eff = _read_table(maps_dir / "motor_efficiency.csv")
-    te_max = _read_columns(maps_dir / "engine_max_torque.csv")
-    tm_max = _read_columns(maps_dir / "motor_max_torque.csv")
-    batt = _read_columns(maps_dir / "battery_cell_ocv_r.csv")
-    line = _read_driveline(maps_dir / "driveline_params.csv")
+    """The CSVs of ``maps_dir``: 2-D maps (first row the column axis, first column the row axis), curves by column
+    name, and the driveline's name,value rows."""
+    def table(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # (row axis, column axis, values)
+        head, *rows = _csv(maps_dir / name)
+        values = np.array(rows, dtype=float)
+        return values[:, 0].copy(), np.array(head[1:], dtype=float), values[:, 1:].copy()  # contiguous
+
+    def columns(name: str) -> dict[str, np.ndarray]:
+        head, *rows = _csv(maps_dir / name)
+        return dict(zip(head, np.array(rows, dtype=float).T.copy()))
+
+    te_axis, we_axis, fuel = table("engine_fuel_rate_kg_s.csv")
+    tm_axis, wm_axis, eff = table("motor_efficiency.csv")
+    te_max, tm_max = columns("engine_max_torque.csv"), columns("motor_max_torque.csv")
+    batt = columns("battery_cell_ocv_r.csv")
+    line = {r[0]: float(r[1]) for r in _csv(maps_dir / "driveline_params.csv")[1:]}
     return dict(
         fuel_te=te_axis, fuel_we=we_axis, fuel_map=fuel,
         te_max_w=te_max["w_rad_s"], te_max=te_max["Te_max_Nm"],
@@ -405,8 +399,7 @@ def decode_action(p: HEVParams, action: np.ndarray, gear: np.ndarray, v: np.ndar
     (Eq. 35). Values outside [-1, 1] are clipped. Our choice: a shift beyond the first or sixth gear is ignored.
     """
     k = np.argmax(action[..., :N_DISCRETE], axis=-1)
-    shift = SHIFTS[k]
-    clutch = CLUTCHES[k]
+    shift, clutch = SHIFTS[k], CLUTCHES[k]
     new_gear = np.minimum(np.maximum(gear + shift, 0), N_GEARS - 1)
     u = np.minimum(np.maximum(action[..., N_DISCRETE], -1.0), 1.0)
     t_e = 0.5 * (u + 1.0) * max_driving_torque(p, engine_speed(p, v, new_gear, clutch))
@@ -481,8 +474,7 @@ class Cursor:
     """The cycle as a periodic sequence of N - 1 intervals (sample N - 1 equals sample 0: both standstill)."""
 
     def __init__(self, cycle: cycles_mod.Cycle):
-        n = cycle.n_steps
-        self.n_steps = n
+        self.n_steps = n = cycle.n_steps
         self.dt = cycle.dt
         self.v0 = cycle.speed[:n]  # [m/s] speed at the interval start
         self.a = cycle.accel[:n]  # [m/s^2]
@@ -540,14 +532,9 @@ class HEVVecEnv:
                 raise ValueError(f"seed: expected {n} seeds, got {len(seeds)}")
             self._rngs = [np.random.default_rng(s) for s in seeds]
         p, c = self.params, self.cursor
-        soc0 = np.empty(n)
-        start = np.empty(n, dtype=np.intp)
-        for i, rng in enumerate(self._rngs):  # same draws, same order as N scalar environments
-            if self.config.random_reset:
-                soc0[i] = rng.uniform(p.soc_min, p.soc_max)
-                start[i] = rng.integers(0, c.n_steps)
-            else:
-                soc0[i], start[i] = p.soc0, 0
+        soc0, start = np.full(n, p.soc0), np.zeros(n, dtype=np.intp)
+        for i, rng in enumerate(self._rngs if self.config.random_reset else ()):  # the draws of N scalar envs
+            soc0[i], start[i] = rng.uniform(p.soc_min, p.soc_max), rng.integers(0, c.n_steps)
         if "soc0" in options:
             soc0[:] = options["soc0"]
             if not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
@@ -556,12 +543,8 @@ class HEVVecEnv:
             start[:] = options["start"]
             if not np.all((start >= 0) & (start < c.n_steps)):
                 raise ValueError(f"options['start'] must lie in [0, {c.n_steps}), got {options['start']}")
-        self.start = start
-        self.t = 0
-        self.idx = start.copy()
-        self.soc = soc0
-        self.gear = initial_gear(p, c.v[start])
-        self.clutch = np.zeros(n, dtype=np.intp)
+        self.start, self.t, self.idx, self.soc = start, 0, start.copy(), soc0
+        self.gear, self.clutch = initial_gear(p, c.v[start]), np.zeros(n, dtype=np.intp)
         self._needs_reset = False
         return self._obs(), {"soc": self.soc.copy(), "start": start.copy()}
 
@@ -588,9 +571,8 @@ class HEVVecEnv:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
         if not _checked:
             action = check_action(action, (self.num_envs,))
-        p, c, cfg = self.params, self.cursor, self.config
-        j = self.idx
-        v, a = c.v[j], c.a[j]
+        p, c = self.params, self.cursor
+        v, a = c.v[self.idx], c.a[self.idx]
         gear, clutch, shift, t_e = decode_action(p, action, self.gear, v)
         res = step_physics(p, v, a, gear, clutch, t_e, self.soc, c.dt)
         d = res.drive
@@ -600,8 +582,7 @@ class HEVVecEnv:
             "p_batt": d.p_batt, "soc": res.soc_next, "soc_prev": self.soc, "v": v, "a": a,
             "cost_omega": res.cost_omega, "cost_tm": res.cost_tm, "cost_soc": res.cost_soc,
         }
-        reward = -d.fuel_rate * cfg.reward_scale  # Eq. (36), scaled
-        cost = res.cost  # Eq. (37)
+        reward = -d.fuel_rate * self.config.reward_scale  # Eq. (36), scaled
         # our choice: SOC is held in [0, 1] (the battery map's range); leaving [SOC_min, SOC_max] is already a
         # violation, and at the physical bounds the energy balance of the pack no longer holds
         self.soc = np.minimum(np.maximum(res.soc_next, 0.0), 1.0)
@@ -612,7 +593,7 @@ class HEVVecEnv:
         truncated = np.full(self.num_envs, self.t >= c.n_steps)
         obs = self._obs()
         self._needs_reset = self.t >= c.n_steps
-        return obs, reward, cost, terminated, truncated, info
+        return obs, reward, res.cost, terminated, truncated, info  # res.cost: Eq. (37)
 
 
 class HEVEnv:
@@ -637,14 +618,6 @@ class HEVEnv:
                 {k: v[0] for k, v in info.items()})
 
 
-def observation_bounds(p: HEVParams) -> tuple[np.ndarray, np.ndarray]:
-    """Loose physical bounds of the Eq. (34) observation, for ``gymnasium.spaces.Box``."""
-    t_w_max = 1e5  # [Nm] well above any cycle's demand
-    low = np.array([0.0, -10.0, -t_w_max, 0.0, p.gear_ratios.min(), 0.0])
-    high = np.array([60.0, 10.0, t_w_max, 1.0, p.gear_ratios.max(), 1.0])
-    return low, high
-
-
 # ----------------------------------------------------------------------------------------------------------
 # Gymnasium: env, vector env, wrappers, registration
 # ----------------------------------------------------------------------------------------------------------
@@ -660,9 +633,11 @@ def _gym_config(cycle: str | None, reward: str, config: EnvConfig | None) -> Env
 
 
 def _spaces(p: HEVParams) -> tuple[gym.spaces.Box, gym.spaces.Box]:
-    """float32 observation (Eq. 34) and action (Eq. 35) boxes."""
-    low, high = observation_bounds(p)
-    return (gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32),
+    """float32 observation (Eq. 34, loose physical bounds) and action (Eq. 35) boxes."""
+    t_w_max = 1e5  # [Nm] well above any cycle's demand
+    low = np.array([0.0, -10.0, -t_w_max, 0.0, p.gear_ratios.min(), 0.0], dtype=np.float32)
+    high = np.array([60.0, 10.0, t_w_max, 1.0, p.gear_ratios.max(), 1.0], dtype=np.float32)
+    return (gym.spaces.Box(low, high, dtype=np.float32),
             gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32))
 
 
