@@ -76,11 +76,7 @@ class EvalConfig:
 
 def rl_policy(actor: Callable[[np.ndarray], np.ndarray]) -> Policy:
     """Wrap an RL actor ``actor(obs (N, 6)) -> action (N, 7)`` into the policy interface (it ignores env)."""
-
-    def policy(obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
-        return actor(obs)
-
-    return policy
+    return lambda obs, env: actor(obs)
 
 
 @dataclass
@@ -115,15 +111,6 @@ class Trajectory:
         return float(np.median(self.step_ms)) if self.step_ms.size else float("nan")
 
 
-def _check_soc0(soc0) -> np.ndarray:
-    values = np.atleast_1d(np.asarray(soc0, dtype=float))
-    if values.ndim != 1 or values.size == 0:
-        raise ValueError(f"soc0: expected a float or a non-empty 1-D sequence, got shape {values.shape}")
-    if not np.all(np.isfinite(values)) or np.any((values < 0.0) | (values > 1.0)):
-        raise ValueError(f"soc0: every initial SOC must lie in [0, 1], got {values.tolist()}")
-    return values
-
-
 def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None = None,
             time_policy: bool = True, start=0) -> Trajectory:
     """Drive ``cycle_name`` once from ``start`` for each initial SOC in ``soc0``, all in one ``HEVVecEnv``.
@@ -136,7 +123,11 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
     """
     params = params or hm.HEVParams()
     cycles_mod.load(cycle_name)  # raises CycleError naming the valid cycles
-    soc0 = _check_soc0(soc0)
+    soc0 = np.atleast_1d(np.asarray(soc0, dtype=float))
+    if soc0.ndim != 1 or soc0.size == 0:
+        raise ValueError(f"soc0: expected a float or a non-empty 1-D sequence, got shape {soc0.shape}")
+    if not np.all(np.isfinite(soc0)) or np.any((soc0 < 0.0) | (soc0 > 1.0)):
+        raise ValueError(f"soc0: every initial SOC must lie in [0, 1], got {soc0.tolist()}")
     config = hm.EnvConfig(cycle=cycle_name, random_reset=False)
     env = hm.HEVVecEnv(len(soc0), config, params)
     obs, _ = env.reset(options={"soc0": soc0, "start": start})
@@ -165,14 +156,9 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
     steps = {key: np.stack(values, axis=1) for key, values in records.items()}  # (N, K)
     soc = np.concatenate([soc0[:, None], steps["soc"]], axis=1)
     dt = env.cursor.dt
-    return Trajectory(
-        cycle=cycle_name, soc0=soc0, dt=dt, steps=steps, soc=soc,
-        fuel_kg=np.sum(steps["fuel_rate"] * dt, axis=1),  # [kg]
-        psi_tm=steps["cost_tm"].sum(axis=1).astype(int),
-        psi_omega=steps["cost_omega"].sum(axis=1).astype(int),
-        psi_soc=steps["cost_soc"].sum(axis=1).astype(int),
-        step_ms=step_ms,
-    )
+    return Trajectory(cycle=cycle_name, soc0=soc0, dt=dt, steps=steps, soc=soc, step_ms=step_ms,
+                      fuel_kg=np.sum(steps["fuel_rate"] * dt, axis=1),  # [kg]
+                      **{f"psi_{k}": steps[f"cost_{k}"].sum(axis=1).astype(int) for k in ("tm", "omega", "soc")})
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -233,9 +219,7 @@ def soc_correction(soc_initial, soc_final, fuel_kg, soc_ref: float, nominal: int
     if not 0 <= nominal < len(fuel_kg):
         raise ValueError(f"nominal: index {nominal} outside the {len(fuel_kg)} runs")
     dsoc = soc_final - soc_initial
-    keep = np.ones(len(dsoc), bool)
-    if not fit_nominal:
-        keep[nominal] = False
+    keep = (np.arange(len(dsoc)) != nominal) | fit_nominal
     x, y = dsoc[keep], fuel_kg[keep]
     if len(x) < 2 or np.ptp(x) < 1e-9:
         raise ValueError(f"soc_correction: need at least two runs with different dSOC, got dsoc={x.tolist()}")
@@ -321,27 +305,13 @@ def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=No
     corr = soc_correction(traj.soc0, traj.soc_final, traj.fuel_kg, float(dp_result.soc_final), nominal=0,
                           fit_nominal=config.fit_nominal)
     valid, reason = correction_validity(corr, traj.soc0, traj.soc_final, params, config.r2_min)
-    row = {
-        "cycle": cycle_name,
-        "algo": algo,
-        "seed": seed,
-        "soc_o": corr.soc_o,
-        "fuel_o_kg": corr.fuel_o,
-        "soc_e": corr.soc_e,
-        "fuel_e_kg": corr.fuel_e,
-        "gap": corr.fuel_e / float(dp_result.fuel_kg) - 1.0,
-        "violations": {"tm": int(traj.psi_tm[0]), "omega": int(traj.psi_omega[0]), "soc": int(traj.psi_soc[0])},
-        "psi": int(traj.psi[0]),
-        "exec_ms_per_step": traj.exec_ms_per_step,
-        "k_eq_kg_per_soc": corr.k_eq,
-        "r2": corr.r2,
-        "fit_soc0": traj.soc0.tolist(),
-        "fit_dsoc": (traj.soc_final - traj.soc0).tolist(),
-        "fit_fuel_kg": traj.fuel_kg.tolist(),
-        "fuel_dp_kg": float(dp_result.fuel_kg),
-        "valid": valid,
-        "reason": reason,
-    }
+    row = {"cycle": cycle_name, "algo": algo, "seed": seed, "soc_o": corr.soc_o, "fuel_o_kg": corr.fuel_o,
+           "soc_e": corr.soc_e, "fuel_e_kg": corr.fuel_e, "gap": corr.fuel_e / float(dp_result.fuel_kg) - 1.0,
+           "violations": {"tm": int(traj.psi_tm[0]), "omega": int(traj.psi_omega[0]), "soc": int(traj.psi_soc[0])},
+           "psi": int(traj.psi[0]), "exec_ms_per_step": traj.exec_ms_per_step, "k_eq_kg_per_soc": corr.k_eq,
+           "r2": corr.r2, "fit_soc0": traj.soc0.tolist(), "fit_dsoc": (traj.soc_final - traj.soc0).tolist(),
+           "fit_fuel_kg": traj.fuel_kg.tolist(), "fuel_dp_kg": float(dp_result.fuel_kg), "valid": valid,
+           "reason": reason}
     return (row, traj) if return_trajectory else row
 
 

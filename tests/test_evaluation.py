@@ -117,6 +117,17 @@ def test_soc_correction_recovers_a_known_line():
     np.testing.assert_allclose(corr.line(x), slope * x + (noisy.mean() - slope * x.mean()), rtol=1e-9)
 
 
+def test_soc_correction_without_the_nominal_run_fits_the_other_six():
+    soc_initial = ev.correction_soc0s(P)
+    soc_final = np.linspace(0.55, 0.65, 7)
+    fuel = 0.45 * (soc_final - soc_initial) + 0.71
+    fuel[0] += 0.05  # the nominal run off the line: only a fit without it recovers the line
+    corr = ev.soc_correction(soc_initial, soc_final, fuel, soc_ref=0.5858, fit_nominal=False)
+    assert len(corr.dsoc) == 6 and corr.k_eq == pytest.approx(0.45, rel=1e-9)
+    assert corr.fuel_o == fuel[0] and corr.fuel_e == pytest.approx(fuel[0] + 0.45 * (0.5858 - 0.55), rel=1e-12)
+    assert ev.soc_correction(soc_initial, soc_final, fuel, soc_ref=0.5858).k_eq != pytest.approx(0.45, rel=1e-3)
+
+
 def test_soc_correction_reproduces_paper_table3_pasac_lag_seed0():
     # Table 3: SOC_o 0.6394, Fuel_o 0.7526 kg -> Fuel_e 0.7292 kg at DP's SOC 0.5858
     k_eq = (0.7526 - 0.7292) / (0.6394 - 0.5858)  # 0.437 kg per unit SOC
