@@ -31,7 +31,6 @@ CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``pyt
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -96,12 +95,9 @@ class ECMS:
             interval = cycles_mod.Cycle("ecms_step", np.array([0.0, dt]), speed, np.array([a, 0.0]))
             rows.append(dp_mod.stage_tables(p, interval, self.params.te_step))
         inverse = inverse.reshape(-1)  # env i has demand row inverse[i]
-
-        def per_env(name: str) -> np.ndarray:
-            return np.concatenate([getattr(t, name) for t in rows])[inverse]
-
-        return rows[0]._replace(fuel=per_env("fuel"), p_batt=per_env("p_batt"), feasible=per_env("feasible"),
-                                v=per_env("v"), a=per_env("a"), cycle=env.cycle.name)
+        per_env = {k: np.concatenate([getattr(t, k) for t in rows])[inverse]
+                   for k in ("fuel", "p_batt", "feasible", "v", "a")}
+        return rows[0]._replace(cycle=env.cycle.name, **per_env)
 
     def equivalence_factor(self, soc: np.ndarray) -> np.ndarray:
         """s(SOC) [-]: the A-ECMS proportional feedback around the target SOC."""
@@ -216,12 +212,11 @@ class RuleBased:
         obs = np.asarray(obs, dtype=float)
         a, t_w, soc = obs[:, 1], obs[:, 2], obs[:, 3]
         v = env.cursor.v[env.idx]  # [m/s] interval-mean speed of the interval about to be driven
-        gear = env.gear
-        n = len(v)
+        gear, n = env.gear, len(v)
         rows = np.arange(n)
-        all_gears = np.arange(hm.N_GEARS)
         # the controller's model of the driveline: the motor-alone operating point in every gear
-        ev = hm.drivetrain(p, v[:, None], a[:, None], all_gears[None, :], np.zeros((1, 1), int), np.zeros((1, 1)))
+        ev = hm.drivetrain(p, v[:, None], a[:, None], np.arange(hm.N_GEARS)[None, :], np.zeros((1, 1), int),
+                           np.zeros((1, 1)))
         omega_all = np.broadcast_to(ev.omega, (n, hm.N_GEARS))  # (N, 6) [rad/s]
 
         # (1) shift schedule by shaft speed
@@ -309,11 +304,9 @@ def calibrate_ecms(dp_result, grid: CalibrationGrid | None = None, base: ECMSPar
 
 def make(name: str):
     """A baseline policy by name: 'ecms' (calibrated defaults) or 'rule'."""
-    if name == "ecms":
-        return ECMS()
-    if name == "rule":
-        return RuleBased()
-    raise ValueError(f"unknown baseline {name!r}; valid: {', '.join(NAMES)}")
+    if name not in NAMES:
+        raise ValueError(f"unknown baseline {name!r}; valid: {', '.join(NAMES)}")
+    return ECMS() if name == "ecms" else RuleBased()
 
 
 @cli.guard
@@ -339,9 +332,7 @@ def main(argv: list[str] | None = None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     record = {"best": asdict(best), "search": asdict(CalibrationGrid()),
               "dp": {"fuel_kg": float(dp_result.fuel_kg), "soc_final": float(dp_result.soc_final)}, "grid": rows}
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(evaluation.jsonable(record), indent=2) + "\n")
-    os.replace(tmp, out)  # atomic: an interrupted write never leaves half a file
+    cli.atomic_write(out, lambda tmp: Path(tmp).write_text(json.dumps(evaluation.jsonable(record), indent=2) + "\n"))
 
 
 if __name__ == "__main__":

@@ -1,9 +1,10 @@
 """The command line of every tool here: a settings dataclass becomes argparse flags whose help is the field's docstring.
 
-``Parser`` is an ``ArgumentParser`` whose errors are one line; ``add_fields(parser, Settings)`` adds one ``--flag`` per field (help = the field's docstring and its default;
-booleans take exactly true/false/1/0/yes/no), ``build(Settings, namespace)`` makes the dataclass back from the
-parsed flags, and ``guard(main)`` turns a user error raised anywhere below (a ``ValueError`` such as a bad range,
-a missing file) into one line ``prog: error: ...`` on stderr and exit status 2, with no traceback.
+``Parser`` is an ``ArgumentParser`` whose errors are one line; ``add_fields(parser, Settings)`` adds one ``--flag``
+per field (help = the field's docstring and its default; booleans take exactly true/false/1/0/yes/no),
+``build(Settings, namespace)`` makes the dataclass back from the parsed flags, ``guard(main)`` turns a user error
+raised anywhere below (a ``ValueError`` such as a bad range, a missing file) into one line ``prog: error: ...`` on
+stderr and exit status 2, with no traceback, and ``atomic_write`` writes a file that is whole or absent.
 """
 from __future__ import annotations
 
@@ -12,8 +13,11 @@ import ast
 import dataclasses
 import functools
 import inspect
+import os
 import sys
+import tempfile
 import textwrap
+from pathlib import Path
 from typing import Callable
 
 TRUE, FALSE = ("true", "1", "yes"), ("false", "0", "no")
@@ -91,6 +95,19 @@ def fail(message: str, prog: str | None = None) -> None:
     """Print ``prog: error: message`` on one line and exit with status 2 (a user error)."""
     print(f"{prog or sys.argv[0]}: error: {message}", file=sys.stderr)
     sys.exit(2)
+
+
+def atomic_write(path: Path, write: Callable[[str], object]) -> None:
+    """``write(tmp)`` to a temporary file beside path, then rename it over path: a failed write leaves no file."""
+    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def guard(main: Callable, errors: tuple[type[BaseException], ...] = (ValueError, OSError)) -> Callable:

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -532,19 +531,6 @@ _META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cyc
          "holes")
 
 
-def _atomic_write(path: Path, write) -> None:
-    """``write(tmp)`` to a temporary file beside path, then rename it over path: a failed write leaves no file."""
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 @dataclass
 class DPResult:
     """The optimal trajectory, one entry per control interval (soc: K + 1 samples)."""
@@ -573,7 +559,7 @@ class DPResult:
     def save(self, path: str | Path) -> None:
         """Write a .npz of plain arrays plus a small JSON meta (atomic: a failed write leaves no file)."""
         meta = np.array(json.dumps({k: getattr(self, k) for k in _META}, allow_nan=False))
-        _atomic_write(Path(path), lambda tmp: np.savez_compressed(tmp, meta=meta, **{k: getattr(self, k)
+        cli.atomic_write(Path(path), lambda tmp: np.savez_compressed(tmp, meta=meta, **{k: getattr(self, k)
                                                                                    for k in _ARRAYS}))
 
     @classmethod
@@ -682,7 +668,7 @@ def solve_paper_cycles(out_dir: str | Path, args: DPArgs | None = None, track: s
     out_dir.mkdir(parents=True, exist_ok=True)
     for name, res in results.items():
         res.save(out_dir / f"dp_{name}.npz")
-    _atomic_write(out_dir / "dp_summary.json", lambda tmp: Path(tmp).write_text(json.dumps(out, indent=2) + "\n"))
+    cli.atomic_write(out_dir / "dp_summary.json", lambda tmp: Path(tmp).write_text(json.dumps(out, indent=2) + "\n"))
     return out
 
 

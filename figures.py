@@ -12,12 +12,12 @@ T_m -> t_m [Nm]; Delta SOC -> dsoc [-]; Fuel_o, Fuel_e -> fuel_o, fuel_e [kg].
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 
+import cli
 import cycles as cycles_mod
 import evaluation as ev
 import hev_model as hm
@@ -172,10 +172,8 @@ def write_figures(out_dir: Path, logs: dict, rows: list[dict], trajs: dict, dps:
 
     def save(name, fig):
         path = out_dir / f"{name}{suffix}.png"
-        tmp = path.with_name(f".{path.name}.tmp")
-        fig.savefig(tmp, dpi=dpi, format="png")
+        cli.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
         plt.close(fig)
-        os.replace(tmp, path)  # atomic: an interrupted run never leaves half a figure
         written[name.split("_")[0]] = show_path(path)
 
     if logs:
