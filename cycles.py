@@ -141,12 +141,9 @@ def read_csv(path: str | Path, name: str | None = None) -> Cycle:
 
 def synthetic(n_repeat: int = 1) -> Cycle:
     """A tiny 42-sample cycle for tests: accelerate to 36 km/h, cruise, brake to a stop, idle (41 intervals)."""
-    ramp_up = np.linspace(0.0, 10.0, 11)  # [m/s], 1 m/s^2
-    cruise = np.full(10, 10.0)
-    ramp_down = np.linspace(10.0, 0.0, 11)[1:]
-    idle = np.zeros(10)
-    speed = np.tile(np.concatenate([ramp_up, cruise, ramp_down, idle]), n_repeat)
-    speed = np.concatenate([speed, [0.0]])
+    # [m/s]: up to 10 m/s at 1 m/s^2, 10 s cruise, down at 1 m/s^2, 10 s idle
+    lap = np.concatenate([np.linspace(0.0, 10.0, 11), np.full(10, 10.0), np.linspace(10.0, 0.0, 11)[1:], np.zeros(10)])
+    speed = np.append(np.tile(lap, n_repeat), 0.0)
     return _from_speed(SYNTHETIC, np.arange(len(speed), dtype=float), speed)
 
 
@@ -179,14 +176,9 @@ def statistics(cycle: Cycle) -> dict:
     """Duration, distance (trapezoidal), mean and max speed and idle share of a cycle."""
     duration = float(cycle.time[-1] - cycle.time[0])  # [s]
     distance = float(np.sum(0.5 * (cycle.speed[1:] + cycle.speed[:-1]) * np.diff(cycle.time)))  # [m]
-    return {
-        "samples": len(cycle),
-        "duration_s": duration,
-        "distance_km": round(distance / 1000.0, 4),
-        "mean_kmh": round(distance / duration * 3.6, 3),
-        "max_kmh": round(float(cycle.speed.max()) * 3.6, 3),
-        "idle_share": round(float(np.mean(cycle.speed == 0.0)), 4),
-    }
+    return {"samples": len(cycle), "duration_s": duration, "distance_km": round(distance / 1000.0, 4),
+            "mean_kmh": round(distance / duration * 3.6, 3), "max_kmh": round(float(cycle.speed.max()) * 3.6, 3),
+            "idle_share": round(float(np.mean(cycle.speed == 0.0)), 4)}
 
 
 def main(argv: list[str] | None = None) -> None:

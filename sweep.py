@@ -167,18 +167,13 @@ def train_run(job: Job) -> dict:
         status, selected = "exported from its run folder", run_dir / ("policy_best.pt" if args.select_best else "policy.pt")
     else:
         resume = (run_dir / "state.pt").is_file()
-        if not resume and (run_dir / "manifest.json").exists():
-            _set_aside(run_dir)
+        if not resume and (run_dir / "manifest.json").exists():  # killed before its first checkpoint: set aside
+            with pasac_lag.claimed(run_dir):
+                k = next(k for k in itertools.count(1) if not Path(f"{run_dir}.unfinished-{k}").exists())
+                run_dir.rename(f"{run_dir}.unfinished-{k}")
         selected = Path(pasac_lag.train(args, resume=resume)["selected"])
         status = "resumed" if resume else "trained"
     return {"status": status, "policy": selected.read_bytes(), "log": (run_dir / "log.csv").read_text()}
-
-
-def _set_aside(run_dir: Path) -> None:
-    """Rename a run folder killed before its first checkpoint (nothing to resume) to <run_dir>.unfinished-<k>."""
-    with pasac_lag.claimed(run_dir):
-        k = next(k for k in itertools.count(1) if not Path(f"{run_dir}.unfinished-{k}").exists())
-        run_dir.rename(f"{run_dir}.unfinished-{k}")
 
 
 def evaluate_run(name: str, policy: bytes, algo: str, seed: int, cycle: str, dp_result, track: str
