@@ -145,8 +145,7 @@ def check_args(args: DPArgs, params: hm.HEVParams) -> None:
     def num(x, lo, hi, kind=(int, float, np.number)):
         return isinstance(x, kind) and not isinstance(x, (bool, np.bool_)) and lo <= x <= hi
 
-    window, te_top, n, i = f"[soc_min, soc_max] = [{params.soc_min}, {params.soc_max}]", _te_top(params), np.inf, \
-        (int, np.integer)
+    window, te_top, i = f"[soc_min, soc_max] = [{params.soc_min}, {params.soc_max}]", _te_top(params), (int, np.integer)
     for name, ok, valid in (
             ("cycle", isinstance(args.cycle, str) and args.cycle != "", "a cycle name or CSV path"),
             ("n_soc", num(args.n_soc, 2, MAX_N_SOC, i), f"an integer in 2..{MAX_N_SOC}"),
@@ -156,7 +155,7 @@ def check_args(args: DPArgs, params: hm.HEVParams) -> None:
             ("gear0", num(args.gear0, 0, hm.N_GEARS - 1, i), f"a gear index 0..{hm.N_GEARS - 1}"),
             ("soc_final_min", num(args.soc_final_min, params.soc_min, params.soc_max), f"within {window}"),
             ("charge_sustaining", isinstance(args.charge_sustaining, (bool, np.bool_)), "True or False"),
-            ("n_steps", args.n_steps is None or num(args.n_steps, 1, n, i), "None or an integer >= 1")):
+            ("n_steps", args.n_steps is None or num(args.n_steps, 1, np.inf, i), "None or an integer >= 1")):
         if not ok:
             raise ValueError(f"{name} must be {valid}, got {getattr(args, name)!r}")
 
@@ -268,17 +267,11 @@ class Stage(NamedTuple):
     j_hi: np.ndarray  # (6,) [kg] J at hi (BIG if none)
 
 
-class CostToGo(NamedTuple):
-    """J_k for k = 0..K stacked: ``Stage`` fields with a leading step axis."""
-
-    j: np.ndarray  # (K + 1, 6, S) [kg]
-    lo: np.ndarray  # (K + 1, 6) [-]
-    hi: np.ndarray  # (K + 1, 6) [-]
-    j_lo: np.ndarray  # (K + 1, 6) [kg]
-    j_hi: np.ndarray  # (K + 1, 6) [kg]
+class CostToGo(Stage):
+    """J_k for k = 0..K stacked: the ``Stage`` fields with a leading step axis (j: (K + 1, 6, S), others (K + 1, 6))."""
 
     def at(self, k: int) -> Stage:
-        return Stage(self.j[k], self.lo[k], self.hi[k], self.j_lo[k], self.j_hi[k])
+        return Stage(*(x[k] for x in self))
 
 
 def final_stage(params: hm.HEVParams, grid: np.ndarray, soc_final: float) -> Stage:
@@ -319,12 +312,6 @@ def interp_cost_to_go(nxt: Stage, gear: np.ndarray, soc_next: np.ndarray, grid: 
             at = gear == g
             out[at] = np.interp(soc_next[at], *knots, left=BIG, right=BIG)
     return out
-
-
-def _blocks(c: Candidates):
-    """(new gear, slice of its candidate rows) for every gear that has candidates."""
-    ends = np.append(c.starts, len(c.gear)).tolist()
-    return [(g, slice(a, b)) for g, a, b in zip(c.gears.tolist(), ends[:-1], ends[1:])]
 
 
 class Nodes(NamedTuple):
@@ -440,8 +427,9 @@ def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt
     at_points = hm.battery(params, np.where(np.isfinite(points), points, params.soc_min), c.p_batt[:, None], dt)
     at_nodes = soc_next_nodes(nodes, c.p_batt[:, None], out[:n_c * n_soc].reshape(n_c, n_soc))
     q = np.full((n_g, n_soc + len(points)), BIG)
-    for g, rows in _blocks(c):
-        knots = _knots(nxt, g, grid)
+    ends = np.append(c.starts, len(c.gear)).tolist()
+    for g, a, b in zip(c.gears.tolist(), ends[:-1], ends[1:]):  # each new gear and its candidate rows a:b
+        rows, knots = slice(a, b), _knots(nxt, g, grid)
         if knots is None:
             continue
         for cols, (soc_next, *_, over) in ((slice(0, n_soc), at_nodes), (slice(n_soc, None), at_points)):
