@@ -501,9 +501,7 @@ class HEVVecEnv:
     def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.num_envs = num_envs
-        self.config = config or EnvConfig()
-        self.params = params or HEVParams()
+        self.num_envs, self.config, self.params = num_envs, config or EnvConfig(), params or HEVParams()
         self.cycle = cycles_mod.load(self.config.cycle)
         self.cursor = Cursor(self.cycle)
         self._rngs = [np.random.default_rng() for _ in range(num_envs)]
@@ -555,11 +553,8 @@ class HEVVecEnv:
 
     def restore(self, state: dict) -> np.ndarray:
         """Continue from a ``snapshot``; returns the observation."""
-        self.start = np.asarray(state["start"], dtype=np.intp)
-        self.t = int(state["t"])
-        self.soc = np.asarray(state["soc"], dtype=float)
-        self.gear = np.asarray(state["gear"], dtype=np.intp)
-        self.clutch = np.asarray(state["clutch"], dtype=np.intp)
+        self.start, self.gear, self.clutch = (np.asarray(state[k], dtype=np.intp) for k in ("start", "gear", "clutch"))
+        self.t, self.soc = int(state["t"]), np.asarray(state["soc"], dtype=float)
         self.idx = (self.start + self.t) % self.cursor.n_steps
         self._needs_reset = False
         return self._obs()
@@ -586,14 +581,11 @@ class HEVVecEnv:
         # our choice: SOC is held in [0, 1] (the battery map's range); leaving [SOC_min, SOC_max] is already a
         # violation, and at the physical bounds the energy balance of the pack no longer holds
         self.soc = np.minimum(np.maximum(res.soc_next, 0.0), 1.0)
-        self.gear, self.clutch = gear, clutch
-        self.t += 1
+        self.gear, self.clutch, self.t = gear, clutch, self.t + 1
         self.idx = (self.start + self.t) % c.n_steps
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        truncated = np.full(self.num_envs, self.t >= c.n_steps)
-        obs = self._obs()
-        self._needs_reset = self.t >= c.n_steps
-        return obs, reward, res.cost, terminated, truncated, info  # res.cost: Eq. (37)
+        self._needs_reset = self.t >= c.n_steps  # all episodes end together: truncated at the cycle's end
+        return (self._obs(), reward, res.cost, np.zeros(self.num_envs, dtype=bool),  # res.cost: Eq. (37)
+                np.full(self.num_envs, self._needs_reset), info)
 
 
 class HEVEnv:
