@@ -82,11 +82,9 @@ class ECMS:
         self.params = params or ECMSParams()
 
     def stage(self, obs: np.ndarray, env: hm.HEVVecEnv) -> dp_mod.StageTables:
-        """DP's stage tables of the interval about to be driven, one row per env: (N, 6, U) arrays.
-
-        Computed online from the current demand (v0, a of the observation) as a one-interval cycle, so the
-        per-step execution time includes the candidate physics; equal demands in a batch are computed once.
-        """
+        """DP's stage tables of the interval about to be driven, one row per env: (N, 6, U) arrays, computed online
+        from the current demand (v0, a of the observation) as a one-interval cycle, so the per-step execution time
+        includes the candidate physics; equal demands in a batch are computed once."""
         p, dt = env.params, env.cursor.dt
         demand, inverse = np.unique(np.asarray(obs, dtype=float)[:, :2], axis=0, return_inverse=True)
         rows = []
@@ -246,8 +244,7 @@ class RuleBased:
         t_e = np.where(low_soc, np.maximum(t_shaft, q.t_e_opt), t_e)  # low band: efficient line, charging
         t_e = np.where(high_soc, np.clip(t_shaft, 0.0, q.t_e_opt), t_e)  # high band: no charging
         # keep the motor inside its limits: T_m = t_shaft - t_e in [margin * T_m,min, margin * T_m,max]
-        t_e = np.maximum(t_e, t_shaft - q.tm_margin * t_m_max)
-        t_e = np.minimum(t_e, t_shaft - q.tm_margin * t_m_min)
+        t_e = np.clip(t_e, t_shaft - q.tm_margin * t_m_max, t_shaft - q.tm_margin * t_m_min)
         t_e = np.clip(t_e, 0.0, t_e_max)
         clutch = np.where(ev_mode, 0, 1)
         frac = np.where(ev_mode, 0.0, t_e / t_e_max)
@@ -276,12 +273,9 @@ class CalibrationGrid:
 
 def calibrate_ecms(dp_result, grid: CalibrationGrid | None = None, base: ECMSParams | None = None,
                    params: hm.HEVParams | None = None) -> tuple[ECMSParams, list[dict]]:
-    """Grid search of (s0, k_p) on WHVC: the least gap to DP among charge-sustaining runs without violations.
-
-    Each grid point is evaluated like any policy (``evaluation.evaluate``: 7 runs from SOC 0.45..0.75, SOC
-    correction to DP's final SOC). Admissible: no violation in any of the 7 runs, and each ends within
-    ``cs_tol`` of soc_target. Returns the best parameters and one row per grid point.
-    """
+    """Grid search of (s0, k_p) on WHVC -> (the best parameters, one row per grid point). Each point is evaluated
+    like any policy (``evaluation.evaluate``); admissible: no violation in any of the 7 runs, each ending within
+    ``cs_tol`` of soc_target; best: the least gap to DP."""
     grid = grid or CalibrationGrid()
     base = base or ECMSParams()
     rows = []

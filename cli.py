@@ -36,10 +36,8 @@ class Parser(argparse.ArgumentParser):
 
 def strict_bool(text: str) -> bool:
     """'true'/'1'/'yes' -> True, 'false'/'0'/'no' -> False (any case); anything else is an error."""
-    if text.lower() in TRUE:
-        return True
-    if text.lower() in FALSE:
-        return False
+    if text.lower() in TRUE + FALSE:
+        return text.lower() in TRUE
     raise argparse.ArgumentTypeError(f"expected one of {'/'.join(TRUE + FALSE)}, got {text!r}")
 
 

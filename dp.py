@@ -165,11 +165,8 @@ def check_args(args: DPArgs, params: hm.HEVParams) -> None:
 # ----------------------------------------------------------------------------------------------------------
 
 class StageTables(NamedTuple):
-    """Everything of a stage that does not depend on SOC, on the grid (step k, new gear g, input u).
-
-    Input u = 0 is the clutch open (engine idling, t_e = 0); u >= 1 is the clutch engaged with
-    t_e = (u - 1) * te_step [Nm].
-    """
+    """Everything of a stage that does not depend on SOC, on the grid (step k, new gear g, input u of
+    ``input_grid``)."""
 
     fuel: np.ndarray  # (K, 6, U) [kg] fuel of the interval, fuel_rate * dt
     p_batt: np.ndarray  # (K, 6, U) [W] battery terminal power, > 0 discharging
@@ -568,12 +565,8 @@ class DPResult:
 
 
 def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
-    """Solve the DP of Sec. 5.1 for ``args.cycle`` and return the optimal trajectory.
-
-    args: grid sizes, torque step, initial state and final-SOC rule (``DPArgs``); params: the truck
-    (``hev_model.HEVParams()`` if None). Returns a ``DPResult``; raises ValueError on bad arguments and
-    ``InfeasibleError`` if no input sequence meets the constraints.
-    """
+    """The optimal trajectory of the DP of Sec. 5.1 for ``args`` on the truck ``params`` (default ``HEVParams()``);
+    ValueError on bad arguments, ``InfeasibleError`` if no input sequence meets the constraints."""
     p = params or hm.HEVParams()
     check_args(args, p)
     cycle = _prefix(cycles_mod.load(args.cycle), args.n_steps)

@@ -93,7 +93,6 @@ class Trajectory:
     psi_omega: np.ndarray  # (N,) steps with I(omega) = 1
     psi_soc: np.ndarray  # (N,) steps with I(SOC) = 1
     step_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) [ms] policy time, one observation
-    """Wall time of each policy call for a single observation (N = 1), the basis of Table 2."""
 
     @property
     def soc_final(self) -> np.ndarray:
@@ -166,12 +165,8 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
 # ----------------------------------------------------------------------------------------------------------
 
 def correction_soc0s(params: hm.HEVParams | None = None, config: EvalConfig | None = None) -> np.ndarray:
-    """The initial SOCs of the correction: SOC_0 first, then n_side points inside each side.
-
-    Our choice: evenly spaced strictly inside the intervals, SOC_0 + (SOC_max - SOC_0) * j / (n_side + 1) and
-    SOC_0 - (SOC_0 - SOC_min) * j / (n_side + 1), j = 1..n_side; for 0.4 / 0.6 / 0.8 that is
-    0.65, 0.70, 0.75 and 0.55, 0.50, 0.45.
-    """
+    """The initial SOCs of the correction: SOC_0 first, then n_side points on each side. Our choice: evenly spaced
+    strictly inside [SOC_0, SOC_max] and [SOC_min, SOC_0] (for 0.4 / 0.6 / 0.8: 0.65, 0.70, 0.75, 0.55, 0.50, 0.45)."""
     params = params or hm.HEVParams()
     config = config or EvalConfig()
     if not params.soc_min < config.soc0 < params.soc_max:
@@ -179,9 +174,8 @@ def correction_soc0s(params: hm.HEVParams | None = None, config: EvalConfig | No
     if config.n_side < 1:
         raise ValueError(f"n_side must be >= 1, got {config.n_side}")
     j = np.arange(1, config.n_side + 1) / (config.n_side + 1)
-    upper = config.soc0 + (params.soc_max - config.soc0) * j
-    lower = config.soc0 - (config.soc0 - params.soc_min) * j
-    return np.concatenate([[config.soc0], upper, lower])
+    return np.concatenate([[config.soc0], config.soc0 + (params.soc_max - config.soc0) * j,
+                           config.soc0 - (config.soc0 - params.soc_min) * j])
 
 
 @dataclass
@@ -208,9 +202,8 @@ def soc_correction(soc_initial, soc_final, fuel_kg, soc_ref: float, nominal: int
     """Fit fuel [kg] against dSOC = SOC_final - SOC_initial by least squares and correct the nominal run.
 
     soc_initial, soc_final, fuel_kg: (M,) runs of one policy on one cycle from different initial SOCs;
-    soc_ref: the reference final SOC (DP's); nominal: index of the run from SOC_0 whose fuel is corrected.
-    Returns k_eq (positive for any sensible policy: charging costs fuel) and
-    fuel_e = fuel_o + k_eq * (soc_ref - soc_o).
+    soc_ref: the reference final SOC (DP's); nominal: index of the run from SOC_0 whose fuel is corrected;
+    fit_nominal: whether that run is a point of the fit.
     """
     soc_initial, soc_final, fuel_kg = (np.asarray(x, dtype=float) for x in (soc_initial, soc_final, fuel_kg))
     if not soc_initial.shape == soc_final.shape == fuel_kg.shape or soc_initial.ndim != 1:
@@ -224,22 +217,17 @@ def soc_correction(soc_initial, soc_final, fuel_kg, soc_ref: float, nominal: int
     if len(x) < 2 or np.ptp(x) < 1e-9:
         raise ValueError(f"soc_correction: need at least two runs with different dSOC, got dsoc={x.tolist()}")
     k_eq, intercept = np.polyfit(x, y, 1)  # least squares, Fig. 8
-    residual = y - (k_eq * x + intercept)
-    r2 = 1.0 - float(np.sum(residual ** 2) / max(np.sum((y - y.mean()) ** 2), 1e-300))
+    r2 = 1.0 - float(np.sum((y - (k_eq * x + intercept)) ** 2) / max(np.sum((y - y.mean()) ** 2), 1e-300))
     soc_o, fuel_o = float(soc_final[nominal]), float(fuel_kg[nominal])
     fuel_e = fuel_o + k_eq * (soc_ref - soc_o)  # move along the slope to the reference final SOC
-    return SOCCorrection(float(k_eq), float(intercept), soc_o, fuel_o, float(soc_ref), float(fuel_e),
-                         x, y, r2)
+    return SOCCorrection(float(k_eq), float(intercept), soc_o, fuel_o, float(soc_ref), float(fuel_e), x, y, r2)
 
 
 def correction_validity(corr: SOCCorrection, soc_initial, soc_final, params: hm.HEVParams | None = None,
                         r2_min: float = EvalConfig.r2_min) -> tuple[bool, str | None]:
-    """(valid, reason): whether Fuel_e is a SOC correction one can trust, and why not.
-
-    Invalid when the slope k_eq <= 0 (charging would save fuel: the runs do not span a line), when R^2 < r2_min
-    (poor fit), or when any of the runs ends outside [SOC_min, SOC_max] (the line is fitted to runs that broke the
-    SOC constraint). reason is None for a valid row, else one line naming the first failed check.
-    """
+    """(valid, reason): whether Fuel_e is a SOC correction one can trust, else (False, the first failed check).
+    Invalid: k_eq <= 0 (charging would save fuel: the runs do not span a line), R^2 < r2_min (poor fit), or a run
+    that ends outside [SOC_min, SOC_max] (the line is fitted to runs that broke the SOC constraint)."""
     p = params or hm.HEVParams()
     soc_initial, soc_final = np.asarray(soc_initial, float), np.asarray(soc_final, float)
     where = f"SOC_o {corr.soc_o:.3f}, Fuel_o {corr.fuel_o:.4f} kg"

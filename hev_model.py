@@ -152,7 +152,7 @@ class HEVParams:
 
     # the driveline data of the maps, by name
     gear_ratios = property(lambda self: self.maps["gear_ratios"])  # i_g of gears 1..6 [-]
-    t_e_idle = property(lambda self: self.maps["t_e_idle"])  # T_e,i [Nm]: always produced, it runs the auxiliaries (Sec. 4.1)
+    t_e_idle = property(lambda self: self.maps["t_e_idle"])  # T_e,i [Nm]: runs the auxiliaries (Sec. 4.1)
     omega_e_idle = property(lambda self: self.maps["omega_e_idle"])  # omega_e,i [rad/s] (Eq. 30)
     q_max = property(lambda self: self.maps["q_max"])  # Q_max [Ah] (Table 1)
     n_cells = property(lambda self: self.maps["n_cells"])  # cells in series [-]
@@ -363,10 +363,8 @@ def penalty(p: HEVParams, soc: np.ndarray, cost_omega: np.ndarray, cost_tm: np.n
 
 
 def reference_penalty(p: HEVParams) -> float:
-    """p~ of Eq. (43), "the intermediate value of the fuel consumption rate" [kg/s].
-
-    Our choice: the midpoint of the fuel map's range, (min + max) / 2 = 0.0047 kg/s.
-    """
+    """p~ of Eq. (43), "the intermediate value of the fuel consumption rate" [kg/s]. Our choice: the midpoint of
+    the fuel map's range, (min + max) / 2 = 0.0047 kg/s."""
     fuel = p.maps["fuel_map"]
     return float(0.5 * (fuel.min() + fuel.max()))
 
