@@ -121,8 +121,7 @@ class ECMS:
         admissible = tab.feasible[rows, gears] & ~over_power & (soc_next >= p.soc_min) & (soc_next <= p.soc_max)
         return h, admissible, gears
 
-    def choose(self, obs: np.ndarray, env: hm.HEVVecEnv
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def choose(self, obs: np.ndarray, env: hm.HEVVecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The ECMS decision: (new gear index, shift, clutch, t_e [Nm]), each (N,). Candidates: DP's input grid in the
         three gears reachable in one step; ties go to "no shift", then to the lower input index."""
         tab = self.stage(obs, env)
@@ -136,8 +135,7 @@ class ECMS:
         return gears[np.arange(n), j], SHIFT_ORDER[j], tab.clutch[u], tab.t_e[u]
 
     @staticmethod
-    def _least_violating(env: hm.HEVVecEnv, tab: dp_mod.StageTables, i: int, h: np.ndarray,
-                         gears: np.ndarray) -> int:
+    def _least_violating(env: hm.HEVVecEnv, tab: dp_mod.StageTables, i: int, h: np.ndarray, gears: np.ndarray) -> int:
         """No admissible candidate for env i: fewest Eq. (37) violations, then the SOC closest to the window,
         then least H (flat index). The middle rule keeps a SOC outside the window from drifting further."""
         p = env.params
@@ -234,8 +232,7 @@ class RuleBased:
         p_ev = np.where(high_soc, q.p_ev_high, q.p_ev)
         motor_can = t_shaft <= q.tm_margin * t_m_max
         below_idle = omega < p.omega_e_idle  # engaging here would slip the clutch
-        ev_mode = (t_w <= 0.0) | (motor_can & below_idle) | (
-            motor_can & ~low_soc & (v < q.v_ev) & (p_shaft < p_ev))
+        ev_mode = (t_w <= 0.0) | (motor_can & below_idle) | (motor_can & ~low_soc & (v < q.v_ev) & (p_shaft < p_ev))
 
         # (4) engine on its efficient region
         omega_e = hm.engine_speed(p, v, new_gear, np.ones(n, int))

@@ -165,11 +165,8 @@ def load(name: str | Path) -> Cycle:
         valid = ", ".join(list(CYCLES) + [SYNTHETIC])
         raise CycleError(f"unknown cycle {name!r}; valid names: {valid}, or a path to a time_s,speed_kmh CSV")
     file, n_keep = CYCLES[key]
-    cycle = read_csv(DATA_DIR / file, name=key)
-    if n_keep is not None:
-        # the WHVC urban part: samples t = 0..900
-        cycle = _from_speed(key, cycle.time[:n_keep], cycle.speed[:n_keep])
-    return cycle
+    cycle = read_csv(DATA_DIR / file, name=key)  # n_keep: the WHVC urban part, samples t = 0..900
+    return cycle if n_keep is None else _from_speed(key, cycle.time[:n_keep], cycle.speed[:n_keep])
 
 
 def statistics(cycle: Cycle) -> dict:

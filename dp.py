@@ -342,8 +342,7 @@ def soc_next_nodes(nodes: Nodes, p_batt: np.ndarray, out: np.ndarray) -> tuple[n
     return out, over
 
 
-def _values(c: Candidates, rows: slice, knots: tuple, soc_next: np.ndarray, over: np.ndarray | None
-            ) -> np.ndarray:
+def _values(c: Candidates, rows: slice, knots: tuple, soc_next: np.ndarray, over: np.ndarray | None) -> np.ndarray:
     """fuel + J_{k+1}(SOC', g) [kg] for the candidates ``rows`` of one new gear, given their SOC' and over-power
     flags (rows x M); BIG where infeasible. Eq. (33) on the exact SOC': I(SOC) because lo, hi of every stage lie
     in [soc_min, soc_max] (``_knots``), and the battery over-power that the env counts in I(T_m)."""
@@ -512,8 +511,7 @@ def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVPara
 # ----------------------------------------------------------------------------------------------------------
 
 _ARRAYS = ("soc", "gear", "clutch", "shift", "t_e", "t_m", "t_b", "fuel_rate", "omega_e", "v")
-_META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen",
-         "holes")
+_META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen", "holes")
 
 
 @dataclass

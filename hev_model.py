@@ -627,8 +627,7 @@ def _spaces(p: HEVParams) -> tuple[gym.spaces.Box, gym.spaces.Box]:
     t_w_max = 1e5  # [Nm] well above any cycle's demand
     low = np.array([0.0, -10.0, -t_w_max, 0.0, p.gear_ratios.min(), 0.0], dtype=np.float32)
     high = np.array([60.0, 10.0, t_w_max, 1.0, p.gear_ratios.max(), 1.0], dtype=np.float32)
-    return (gym.spaces.Box(low, high, dtype=np.float32),
-            gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32))
+    return gym.spaces.Box(low, high, dtype=np.float32), gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
 
 
 def _reward(env, reward: np.ndarray, info: dict) -> np.ndarray:

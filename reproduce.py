@@ -140,8 +140,7 @@ def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)
         return {"track": "paper", "note": f"{TRACK_NOTES['paper']}: no checkpoints in "
                 f"{show_path(config.checkpoints)} yet; train them with `python reproduce.py --retrain --preset paper`"}
     logs, missing_logs = find_logs(config.checkpoints, config.seeds)
-    dps, dp_source = dp_references(config.cycles, config.results, config.solve_missing_dp,
-                                   dp.params_for(config.track))
+    dps, dp_source = dp_references(config.cycles, config.results, config.solve_missing_dp, dp.params_for(config.track))
     keep = tuple(set(keep_trajectories) | {"whvc"})
     rows, trajs, problems = tb.evaluate_checkpoints(found, dps, config.cycles, keep_trajectories=keep,
                                                     track=config.track)

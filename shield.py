@@ -173,9 +173,7 @@ class Shielded:
 
     def __init__(self, policy: Callable, params: hm.HEVParams | None = None, config: ShieldConfig | None = None):
         self.policy, self.params, self.config = policy, params, config or ShieldConfig()
-        self._shields: dict[tuple, Shield] = {}
-        self.infeasible: dict = {}
-        self.changed: dict = {}
+        self._shields, self.infeasible, self.changed = {}, {}, {}  # Shield by (params, dt); counts by env
 
     def __call__(self, obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
         params = self.params or env.params
