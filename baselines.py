@@ -50,9 +50,7 @@ NAMES = ("ecms", "rule")
 SHIFT_ORDER = np.array([0, -1, 1])
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Adaptive ECMS
-# ----------------------------------------------------------------------------------------------------------
+# --- Adaptive ECMS ------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class ECMSParams:
@@ -153,9 +151,7 @@ class ECMS:
         return hm.encode_action(env.params, shift, clutch, np.where(clutch > 0, t_e / t_max, 0.0))
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Rule-based electric-assist strategy
-# ----------------------------------------------------------------------------------------------------------
+# --- Rule-based electric-assist strategy --------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class RuleParams:
@@ -248,9 +244,7 @@ class RuleBased:
         return hm.encode_action(p, shift, clutch, frac)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Calibration of ECMS on WHVC (the generalization cycles stay unseen)
-# ----------------------------------------------------------------------------------------------------------
+# --- Calibration of ECMS on WHVC (the generalization cycles stay unseen) ------------------------------------
 
 @dataclass(frozen=True)
 class CalibrationGrid:

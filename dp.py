@@ -160,9 +160,7 @@ def check_args(args: DPArgs, params: hm.HEVParams) -> None:
             raise ValueError(f"{name} must be {valid}, got {getattr(args, name)!r}")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# SOC-independent part: computed once per (step, gear, input)
-# ----------------------------------------------------------------------------------------------------------
+# --- SOC-independent part: computed once per (step, gear, input) --------------------------------------------
 
 class StageTables(NamedTuple):
     """Everything of a stage that does not depend on SOC, on the grid (step k, new gear g, input u of
@@ -243,9 +241,7 @@ def stage_candidates(tables: StageTables, k: int) -> Candidates:
     return Candidates(g, u, fuel, p_batt, gears, starts)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# SOC-dependent part: Bellman recursion on the SOC grid
-# ----------------------------------------------------------------------------------------------------------
+# --- SOC-dependent part: Bellman recursion on the SOC grid --------------------------------------------------
 
 def soc_grid(params: hm.HEVParams, n_soc: int) -> np.ndarray:
     """The SOC grid [-]: n_soc points spanning exactly [soc_min, soc_max] (Sec. 5.1)."""
@@ -506,9 +502,7 @@ def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVPara
     return Policy(gear, u, soc)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Result, solve, replay
-# ----------------------------------------------------------------------------------------------------------
+# --- Result, solve, replay ----------------------------------------------------------------------------------
 
 _ARRAYS = ("soc", "gear", "clutch", "shift", "t_e", "t_m", "t_b", "fuel_rate", "omega_e", "v")
 _META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen", "holes")
@@ -651,9 +645,7 @@ def solve_paper_cycles(out_dir: str | Path, args: DPArgs | None = None, track: s
     return out
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------------------------------------
+# --- Command line -------------------------------------------------------------------------------------------
 
 def _writable(path: Path, force: bool, what: str) -> None:
     """Refuse a target that is a folder, whose folder is missing or read-only, or that exists without --force."""

@@ -70,9 +70,7 @@ class EvalConfig:
     trusted; the row is marked invalid (the shipped policies' fits have R^2 >= 0.87)."""
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Rollout
-# ----------------------------------------------------------------------------------------------------------
+# --- Rollout ------------------------------------------------------------------------------------------------
 
 def rl_policy(actor: Callable[[np.ndarray], np.ndarray]) -> Policy:
     """Wrap an RL actor ``actor(obs (N, 6)) -> action (N, 7)`` into the policy interface (it ignores env)."""
@@ -160,9 +158,7 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
                       **{f"psi_{k}": steps[f"cost_{k}"].sum(axis=1).astype(int) for k in ("tm", "omega", "soc")})
 
 
-# ----------------------------------------------------------------------------------------------------------
-# SOC correction (Sec. 5.3, GB/T 19754 as described in the paper)
-# ----------------------------------------------------------------------------------------------------------
+# --- SOC correction (Sec. 5.3, GB/T 19754 as described in the paper) ----------------------------------------
 
 def correction_soc0s(params: hm.HEVParams | None = None, config: EvalConfig | None = None) -> np.ndarray:
     """The initial SOCs of the correction: SOC_0 first, then n_side points on each side. Our choice: evenly spaced
@@ -244,9 +240,7 @@ def correction_validity(corr: SOCCorrection, soc_initial, soc_final, params: hm.
     return True, None
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Tables 3 and 4
-# ----------------------------------------------------------------------------------------------------------
+# --- Tables 3 and 4 -----------------------------------------------------------------------------------------
 
 def dp_path(cycle_name: str, results_dir: str | Path = RESULTS_DIR) -> Path:
     """Where DP's result for a cycle lives: ``results/dp_<cycle>.npz`` (the cycle's canonical name: any case)."""

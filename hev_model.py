@@ -70,9 +70,7 @@ OBS_SCALE = (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
 K_EQ = 0.45
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Parameters (Table 1 + component maps)
-# ----------------------------------------------------------------------------------------------------------
+# --- Parameters (Table 1 + component maps) ------------------------------------------------------------------
 
 def _csv(path: Path) -> list[list[str]]:
     with path.open(newline="") as f:
@@ -158,9 +156,7 @@ class HEVParams:
     n_cells = property(lambda self: self.maps["n_cells"])  # cells in series [-]
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Map look-ups on regular grids (vectorized, clamped at the edges; callers flag out-of-range points)
-# ----------------------------------------------------------------------------------------------------------
+# --- Map look-ups on regular grids (vectorized, clamped at the edges; callers flag out-of-range points) -----
 
 def _interp2(x: np.ndarray, y: np.ndarray, xs: np.ndarray, ys: np.ndarray, table: np.ndarray) -> np.ndarray:
     """Bilinear interpolation of ``table[i, j]`` at (x along xs, y along ys); xs, ys regular grids."""
@@ -210,9 +206,7 @@ def battery_ocv_r(p: HEVParams, soc: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return n * np.interp(soc, m["batt_soc"], m["batt_ocv"]), n * np.interp(soc, m["batt_soc"], m["batt_r"])
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Physics of one control interval
-# ----------------------------------------------------------------------------------------------------------
+# --- Physics of one control interval ------------------------------------------------------------------------
 
 def shaft_speed(p: HEVParams, v: np.ndarray, i_g: np.ndarray) -> np.ndarray:
     """Eq. (28): shaft (= motor = transmission input) speed omega [rad/s] at speed v [m/s] in gear ratio i_g."""
@@ -369,9 +363,7 @@ def reference_penalty(p: HEVParams) -> float:
     return float(0.5 * (fuel.min() + fuel.max()))
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Composite hybrid action (Eqs. 19-20, 35)
-# ----------------------------------------------------------------------------------------------------------
+# --- Composite hybrid action (Eqs. 19-20, 35) ---------------------------------------------------------------
 
 #: discrete index k -> (shift, clutch); k = 2 * (shift + 1) + clutch
 SHIFTS = np.array([-1, -1, 0, 0, 1, 1])
@@ -426,9 +418,7 @@ def check_action(action: np.ndarray, batch_shape: tuple) -> np.ndarray:
     return action
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Constrained MDP: Safety-Gymnasium-style environment (Sec. 4.3) and its vectorized twin
-# ----------------------------------------------------------------------------------------------------------
+# --- Constrained MDP: Safety-Gymnasium-style environment (Sec. 4.3) and its vectorized twin -----------------
 
 @dataclass
 class EnvConfig:
@@ -608,9 +598,7 @@ class HEVEnv:
                 {k: v[0] for k, v in info.items()})
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Gymnasium: env, vector env, wrappers, registration
-# ----------------------------------------------------------------------------------------------------------
+# --- Gymnasium: env, vector env, wrappers, registration -----------------------------------------------------
 
 REWARDS = ("eq36", "soc_price")
 

@@ -72,9 +72,7 @@ class ReproduceConfig:
     """'project' or 'paper': the DP physics, the figure names (``_paper``) and what a checkpoint's meta must say."""
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Retraining
-# ----------------------------------------------------------------------------------------------------------
+# --- Retraining ---------------------------------------------------------------------------------------------
 
 def retrain_plan(track: str = "project", missing_only: bool = False, force: bool = False,
                  checkpoints: Path = CHECKPOINTS, runs: Path = sweep.RUNS, parallel: int = 2) -> list[sweep.Job]:
@@ -122,9 +120,7 @@ def train_all(parallel: int = 2, track: str = "project", missing_only: bool = Tr
     return status
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The whole reproduction of one track and its printout
-# ----------------------------------------------------------------------------------------------------------
+# --- The whole reproduction of one track and its printout ---------------------------------------------------
 
 def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)) -> dict:
     """Evaluate one track's shipped policies; build Tables 2-4, the means, the Sec. 5.3 check and Figs. 6-9 -> the

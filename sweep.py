@@ -92,9 +92,7 @@ class Job(NamedTuple):
         return tables.log_path(self.args.algo, self.args.seed, self.export.parent)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The plan: which runs to train, which are done
-# ----------------------------------------------------------------------------------------------------------
+# --- The plan: which runs to train, which are done ----------------------------------------------------------
 
 def track_dirs(config: SweepConfig) -> tuple[Path, Path, Path]:
     """(checkpoints, runs, results) of the config's track, absolute: the paper track's in a ``paper`` subfolder."""
@@ -154,9 +152,7 @@ def settings_differ(args: pasac_lag.Args, saved: dict) -> str | None:
                 None)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The tasks (run on a Ray worker, or here with --local)
-# ----------------------------------------------------------------------------------------------------------
+# --- The tasks (run on a Ray worker, or here with --local) --------------------------------------------------
 
 def train_run(job: Job) -> dict:
     """One run to its end: read back if its folder holds a finished run with these settings, else resumed from
@@ -224,9 +220,7 @@ def _ray(config: SweepConfig):
     return ray
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The driver: train, export, evaluate, tabulate
-# ----------------------------------------------------------------------------------------------------------
+# --- The driver: train, export, evaluate, tabulate ----------------------------------------------------------
 
 def write_export(job: Job, result: dict, force: bool) -> None:
     """The run's log, then its policy (stamped with the command that trains it alone), each written atomically;

@@ -45,9 +45,7 @@ LABELS = {"dp": "DP", "pasac-lag": "PASAC-Lag", "pasac": "PASAC", "ecms": "ECMS*
 VIOLATIONS = ("tm", "omega", "soc")  # psi_Tm, psi_omega, psi_soc
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The paper's numbers (Tables 2-4 and the Sec. 5.3 text), typed in once from the paper
-# ----------------------------------------------------------------------------------------------------------
+# --- The paper's numbers (Tables 2-4 and the Sec. 5.3 text), typed in once from the paper -------------------
 
 #: Table 2: training time [h] and execution time [ms] (DP: one whole-cycle solve; RL: per step).
 PAPER_TABLE2 = {"dp": {"train_h": None, "exec_ms": dp.PAPER_SOLVE_S * 1e3},
@@ -87,9 +85,7 @@ PAPER_TABLE4 = {name: {"dp": dp.PAPER_FUEL_KG[name], "pasac-lag": _t4(*lag), "pa
 PAPER_TEXT_MEAN_GAP = {"pasac-lag": 0.0932, "pasac": 0.1111}
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Statistics over seeds (not in the paper, which prints three seeds and their mean)
-# ----------------------------------------------------------------------------------------------------------
+# --- Statistics over seeds (not in the paper, which prints three seeds and their mean) ----------------------
 
 N_BOOTSTRAP = 10_000  #: our choice: resamples of the percentile bootstrap over seeds
 BOOTSTRAP_SEED = 0  #: our choice: its fixed seed, so the same rows print the same interval
@@ -124,9 +120,7 @@ def _mean(rows, key: str) -> float:
     return float(np.mean([r[key] for r in rows]))
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Inputs: shipped checkpoints, their training logs, DP results, stored baseline runs
-# ----------------------------------------------------------------------------------------------------------
+# --- Inputs: shipped checkpoints, their training logs, DP results, stored baseline runs ---------------------
 
 def checkpoint_path(algo: str, seed: int, checkpoints: Path = CHECKPOINTS) -> Path:
     """checkpoints/<algo>_seed<k>.pt"""
@@ -287,9 +281,7 @@ def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) 
     return rows, missing
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Tables 2-4
-# ----------------------------------------------------------------------------------------------------------
+# --- Tables 2-4 ---------------------------------------------------------------------------------------------
 
 def _table_row(r: dict, paper: dict | None) -> dict:
     v = r["violations"]
@@ -427,9 +419,7 @@ def _spread(gaps: list[float]) -> dict:
     return {"gap_ci95": list(bootstrap_ci(gaps)), "gap_iqm": iqm(gaps), "n_seeds": len(gaps)}
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Printing
-# ----------------------------------------------------------------------------------------------------------
+# --- Printing -----------------------------------------------------------------------------------------------
 
 def _pair(ours, paper, spec, width: int = 18) -> str:
     """'ours (paper)' left-aligned in ``width``, '-' for a missing value; ``spec``: a format spec or a function."""
