@@ -216,7 +216,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--retrain", action="store_true",
                         help="retrain every run (3 seeds x 2 algorithms) of the --preset track; overwriting a "
                              "shipped checkpoint needs --force")
-    parser.add_argument("--retrain-missing", action="store_true", help="train only the runs whose checkpoint is missing")
+    parser.add_argument("--retrain-missing", action="store_true",
+                        help="train only the runs whose checkpoint is missing")
     parser.add_argument("--preset", choices=policies.TRACKS, default=None,
                         help="the track: 'paper' (Eq. 29 and Algorithm 1 as printed) or 'project'; --retrain "
                              "defaults to project, the tables to both")

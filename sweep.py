@@ -117,26 +117,26 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
     flags = [f"{cli.flag(k)} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
              for k, v in sorted(overrides.items())]
     todo, skipped = [], []
-    for seed in dict.fromkeys(config.seeds):  # a seed or algorithm named twice is one run
-        for algo in dict.fromkeys(config.algos):
-            args = pasac_lag.args_for(config.preset, **{"threads": 1, **overrides}, algo=algo, seed=seed, progress=False)
-            folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
-            args = dataclasses.replace(args, run_dir=str(runs / folder))
-            args.validate()
-            job = Job(args, tables.checkpoint_path(algo, seed, checkpoints), " ".join(
-                ["python pasac_lag.py train --preset", config.preset, "--algo", algo, "--seed", str(seed),
-                 "--run-dir", tables.show_path(args.run_dir), *flags]))
-            for path in (job.export, job.log):
-                if path.is_dir():
-                    raise IsADirectoryError(f"--checkpoints: {tables.show_path(path)} is a folder")
-            if job.export.exists() and not config.force:
-                differs = settings_differ(args, pasac_lag.load_checkpoint(job.export)["args"])
-                if differs:
-                    raise ValueError(f"{tables.show_path(job.export)} exists, trained with other settings ({differs}): "
-                                     "pass another --checkpoints, or --force to retrain it")
-                skipped.append(job)
-            else:
-                todo.append(job)
+    # seed-major; a seed or algorithm named twice is one run
+    for seed, algo in itertools.product(dict.fromkeys(config.seeds), dict.fromkeys(config.algos)):
+        args = pasac_lag.args_for(config.preset, **{"threads": 1, **overrides}, algo=algo, seed=seed, progress=False)
+        folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
+        args = dataclasses.replace(args, run_dir=str(runs / folder))
+        args.validate()
+        job = Job(args, tables.checkpoint_path(algo, seed, checkpoints), " ".join(
+            ["python pasac_lag.py train --preset", config.preset, "--algo", algo, "--seed", str(seed),
+             "--run-dir", tables.show_path(args.run_dir), *flags]))
+        for path in (job.export, job.log):
+            if path.is_dir():
+                raise IsADirectoryError(f"--checkpoints: {tables.show_path(path)} is a folder")
+        if job.export.exists() and not config.force:
+            differs = settings_differ(args, pasac_lag.load_checkpoint(job.export)["args"])
+            if differs:
+                raise ValueError(f"{tables.show_path(job.export)} exists, trained with other settings ({differs}): "
+                                 "pass another --checkpoints, or --force to retrain it")
+            skipped.append(job)
+        else:
+            todo.append(job)
     return todo, skipped
 
 
@@ -160,7 +160,8 @@ def train_run(job: Job) -> dict:
     args, run_dir = job.args, Path(job.args.run_dir)
     last = run_dir / "policy.pt"  # written once, when the run's last round is done
     if last.is_file() and not settings_differ(args, pasac_lag.load_checkpoint(last)["args"]):
-        status, selected = "exported from its run folder", run_dir / ("policy_best.pt" if args.select_best else "policy.pt")
+        status = "exported from its run folder"
+        selected = run_dir / ("policy_best.pt" if args.select_best else "policy.pt")
     else:
         resume = (run_dir / "state.pt").is_file()
         if not resume and (run_dir / "manifest.json").exists():  # killed before its first checkpoint: set aside
@@ -302,7 +303,8 @@ def format_report(report: dict) -> str:
 @cli.guard
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
-    parser = cli.Parser(description="Train (algorithm, seed) runs and evaluate them as Ray tasks; Tables 3-4 over seeds.")
+    parser = cli.Parser(description="Train (algorithm, seed) runs and evaluate them as Ray tasks; Tables 3-4 over "
+                                    "seeds.")
     cli.add_fields(parser, SweepConfig, skip=("local", "force", "evaluate"))
     for name in ("local", "force"):
         parser.add_argument(cli.flag(name), action="store_true", help=cli.field_docs(SweepConfig)[name])

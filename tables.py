@@ -74,11 +74,11 @@ def _t4(fuel_e, gap_pct, tm, omega, soc):
 
 
 #: Table 4: DP fuel [kg] (``dp.PAPER_FUEL_KG``) and one row per algorithm (the paper does not say which seed).
-PAPER_TABLE4 = {name: {"dp": dp.PAPER_FUEL_KG[name], "pasac-lag": _t4(*lag), "pasac": _t4(*pasac)} for name, lag, pasac in (
-    ("hd_udds", (1.3058, 5.24, 17, 0, 0), (1.3453, 8.42, 2, 8, 60)),
-    ("chtc_lt", (2.0861, 7.20, 4, 0, 0), (2.1112, 8.49, 1, 4, 192)),
-    ("je05", (1.8644, 7.23, 4, 0, 0), (1.8914, 8.78, 2, 3, 156)),
-    ("hhddt", (5.1889, 4.17, 0, 0, 44), (5.2949, 6.29, 0, 32, 1352)))}
+PAPER_TABLE4 = {name: {"dp": dp.PAPER_FUEL_KG[name], "pasac-lag": _t4(*lag), "pasac": _t4(*pasac)}
+                for name, lag, pasac in (("hd_udds", (1.3058, 5.24, 17, 0, 0), (1.3453, 8.42, 2, 8, 60)),
+                                         ("chtc_lt", (2.0861, 7.20, 4, 0, 0), (2.1112, 8.49, 1, 4, 192)),
+                                         ("je05", (1.8644, 7.23, 4, 0, 0), (1.8914, 8.78, 2, 3, 156)),
+                                         ("hhddt", (5.1889, 4.17, 0, 0, 44), (5.2949, 6.29, 0, 32, 1352)))}
 
 
 #: Sec. 5.3 text: "the average fuel consumption of PASAClag and PASAC is 9.32% and 11.11% higher than that of DP".
@@ -98,7 +98,8 @@ def bootstrap_ci(values, level: float = 0.95, n_resamples: int = N_BOOTSTRAP, se
     times, take the (1 - level) / 2 and (1 + level) / 2 quantiles of the resampled means (one value: [x, x])."""
     x = np.asarray(values, dtype=float)
     if x.ndim != 1 or x.size == 0 or not 0.0 < level < 1.0:
-        raise ValueError(f"bootstrap_ci: expected a non-empty list of values and 0 < level < 1, got {values!r}, {level}")
+        raise ValueError(f"bootstrap_ci: expected a non-empty list of values and 0 < level < 1, got {values!r}, "
+                         f"{level}")
     resampled = x[np.random.default_rng(seed).integers(0, x.size, (n_resamples, x.size))].mean(axis=1)
     lo, hi = np.quantile(resampled, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
     return float(lo), float(hi)
@@ -112,7 +113,8 @@ def iqm(values) -> float:
     if x.ndim != 1 or x.size == 0:
         raise ValueError(f"iqm: expected a non-empty list of values, got {values!r}")
     x, n, i = np.sort(x), x.size, np.arange(x.size)
-    weight = np.clip(np.minimum(i + 1, 0.75 * n) - np.maximum(i, 0.25 * n), 0.0, None)  # overlap of [i, i+1) with [n/4, 3n/4]
+    # the overlap of [i, i + 1) with [n / 4, 3 n / 4]
+    weight = np.clip(np.minimum(i + 1, 0.75 * n) - np.maximum(i, 0.25 * n), 0.0, None)
     return float(weight @ x / (0.5 * n))
 
 
@@ -296,7 +298,8 @@ def _mean_row(rows: list[dict], paper: dict | None) -> dict:
     """Mean over seeds of the per-seed table rows (violations become mean counts)."""
     out = {"strategy": rows[0]["strategy"], "seed": "mean", "cycle": rows[0]["cycle"],
            "seeds": [r["seed"] for r in rows], "paper": paper}
-    out.update({k: _mean(rows, k) for k in ("soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "psi", "k_eq_kg_per_soc")})
+    out.update({k: _mean(rows, k)
+                for k in ("soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "psi", "k_eq_kg_per_soc")})
     out["violations"] = {k: _mean([r["violations"] for r in rows], k) for k in VIOLATIONS}
     out["ci95"] = {k: list(bootstrap_ci([r[k] for r in rows])) for k in SPREAD_KEYS}
     out["iqm"] = {k: iqm([r[k] for r in rows]) for k in SPREAD_KEYS}
@@ -364,7 +367,8 @@ def table2(logs: dict, rows: list[dict], dp_whvc, dp_source: str = "") -> list[d
         train_h = {s: float(log["wall_s"][-1]) / 3600.0 for s, log in mine.items()}
         exec_ms = {r["seed"]: r["exec_ms_per_step"] for r in _algo_rows(rows, "whvc", algo)}
         out.append({"strategy": algo, "train_h": float(np.mean(list(train_h.values()))) if train_h else None,
-                    "train_h_per_seed": train_h, "episodes_per_seed": {s: int(log["episode"][-1]) for s, log in mine.items()},
+                    "train_h_per_seed": train_h,
+                    "episodes_per_seed": {s: int(log["episode"][-1]) for s, log in mine.items()},
                     "exec_ms": float(np.mean(list(exec_ms.values()))) if exec_ms else None,
                     "exec_ms_per_seed": exec_ms, "what": "policy forward pass per step, one observation",
                     "paper": PAPER_TABLE2[algo]})
@@ -462,12 +466,14 @@ def format_table2(t2: list[dict], track: str = "project") -> str:
     for r in t2:
         p, name = r["paper"], LABELS[r["strategy"]]
         if r["strategy"] == "dp":
-            L.append(f"{name:<12}{'N/A (N/A)':<20}{_pair(r['exec_ms'], p['exec_ms'], ',.0f', 22)}{r['what']} ({r['source']})")
+            L.append(f"{name:<12}{'N/A (N/A)':<20}{_pair(r['exec_ms'], p['exec_ms'], ',.0f', 22)}{r['what']} "
+                     f"({r['source']})")
             continue
         eps = "/".join(map(str, sorted(set(r["episodes_per_seed"].values()))))
         note = (f"logged wall_s, seeds {seeds_text(sorted(r['train_h_per_seed']))}, {eps} episodes (paper 3000); "
                 f"exec: {r['what']}, seeds {seeds_text(sorted(r['exec_ms_per_seed']))}") if r["train_h"] else r["what"]
-        L.append(f"{name:<12}{_pair(r['train_h'], p['train_h'], '.2f', 20)}{_pair(r['exec_ms'], p['exec_ms'], '.3f', 22)}{note}")
+        L.append(f"{name:<12}{_pair(r['train_h'], p['train_h'], '.2f', 20)}"
+                 f"{_pair(r['exec_ms'], p['exec_ms'], '.3f', 22)}{note}")
     return "\n".join(L)
 
 
@@ -515,7 +521,8 @@ def format_means(m: dict, track: str = "project") -> str:
             pv = e.get("paper_violations") or {}
             what = (f"psi {_pair(e['psi'], e['paper_psi'], '.2f', 12)} over {e['n_rows']} seed(s)" if n == "3" else
                     "violations per cycle: " + ", ".join(f"{k} {_pair(e['violations'][k], pv.get(k), '.1f', 0)}"
-                                                         for k in VIOLATIONS) + f"; over {e['n_rows']} (cycle, seed) rows")
+                                                         for k in VIOLATIONS)
+                    + f"; over {e['n_rows']} (cycle, seed) rows")
             L.append(f"  Table {n} {LABELS[algo]:<12} gap {_pair(e['gap'], e.get('paper_gap'), '.2%')}{what}"
                      f"{_notes(e)}")
     return "\n".join(L)
