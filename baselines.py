@@ -71,10 +71,8 @@ class ECMSParams:
 
 class ECMS:
     """Adaptive ECMS policy: at every step the DP-grid candidate of least H = fuel + s * P_ch * dt / Q_lhv.
-
     ``ECMS(params)(obs, env) -> action (N, 7)``; ``choose(obs, env)`` returns the decision itself. It reads the
-    current demand (v, a) from the observation and the gear and SOC from the env, nothing of the future.
-    """
+    current demand (v, a) from the observation and the gear and SOC from the env, nothing of the future."""
 
     def __init__(self, params: ECMSParams | None = None):
         self.params = params or ECMSParams()
@@ -156,9 +154,7 @@ class ECMS:
 @dataclass(frozen=True)
 class RuleParams:
     """Thresholds of the rule-based electric-assist strategy (our choice throughout: no rule set in the paper).
-
-    Hand-set from the maps and looked at on WHVC only (the README's decisions list the settings tried).
-    """
+    Hand-set from the maps and looked at on WHVC only (the README's decisions list the settings tried)."""
 
     omega_up: float = 160.0
     """Upshift above this shaft speed [rad/s] (our choice: near the engine's best-BSFC speed of 150 rad/s, and

@@ -89,11 +89,9 @@ def _from_speed(name: str, time: np.ndarray, speed: np.ndarray) -> Cycle:
 
 def read_csv(path: str | Path, name: str | None = None) -> Cycle:
     """Read a ``time_s,speed_kmh`` file, checking every row; errors name the file and the row.
-
     Besides the format (header, two numbers per row, uniform 1 s steps) a trace must be plausible: speeds in
     [0, V_MAX_KMH], |acceleration| <= A_MAX, and it starts and ends at standstill (episodes wrap around from the
-    last sample to the first, ``hev_model.Cursor``).
-    """
+    last sample to the first, ``hev_model.Cursor``)."""
     path = Path(path)
     if not path.is_file():
         raise CycleError(f"{path}: file not found" if not path.exists() else f"{path}: not a file")
@@ -149,11 +147,9 @@ def synthetic(n_repeat: int = 1) -> Cycle:
 
 def load(name: str | Path) -> Cycle:
     """Load a cycle: a name of ``CYCLES`` or ``'tiny'`` (synthetic, for tests), any case, or a path to a CSV.
-
     ``.name`` is the canonical name: the lower-case key of a shipped cycle; a CSV's file stem, with ``_csv``
     appended when the stem would be a shipped name (so a user's file never passes for a shipped cycle, e.g. when
-    ``results/dp_<name>.npz`` is looked up).
-    """
+    ``results/dp_<name>.npz`` is looked up)."""
     key = str(name).lower().replace("-", "_")
     if key == SYNTHETIC:
         return synthetic()

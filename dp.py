@@ -583,10 +583,8 @@ def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
 
 def replay(result: DPResult, params: hm.HEVParams | None = None) -> dict:
     """Drive ``result``'s actions through ``hev_model.HEVEnv`` from (soc0, start 0).
-
     Returns {"fuel_kg", "soc_final", "violations" (steps with cost > 0), "violations_omega", "violations_tm",
-    "violations_soc", "max_soc_error" (|env SOC - DP SOC|)}.
-    """
+    "violations_soc", "max_soc_error" (|env SOC - DP SOC|)}."""
     p = params or hm.HEVParams()
     if p.loss_on_regen != result.loss_on_regen:
         raise ValueError(f"replay: params.loss_on_regen={p.loss_on_regen} but the result was solved with "

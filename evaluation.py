@@ -111,13 +111,11 @@ class Trajectory:
 def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None = None,
             time_policy: bool = True, start=0) -> Trajectory:
     """Drive ``cycle_name`` once from ``start`` for each initial SOC in ``soc0``, all in one ``HEVVecEnv``.
-
     policy: ``policy(obs (N, 6), env) -> action (N, 7)``. soc0: a float or a sequence of N initial SOCs.
     start: the interval each run starts at, an int or N of them (0: the cycle's start, Sec. 5.3).
     time_policy: also time the policy on a single observation at every step (Table 2). With N = 1 the real
     calls are timed; with N > 1 a one-environment copy of the first run is driven alongside (same policy,
-    same physics) and only its calls are timed, so the batch does not flatter the per-step time.
-    """
+    same physics) and only its calls are timed, so the batch does not flatter the per-step time."""
     params = params or hm.HEVParams()
     cycles_mod.load(cycle_name)  # raises CycleError naming the valid cycles
     soc0 = np.atleast_1d(np.asarray(soc0, dtype=float))
@@ -196,11 +194,9 @@ class SOCCorrection:
 def soc_correction(soc_initial, soc_final, fuel_kg, soc_ref: float, nominal: int = 0,
                    fit_nominal: bool = True) -> SOCCorrection:
     """Fit fuel [kg] against dSOC = SOC_final - SOC_initial by least squares and correct the nominal run.
-
     soc_initial, soc_final, fuel_kg: (M,) runs of one policy on one cycle from different initial SOCs;
     soc_ref: the reference final SOC (DP's); nominal: index of the run from SOC_0 whose fuel is corrected;
-    fit_nominal: whether that run is a point of the fit.
-    """
+    fit_nominal: whether that run is a point of the fit."""
     soc_initial, soc_final, fuel_kg = (np.asarray(x, dtype=float) for x in (soc_initial, soc_final, fuel_kg))
     if not soc_initial.shape == soc_final.shape == fuel_kg.shape or soc_initial.ndim != 1:
         raise ValueError(f"soc_initial, soc_final, fuel_kg: expected equal 1-D shapes, got "
@@ -266,14 +262,12 @@ def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=No
              params: hm.HEVParams | None = None, config: EvalConfig | None = None,
              time_policy: bool = True, return_trajectory: bool = False):
     """Sec. 5.3 evaluation of one policy on one cycle: the 7 runs, the SOC correction, the Table 3/4 row.
-
     dp_result: anything with ``fuel_kg`` [kg] and ``soc_final`` [-] (``dp.DPResult``): the reference.
     Returns a dict with cycle, algo, seed, soc_o, fuel_o_kg, soc_e, fuel_e_kg, gap, violations {tm, omega,
     soc} and psi of the nominal run, exec_ms_per_step (NaN unless ``time_policy``), k_eq_kg_per_soc, r2, the fit
     points (fit_soc0, fit_dsoc, fit_fuel_kg), and valid / reason (``correction_validity``); with
     ``return_trajectory`` also the 7-run Trajectory. A DP reference solved on other physics
-    (``loss_on_regen``) than ``params`` is a ValueError: the gap would compare two different trucks.
-    """
+    (``loss_on_regen``) than ``params`` is a ValueError: the gap would compare two different trucks."""
     params = params or hm.HEVParams()
     config = config or EvalConfig()
     for name in ("fuel_kg", "soc_final"):

@@ -183,11 +183,9 @@ def motor_limits(p: HEVParams, omega: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def fuel_rate(p: HEVParams, omega_e: np.ndarray, t_e_total: np.ndarray) -> np.ndarray:
     """m_f dot = f_f(omega_e, T_e) [kg/s] (Fig. 3a), T_e the engine's whole brake torque incl. idle torque.
-
     Our choice: above the map's top speed (an overspeed, always an omega violation) the edge's rate is scaled by
     omega_e / omega_top, i.e. the fuel per revolution of the edge: an overspeed never makes engine work cheaper
-    (read at the edge alone, a first gear at 600 rad/s would deliver 2.4 times the power the fuel pays for).
-    """
+    (read at the edge alone, a first gear at 600 rad/s would deliver 2.4 times the power the fuel pays for)."""
     m = p.maps
     overspeed = np.maximum(omega_e / m["fuel_we"][-1], 1.0)
     return _interp2(t_e_total, omega_e, m["fuel_te"], m["fuel_we"], m["fuel_map"]) * overspeed
@@ -214,11 +212,9 @@ def shaft_speed(p: HEVParams, v: np.ndarray, i_g: np.ndarray) -> np.ndarray:
 
 
 def engine_speed_from_shaft(p: HEVParams, omega: np.ndarray, clutch: np.ndarray) -> np.ndarray:
-    """Eq. (30): omega_e [rad/s], the shaft speed when engaged, the idle speed omega_e,i when declutched.
-
-    Our choice: with the clutch engaged below idle speed the clutch slips and the engine stays at omega_e,i (a
-    launch through a slipping clutch): the slip power is lost, the fuel map stays in range.
-    """
+    """Eq. (30): omega_e [rad/s], the shaft speed when engaged, the idle speed omega_e,i when declutched. Our
+    choice: with the clutch engaged below idle speed the clutch slips and the engine stays at omega_e,i (a launch
+    through a slipping clutch): the slip power is lost, the fuel map stays in range."""
     return np.where(clutch > 0, np.maximum(omega, p.omega_e_idle), p.omega_e_idle)
 
 
@@ -251,13 +247,10 @@ class Drive(NamedTuple):
 def drivetrain(p: HEVParams, v: np.ndarray, a: np.ndarray, gear: np.ndarray, clutch: np.ndarray,
                t_e: np.ndarray) -> Drive:
     """Eqs. (27)-(30) and the motor map for one interval: everything that does not depend on SOC.
-
     v: interval-mean speed [m/s]; a: acceleration [m/s^2]; gear: index 0..5; clutch: 0/1;
-    t_e: requested engine driving torque T_e,d [Nm] (>= 0; ignored while declutched).
-    """
-    i_g = p.gear_ratios[gear]
+    t_e: requested engine driving torque T_e,d [Nm] (>= 0; ignored while declutched)."""
+    i_g, eta = p.gear_ratios[gear], p.eta_f * p.eta_g
     ratio = p.i_d * i_g
-    eta = p.eta_f * p.eta_g
     t_w = wheel_torque(p, v, a)
     omega = shaft_speed(p, v, i_g)  # Eq. (28)
     omega_e = engine_speed_from_shaft(p, omega, clutch)  # Eq. (30)
@@ -291,11 +284,9 @@ def drivetrain(p: HEVParams, v: np.ndarray, a: np.ndarray, gear: np.ndarray, clu
 
 def battery(p: HEVParams, soc: np.ndarray, p_batt: np.ndarray, dt: float = 1.0
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eq. (31): battery current I_b [A] and the next SOC after dt [s]. Returns (soc_next, i_b, over_power).
-
-    ``over_power`` flags a demand above the pack's maximum power E^2 / (4 R_b); there the current is held at the
-    maximum-power current E / (2 R_b) (the flag is counted as a T_m violation).
-    """
+    """Eq. (31): battery current I_b [A] and the next SOC after dt [s] -> (soc_next, i_b, over_power). ``over_power``
+    flags a demand above the pack's maximum power E^2 / (4 R_b); there the current is held at the maximum-power
+    current E / (2 R_b) (the flag is counted as a T_m violation)."""
     ocv, r_b = battery_ocv_r(p, soc)
     disc = ocv * ocv - 4.0 * r_b * p_batt
     over_power = disc < 0.0
@@ -347,10 +338,8 @@ def soc_outside(p: HEVParams, soc: np.ndarray) -> np.ndarray:
 
 def penalty(p: HEVParams, soc: np.ndarray, cost_omega: np.ndarray, cost_tm: np.ndarray, p_ref: float) -> np.ndarray:
     """Eqs. (40)-(43): p_omega + p_Tm + p_SOC [kg/s], to be subtracted from -m_f dot for PASAC.
-
     Our choices: Eqs. (41)-(42) are applied to the same two-sided indicators as the cost (Eq. 38, ``StepResult``
-    or the env's ``info``), and the SOC term uses the SOC reached at the end of the interval (``soc``).
-    """
+    or the env's ``info``), and the SOC term uses the SOC reached at the end of the interval (``soc``)."""
     p_soc = np.where(soc > p.soc_max, 10.0 * p_ref * np.abs(soc - p.soc_max) / (1.0 - p.soc_max),
                      np.where(soc < p.soc_min, 10.0 * p_ref * np.abs(soc - p.soc_min) / p.soc_min, 0.0))
     return 10.0 * p_ref * cost_omega + 10.0 * p_ref * cost_tm + p_soc
@@ -383,11 +372,9 @@ def max_driving_torque(p: HEVParams, omega_e: np.ndarray) -> np.ndarray:
 def decode_action(p: HEVParams, action: np.ndarray, gear: np.ndarray, v: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Composite action (..., 7) -> (new gear index, clutch, shift, T_e,d [Nm]).
-
     ``action[..., :6]`` are scores of the joint (shift, clutch) choice, k = 2 * (shift + 1) + clutch, taken by
     argmax (Sec. 3.2.3); ``action[..., 6]`` in [-1, 1] maps linearly to T_e,d in [0, T_e,max(omega_e) - T_e,i]
-    (Eq. 35). Values outside [-1, 1] are clipped. Our choice: a shift beyond the first or sixth gear is ignored.
-    """
+    (Eq. 35). Values outside [-1, 1] are clipped. Our choice: a shift beyond the first or sixth gear is ignored."""
     k = np.argmax(action[..., :N_DISCRETE], axis=-1)
     shift, clutch = SHIFTS[k], CLUTCHES[k]
     new_gear = np.minimum(np.maximum(gear + shift, 0), N_GEARS - 1)
@@ -480,11 +467,9 @@ RESET_OPTIONS = ("soc0", "start")
 
 class HEVVecEnv:
     """N independent episodes in lockstep on numpy arrays (same physics calls as the scalar env).
-
     ``step`` returns ``(obs, reward, cost, terminated, truncated, info)`` with leading dimension N. All episodes
     have the cycle's length, so all end together; the next ``step`` after the end needs a ``reset``
-    (``HEVVectorEnv`` resets by itself).
-    """
+    (``HEVVectorEnv`` resets by itself)."""
 
     def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None):
         if num_envs < 1:
@@ -504,9 +489,7 @@ class HEVVecEnv:
 
     def reset(self, seed: int | list | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         """Start N episodes. ``seed``: int (env i gets seed + i) or a list of N seeds.
-
-        ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index.
-        """
+        ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index."""
         options = {} if options is None else options
         if not isinstance(options, dict) or set(options) - set(RESET_OPTIONS):
             bad = sorted(set(options) - set(RESET_OPTIONS)) if isinstance(options, dict) else options
@@ -577,10 +560,8 @@ class HEVVecEnv:
 
 
 class HEVEnv:
-    """One episode: the Safety-Gymnasium API ``step -> (obs, reward, cost, terminated, truncated, info)``.
-
-    A thin view on ``HEVVecEnv`` with N = 1, so scalar and vectorized runs share every line of physics.
-    """
+    """One episode: the Safety-Gymnasium API ``step -> (obs, reward, cost, terminated, truncated, info)``; a thin
+    view on ``HEVVecEnv`` with N = 1, so scalar and vectorized runs share every line of physics."""
 
     def __init__(self, config: EnvConfig | None = None, params: HEVParams | None = None):
         self._vec = HEVVecEnv(1, config, params)
@@ -627,11 +608,9 @@ def _reward(env, reward: np.ndarray, info: dict) -> np.ndarray:
 
 class GymHEVEnv(gym.Env):
     """``HEVEnv`` as a ``gymnasium.Env`` (``HEVTruck-v0``): 5-tuple step, the cost in ``info["cost"]``, float32.
-
     cycle: a cycle name or CSV path (replaces ``config.cycle``); reward: ``"eq36"`` (-m_f dot * reward_scale) or
     ``"soc_price"`` (the project's training reward, ``soc_price_reward``); config, params: as for ``HEVEnv``.
-    Picklable; ``reset(seed=s)`` makes the episode reproducible, ``reset(options={"soc0", "start"})`` fixes it.
-    """
+    Picklable; ``reset(seed=s)`` makes the episode reproducible, ``reset(options={"soc0", "start"})`` fixes it."""
 
     metadata = {"render_modes": []}
 
@@ -664,13 +643,11 @@ class SafeGymHEVEnv(GymHEVEnv):
 
 class HEVVectorEnv(gym.vector.VectorEnv):
     """``HEVVecEnv`` as a ``gymnasium.vector.VectorEnv`` (``gymnasium.make_vec("HEVTruck-v0", num_envs=N)``).
-
     Same kwargs as ``GymHEVEnv`` plus ``autoreset_mode``: NEXT_STEP (Gymnasium's default: the step after an
     episode's end only resets, reward 0) or SAME_STEP (the ending step returns the new episode's first observation,
     the true last one in ``info["final_obs"]`` and the step's info in ``info["final_info"]``, with the masks
     ``_final_obs`` / ``_final_info``, as ``SyncVectorEnv`` does). Info is a dict of (N,) arrays, present for every
-    env; the Eq. (37) cost is ``info["cost"]``. All episodes have the cycle's length, so all end together.
-    """
+    env; the Eq. (37) cost is ``info["cost"]``. All episodes have the cycle's length, so all end together."""
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 

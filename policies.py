@@ -47,10 +47,8 @@ class Loaded(NamedTuple):
 
 
 def load(spec: str | Path) -> Loaded:
-    """'ecms' / 'rule' (``baselines.make``, default physics) or a checkpoint path (``pasac_lag.load_policy``).
-
-    A file that cannot be read or holds no policy of this project is a ``pasac_lag.CheckpointError``.
-    """
+    """'ecms' / 'rule' (``baselines.make``, default physics) or a checkpoint path (``pasac_lag.load_policy``); a file
+    that cannot be read or holds no policy of this project is a ``pasac_lag.CheckpointError``."""
     if str(spec) in baselines.NAMES:
         return Loaded(baselines.make(str(spec)), str(spec), None, "project", hm.HEVParams(), {})
     actor, meta = pasac_lag.load_policy(spec)

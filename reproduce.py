@@ -76,10 +76,8 @@ class ReproduceConfig:
 
 def retrain_plan(track: str = "project", missing_only: bool = False, force: bool = False,
                  checkpoints: Path = CHECKPOINTS, runs: Path = sweep.RUNS, parallel: int = 2) -> list[sweep.Job]:
-    """The runs of ``--retrain`` (every run of the track) or ``--retrain-missing`` (runs without a checkpoint).
-
-    Overwriting an existing (tracked) checkpoint needs ``force``; without it a ValueError names the files.
-    """
+    """The runs of ``--retrain`` (every run of the track) or ``--retrain-missing`` (runs without a checkpoint);
+    overwriting an existing (tracked) checkpoint needs ``force``, without it a ValueError names the files."""
     config = retrain_config(track, force, checkpoints, runs, parallel)
     todo, _ = sweep.plan(dataclasses.replace(config, force=not missing_only))  # missing only: the sweep skips the rest
     existing = [j for j in todo if j.export.exists()]

@@ -165,11 +165,9 @@ class Shield:
 
 class Shielded:
     """An evaluation policy ``policy(obs, env) -> action`` with the shield applied to each of its actions.
-
     The shield runs on ``params`` (default: the env's own) and the env's control interval. ``infeasible`` and
     ``changed`` map each env the policy was called with to its (N,) counts of steps without an admissible action
-    and of steps whose action the shield replaced.
-    """
+    and of steps whose action the shield replaced."""
 
     def __init__(self, policy: Callable, params: hm.HEVParams | None = None, config: ShieldConfig | None = None):
         self.policy, self.params, self.config = policy, params, config or ShieldConfig()

@@ -21,6 +21,7 @@ unreadable input is listed and skipped; a missing DP result is solved in memory 
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 from pathlib import Path
 
@@ -138,16 +139,15 @@ def _find(path_of, load, checkpoints: Path, seeds) -> tuple[dict, list[str]]:
     """{(algo, seed): load(path)} for every path_of(algo, seed, checkpoints) that exists and loads, and the
     missing ones (an unreadable file is listed with its reason: ``load`` raised a ValueError naming it)."""
     found, missing = {}, []
-    for algo in ALGOS:
-        for seed in seeds:
-            path = path_of(algo, seed, checkpoints)
-            if not path.is_file():
-                missing.append(show_path(path))
-                continue
-            try:
-                found[algo, seed] = load(path)
-            except ValueError as exc:
-                missing.append(f"{exc}; skipped")
+    for algo, seed in itertools.product(ALGOS, seeds):
+        path = path_of(algo, seed, checkpoints)
+        if not path.is_file():
+            missing.append(show_path(path))
+            continue
+        try:
+            found[algo, seed] = load(path)
+        except ValueError as exc:
+            missing.append(f"{exc}; skipped")
     return found, missing
 
 
@@ -269,8 +269,7 @@ def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) 
                 r = dict(stored[algo])  # our choice: reuse the stored runs (ECMS is slow to re-run), re-correct them
                 soc0, dsoc = np.asarray(r["fit_soc0"], float), np.asarray(r["fit_dsoc"], float)
                 corr = ev.soc_correction(soc0, soc0 + dsoc, r["fit_fuel_kg"], float(dps[name].soc_final))
-                v = r["violations"]
-                r.update(violations={k: int(v[k]) for k in VIOLATIONS}, soc_o=float(r["soc_o"]),
+                r.update(violations={k: int(r["violations"][k]) for k in VIOLATIONS}, soc_o=float(r["soc_o"]),
                          fuel_o_kg=float(r["fuel_o_kg"]))
             except (KeyError, TypeError, ValueError) as exc:
                 missing.append(f"{show_path(path)}: invalid {algo!r} entry ({type(exc).__name__}: {exc}); skipped")
