@@ -1,0 +1,45 @@
+"""The shared command line (cli.py): strict booleans, one-line errors, atomic writes."""
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+import cli
+
+
+@pytest.mark.parametrize("text, value", [("true", True), ("YES", True), ("1", True), ("false", False),
+                                         ("No", False), ("0", False)])
+def test_strict_bool_reads_the_six_words(text, value):
+    assert cli.strict_bool(text) is value
+
+
+@pytest.mark.parametrize("text", ["", "y", "2", "on", "truee"])
+def test_strict_bool_refuses_anything_else(text):
+    with pytest.raises(argparse.ArgumentTypeError, match="expected one of true/1/yes/false/0/no"):
+        cli.strict_bool(text)
+
+
+def test_atomic_write_replaces_whole_or_leaves_the_old_file(tmp_path):
+    path = tmp_path / "out.json"
+    cli.atomic_write(path, lambda tmp: Path(tmp).write_text("first"))
+    assert path.read_text() == "first"
+
+    def broken(tmp):
+        Path(tmp).write_text("half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        cli.atomic_write(path, broken)
+    assert path.read_text() == "first" and [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+def test_guard_turns_a_user_error_into_one_line_and_exit_2(capsys):
+    @cli.guard
+    def main():
+        raise ValueError("--n-soc must be an integer in 2..10000, got 1\nsecond line")
+
+    with pytest.raises(SystemExit) as exit_:
+        main()
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.strip().endswith("error: --n-soc must be an integer in 2..10000, got 1")
