@@ -31,7 +31,6 @@ CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``pyt
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -51,9 +50,7 @@ NAMES = ("ecms", "rule")
 SHIFT_ORDER = np.array([0, -1, 1])
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Adaptive ECMS
-# ----------------------------------------------------------------------------------------------------------
+# --- Adaptive ECMS ------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class ECMSParams:
@@ -74,20 +71,16 @@ class ECMSParams:
 
 class ECMS:
     """Adaptive ECMS policy: at every step the DP-grid candidate of least H = fuel + s * P_ch * dt / Q_lhv.
-
     ``ECMS(params)(obs, env) -> action (N, 7)``; ``choose(obs, env)`` returns the decision itself. It reads the
-    current demand (v, a) from the observation and the gear and SOC from the env, nothing of the future.
-    """
+    current demand (v, a) from the observation and the gear and SOC from the env, nothing of the future."""
 
     def __init__(self, params: ECMSParams | None = None):
         self.params = params or ECMSParams()
 
     def stage(self, obs: np.ndarray, env: hm.HEVVecEnv) -> dp_mod.StageTables:
-        """DP's stage tables of the interval about to be driven, one row per env: (N, 6, U) arrays.
-
-        Computed online from the current demand (v0, a of the observation) as a one-interval cycle, so the
-        per-step execution time includes the candidate physics; equal demands in a batch are computed once.
-        """
+        """DP's stage tables of the interval about to be driven, one row per env: (N, 6, U) arrays, computed online
+        from the current demand (v0, a of the observation) as a one-interval cycle, so the per-step execution time
+        includes the candidate physics; equal demands in a batch are computed once."""
         p, dt = env.params, env.cursor.dt
         demand, inverse = np.unique(np.asarray(obs, dtype=float)[:, :2], axis=0, return_inverse=True)
         rows = []
@@ -96,12 +89,9 @@ class ECMS:
             interval = cycles_mod.Cycle("ecms_step", np.array([0.0, dt]), speed, np.array([a, 0.0]))
             rows.append(dp_mod.stage_tables(p, interval, self.params.te_step))
         inverse = inverse.reshape(-1)  # env i has demand row inverse[i]
-
-        def per_env(name: str) -> np.ndarray:
-            return np.concatenate([getattr(t, name) for t in rows])[inverse]
-
-        return rows[0]._replace(fuel=per_env("fuel"), p_batt=per_env("p_batt"), feasible=per_env("feasible"),
-                                v=per_env("v"), a=per_env("a"), cycle=env.cycle.name)
+        per_env = {k: np.concatenate([getattr(t, k) for t in rows])[inverse]
+                   for k in ("fuel", "p_batt", "feasible", "v", "a")}
+        return rows[0]._replace(cycle=env.cycle.name, **per_env)
 
     def equivalence_factor(self, soc: np.ndarray) -> np.ndarray:
         """s(SOC) [-]: the A-ECMS proportional feedback around the target SOC."""
@@ -127,8 +117,7 @@ class ECMS:
         admissible = tab.feasible[rows, gears] & ~over_power & (soc_next >= p.soc_min) & (soc_next <= p.soc_max)
         return h, admissible, gears
 
-    def choose(self, obs: np.ndarray, env: hm.HEVVecEnv
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def choose(self, obs: np.ndarray, env: hm.HEVVecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The ECMS decision: (new gear index, shift, clutch, t_e [Nm]), each (N,). Candidates: DP's input grid in the
         three gears reachable in one step; ties go to "no shift", then to the lower input index."""
         tab = self.stage(obs, env)
@@ -142,8 +131,7 @@ class ECMS:
         return gears[np.arange(n), j], SHIFT_ORDER[j], tab.clutch[u], tab.t_e[u]
 
     @staticmethod
-    def _least_violating(env: hm.HEVVecEnv, tab: dp_mod.StageTables, i: int, h: np.ndarray,
-                         gears: np.ndarray) -> int:
+    def _least_violating(env: hm.HEVVecEnv, tab: dp_mod.StageTables, i: int, h: np.ndarray, gears: np.ndarray) -> int:
         """No admissible candidate for env i: fewest Eq. (37) violations, then the SOC closest to the window,
         then least H (flat index). The middle rule keeps a SOC outside the window from drifting further."""
         p = env.params
@@ -161,16 +149,12 @@ class ECMS:
         return hm.encode_action(env.params, shift, clutch, np.where(clutch > 0, t_e / t_max, 0.0))
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Rule-based electric-assist strategy
-# ----------------------------------------------------------------------------------------------------------
+# --- Rule-based electric-assist strategy --------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class RuleParams:
     """Thresholds of the rule-based electric-assist strategy (our choice throughout: no rule set in the paper).
-
-    Hand-set from the maps and looked at on WHVC only (the README's decisions list the settings tried).
-    """
+    Hand-set from the maps and looked at on WHVC only (the README's decisions list the settings tried)."""
 
     omega_up: float = 160.0
     """Upshift above this shaft speed [rad/s] (our choice: near the engine's best-BSFC speed of 150 rad/s, and
@@ -216,12 +200,11 @@ class RuleBased:
         obs = np.asarray(obs, dtype=float)
         a, t_w, soc = obs[:, 1], obs[:, 2], obs[:, 3]
         v = env.cursor.v[env.idx]  # [m/s] interval-mean speed of the interval about to be driven
-        gear = env.gear
-        n = len(v)
+        gear, n = env.gear, len(v)
         rows = np.arange(n)
-        all_gears = np.arange(hm.N_GEARS)
         # the controller's model of the driveline: the motor-alone operating point in every gear
-        ev = hm.drivetrain(p, v[:, None], a[:, None], all_gears[None, :], np.zeros((1, 1), int), np.zeros((1, 1)))
+        ev = hm.drivetrain(p, v[:, None], a[:, None], np.arange(hm.N_GEARS)[None, :], np.zeros((1, 1), int),
+                           np.zeros((1, 1)))
         omega_all = np.broadcast_to(ev.omega, (n, hm.N_GEARS))  # (N, 6) [rad/s]
 
         # (1) shift schedule by shaft speed
@@ -241,8 +224,7 @@ class RuleBased:
         p_ev = np.where(high_soc, q.p_ev_high, q.p_ev)
         motor_can = t_shaft <= q.tm_margin * t_m_max
         below_idle = omega < p.omega_e_idle  # engaging here would slip the clutch
-        ev_mode = (t_w <= 0.0) | (motor_can & below_idle) | (
-            motor_can & ~low_soc & (v < q.v_ev) & (p_shaft < p_ev))
+        ev_mode = (t_w <= 0.0) | (motor_can & below_idle) | (motor_can & ~low_soc & (v < q.v_ev) & (p_shaft < p_ev))
 
         # (4) engine on its efficient region
         omega_e = hm.engine_speed(p, v, new_gear, np.ones(n, int))
@@ -251,17 +233,14 @@ class RuleBased:
         t_e = np.where(low_soc, np.maximum(t_shaft, q.t_e_opt), t_e)  # low band: efficient line, charging
         t_e = np.where(high_soc, np.clip(t_shaft, 0.0, q.t_e_opt), t_e)  # high band: no charging
         # keep the motor inside its limits: T_m = t_shaft - t_e in [margin * T_m,min, margin * T_m,max]
-        t_e = np.maximum(t_e, t_shaft - q.tm_margin * t_m_max)
-        t_e = np.minimum(t_e, t_shaft - q.tm_margin * t_m_min)
+        t_e = np.clip(t_e, t_shaft - q.tm_margin * t_m_max, t_shaft - q.tm_margin * t_m_min)
         t_e = np.clip(t_e, 0.0, t_e_max)
         clutch = np.where(ev_mode, 0, 1)
         frac = np.where(ev_mode, 0.0, t_e / t_e_max)
         return hm.encode_action(p, shift, clutch, frac)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Calibration of ECMS on WHVC (the generalization cycles stay unseen)
-# ----------------------------------------------------------------------------------------------------------
+# --- Calibration of ECMS on WHVC (the generalization cycles stay unseen) ------------------------------------
 
 @dataclass(frozen=True)
 class CalibrationGrid:
@@ -281,12 +260,9 @@ class CalibrationGrid:
 
 def calibrate_ecms(dp_result, grid: CalibrationGrid | None = None, base: ECMSParams | None = None,
                    params: hm.HEVParams | None = None) -> tuple[ECMSParams, list[dict]]:
-    """Grid search of (s0, k_p) on WHVC: the least gap to DP among charge-sustaining runs without violations.
-
-    Each grid point is evaluated like any policy (``evaluation.evaluate``: 7 runs from SOC 0.45..0.75, SOC
-    correction to DP's final SOC). Admissible: no violation in any of the 7 runs, and each ends within
-    ``cs_tol`` of soc_target. Returns the best parameters and one row per grid point.
-    """
+    """Grid search of (s0, k_p) on WHVC -> (the best parameters, one row per grid point). Each point is evaluated
+    like any policy (``evaluation.evaluate``); admissible: no violation in any of the 7 runs, each ending within
+    ``cs_tol`` of soc_target; best: the least gap to DP."""
     grid = grid or CalibrationGrid()
     base = base or ECMSParams()
     rows = []
@@ -309,11 +285,9 @@ def calibrate_ecms(dp_result, grid: CalibrationGrid | None = None, base: ECMSPar
 
 def make(name: str):
     """A baseline policy by name: 'ecms' (calibrated defaults) or 'rule'."""
-    if name == "ecms":
-        return ECMS()
-    if name == "rule":
-        return RuleBased()
-    raise ValueError(f"unknown baseline {name!r}; valid: {', '.join(NAMES)}")
+    if name not in NAMES:
+        raise ValueError(f"unknown baseline {name!r}; valid: {', '.join(NAMES)}")
+    return ECMS() if name == "ecms" else RuleBased()
 
 
 @cli.guard
@@ -339,9 +313,7 @@ def main(argv: list[str] | None = None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     record = {"best": asdict(best), "search": asdict(CalibrationGrid()),
               "dp": {"fuel_kg": float(dp_result.fuel_kg), "soc_final": float(dp_result.soc_final)}, "grid": rows}
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(evaluation.jsonable(record), indent=2) + "\n")
-    os.replace(tmp, out)  # atomic: an interrupted write never leaves half a file
+    cli.atomic_write(out, lambda tmp: Path(tmp).write_text(json.dumps(evaluation.jsonable(record), indent=2) + "\n"))
 
 
 if __name__ == "__main__":

@@ -89,11 +89,9 @@ def _from_speed(name: str, time: np.ndarray, speed: np.ndarray) -> Cycle:
 
 def read_csv(path: str | Path, name: str | None = None) -> Cycle:
     """Read a ``time_s,speed_kmh`` file, checking every row; errors name the file and the row.
-
     Besides the format (header, two numbers per row, uniform 1 s steps) a trace must be plausible: speeds in
     [0, V_MAX_KMH], |acceleration| <= A_MAX, and it starts and ends at standstill (episodes wrap around from the
-    last sample to the first, ``hev_model.Cursor``).
-    """
+    last sample to the first, ``hev_model.Cursor``)."""
     path = Path(path)
     if not path.is_file():
         raise CycleError(f"{path}: file not found" if not path.exists() else f"{path}: not a file")
@@ -141,22 +139,17 @@ def read_csv(path: str | Path, name: str | None = None) -> Cycle:
 
 def synthetic(n_repeat: int = 1) -> Cycle:
     """A tiny 42-sample cycle for tests: accelerate to 36 km/h, cruise, brake to a stop, idle (41 intervals)."""
-    ramp_up = np.linspace(0.0, 10.0, 11)  # [m/s], 1 m/s^2
-    cruise = np.full(10, 10.0)
-    ramp_down = np.linspace(10.0, 0.0, 11)[1:]
-    idle = np.zeros(10)
-    speed = np.tile(np.concatenate([ramp_up, cruise, ramp_down, idle]), n_repeat)
-    speed = np.concatenate([speed, [0.0]])
+    # [m/s]: up to 10 m/s at 1 m/s^2, 10 s cruise, down at 1 m/s^2, 10 s idle
+    lap = np.concatenate([np.linspace(0.0, 10.0, 11), np.full(10, 10.0), np.linspace(10.0, 0.0, 11)[1:], np.zeros(10)])
+    speed = np.append(np.tile(lap, n_repeat), 0.0)
     return _from_speed(SYNTHETIC, np.arange(len(speed), dtype=float), speed)
 
 
 def load(name: str | Path) -> Cycle:
     """Load a cycle: a name of ``CYCLES`` or ``'tiny'`` (synthetic, for tests), any case, or a path to a CSV.
-
     ``.name`` is the canonical name: the lower-case key of a shipped cycle; a CSV's file stem, with ``_csv``
     appended when the stem would be a shipped name (so a user's file never passes for a shipped cycle, e.g. when
-    ``results/dp_<name>.npz`` is looked up).
-    """
+    ``results/dp_<name>.npz`` is looked up)."""
     key = str(name).lower().replace("-", "_")
     if key == SYNTHETIC:
         return synthetic()
@@ -168,25 +161,17 @@ def load(name: str | Path) -> Cycle:
         valid = ", ".join(list(CYCLES) + [SYNTHETIC])
         raise CycleError(f"unknown cycle {name!r}; valid names: {valid}, or a path to a time_s,speed_kmh CSV")
     file, n_keep = CYCLES[key]
-    cycle = read_csv(DATA_DIR / file, name=key)
-    if n_keep is not None:
-        # the WHVC urban part: samples t = 0..900
-        cycle = _from_speed(key, cycle.time[:n_keep], cycle.speed[:n_keep])
-    return cycle
+    cycle = read_csv(DATA_DIR / file, name=key)  # n_keep: the WHVC urban part, samples t = 0..900
+    return cycle if n_keep is None else _from_speed(key, cycle.time[:n_keep], cycle.speed[:n_keep])
 
 
 def statistics(cycle: Cycle) -> dict:
     """Duration, distance (trapezoidal), mean and max speed and idle share of a cycle."""
     duration = float(cycle.time[-1] - cycle.time[0])  # [s]
     distance = float(np.sum(0.5 * (cycle.speed[1:] + cycle.speed[:-1]) * np.diff(cycle.time)))  # [m]
-    return {
-        "samples": len(cycle),
-        "duration_s": duration,
-        "distance_km": round(distance / 1000.0, 4),
-        "mean_kmh": round(distance / duration * 3.6, 3),
-        "max_kmh": round(float(cycle.speed.max()) * 3.6, 3),
-        "idle_share": round(float(np.mean(cycle.speed == 0.0)), 4),
-    }
+    return {"samples": len(cycle), "duration_s": duration, "distance_km": round(distance / 1000.0, 4),
+            "mean_kmh": round(distance / duration * 3.6, 3), "max_kmh": round(float(cycle.speed.max()) * 3.6, 3),
+            "idle_share": round(float(np.mean(cycle.speed == 0.0)), 4)}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -146,8 +145,7 @@ def check_args(args: DPArgs, params: hm.HEVParams) -> None:
     def num(x, lo, hi, kind=(int, float, np.number)):
         return isinstance(x, kind) and not isinstance(x, (bool, np.bool_)) and lo <= x <= hi
 
-    window, te_top, n, i = f"[soc_min, soc_max] = [{params.soc_min}, {params.soc_max}]", _te_top(params), np.inf, \
-        (int, np.integer)
+    window, te_top, i = f"[soc_min, soc_max] = [{params.soc_min}, {params.soc_max}]", _te_top(params), (int, np.integer)
     for name, ok, valid in (
             ("cycle", isinstance(args.cycle, str) and args.cycle != "", "a cycle name or CSV path"),
             ("n_soc", num(args.n_soc, 2, MAX_N_SOC, i), f"an integer in 2..{MAX_N_SOC}"),
@@ -157,21 +155,16 @@ def check_args(args: DPArgs, params: hm.HEVParams) -> None:
             ("gear0", num(args.gear0, 0, hm.N_GEARS - 1, i), f"a gear index 0..{hm.N_GEARS - 1}"),
             ("soc_final_min", num(args.soc_final_min, params.soc_min, params.soc_max), f"within {window}"),
             ("charge_sustaining", isinstance(args.charge_sustaining, (bool, np.bool_)), "True or False"),
-            ("n_steps", args.n_steps is None or num(args.n_steps, 1, n, i), "None or an integer >= 1")):
+            ("n_steps", args.n_steps is None or num(args.n_steps, 1, np.inf, i), "None or an integer >= 1")):
         if not ok:
             raise ValueError(f"{name} must be {valid}, got {getattr(args, name)!r}")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# SOC-independent part: computed once per (step, gear, input)
-# ----------------------------------------------------------------------------------------------------------
+# --- SOC-independent part: computed once per (step, gear, input) --------------------------------------------
 
 class StageTables(NamedTuple):
-    """Everything of a stage that does not depend on SOC, on the grid (step k, new gear g, input u).
-
-    Input u = 0 is the clutch open (engine idling, t_e = 0); u >= 1 is the clutch engaged with
-    t_e = (u - 1) * te_step [Nm].
-    """
+    """Everything of a stage that does not depend on SOC, on the grid (step k, new gear g, input u of
+    ``input_grid``)."""
 
     fuel: np.ndarray  # (K, 6, U) [kg] fuel of the interval, fuel_rate * dt
     p_batt: np.ndarray  # (K, 6, U) [W] battery terminal power, > 0 discharging
@@ -248,9 +241,7 @@ def stage_candidates(tables: StageTables, k: int) -> Candidates:
     return Candidates(g, u, fuel, p_batt, gears, starts)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# SOC-dependent part: Bellman recursion on the SOC grid
-# ----------------------------------------------------------------------------------------------------------
+# --- SOC-dependent part: Bellman recursion on the SOC grid --------------------------------------------------
 
 def soc_grid(params: hm.HEVParams, n_soc: int) -> np.ndarray:
     """The SOC grid [-]: n_soc points spanning exactly [soc_min, soc_max] (Sec. 5.1)."""
@@ -269,17 +260,11 @@ class Stage(NamedTuple):
     j_hi: np.ndarray  # (6,) [kg] J at hi (BIG if none)
 
 
-class CostToGo(NamedTuple):
-    """J_k for k = 0..K stacked: ``Stage`` fields with a leading step axis."""
-
-    j: np.ndarray  # (K + 1, 6, S) [kg]
-    lo: np.ndarray  # (K + 1, 6) [-]
-    hi: np.ndarray  # (K + 1, 6) [-]
-    j_lo: np.ndarray  # (K + 1, 6) [kg]
-    j_hi: np.ndarray  # (K + 1, 6) [kg]
+class CostToGo(Stage):
+    """J_k for k = 0..K stacked: the ``Stage`` fields with a leading step axis (j: (K + 1, 6, S), others (K + 1, 6))."""
 
     def at(self, k: int) -> Stage:
-        return Stage(self.j[k], self.lo[k], self.hi[k], self.j_lo[k], self.j_hi[k])
+        return Stage(*(x[k] for x in self))
 
 
 def final_stage(params: hm.HEVParams, grid: np.ndarray, soc_final: float) -> Stage:
@@ -322,30 +307,22 @@ def interp_cost_to_go(nxt: Stage, gear: np.ndarray, soc_next: np.ndarray, grid: 
     return out
 
 
-def _blocks(c: Candidates):
-    """(new gear, slice of its candidate rows) for every gear that has candidates."""
-    ends = np.append(c.starts, len(c.gear)).tolist()
-    return [(g, slice(a, b)) for g, a, b in zip(c.gears.tolist(), ends[:-1], ends[1:])]
-
-
 class Nodes(NamedTuple):
-    """Eq. (31) on the grid nodes with its SOC-only factors computed once per solve: E - sqrt(E^2 - 4 R_b P_b) =
-    E - sqrt(4 R_b) sqrt(P_max - P_b) with P_max = E^2 / (4 R_b), so SOC' = base + gain sqrt(P_max - P_b)."""
+    """Eq. (31) on the grid nodes, SOC' = base + gain sqrt(P_max - P_b) (``hev_model.battery_factors``), its SOC-only
+    factors computed once per solve."""
 
     p_max: np.ndarray  # (S,) [W] E^2 / (4 R_b), the pack's maximum power: P_b above it is over-power
-    gain: np.ndarray  # (S,) [1/sqrt(W)] sqrt(4 R_b) dt / (2 R_b Q_max)
-    base: np.ndarray  # (S,) [-] SOC - E dt / (2 R_b Q_max)
+    gain: np.ndarray  # (S,) [1/sqrt(W)]
+    base: np.ndarray  # (S,) [-]
     p_safe: float  # [W] no P_b up to it can be over-power anywhere in the window (``OVER_POWER_MARGIN``)
 
 
 def nodes_for(params: hm.HEVParams, grid: np.ndarray, dt: float) -> Nodes:
-    """``Nodes`` of the SOC grid (E, R_b from ``hev_model.battery_ocv_r``) for intervals of dt [s]."""
-    ocv, r_b = hm.battery_ocv_r(params, grid)
-    scale = dt / (2.0 * r_b * params.q_max * 3600.0)  # [1/A] Q_max in As
-    p_max = ocv * ocv / (4.0 * r_b)
-    ocv_fine, r_fine = hm.battery_ocv_r(params, np.linspace(params.soc_min, params.soc_max, OVER_POWER_POINTS))
-    p_safe = OVER_POWER_MARGIN * min(float(np.min(p_max)), float(np.min(ocv_fine * ocv_fine / (4.0 * r_fine))))
-    return Nodes(p_max, np.sqrt(4.0 * r_b) * scale, grid - ocv * scale, p_safe)
+    """``Nodes`` of the SOC grid for intervals of dt [s]."""
+    p_max, gain, base = hm.battery_factors(params, grid, dt)
+    window = np.linspace(params.soc_min, params.soc_max, OVER_POWER_POINTS)
+    p_window = hm.battery_factors(params, window, dt)[0]
+    return Nodes(p_max, gain, base, OVER_POWER_MARGIN * min(float(np.min(p_max)), float(np.min(p_window))))
 
 
 def soc_next_nodes(nodes: Nodes, p_batt: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -361,8 +338,7 @@ def soc_next_nodes(nodes: Nodes, p_batt: np.ndarray, out: np.ndarray) -> tuple[n
     return out, over
 
 
-def _values(c: Candidates, rows: slice, knots: tuple, soc_next: np.ndarray, over: np.ndarray | None
-            ) -> np.ndarray:
+def _values(c: Candidates, rows: slice, knots: tuple, soc_next: np.ndarray, over: np.ndarray | None) -> np.ndarray:
     """fuel + J_{k+1}(SOC', g) [kg] for the candidates ``rows`` of one new gear, given their SOC' and over-power
     flags (rows x M); BIG where infeasible. Eq. (33) on the exact SOC': I(SOC) because lo, hi of every stage lie
     in [soc_min, soc_max] (``_knots``), and the battery over-power that the env counts in I(T_m)."""
@@ -443,8 +419,9 @@ def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt
     at_points = hm.battery(params, np.where(np.isfinite(points), points, params.soc_min), c.p_batt[:, None], dt)
     at_nodes = soc_next_nodes(nodes, c.p_batt[:, None], out[:n_c * n_soc].reshape(n_c, n_soc))
     q = np.full((n_g, n_soc + len(points)), BIG)
-    for g, rows in _blocks(c):
-        knots = _knots(nxt, g, grid)
+    ends = np.append(c.starts, len(c.gear)).tolist()
+    for g, a, b in zip(c.gears.tolist(), ends[:-1], ends[1:]):  # each new gear and its candidate rows a:b
+        rows, knots = slice(a, b), _knots(nxt, g, grid)
         if knots is None:
             continue
         for cols, (soc_next, *_, over) in ((slice(0, n_soc), at_nodes), (slice(n_soc, None), at_points)):
@@ -525,26 +502,10 @@ def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVPara
     return Policy(gear, u, soc)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Result, solve, replay
-# ----------------------------------------------------------------------------------------------------------
+# --- Result, solve, replay ----------------------------------------------------------------------------------
 
 _ARRAYS = ("soc", "gear", "clutch", "shift", "t_e", "t_m", "t_b", "fuel_rate", "omega_e", "v")
-_META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen",
-         "holes")
-
-
-def _atomic_write(path: Path, write) -> None:
-    """``write(tmp)`` to a temporary file beside path, then rename it over path: a failed write leaves no file."""
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+_META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen", "holes")
 
 
 @dataclass
@@ -575,7 +536,7 @@ class DPResult:
     def save(self, path: str | Path) -> None:
         """Write a .npz of plain arrays plus a small JSON meta (atomic: a failed write leaves no file)."""
         meta = np.array(json.dumps({k: getattr(self, k) for k in _META}, allow_nan=False))
-        _atomic_write(Path(path), lambda tmp: np.savez_compressed(tmp, meta=meta, **{k: getattr(self, k)
+        cli.atomic_write(Path(path), lambda tmp: np.savez_compressed(tmp, meta=meta, **{k: getattr(self, k)
                                                                                    for k in _ARRAYS}))
 
     @classmethod
@@ -596,12 +557,8 @@ class DPResult:
 
 
 def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
-    """Solve the DP of Sec. 5.1 for ``args.cycle`` and return the optimal trajectory.
-
-    args: grid sizes, torque step, initial state and final-SOC rule (``DPArgs``); params: the truck
-    (``hev_model.HEVParams()`` if None). Returns a ``DPResult``; raises ValueError on bad arguments and
-    ``InfeasibleError`` if no input sequence meets the constraints.
-    """
+    """The optimal trajectory of the DP of Sec. 5.1 for ``args`` on the truck ``params`` (default ``HEVParams()``);
+    ValueError on bad arguments, ``InfeasibleError`` if no input sequence meets the constraints."""
     p = params or hm.HEVParams()
     check_args(args, p)
     cycle = _prefix(cycles_mod.load(args.cycle), args.n_steps)
@@ -626,10 +583,8 @@ def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
 
 def replay(result: DPResult, params: hm.HEVParams | None = None) -> dict:
     """Drive ``result``'s actions through ``hev_model.HEVEnv`` from (soc0, start 0).
-
     Returns {"fuel_kg", "soc_final", "violations" (steps with cost > 0), "violations_omega", "violations_tm",
-    "violations_soc", "max_soc_error" (|env SOC - DP SOC|)}.
-    """
+    "violations_soc", "max_soc_error" (|env SOC - DP SOC|)}."""
     p = params or hm.HEVParams()
     if p.loss_on_regen != result.loss_on_regen:
         raise ValueError(f"replay: params.loss_on_regen={p.loss_on_regen} but the result was solved with "
@@ -684,13 +639,11 @@ def solve_paper_cycles(out_dir: str | Path, args: DPArgs | None = None, track: s
     out_dir.mkdir(parents=True, exist_ok=True)
     for name, res in results.items():
         res.save(out_dir / f"dp_{name}.npz")
-    _atomic_write(out_dir / "dp_summary.json", lambda tmp: Path(tmp).write_text(json.dumps(out, indent=2) + "\n"))
+    cli.atomic_write(out_dir / "dp_summary.json", lambda tmp: Path(tmp).write_text(json.dumps(out, indent=2) + "\n"))
     return out
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------------------------------------
+# --- Command line -------------------------------------------------------------------------------------------
 
 def _writable(path: Path, force: bool, what: str) -> None:
     """Refuse a target that is a folder, whose folder is missing or read-only, or that exists without --force."""

@@ -70,17 +70,11 @@ class EvalConfig:
     trusted; the row is marked invalid (the shipped policies' fits have R^2 >= 0.87)."""
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Rollout
-# ----------------------------------------------------------------------------------------------------------
+# --- Rollout ------------------------------------------------------------------------------------------------
 
 def rl_policy(actor: Callable[[np.ndarray], np.ndarray]) -> Policy:
     """Wrap an RL actor ``actor(obs (N, 6)) -> action (N, 7)`` into the policy interface (it ignores env)."""
-
-    def policy(obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
-        return actor(obs)
-
-    return policy
+    return lambda obs, env: actor(obs)
 
 
 @dataclass
@@ -97,7 +91,6 @@ class Trajectory:
     psi_omega: np.ndarray  # (N,) steps with I(omega) = 1
     psi_soc: np.ndarray  # (N,) steps with I(SOC) = 1
     step_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) [ms] policy time, one observation
-    """Wall time of each policy call for a single observation (N = 1), the basis of Table 2."""
 
     @property
     def soc_final(self) -> np.ndarray:
@@ -115,28 +108,21 @@ class Trajectory:
         return float(np.median(self.step_ms)) if self.step_ms.size else float("nan")
 
 
-def _check_soc0(soc0) -> np.ndarray:
-    values = np.atleast_1d(np.asarray(soc0, dtype=float))
-    if values.ndim != 1 or values.size == 0:
-        raise ValueError(f"soc0: expected a float or a non-empty 1-D sequence, got shape {values.shape}")
-    if not np.all(np.isfinite(values)) or np.any((values < 0.0) | (values > 1.0)):
-        raise ValueError(f"soc0: every initial SOC must lie in [0, 1], got {values.tolist()}")
-    return values
-
-
 def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None = None,
             time_policy: bool = True, start=0) -> Trajectory:
     """Drive ``cycle_name`` once from ``start`` for each initial SOC in ``soc0``, all in one ``HEVVecEnv``.
-
     policy: ``policy(obs (N, 6), env) -> action (N, 7)``. soc0: a float or a sequence of N initial SOCs.
     start: the interval each run starts at, an int or N of them (0: the cycle's start, Sec. 5.3).
     time_policy: also time the policy on a single observation at every step (Table 2). With N = 1 the real
     calls are timed; with N > 1 a one-environment copy of the first run is driven alongside (same policy,
-    same physics) and only its calls are timed, so the batch does not flatter the per-step time.
-    """
+    same physics) and only its calls are timed, so the batch does not flatter the per-step time."""
     params = params or hm.HEVParams()
     cycles_mod.load(cycle_name)  # raises CycleError naming the valid cycles
-    soc0 = _check_soc0(soc0)
+    soc0 = np.atleast_1d(np.asarray(soc0, dtype=float))
+    if soc0.ndim != 1 or soc0.size == 0:
+        raise ValueError(f"soc0: expected a float or a non-empty 1-D sequence, got shape {soc0.shape}")
+    if not np.all(np.isfinite(soc0)) or np.any((soc0 < 0.0) | (soc0 > 1.0)):
+        raise ValueError(f"soc0: every initial SOC must lie in [0, 1], got {soc0.tolist()}")
     config = hm.EnvConfig(cycle=cycle_name, random_reset=False)
     env = hm.HEVVecEnv(len(soc0), config, params)
     obs, _ = env.reset(options={"soc0": soc0, "start": start})
@@ -165,27 +151,16 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
     steps = {key: np.stack(values, axis=1) for key, values in records.items()}  # (N, K)
     soc = np.concatenate([soc0[:, None], steps["soc"]], axis=1)
     dt = env.cursor.dt
-    return Trajectory(
-        cycle=cycle_name, soc0=soc0, dt=dt, steps=steps, soc=soc,
-        fuel_kg=np.sum(steps["fuel_rate"] * dt, axis=1),  # [kg]
-        psi_tm=steps["cost_tm"].sum(axis=1).astype(int),
-        psi_omega=steps["cost_omega"].sum(axis=1).astype(int),
-        psi_soc=steps["cost_soc"].sum(axis=1).astype(int),
-        step_ms=step_ms,
-    )
+    return Trajectory(cycle=cycle_name, soc0=soc0, dt=dt, steps=steps, soc=soc, step_ms=step_ms,
+                      fuel_kg=np.sum(steps["fuel_rate"] * dt, axis=1),  # [kg]
+                      **{f"psi_{k}": steps[f"cost_{k}"].sum(axis=1).astype(int) for k in ("tm", "omega", "soc")})
 
 
-# ----------------------------------------------------------------------------------------------------------
-# SOC correction (Sec. 5.3, GB/T 19754 as described in the paper)
-# ----------------------------------------------------------------------------------------------------------
+# --- SOC correction (Sec. 5.3, GB/T 19754 as described in the paper) ----------------------------------------
 
 def correction_soc0s(params: hm.HEVParams | None = None, config: EvalConfig | None = None) -> np.ndarray:
-    """The initial SOCs of the correction: SOC_0 first, then n_side points inside each side.
-
-    Our choice: evenly spaced strictly inside the intervals, SOC_0 + (SOC_max - SOC_0) * j / (n_side + 1) and
-    SOC_0 - (SOC_0 - SOC_min) * j / (n_side + 1), j = 1..n_side; for 0.4 / 0.6 / 0.8 that is
-    0.65, 0.70, 0.75 and 0.55, 0.50, 0.45.
-    """
+    """The initial SOCs of the correction: SOC_0 first, then n_side points on each side. Our choice: evenly spaced
+    strictly inside [SOC_0, SOC_max] and [SOC_min, SOC_0] (for 0.4 / 0.6 / 0.8: 0.65, 0.70, 0.75, 0.55, 0.50, 0.45)."""
     params = params or hm.HEVParams()
     config = config or EvalConfig()
     if not params.soc_min < config.soc0 < params.soc_max:
@@ -193,9 +168,8 @@ def correction_soc0s(params: hm.HEVParams | None = None, config: EvalConfig | No
     if config.n_side < 1:
         raise ValueError(f"n_side must be >= 1, got {config.n_side}")
     j = np.arange(1, config.n_side + 1) / (config.n_side + 1)
-    upper = config.soc0 + (params.soc_max - config.soc0) * j
-    lower = config.soc0 - (config.soc0 - params.soc_min) * j
-    return np.concatenate([[config.soc0], upper, lower])
+    return np.concatenate([[config.soc0], config.soc0 + (params.soc_max - config.soc0) * j,
+                           config.soc0 - (config.soc0 - params.soc_min) * j])
 
 
 @dataclass
@@ -220,12 +194,9 @@ class SOCCorrection:
 def soc_correction(soc_initial, soc_final, fuel_kg, soc_ref: float, nominal: int = 0,
                    fit_nominal: bool = True) -> SOCCorrection:
     """Fit fuel [kg] against dSOC = SOC_final - SOC_initial by least squares and correct the nominal run.
-
     soc_initial, soc_final, fuel_kg: (M,) runs of one policy on one cycle from different initial SOCs;
-    soc_ref: the reference final SOC (DP's); nominal: index of the run from SOC_0 whose fuel is corrected.
-    Returns k_eq (positive for any sensible policy: charging costs fuel) and
-    fuel_e = fuel_o + k_eq * (soc_ref - soc_o).
-    """
+    soc_ref: the reference final SOC (DP's); nominal: index of the run from SOC_0 whose fuel is corrected;
+    fit_nominal: whether that run is a point of the fit."""
     soc_initial, soc_final, fuel_kg = (np.asarray(x, dtype=float) for x in (soc_initial, soc_final, fuel_kg))
     if not soc_initial.shape == soc_final.shape == fuel_kg.shape or soc_initial.ndim != 1:
         raise ValueError(f"soc_initial, soc_final, fuel_kg: expected equal 1-D shapes, got "
@@ -233,29 +204,22 @@ def soc_correction(soc_initial, soc_final, fuel_kg, soc_ref: float, nominal: int
     if not 0 <= nominal < len(fuel_kg):
         raise ValueError(f"nominal: index {nominal} outside the {len(fuel_kg)} runs")
     dsoc = soc_final - soc_initial
-    keep = np.ones(len(dsoc), bool)
-    if not fit_nominal:
-        keep[nominal] = False
+    keep = (np.arange(len(dsoc)) != nominal) | fit_nominal
     x, y = dsoc[keep], fuel_kg[keep]
     if len(x) < 2 or np.ptp(x) < 1e-9:
         raise ValueError(f"soc_correction: need at least two runs with different dSOC, got dsoc={x.tolist()}")
     k_eq, intercept = np.polyfit(x, y, 1)  # least squares, Fig. 8
-    residual = y - (k_eq * x + intercept)
-    r2 = 1.0 - float(np.sum(residual ** 2) / max(np.sum((y - y.mean()) ** 2), 1e-300))
+    r2 = 1.0 - float(np.sum((y - (k_eq * x + intercept)) ** 2) / max(np.sum((y - y.mean()) ** 2), 1e-300))
     soc_o, fuel_o = float(soc_final[nominal]), float(fuel_kg[nominal])
     fuel_e = fuel_o + k_eq * (soc_ref - soc_o)  # move along the slope to the reference final SOC
-    return SOCCorrection(float(k_eq), float(intercept), soc_o, fuel_o, float(soc_ref), float(fuel_e),
-                         x, y, r2)
+    return SOCCorrection(float(k_eq), float(intercept), soc_o, fuel_o, float(soc_ref), float(fuel_e), x, y, r2)
 
 
 def correction_validity(corr: SOCCorrection, soc_initial, soc_final, params: hm.HEVParams | None = None,
                         r2_min: float = EvalConfig.r2_min) -> tuple[bool, str | None]:
-    """(valid, reason): whether Fuel_e is a SOC correction one can trust, and why not.
-
-    Invalid when the slope k_eq <= 0 (charging would save fuel: the runs do not span a line), when R^2 < r2_min
-    (poor fit), or when any of the runs ends outside [SOC_min, SOC_max] (the line is fitted to runs that broke the
-    SOC constraint). reason is None for a valid row, else one line naming the first failed check.
-    """
+    """(valid, reason): whether Fuel_e is a SOC correction one can trust, else (False, the first failed check).
+    Invalid: k_eq <= 0 (charging would save fuel: the runs do not span a line), R^2 < r2_min (poor fit), or a run
+    that ends outside [SOC_min, SOC_max] (the line is fitted to runs that broke the SOC constraint)."""
     p = params or hm.HEVParams()
     soc_initial, soc_final = np.asarray(soc_initial, float), np.asarray(soc_final, float)
     where = f"SOC_o {corr.soc_o:.3f}, Fuel_o {corr.fuel_o:.4f} kg"
@@ -272,9 +236,7 @@ def correction_validity(corr: SOCCorrection, soc_initial, soc_final, params: hm.
     return True, None
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Tables 3 and 4
-# ----------------------------------------------------------------------------------------------------------
+# --- Tables 3 and 4 -----------------------------------------------------------------------------------------
 
 def dp_path(cycle_name: str, results_dir: str | Path = RESULTS_DIR) -> Path:
     """Where DP's result for a cycle lives: ``results/dp_<cycle>.npz`` (the cycle's canonical name: any case)."""
@@ -300,14 +262,12 @@ def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=No
              params: hm.HEVParams | None = None, config: EvalConfig | None = None,
              time_policy: bool = True, return_trajectory: bool = False):
     """Sec. 5.3 evaluation of one policy on one cycle: the 7 runs, the SOC correction, the Table 3/4 row.
-
     dp_result: anything with ``fuel_kg`` [kg] and ``soc_final`` [-] (``dp.DPResult``): the reference.
     Returns a dict with cycle, algo, seed, soc_o, fuel_o_kg, soc_e, fuel_e_kg, gap, violations {tm, omega,
     soc} and psi of the nominal run, exec_ms_per_step (NaN unless ``time_policy``), k_eq_kg_per_soc, r2, the fit
     points (fit_soc0, fit_dsoc, fit_fuel_kg), and valid / reason (``correction_validity``); with
     ``return_trajectory`` also the 7-run Trajectory. A DP reference solved on other physics
-    (``loss_on_regen``) than ``params`` is a ValueError: the gap would compare two different trucks.
-    """
+    (``loss_on_regen``) than ``params`` is a ValueError: the gap would compare two different trucks."""
     params = params or hm.HEVParams()
     config = config or EvalConfig()
     for name in ("fuel_kg", "soc_final"):
@@ -321,27 +281,13 @@ def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=No
     corr = soc_correction(traj.soc0, traj.soc_final, traj.fuel_kg, float(dp_result.soc_final), nominal=0,
                           fit_nominal=config.fit_nominal)
     valid, reason = correction_validity(corr, traj.soc0, traj.soc_final, params, config.r2_min)
-    row = {
-        "cycle": cycle_name,
-        "algo": algo,
-        "seed": seed,
-        "soc_o": corr.soc_o,
-        "fuel_o_kg": corr.fuel_o,
-        "soc_e": corr.soc_e,
-        "fuel_e_kg": corr.fuel_e,
-        "gap": corr.fuel_e / float(dp_result.fuel_kg) - 1.0,
-        "violations": {"tm": int(traj.psi_tm[0]), "omega": int(traj.psi_omega[0]), "soc": int(traj.psi_soc[0])},
-        "psi": int(traj.psi[0]),
-        "exec_ms_per_step": traj.exec_ms_per_step,
-        "k_eq_kg_per_soc": corr.k_eq,
-        "r2": corr.r2,
-        "fit_soc0": traj.soc0.tolist(),
-        "fit_dsoc": (traj.soc_final - traj.soc0).tolist(),
-        "fit_fuel_kg": traj.fuel_kg.tolist(),
-        "fuel_dp_kg": float(dp_result.fuel_kg),
-        "valid": valid,
-        "reason": reason,
-    }
+    row = {"cycle": cycle_name, "algo": algo, "seed": seed, "soc_o": corr.soc_o, "fuel_o_kg": corr.fuel_o,
+           "soc_e": corr.soc_e, "fuel_e_kg": corr.fuel_e, "gap": corr.fuel_e / float(dp_result.fuel_kg) - 1.0,
+           "violations": {"tm": int(traj.psi_tm[0]), "omega": int(traj.psi_omega[0]), "soc": int(traj.psi_soc[0])},
+           "psi": int(traj.psi[0]), "exec_ms_per_step": traj.exec_ms_per_step, "k_eq_kg_per_soc": corr.k_eq,
+           "r2": corr.r2, "fit_soc0": traj.soc0.tolist(), "fit_dsoc": (traj.soc_final - traj.soc0).tolist(),
+           "fit_fuel_kg": traj.fuel_kg.tolist(), "fuel_dp_kg": float(dp_result.fuel_kg), "valid": valid,
+           "reason": reason}
     return (row, traj) if return_trajectory else row
 
 

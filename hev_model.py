@@ -7,7 +7,7 @@ Eq. (28)      shaft (motor / transmission) speed       -> ``shaft_speed``
 Eq. (29)      torque balance through clutch and gears  -> ``drivetrain`` (``t_m``, ``t_b``)
 Eq. (30)      engine speed, idling when declutched     -> ``engine_speed_from_shaft``
 Fig. 3a/3b    fuel map, motor efficiency, limits       -> ``fuel_rate``, ``motor_efficiency``
-Eq. (31)      battery current and SOC                  -> ``battery``
+Eq. (31)      battery current and SOC                  -> ``battery`` (``battery_factors``: at fixed SOC)
 Eq. (33)      operating constraints                    -> the ``viol_*`` flags
 Eq. (34)      observation                              -> ``HEVVecEnv._obs``
 Eq. (35), Eqs. (19)-(20)  composite hybrid action      -> ``decode_action``
@@ -70,38 +70,30 @@ OBS_SCALE = (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
 K_EQ = 0.45
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Parameters (Table 1 + component maps)
-# ----------------------------------------------------------------------------------------------------------
+# --- Parameters (Table 1 + component maps) ------------------------------------------------------------------
 
-def _read_table(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read a 2-D map CSV: first row = column axis, first column = row axis. Returns (rows, cols, values)."""
+def _csv(path: Path) -> list[list[str]]:
     with path.open(newline="") as f:
-        rows = list(csv.reader(f))
-    cols = np.array([float(x) for x in rows[0][1:]])
-    axis = np.array([float(r[0]) for r in rows[1:]])
-    values = np.array([[float(x) for x in r[1:]] for r in rows[1:]])
-    return axis, cols, values
-
-
-def _read_columns(path: Path) -> dict[str, np.ndarray]:
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
-
-
-def _read_driveline(path: Path) -> dict[str, float]:
-    with path.open(newline="") as f:
-        return {r["name"]: float(r["value"]) for r in csv.DictReader(f)}
+        return list(csv.reader(f))
 
 
 def _maps(maps_dir: Path = MAPS_DIR) -> dict:
-    te_axis, we_axis, fuel = _read_table(maps_dir / "engine_fuel_rate_kg_s.csv")
-    tm_axis, wm_axis, eff = _read_table(maps_dir / "motor_efficiency.csv")
-    te_max = _read_columns(maps_dir / "engine_max_torque.csv")
-    tm_max = _read_columns(maps_dir / "motor_max_torque.csv")
-    batt = _read_columns(maps_dir / "battery_cell_ocv_r.csv")
-    line = _read_driveline(maps_dir / "driveline_params.csv")
+    """The CSVs of ``maps_dir``: 2-D maps (first row the column axis, first column the row axis), curves by column
+    name, and the driveline's name,value rows."""
+    def table(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # (row axis, column axis, values)
+        head, *rows = _csv(maps_dir / name)
+        values = np.array(rows, dtype=float)
+        return values[:, 0].copy(), np.array(head[1:], dtype=float), values[:, 1:].copy()  # contiguous
+
+    def columns(name: str) -> dict[str, np.ndarray]:
+        head, *rows = _csv(maps_dir / name)
+        return dict(zip(head, np.array(rows, dtype=float).T.copy()))
+
+    te_axis, we_axis, fuel = table("engine_fuel_rate_kg_s.csv")
+    tm_axis, wm_axis, eff = table("motor_efficiency.csv")
+    te_max, tm_max = columns("engine_max_torque.csv"), columns("motor_max_torque.csv")
+    batt = columns("battery_cell_ocv_r.csv")
+    line = {r[0]: float(r[1]) for r in _csv(maps_dir / "driveline_params.csv")[1:]}
     return dict(
         fuel_te=te_axis, fuel_we=we_axis, fuel_map=fuel,
         te_max_w=te_max["w_rad_s"], te_max=te_max["Te_max_Nm"],
@@ -158,15 +150,13 @@ class HEVParams:
 
     # the driveline data of the maps, by name
     gear_ratios = property(lambda self: self.maps["gear_ratios"])  # i_g of gears 1..6 [-]
-    t_e_idle = property(lambda self: self.maps["t_e_idle"])  # T_e,i [Nm]: always produced, it runs the auxiliaries (Sec. 4.1)
+    t_e_idle = property(lambda self: self.maps["t_e_idle"])  # T_e,i [Nm]: runs the auxiliaries (Sec. 4.1)
     omega_e_idle = property(lambda self: self.maps["omega_e_idle"])  # omega_e,i [rad/s] (Eq. 30)
     q_max = property(lambda self: self.maps["q_max"])  # Q_max [Ah] (Table 1)
     n_cells = property(lambda self: self.maps["n_cells"])  # cells in series [-]
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Map look-ups on regular grids (vectorized, clamped at the edges; callers flag out-of-range points)
-# ----------------------------------------------------------------------------------------------------------
+# --- Map look-ups on regular grids (vectorized, clamped at the edges; callers flag out-of-range points) -----
 
 def _interp2(x: np.ndarray, y: np.ndarray, xs: np.ndarray, ys: np.ndarray, table: np.ndarray) -> np.ndarray:
     """Bilinear interpolation of ``table[i, j]`` at (x along xs, y along ys); xs, ys regular grids."""
@@ -193,11 +183,9 @@ def motor_limits(p: HEVParams, omega: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def fuel_rate(p: HEVParams, omega_e: np.ndarray, t_e_total: np.ndarray) -> np.ndarray:
     """m_f dot = f_f(omega_e, T_e) [kg/s] (Fig. 3a), T_e the engine's whole brake torque incl. idle torque.
-
     Our choice: above the map's top speed (an overspeed, always an omega violation) the edge's rate is scaled by
     omega_e / omega_top, i.e. the fuel per revolution of the edge: an overspeed never makes engine work cheaper
-    (read at the edge alone, a first gear at 600 rad/s would deliver 2.4 times the power the fuel pays for).
-    """
+    (read at the edge alone, a first gear at 600 rad/s would deliver 2.4 times the power the fuel pays for)."""
     m = p.maps
     overspeed = np.maximum(omega_e / m["fuel_we"][-1], 1.0)
     return _interp2(t_e_total, omega_e, m["fuel_te"], m["fuel_we"], m["fuel_map"]) * overspeed
@@ -216,9 +204,7 @@ def battery_ocv_r(p: HEVParams, soc: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return n * np.interp(soc, m["batt_soc"], m["batt_ocv"]), n * np.interp(soc, m["batt_soc"], m["batt_r"])
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Physics of one control interval
-# ----------------------------------------------------------------------------------------------------------
+# --- Physics of one control interval ------------------------------------------------------------------------
 
 def shaft_speed(p: HEVParams, v: np.ndarray, i_g: np.ndarray) -> np.ndarray:
     """Eq. (28): shaft (= motor = transmission input) speed omega [rad/s] at speed v [m/s] in gear ratio i_g."""
@@ -226,11 +212,9 @@ def shaft_speed(p: HEVParams, v: np.ndarray, i_g: np.ndarray) -> np.ndarray:
 
 
 def engine_speed_from_shaft(p: HEVParams, omega: np.ndarray, clutch: np.ndarray) -> np.ndarray:
-    """Eq. (30): omega_e [rad/s], the shaft speed when engaged, the idle speed omega_e,i when declutched.
-
-    Our choice: with the clutch engaged below idle speed the clutch slips and the engine stays at omega_e,i (a
-    launch through a slipping clutch): the slip power is lost, the fuel map stays in range.
-    """
+    """Eq. (30): omega_e [rad/s], the shaft speed when engaged, the idle speed omega_e,i when declutched. Our
+    choice: with the clutch engaged below idle speed the clutch slips and the engine stays at omega_e,i (a launch
+    through a slipping clutch): the slip power is lost, the fuel map stays in range."""
     return np.where(clutch > 0, np.maximum(omega, p.omega_e_idle), p.omega_e_idle)
 
 
@@ -263,13 +247,10 @@ class Drive(NamedTuple):
 def drivetrain(p: HEVParams, v: np.ndarray, a: np.ndarray, gear: np.ndarray, clutch: np.ndarray,
                t_e: np.ndarray) -> Drive:
     """Eqs. (27)-(30) and the motor map for one interval: everything that does not depend on SOC.
-
     v: interval-mean speed [m/s]; a: acceleration [m/s^2]; gear: index 0..5; clutch: 0/1;
-    t_e: requested engine driving torque T_e,d [Nm] (>= 0; ignored while declutched).
-    """
-    i_g = p.gear_ratios[gear]
+    t_e: requested engine driving torque T_e,d [Nm] (>= 0; ignored while declutched)."""
+    i_g, eta = p.gear_ratios[gear], p.eta_f * p.eta_g
     ratio = p.i_d * i_g
-    eta = p.eta_f * p.eta_g
     t_w = wheel_torque(p, v, a)
     omega = shaft_speed(p, v, i_g)  # Eq. (28)
     omega_e = engine_speed_from_shaft(p, omega, clutch)  # Eq. (30)
@@ -303,17 +284,25 @@ def drivetrain(p: HEVParams, v: np.ndarray, a: np.ndarray, gear: np.ndarray, clu
 
 def battery(p: HEVParams, soc: np.ndarray, p_batt: np.ndarray, dt: float = 1.0
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eq. (31): battery current I_b [A] and the next SOC after dt [s]. Returns (soc_next, i_b, over_power).
-
-    ``over_power`` flags a demand above the pack's maximum power E^2 / (4 R_b); there the current is held at the
-    maximum-power current E / (2 R_b) (the flag is counted as a T_m violation).
-    """
+    """Eq. (31): battery current I_b [A] and the next SOC after dt [s] -> (soc_next, i_b, over_power). ``over_power``
+    flags a demand above the pack's maximum power E^2 / (4 R_b); there the current is held at the maximum-power
+    current E / (2 R_b) (the flag is counted as a T_m violation)."""
     ocv, r_b = battery_ocv_r(p, soc)
     disc = ocv * ocv - 4.0 * r_b * p_batt
     over_power = disc < 0.0
     i_b = (ocv - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * r_b)  # [A], > 0 discharging
     soc_next = soc - i_b * dt / (p.q_max * 3600.0)  # Eq. (31), Q_max in As
     return soc_next, i_b, over_power
+
+
+def battery_factors(p: HEVParams, soc: np.ndarray, dt: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. (31) at fixed SOC as a function of P_b alone, for many P_b at the same SOC (DP's grid nodes):
+    E - sqrt(E^2 - 4 R_b P_b) = E - sqrt(4 R_b) sqrt(P_max - P_b), so SOC' = base + gain * sqrt(P_max - P_b).
+    Returns (P_max = E^2 / (4 R_b) [W], the pack's maximum power; gain [1/sqrt(W)]; base [-]); equal to ``battery``
+    to a few ulps (tested)."""
+    ocv, r_b = battery_ocv_r(p, soc)
+    scale = dt / (2.0 * r_b * p.q_max * 3600.0)  # [1/A] Q_max in As
+    return ocv * ocv / (4.0 * r_b), np.sqrt(4.0 * r_b) * scale, soc - ocv * scale
 
 
 class StepResult(NamedTuple):
@@ -349,27 +338,21 @@ def soc_outside(p: HEVParams, soc: np.ndarray) -> np.ndarray:
 
 def penalty(p: HEVParams, soc: np.ndarray, cost_omega: np.ndarray, cost_tm: np.ndarray, p_ref: float) -> np.ndarray:
     """Eqs. (40)-(43): p_omega + p_Tm + p_SOC [kg/s], to be subtracted from -m_f dot for PASAC.
-
     Our choices: Eqs. (41)-(42) are applied to the same two-sided indicators as the cost (Eq. 38, ``StepResult``
-    or the env's ``info``), and the SOC term uses the SOC reached at the end of the interval (``soc``).
-    """
+    or the env's ``info``), and the SOC term uses the SOC reached at the end of the interval (``soc``)."""
     p_soc = np.where(soc > p.soc_max, 10.0 * p_ref * np.abs(soc - p.soc_max) / (1.0 - p.soc_max),
                      np.where(soc < p.soc_min, 10.0 * p_ref * np.abs(soc - p.soc_min) / p.soc_min, 0.0))
     return 10.0 * p_ref * cost_omega + 10.0 * p_ref * cost_tm + p_soc
 
 
 def reference_penalty(p: HEVParams) -> float:
-    """p~ of Eq. (43), "the intermediate value of the fuel consumption rate" [kg/s].
-
-    Our choice: the midpoint of the fuel map's range, (min + max) / 2 = 0.0047 kg/s.
-    """
+    """p~ of Eq. (43), "the intermediate value of the fuel consumption rate" [kg/s]. Our choice: the midpoint of
+    the fuel map's range, (min + max) / 2 = 0.0047 kg/s."""
     fuel = p.maps["fuel_map"]
     return float(0.5 * (fuel.min() + fuel.max()))
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Composite hybrid action (Eqs. 19-20, 35)
-# ----------------------------------------------------------------------------------------------------------
+# --- Composite hybrid action (Eqs. 19-20, 35) ---------------------------------------------------------------
 
 #: discrete index k -> (shift, clutch); k = 2 * (shift + 1) + clutch
 SHIFTS = np.array([-1, -1, 0, 0, 1, 1])
@@ -389,14 +372,11 @@ def max_driving_torque(p: HEVParams, omega_e: np.ndarray) -> np.ndarray:
 def decode_action(p: HEVParams, action: np.ndarray, gear: np.ndarray, v: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Composite action (..., 7) -> (new gear index, clutch, shift, T_e,d [Nm]).
-
     ``action[..., :6]`` are scores of the joint (shift, clutch) choice, k = 2 * (shift + 1) + clutch, taken by
     argmax (Sec. 3.2.3); ``action[..., 6]`` in [-1, 1] maps linearly to T_e,d in [0, T_e,max(omega_e) - T_e,i]
-    (Eq. 35). Values outside [-1, 1] are clipped. Our choice: a shift beyond the first or sixth gear is ignored.
-    """
+    (Eq. 35). Values outside [-1, 1] are clipped. Our choice: a shift beyond the first or sixth gear is ignored."""
     k = np.argmax(action[..., :N_DISCRETE], axis=-1)
-    shift = SHIFTS[k]
-    clutch = CLUTCHES[k]
+    shift, clutch = SHIFTS[k], CLUTCHES[k]
     new_gear = np.minimum(np.maximum(gear + shift, 0), N_GEARS - 1)
     u = np.minimum(np.maximum(action[..., N_DISCRETE], -1.0), 1.0)
     t_e = 0.5 * (u + 1.0) * max_driving_torque(p, engine_speed(p, v, new_gear, clutch))
@@ -425,9 +405,7 @@ def check_action(action: np.ndarray, batch_shape: tuple) -> np.ndarray:
     return action
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Constrained MDP: Safety-Gymnasium-style environment (Sec. 4.3) and its vectorized twin
-# ----------------------------------------------------------------------------------------------------------
+# --- Constrained MDP: Safety-Gymnasium-style environment (Sec. 4.3) and its vectorized twin -----------------
 
 @dataclass
 class EnvConfig:
@@ -471,8 +449,7 @@ class Cursor:
     """The cycle as a periodic sequence of N - 1 intervals (sample N - 1 equals sample 0: both standstill)."""
 
     def __init__(self, cycle: cycles_mod.Cycle):
-        n = cycle.n_steps
-        self.n_steps = n
+        self.n_steps = n = cycle.n_steps
         self.dt = cycle.dt
         self.v0 = cycle.speed[:n]  # [m/s] speed at the interval start
         self.a = cycle.accel[:n]  # [m/s^2]
@@ -490,18 +467,14 @@ RESET_OPTIONS = ("soc0", "start")
 
 class HEVVecEnv:
     """N independent episodes in lockstep on numpy arrays (same physics calls as the scalar env).
-
     ``step`` returns ``(obs, reward, cost, terminated, truncated, info)`` with leading dimension N. All episodes
     have the cycle's length, so all end together; the next ``step`` after the end needs a ``reset``
-    (``HEVVectorEnv`` resets by itself).
-    """
+    (``HEVVectorEnv`` resets by itself)."""
 
     def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.num_envs = num_envs
-        self.config = config or EnvConfig()
-        self.params = params or HEVParams()
+        self.num_envs, self.config, self.params = num_envs, config or EnvConfig(), params or HEVParams()
         self.cycle = cycles_mod.load(self.config.cycle)
         self.cursor = Cursor(self.cycle)
         self._rngs = [np.random.default_rng() for _ in range(num_envs)]
@@ -516,9 +489,7 @@ class HEVVecEnv:
 
     def reset(self, seed: int | list | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         """Start N episodes. ``seed``: int (env i gets seed + i) or a list of N seeds.
-
-        ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index.
-        """
+        ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index."""
         options = {} if options is None else options
         if not isinstance(options, dict) or set(options) - set(RESET_OPTIONS):
             bad = sorted(set(options) - set(RESET_OPTIONS)) if isinstance(options, dict) else options
@@ -530,14 +501,9 @@ class HEVVecEnv:
                 raise ValueError(f"seed: expected {n} seeds, got {len(seeds)}")
             self._rngs = [np.random.default_rng(s) for s in seeds]
         p, c = self.params, self.cursor
-        soc0 = np.empty(n)
-        start = np.empty(n, dtype=np.intp)
-        for i, rng in enumerate(self._rngs):  # same draws, same order as N scalar environments
-            if self.config.random_reset:
-                soc0[i] = rng.uniform(p.soc_min, p.soc_max)
-                start[i] = rng.integers(0, c.n_steps)
-            else:
-                soc0[i], start[i] = p.soc0, 0
+        soc0, start = np.full(n, p.soc0), np.zeros(n, dtype=np.intp)
+        for i, rng in enumerate(self._rngs if self.config.random_reset else ()):  # the draws of N scalar envs
+            soc0[i], start[i] = rng.uniform(p.soc_min, p.soc_max), rng.integers(0, c.n_steps)
         if "soc0" in options:
             soc0[:] = options["soc0"]
             if not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
@@ -546,12 +512,8 @@ class HEVVecEnv:
             start[:] = options["start"]
             if not np.all((start >= 0) & (start < c.n_steps)):
                 raise ValueError(f"options['start'] must lie in [0, {c.n_steps}), got {options['start']}")
-        self.start = start
-        self.t = 0
-        self.idx = start.copy()
-        self.soc = soc0
-        self.gear = initial_gear(p, c.v[start])
-        self.clutch = np.zeros(n, dtype=np.intp)
+        self.start, self.t, self.idx, self.soc = start, 0, start.copy(), soc0
+        self.gear, self.clutch = initial_gear(p, c.v[start]), np.zeros(n, dtype=np.intp)
         self._needs_reset = False
         return self._obs(), {"soc": self.soc.copy(), "start": start.copy()}
 
@@ -562,11 +524,8 @@ class HEVVecEnv:
 
     def restore(self, state: dict) -> np.ndarray:
         """Continue from a ``snapshot``; returns the observation."""
-        self.start = np.asarray(state["start"], dtype=np.intp)
-        self.t = int(state["t"])
-        self.soc = np.asarray(state["soc"], dtype=float)
-        self.gear = np.asarray(state["gear"], dtype=np.intp)
-        self.clutch = np.asarray(state["clutch"], dtype=np.intp)
+        self.start, self.gear, self.clutch = (np.asarray(state[k], dtype=np.intp) for k in ("start", "gear", "clutch"))
+        self.t, self.soc = int(state["t"]), np.asarray(state["soc"], dtype=float)
         self.idx = (self.start + self.t) % self.cursor.n_steps
         self._needs_reset = False
         return self._obs()
@@ -578,9 +537,8 @@ class HEVVecEnv:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
         if not _checked:
             action = check_action(action, (self.num_envs,))
-        p, c, cfg = self.params, self.cursor, self.config
-        j = self.idx
-        v, a = c.v[j], c.a[j]
+        p, c = self.params, self.cursor
+        v, a = c.v[self.idx], c.a[self.idx]
         gear, clutch, shift, t_e = decode_action(p, action, self.gear, v)
         res = step_physics(p, v, a, gear, clutch, t_e, self.soc, c.dt)
         d = res.drive
@@ -590,26 +548,20 @@ class HEVVecEnv:
             "p_batt": d.p_batt, "soc": res.soc_next, "soc_prev": self.soc, "v": v, "a": a,
             "cost_omega": res.cost_omega, "cost_tm": res.cost_tm, "cost_soc": res.cost_soc,
         }
-        reward = -d.fuel_rate * cfg.reward_scale  # Eq. (36), scaled
-        cost = res.cost  # Eq. (37)
+        reward = -d.fuel_rate * self.config.reward_scale  # Eq. (36), scaled
         # our choice: SOC is held in [0, 1] (the battery map's range); leaving [SOC_min, SOC_max] is already a
         # violation, and at the physical bounds the energy balance of the pack no longer holds
         self.soc = np.minimum(np.maximum(res.soc_next, 0.0), 1.0)
-        self.gear, self.clutch = gear, clutch
-        self.t += 1
+        self.gear, self.clutch, self.t = gear, clutch, self.t + 1
         self.idx = (self.start + self.t) % c.n_steps
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        truncated = np.full(self.num_envs, self.t >= c.n_steps)
-        obs = self._obs()
-        self._needs_reset = self.t >= c.n_steps
-        return obs, reward, cost, terminated, truncated, info
+        self._needs_reset = self.t >= c.n_steps  # all episodes end together: truncated at the cycle's end
+        return (self._obs(), reward, res.cost, np.zeros(self.num_envs, dtype=bool),  # res.cost: Eq. (37)
+                np.full(self.num_envs, self._needs_reset), info)
 
 
 class HEVEnv:
-    """One episode: the Safety-Gymnasium API ``step -> (obs, reward, cost, terminated, truncated, info)``.
-
-    A thin view on ``HEVVecEnv`` with N = 1, so scalar and vectorized runs share every line of physics.
-    """
+    """One episode: the Safety-Gymnasium API ``step -> (obs, reward, cost, terminated, truncated, info)``; a thin
+    view on ``HEVVecEnv`` with N = 1, so scalar and vectorized runs share every line of physics."""
 
     def __init__(self, config: EnvConfig | None = None, params: HEVParams | None = None):
         self._vec = HEVVecEnv(1, config, params)
@@ -627,17 +579,7 @@ class HEVEnv:
                 {k: v[0] for k, v in info.items()})
 
 
-def observation_bounds(p: HEVParams) -> tuple[np.ndarray, np.ndarray]:
-    """Loose physical bounds of the Eq. (34) observation, for ``gymnasium.spaces.Box``."""
-    t_w_max = 1e5  # [Nm] well above any cycle's demand
-    low = np.array([0.0, -10.0, -t_w_max, 0.0, p.gear_ratios.min(), 0.0])
-    high = np.array([60.0, 10.0, t_w_max, 1.0, p.gear_ratios.max(), 1.0])
-    return low, high
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Gymnasium: env, vector env, wrappers, registration
-# ----------------------------------------------------------------------------------------------------------
+# --- Gymnasium: env, vector env, wrappers, registration -----------------------------------------------------
 
 REWARDS = ("eq36", "soc_price")
 
@@ -650,10 +592,11 @@ def _gym_config(cycle: str | None, reward: str, config: EnvConfig | None) -> Env
 
 
 def _spaces(p: HEVParams) -> tuple[gym.spaces.Box, gym.spaces.Box]:
-    """float32 observation (Eq. 34) and action (Eq. 35) boxes."""
-    low, high = observation_bounds(p)
-    return (gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32),
-            gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32))
+    """float32 observation (Eq. 34, loose physical bounds) and action (Eq. 35) boxes."""
+    t_w_max = 1e5  # [Nm] well above any cycle's demand
+    low = np.array([0.0, -10.0, -t_w_max, 0.0, p.gear_ratios.min(), 0.0], dtype=np.float32)
+    high = np.array([60.0, 10.0, t_w_max, 1.0, p.gear_ratios.max(), 1.0], dtype=np.float32)
+    return gym.spaces.Box(low, high, dtype=np.float32), gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
 
 
 def _reward(env, reward: np.ndarray, info: dict) -> np.ndarray:
@@ -665,11 +608,9 @@ def _reward(env, reward: np.ndarray, info: dict) -> np.ndarray:
 
 class GymHEVEnv(gym.Env):
     """``HEVEnv`` as a ``gymnasium.Env`` (``HEVTruck-v0``): 5-tuple step, the cost in ``info["cost"]``, float32.
-
     cycle: a cycle name or CSV path (replaces ``config.cycle``); reward: ``"eq36"`` (-m_f dot * reward_scale) or
     ``"soc_price"`` (the project's training reward, ``soc_price_reward``); config, params: as for ``HEVEnv``.
-    Picklable; ``reset(seed=s)`` makes the episode reproducible, ``reset(options={"soc0", "start"})`` fixes it.
-    """
+    Picklable; ``reset(seed=s)`` makes the episode reproducible, ``reset(options={"soc0", "start"})`` fixes it."""
 
     metadata = {"render_modes": []}
 
@@ -702,13 +643,11 @@ class SafeGymHEVEnv(GymHEVEnv):
 
 class HEVVectorEnv(gym.vector.VectorEnv):
     """``HEVVecEnv`` as a ``gymnasium.vector.VectorEnv`` (``gymnasium.make_vec("HEVTruck-v0", num_envs=N)``).
-
     Same kwargs as ``GymHEVEnv`` plus ``autoreset_mode``: NEXT_STEP (Gymnasium's default: the step after an
     episode's end only resets, reward 0) or SAME_STEP (the ending step returns the new episode's first observation,
     the true last one in ``info["final_obs"]`` and the step's info in ``info["final_info"]``, with the masks
     ``_final_obs`` / ``_final_info``, as ``SyncVectorEnv`` does). Info is a dict of (N,) arrays, present for every
-    env; the Eq. (37) cost is ``info["cost"]``. All episodes have the cycle's length, so all end together.
-    """
+    env; the Eq. (37) cost is ``info["cost"]``. All episodes have the cycle's length, so all end together."""
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 

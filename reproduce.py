@@ -72,16 +72,12 @@ class ReproduceConfig:
     """'project' or 'paper': the DP physics, the figure names (``_paper``) and what a checkpoint's meta must say."""
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Retraining
-# ----------------------------------------------------------------------------------------------------------
+# --- Retraining ---------------------------------------------------------------------------------------------
 
 def retrain_plan(track: str = "project", missing_only: bool = False, force: bool = False,
                  checkpoints: Path = CHECKPOINTS, runs: Path = sweep.RUNS, parallel: int = 2) -> list[sweep.Job]:
-    """The runs of ``--retrain`` (every run of the track) or ``--retrain-missing`` (runs without a checkpoint).
-
-    Overwriting an existing (tracked) checkpoint needs ``force``; without it a ValueError names the files.
-    """
+    """The runs of ``--retrain`` (every run of the track) or ``--retrain-missing`` (runs without a checkpoint);
+    overwriting an existing (tracked) checkpoint needs ``force``, without it a ValueError names the files."""
     config = retrain_config(track, force, checkpoints, runs, parallel)
     todo, _ = sweep.plan(dataclasses.replace(config, force=not missing_only))  # missing only: the sweep skips the rest
     existing = [j for j in todo if j.export.exists()]
@@ -122,9 +118,7 @@ def train_all(parallel: int = 2, track: str = "project", missing_only: bool = Tr
     return status
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The whole reproduction of one track and its printout
-# ----------------------------------------------------------------------------------------------------------
+# --- The whole reproduction of one track and its printout ---------------------------------------------------
 
 def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)) -> dict:
     """Evaluate one track's shipped policies; build Tables 2-4, the means, the Sec. 5.3 check and Figs. 6-9 -> the
@@ -140,8 +134,7 @@ def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)
         return {"track": "paper", "note": f"{TRACK_NOTES['paper']}: no checkpoints in "
                 f"{show_path(config.checkpoints)} yet; train them with `python reproduce.py --retrain --preset paper`"}
     logs, missing_logs = find_logs(config.checkpoints, config.seeds)
-    dps, dp_source = dp_references(config.cycles, config.results, config.solve_missing_dp,
-                                   dp.params_for(config.track))
+    dps, dp_source = dp_references(config.cycles, config.results, config.solve_missing_dp, dp.params_for(config.track))
     keep = tuple(set(keep_trajectories) | {"whvc"})
     rows, trajs, problems = tb.evaluate_checkpoints(found, dps, config.cycles, keep_trajectories=keep,
                                                     track=config.track)
@@ -221,7 +214,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--retrain", action="store_true",
                         help="retrain every run (3 seeds x 2 algorithms) of the --preset track; overwriting a "
                              "shipped checkpoint needs --force")
-    parser.add_argument("--retrain-missing", action="store_true", help="train only the runs whose checkpoint is missing")
+    parser.add_argument("--retrain-missing", action="store_true",
+                        help="train only the runs whose checkpoint is missing")
     parser.add_argument("--preset", choices=policies.TRACKS, default=None,
                         help="the track: 'paper' (Eq. 29 and Algorithm 1 as printed) or 'project'; --retrain "
                              "defaults to project, the tables to both")
