@@ -50,8 +50,7 @@ and one torch thread per process. Several seeds can train in one process (``trai
 ``gradient_step`` with a leading run axis over an ``Ensemble`` of stacked weights, each run as trained alone.
 
 CLI: ``python pasac_lag.py train [--preset paper] --algo pasac-lag --seed 0 [--run-dir runs/X] [--resume]``;
-``--seeds 0 1 2 --run-dir 'runs/X_seed{seed}'`` for several in one process.
-"""
+``--seeds 0 1 2 --run-dir 'runs/X_seed{seed}'`` for several in one process."""
 from __future__ import annotations
 
 import contextlib
@@ -59,7 +58,6 @@ import csv
 import fcntl
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -216,9 +214,7 @@ class Args:
                 raise ValueError(f"{name}: expected {hm.OBS_DIM} finite numbers (scales > 0), got {getattr(self, name)}")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Networks
-# ----------------------------------------------------------------------------------------------------------
+# --- Networks -----------------------------------------------------------------------------------------------
 
 class Actor(nn.Module):
     """pi_theta(.|s): a tanh-squashed Gaussian over the 7-dim composite action of Eq. (20)."""
@@ -268,8 +264,7 @@ def squash(mu: torch.Tensor, log_std: torch.Tensor, delta: torch.Tensor) -> tupl
 def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """log pi(tanh(u)) = log N(u; mu, sigma) - sum log(1 - tanh(u)^2), summed over action dims -> (B,).
 
-    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) is the numerically stable form.
-    """
+    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) is the numerically stable form."""
     log_normal = -0.5 * ((u - mu) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
     log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
     return (log_normal - log_det).sum(-1)
@@ -310,9 +305,7 @@ class Critics(nn.Module):
         return x.squeeze(-1)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Agent state and one gradient step (Alg. 1, l.8-14)
-# ----------------------------------------------------------------------------------------------------------
+# --- Agent state and one gradient step (Alg. 1, l.8-14) -----------------------------------------------------
 
 class Agent:
     """Networks, targets, optimizers, alpha and lam of one run."""
@@ -474,8 +467,7 @@ def actor_loss(net, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tenso
     one loss per run). Returns (loss, log pi(a~|s), Q_phi(s, a~) of the current policy, 0 for PASAC). The critics
     are evaluated with detached weights: this loss moves the actor only. Adam divides by the gradient's running
     RMS, so the factor 1/(1+lam) mostly cancels in the step; what it keeps is the objective as a convex mix of the
-    soft Q and the cost terms (weights 1/(1+lam), lam/(1+lam)).
-    """
+    soft Q and the cost terms (weights 1/(1+lam), lam/(1+lam))."""
     act_new, logp = net.policy(obs, delta)
     q1, q2, *qc = net.q(obs, act_new, detach=True).unbind(-2)
     objective = torch.min(q1, q2) - net.log_alpha.detach().exp()[..., None] * logp  # Eq. (17)
@@ -562,9 +554,7 @@ class Replay:
             self.data[k][:self.size] = sd[k]
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Training loop (Alg. 1, l.3-15) and its book-keeping
-# ----------------------------------------------------------------------------------------------------------
+# --- Training loop (Alg. 1, l.3-15) and its book-keeping ----------------------------------------------------
 
 LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fuel_kg", "soc_final",
               "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "val_fuel_kg", "val_cost", "val_score", "infeasible")
@@ -578,9 +568,7 @@ class CheckpointError(ValueError):
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    cli.atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -746,9 +734,7 @@ def _read_json(path: Path) -> dict:
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
+    cli.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1) + "\n"))
 
 
 @contextlib.contextmanager
@@ -799,8 +785,7 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
     (resumable, every ``checkpoint_every`` rounds), ``policy.pt`` (the last actor) and, with ``select_best``,
     ``policy_best.pt`` (the actor of the round with the best validation score). A folder holding a run is never
     overwritten; ``resume=True`` continues it exactly and refuses a change of settings not in ``allow_changes``.
-    ``max_rounds`` stops this call after that many rounds (checkpointed, resumable) as an interruption would.
-    """
+    ``max_rounds`` stops this call after that many rounds (checkpointed, resumable) as an interruption would."""
     return train_many([args], resume, max_rounds, allow_changes)[0]
 
 
@@ -939,12 +924,12 @@ def _finish(run: Run, rounds: int) -> dict:
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)
+    def write(tmp: str) -> None:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+    cli.atomic_write(path, write)
 
 
 def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> dict:
@@ -962,18 +947,14 @@ def export_selected(ckpt: dict, log_text: str, export: Path, command: str) -> No
     ``<export stem>_log.csv`` beside it, the log first, each written atomically."""
     ckpt["meta"]["command"] = command
     export.parent.mkdir(parents=True, exist_ok=True)
-    log_copy = export.with_name(export.stem + "_log.csv")
-    tmp = log_copy.with_suffix(".csv.tmp")
-    tmp.write_text(log_text)
-    os.replace(tmp, log_copy)
+    cli.atomic_write(export.with_name(export.stem + "_log.csv"), lambda tmp: Path(tmp).write_text(log_text))
     _save_atomic(ckpt, export)
 
 
 def load_policy(path: str | Path):
     """Load a policy checkpoint -> (policy, meta); ``policy(obs (N, 6)) -> action (N, 7)`` is deterministic.
 
-    ``meta`` holds ``track`` ('project' or 'paper') and ``loss_on_regen`` (the Eq. 29 reading it was trained on).
-    """
+    ``meta`` holds ``track`` ('project' or 'paper') and ``loss_on_regen`` (the Eq. 29 reading it was trained on)."""
     ckpt = load_checkpoint(path)
     args = _args_from_dict(ckpt["args"])
     # one torch thread (process-wide): a single-observation forward of these small nets is fastest on one thread,
@@ -990,9 +971,7 @@ def load_policy(path: str | Path):
     return actor.act, meta
 
 
-# ----------------------------------------------------------------------------------------------------------
-# CLI
-# ----------------------------------------------------------------------------------------------------------
+# --- CLI ----------------------------------------------------------------------------------------------------
 
 def args_for(preset: str = "project", **overrides) -> Args:
     """The settings of a track (``PRESETS``), with ``overrides`` on top: ``args_for("paper", seed=1)``."""
