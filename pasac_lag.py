@@ -33,8 +33,8 @@ Two tracks (``PRESETS``, ``args_for``, ``--preset``)
 paper:   Alg. 1 as printed: r_i = Eq. (36) (PASAC: Eq. 40), l.14 on the buffer's a_i, a_t ~ pi_theta from the
          first step, 3000 episodes, the last policy, Eq. (29) as printed (``loss_on_regen=False``).
 project: our defaults, each departure named in its field's docstring and the README's decisions: a SOC price in
-         r_i (``soc_value``), l.14 on the current policy's a~_i (``lam_on_policy``), a uniform warm-up, gamma 0.5,
-         1024 episodes, the round with the best score on validation episodes (``validate``, ``select_best``).
+         r_i (``soc_value``), l.14 on the current policy's a~_i (``lam_on_policy``), gamma 0.5, 2048 episodes,
+         the round with the best score on validation episodes (``validate``, ``select_best``).
 Both: ``updates_per_transition`` gradient steps per transition (Alg. 1: one; ours 1/8, forced by compute).
 
 Symbols (paper -> code)
@@ -106,8 +106,9 @@ class Args:
     """Training cycle (Sec. 5.1: WHVC urban)."""
     seed: int = 0
     """Seed of torch, the replay sampler and the environments (Sec. 5.2: seeds 0, 1, 2)."""
-    total_episodes: int = 1024
-    """Training episodes of one cycle length each (Sec. 5.1: 3000; our choice 1024, for compute, README decision 22)."""
+    total_episodes: int = 2048
+    """Training episodes of one cycle length each (Sec. 5.1: 3000; our choice 2048, chosen on validation episodes
+    among 512, 1024 and 2048 and short of 3000 for compute, README decision 22)."""
     num_envs: int = 16
     """Parallel environments in lockstep (our choice, by measurement: benchmarks/bench_train.py)."""
     updates_per_transition: float = 0.125
@@ -155,8 +156,9 @@ class Args:
     SOC_min = 0.4 and soc_value * (1 - soc_slope) at SOC_max = 0.8 (our choice)."""
     buffer_size: int = 1_000_000
     """Replay buffer capacity in transitions (our choice)."""
-    learning_starts: int = 10_000
-    """Transitions of uniformly random actions before learning (our choice)."""
+    learning_starts: int = 0
+    """Transitions of uniformly random actions before learning; 0 = a_t ~ pi_theta from the first step (Alg. 1, l.4;
+    chosen on validation episodes against 10 000 and 40 000, README decision 22)."""
     obs_scale: tuple = hm.OBS_SCALE
     """Observation scale for the networks: v [m/s], a [m/s^2], T_w [Nm], SOC, i_g, clutch (our choice)."""
     obs_offset: tuple = hm.OBS_OFFSET
