@@ -1,12 +1,13 @@
 """What each piece of the method buys, at equal training budget, selected on validation only (3 seeds).
 
-Every variant trains on the project track's settings and budget (WHVC urban, 1024 episodes = 921,600
-transitions, 1/8 gradient step per transition, warm-up, gamma 0.5, SOC price, 64 x 64 networks where the variant
-has no size of its own) and ships the round with the best score on ``pasac_lag.validate``'s episodes; Table 3's
+Every variant trains on the project track's settings and budget before its warm-up and length were re-chosen on
+validation episodes (``BUDGET``: WHVC urban, 1024 episodes = 921,600 transitions, 10 000 warm-up transitions; 1/8
+gradient step per transition, gamma 0.5, SOC price, 64 x 64 networks where the variant has no size of its own) and
+ships the round with the best score on ``pasac_lag.validate``'s episodes; Table 3's
 nominal run, its correction runs and the other cycles are only reported.
 
-    pasac-lag         Alg. 1 with the project's departures: checkpoints/pasac-lag_seed<k>.pt
-    pasac             the penalty (Eq. 40) instead of the Lagrangian (128 x 128, Sec. 5.1): checkpoints/pasac_seed<k>.pt
+    pasac-lag         Alg. 1 with the project's departures: checkpoints/ablation/pasac-lag_seed<k>.pt
+    pasac             the penalty (Eq. 40) instead of the Lagrangian (128 x 128, Sec. 5.1): .../pasac_seed<k>.pt
     sac               plain SAC of Stable-Baselines3 on the same 7-dim box and reward: no cost critic, no multiplier,
                       no penalty (the cost is never seen); its own implementation of everything else
     pasac-lag+shield  PASAC-Lag trained behind ``shield.py`` (``--shield true``): the agent only ever executes
@@ -53,12 +54,11 @@ CYCLES = cycles_mod.PAPER_CYCLES + ("whvc_full", "hhddt_transient")
 BASELINES = ("ecms", "rule")
 RUNS = ROOT / "runs" / "ablation"
 SHIPPED = ROOT / "checkpoints" / "ablation"
+BUDGET = {"total_episodes": 1024, "learning_starts": 10_000}  # the project track's, when these runs were trained
 
 
 def policy_file(variant: str, seed: int) -> Path:
-    """Where a variant's selected policy lives (the shipped checkpoints for the two of the main tables)."""
-    if variant in ("pasac-lag", "pasac"):
-        return ROOT / "checkpoints" / f"{variant}_seed{seed}.pt"
+    """Where a variant's selected policy lives."""
     return SHIPPED / f"{variant.replace('+', '-')}_seed{seed}{'.zip' if variant == 'sac' else '.pt'}"
 
 
@@ -66,7 +66,8 @@ def train(variant: str, seeds) -> None:
     """Train the runs of ``variant`` whose policy does not exist yet (PASAC-Lag with the shield: all of them in one
     process, ``pasac_lag.py train --seeds``, each run bit-identical to training it alone)."""
     if variant not in ("sac", "pasac-lag+shield"):
-        raise ValueError(f"--variant: {variant} is a shipped checkpoint (python pasac_lag.py train --algo {variant})")
+        raise ValueError(f"--variant: {variant} is a shipped checkpoint (python pasac_lag.py train --algo {variant} "
+                         "--total-episodes 1024 --learning-starts 10000)")
     todo = [s for s in seeds if not policy_file(variant, s).exists()]
     for s in sorted(set(seeds) - set(todo)):
         print(f"{policy_file(variant, s).relative_to(ROOT)} exists: skipped", file=sys.stderr)
@@ -77,7 +78,8 @@ def train(variant: str, seeds) -> None:
     elif todo:
         resume = ["--resume"] if all(Path(run_dir.format(seed=s), "state.pt").is_file() for s in todo) else []
         export = str(SHIPPED / "pasac-lag-shield_seed{seed}.pt")
-        pasac_lag.main(["train", "--shield", "true", "--seeds", *map(str, todo), "--run-dir", run_dir,
+        budget = [x for k, v in BUDGET.items() for x in (cli.flag(k), str(v))]
+        pasac_lag.main(["train", "--shield", "true", *budget, "--seeds", *map(str, todo), "--run-dir", run_dir,
                         "--export", export, *resume])
 
 
@@ -90,7 +92,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    a = pasac_lag.Args(seed=seed, **overrides)
+    a = pasac_lag.Args(seed=seed, **{**BUDGET, **overrides})
     torch.set_num_threads(a.threads)
     if run_dir.exists():  # an interrupted run: kept aside, never overwritten
         os.replace(run_dir, run_dir.with_name(f"{run_dir.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))
