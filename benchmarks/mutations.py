@@ -67,7 +67,8 @@ MUTATIONS = [
      'drawn["soc"], params, time_policy=False, start=drawn["start"])',
      "np.full(n, 0.6), params, time_policy=False, start=np.zeros(n, int))", TESTS),
     ("Sec. 5.3: SOC fit on 6 instead of 7 points", "evaluation.py",
-     "keep = np.ones(len(dsoc), bool)", "keep = np.arange(len(dsoc)) > 0", "tests/test_evaluation.py"),
+     "keep = (np.arange(len(dsoc)) != nominal) | fit_nominal",
+     "keep = ((np.arange(len(dsoc)) != nominal) | fit_nominal) & (np.arange(len(dsoc)) > 0)", "tests/test_evaluation.py"),
 ]
 
 
