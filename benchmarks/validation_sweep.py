@@ -2,7 +2,7 @@
 the score ``select_best`` ranks rounds by) of each seed's run, read from the runs' ``log.csv``, and the mean over
 seeds. No reported run (Table 3's nominal run, its correction runs, a Table 4 cycle) enters.
 
-    python benchmarks/validation_sweep.py "default=checkpoints/pasac-lag_seed?_log.csv" \\
+    python benchmarks/validation_sweep.py "default=checkpoints/ablation/pasac-lag_seed?_log.csv" \\
         "warm-up 0=runs/vsweep/warm0_seed?/log.csv" --episodes 512
 
 A setting is ``LABEL=GLOB[@N]``, one log per seed; ``@N`` (or ``--episodes N`` for all) scores each run on its first
@@ -13,7 +13,6 @@ constant). The best of many rounds is an optimistic estimate, the more so the mo
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import glob
 import json
@@ -71,7 +70,8 @@ def main(argv: list[str] | None = None) -> None:
         paths, _, episodes = paths.partition("@")
         logs = sorted(glob.glob(paths)) if paths else []
         if not logs or not (episodes or "0").isdigit():
-            raise ValueError(f"settings: {spec!r} names no existing log (expected LABEL=GLOB[@EPISODES])")
+            raise ValueError(f"settings: {spec!r} names no existing log or a bad episode count "
+                             "(expected LABEL=GLOB[@EPISODES])")
         runs = [best_round(Path(p), int(episodes or ns.episodes)) for p in logs]
         if ns.rescore and any(int(episodes or ns.episodes or r["episodes"]) < r["total"] for r in runs):
             raise ValueError(f"--rescore: {label!r} is scored on part of its runs, whose selected policy is not saved")
