@@ -4,18 +4,20 @@ Tables 3-4 with the mean over seeds, its bootstrap 95 % interval and the interqu
     pip install -r requirements-ray.txt                          # Ray is optional
     python sweep.py --seeds 0 1 2 3 4 5 6 7 8 9                  # 10 seeds x both algorithms, local Ray, every core
     python sweep.py --seeds 0 1 --num-cpus 2 --cycles whvc       # two runs at a time; evaluated on WHVC only
+    python sweep.py --seeds 3 4 5 6 7 8 9 --ensemble 4           # up to 4 runs of an algorithm per task, batched
     python sweep.py --address auto --seeds ...                   # on a running Ray cluster (`ray start --head`)
     python sweep.py --local --seeds ...                          # no Ray: the same tasks one after another, here
     python sweep.py --preset paper --checkpoints sweeps/ckpt --total-episodes 64 ...   # any pasac_lag.Args flag
 
-One task per run (``train_run``), then one per (policy, cycle) (``evaluate_run``). A task returns bytes and never
-writes a shared file: the driver alone writes each export (``<checkpoints>/<algo>_seed<k>.pt`` and its
-``_log.csv``, atomically, the log first) as its run ends. Resumable: rerun the same command and a run whose export
-exists is skipped (its settings checked), a finished run folder is exported without training, a ``state.pt`` is
-resumed, and a folder killed before its first checkpoint is set aside (``<run_dir>.unfinished-<k>``), never
-deleted. A failed run is reported and the others go on; an export is overwritten only with ``--force``. No
-Table 2: a policy timed beside busy workers does not measure its execution time. On a cluster the code travels
-as Ray's ``working_dir`` and ``--runs`` must be writable by the nodes; DP is loaded (or solved) on the driver.
+One task per run (``train_run``; per ``--ensemble`` runs, trained as one batched ensemble), then one per (policy,
+cycle) (``evaluate_run``). A task returns bytes and never writes a shared file: the driver alone writes each export
+(``<checkpoints>/<algo>_seed<k>.pt`` and its ``_log.csv``, atomically, the log first) as its run ends. Resumable:
+rerun the same command and a run whose export exists is skipped (its settings checked), a finished run folder is
+exported without training, a ``state.pt`` is resumed, and a folder killed before its first checkpoint is set aside
+(``<run_dir>.unfinished-<k>``), never deleted. A failed run is reported and the others go on; an export is
+overwritten only with ``--force``. No Table 2: a policy timed beside busy workers does not measure its execution
+time. On a cluster the code travels as Ray's ``working_dir`` and ``--runs`` must be writable by the nodes; DP is
+loaded (or solved) on the driver.
 """
 from __future__ import annotations
 
@@ -64,6 +66,9 @@ class SweepConfig:
     """Folder of the DP results dp_<cycle>.npz (the paper track's: DIR/paper); a missing one is solved in memory."""
     cycles: tuple = tables.TABLE_CYCLES
     """Cycles every policy is evaluated on: whvc (Table 3), the other four (Table 4)."""
+    ensemble: int = 1
+    """Runs of one algorithm per task, trained as one batched ensemble (``pasac_lag.train_many``: each as trained
+    alone, more updates/s per CPU: benchmarks/bench_ensemble.py); an error in one fails its task's runs."""
     num_cpus: int = 0
     """CPUs of the local Ray instance = runs at a time, one torch thread each; 0 = every core."""
     address: str = ""
@@ -154,23 +159,35 @@ def settings_differ(args: pasac_lag.Args, saved: dict) -> str | None:
 
 # --- The tasks (run on a Ray worker, or here with --local) --------------------------------------------------
 
-def train_run(job: Job) -> dict:
-    """One run to its end: read back if its folder holds a finished run with these settings, else resumed from
-    its state.pt, else trained anew. -> {"status", "policy": the selected policy's bytes, "log": its CSV text}."""
-    args, run_dir = job.args, Path(job.args.run_dir)
-    last = run_dir / "policy.pt"  # written once, when the run's last round is done
-    if last.is_file() and not settings_differ(args, pasac_lag.load_checkpoint(last)["args"]):
-        status = "exported from its run folder"
-        selected = run_dir / ("policy_best.pt" if args.select_best else "policy.pt")
-    else:
-        resume = (run_dir / "state.pt").is_file()
-        if not resume and (run_dir / "manifest.json").exists():  # killed before its first checkpoint: set aside
-            with pasac_lag.claimed(run_dir):
-                k = next(k for k in itertools.count(1) if not Path(f"{run_dir}.unfinished-{k}").exists())
-                run_dir.rename(f"{run_dir}.unfinished-{k}")
-        selected = Path(pasac_lag.train(args, resume=resume)["selected"])
-        status = "resumed" if resume else "trained"
-    return {"status": status, "policy": selected.read_bytes(), "log": (run_dir / "log.csv").read_text()}
+def train_run(*jobs: Job) -> list[dict]:
+    """Runs of one setting to their end, in one task: each read back if its folder holds a finished run with these
+    settings, else resumed from its state.pt, else trained anew; those that start at the same round train as one
+    batched ensemble (``pasac_lag.train_many``, each as trained alone). -> per job {"status", "policy": the
+    selected policy's bytes, "log": its CSV text}."""
+    status, start = {}, {}
+    for job in jobs:
+        run_dir = Path(job.args.run_dir)
+        last = run_dir / "policy.pt"  # written once, when the run's last round is done
+        if last.is_file() and not settings_differ(job.args, pasac_lag.load_checkpoint(last)["args"]):
+            status[job.name] = "exported from its run folder"
+        elif (run_dir / "state.pt").is_file():
+            start[job.name] = pasac_lag.load_checkpoint(run_dir / "state.pt")["round"]
+        else:
+            if (run_dir / "manifest.json").exists():  # killed before its first checkpoint: set aside
+                with pasac_lag.claimed(run_dir):
+                    k = next(k for k in itertools.count(1) if not Path(f"{run_dir}.unfinished-{k}").exists())
+                    run_dir.rename(f"{run_dir}.unfinished-{k}")
+            start[job.name] = 0
+    for round_ in dict.fromkeys(start.values()):
+        group = [job for job in jobs if start.get(job.name) == round_]
+        pasac_lag.train_many([job.args for job in group], resume=round_ > 0)
+        status.update(dict.fromkeys([job.name for job in group], "resumed" if round_ else "trained"))
+
+    def result(job: Job) -> dict:
+        run_dir = Path(job.args.run_dir)
+        selected = run_dir / ("policy_best.pt" if job.args.select_best else "policy.pt")
+        return {"status": status[job.name], "policy": selected.read_bytes(), "log": (run_dir / "log.csv").read_text()}
+    return [result(job) for job in jobs]
 
 
 def evaluate_run(name: str, policy: bytes, algo: str, seed: int, cycle: str, dp_result, track: str
@@ -235,24 +252,28 @@ def write_export(job: Job, result: dict, force: bool) -> None:
 
 
 def train_all(jobs: list[Job], config: SweepConfig, say: Callable[[str], None] = print) -> dict:
-    """Train ``jobs`` (``run_tasks``) and export each as it ends -> {run name: status or 'failed: why'}."""
+    """Train ``jobs`` (``run_tasks``: ``config.ensemble`` runs of one algorithm per task) and export each as its task
+    ends -> {run name: status or 'failed: why'}."""
     status = {}
+    algos = {algo: [job for job in jobs if job.args.algo == algo] for algo in dict.fromkeys(j.args.algo for j in jobs)}
+    size = config.ensemble
+    groups = [tuple(same[i:i + size]) for same in algos.values() for i in range(0, len(same), size)]
 
-    def done(i: int, result) -> None:
-        job = jobs[i]
-        try:
-            if isinstance(result, BaseException):  # the task's error (a dead Ray worker's included)
-                raise result
-            write_export(job, result, config.force)
-            status[job.name] = result["status"]
-        except Exception as exc:  # reported; the other runs go on, and a rerun retries this one
-            status[job.name] = f"failed: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        say(f"{job.name}: {status[job.name]} ({len(status)} of {len(jobs)})")
+    def done(i: int, results) -> None:
+        for k, job in enumerate(groups[i]):
+            try:
+                if isinstance(results, BaseException):  # the task's error (a dead Ray worker's included)
+                    raise results
+                write_export(job, results[k], config.force)
+                status[job.name] = results[k]["status"]
+            except Exception as exc:  # reported; the other runs go on, and a rerun retries this one
+                status[job.name] = f"failed: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            say(f"{job.name}: {status[job.name]} ({len(status)} of {len(jobs)})")
 
     for job in jobs:
         if job.export.exists():
             say(f"overwriting (tracked; `git checkout` restores it): {tables.show_path(job.export)}")
-    run_tasks(train_run, [(job,) for job in jobs], config, done)
+    run_tasks(train_run, groups, config, done)
     return status
 
 
@@ -316,6 +337,8 @@ def main(argv: list[str] | None = None) -> None:
     config = cli.build(SweepConfig, ns, evaluate=not ns.train_only)
     if not config.local and importlib.util.find_spec("ray") is None:
         cli.fail(RAY_HINT)
+    if config.ensemble < 1:
+        parser.error(f"--ensemble: must be >= 1, got {config.ensemble}")
     if config.num_cpus < 0:
         parser.error(f"--num-cpus: must be >= 0, got {config.num_cpus}")
     bad = [c for c in config.cycles if c not in tables.TABLE_CYCLES]

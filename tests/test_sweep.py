@@ -31,7 +31,7 @@ def same_weights(a, b) -> bool:
 def test_ray_sweep_of_two_workers_on_the_tiny_cycle(tmp_path):
     ray = pytest.importorskip("ray", reason="Ray is not installed: pip install -r requirements-ray.txt")
     try:
-        report = sweep.sweep(config(tmp_path, local=False, num_cpus=2), TINY, say=lambda line: None)
+        report = sweep.sweep(config(tmp_path, local=False, num_cpus=2, ensemble=2), TINY, say=lambda line: None)
         assert ray.cluster_resources()["CPU"] == 2
     finally:
         ray.shutdown()
@@ -43,7 +43,7 @@ def test_ray_sweep_of_two_workers_on_the_tiny_cycle(tmp_path):
     assert report["means"]["table3"]["pasac"]["n_seeds"] == 2 and report["problems"] == []
     # a Ray task trains exactly what the same job trains here, in this process
     job = next(j for j in sweep.plan(config(tmp_path / "here"), TINY)[0] if j.name == "pasac_seed1")
-    sweep.write_export(job, sweep.train_run(job), force=False)
+    sweep.write_export(job, sweep.train_run(job)[0], force=False)
     assert same_weights(job.export, tmp_path / "ckpt" / "pasac_seed1.pt")
     text = sweep.format_report(report)
     assert "4 runs (4 trained)" in text and "over 2 seed(s): Gap 95 % CI" in text
@@ -79,6 +79,21 @@ def test_an_interrupted_run_is_resumed_exactly(tmp_path):
     whole = config(tmp_path / "whole", evaluate=False, algos=("pasac-lag",), seeds=(0,))
     sweep.sweep(whole, TINY, say=lambda line: None)
     assert same_weights(job.export, tmp_path / "whole" / "ckpt" / "pasac-lag_seed0.pt")
+
+
+def test_runs_trained_as_ensembles_in_a_task_equal_runs_trained_alone(tmp_path):
+    alone = config(tmp_path / "alone", evaluate=False, algos=("pasac-lag",), seeds=(0, 1, 2))
+    sweep.sweep(alone, TINY, say=lambda line: None)
+    cfg = config(tmp_path, evaluate=False, algos=("pasac-lag",), seeds=(0, 1, 2), ensemble=3)
+    todo, _ = sweep.plan(cfg, TINY)
+    pasac_lag.train_many([j.args for j in todo[:2]], max_rounds=1)  # seeds 0 and 1 interrupted after a round
+    # one task: seeds 0 and 1 resumed as one ensemble, seed 2 trained anew
+    report = sweep.sweep(cfg, TINY, say=lambda line: None)
+    assert report["runs"] == {"pasac-lag_seed0": "resumed", "pasac-lag_seed1": "resumed", "pasac-lag_seed2": "trained"}
+    for job in todo:
+        assert same_weights(job.export, tmp_path / "alone" / "ckpt" / job.export.name), job.name
+        ours, theirs = tb.read_log(job.log), tb.read_log(tmp_path / "alone" / "ckpt" / job.log.name)
+        assert all((ours[k] == theirs[k]).all() for k in ours if k != "wall_s"), job.name
 
 
 def test_a_run_killed_before_its_first_checkpoint_is_set_aside_not_deleted(tmp_path):
@@ -124,8 +139,9 @@ def test_bad_settings_are_refused_before_training(tmp_path, capsys):
         sweep.plan(config(tmp_path), {"total_episodes": 0})
     with pytest.raises(ValueError, match="set per run"):
         sweep.plan(config(tmp_path), {"seed": 3})
-    with pytest.raises(SystemExit) as exc:
-        sweep.main(["--local", "--cycles", "tiny", "--checkpoints", str(tmp_path)])
-    err = capsys.readouterr().err
-    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1 and "--cycles" in err
+    for flags, named in ((["--cycles", "tiny"], "--cycles"), (["--ensemble", "0"], "--ensemble")):
+        with pytest.raises(SystemExit) as exc:
+            sweep.main(["--local", *flags, "--checkpoints", str(tmp_path)])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and len(err.strip().splitlines()) == 1 and named in err
     assert not (tmp_path / "runs").exists()
