@@ -561,7 +561,7 @@ class Replay:
 LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fuel_kg", "soc_final",
               "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "val_fuel_kg", "val_cost", "val_score", "infeasible")
 LOG_DEFAULTS = {"infeasible": 0.0}  # a column a log may lack: steps without an admissible action (shielded runs)
-FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir")  # a resume may change these unasked
+FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir", "device")  # how, not what: free on resume
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
 
 

@@ -61,6 +61,11 @@ def test_finished_runs_are_skipped_and_exports_carry_log_and_command(tmp_path):
     before = export.read_bytes()
     again = sweep.sweep(cfg, TINY, say=lambda line: None)
     assert set(again["runs"].values()) == {"skipped: export exists"} and export.read_bytes() == before
+    # an export saved before `device` was a setting is still this sweep's (where a run trains is free)
+    ckpt = torch.load(export, weights_only=True)
+    del ckpt["args"]["device"]
+    torch.save(ckpt, export)
+    assert sweep.plan(cfg, TINY)[0] == []
     # an export lost, its run folder kept: exported again from the folder, no training
     export.unlink()
     third = sweep.sweep(cfg, TINY, say=lambda line: None)
