@@ -563,6 +563,7 @@ LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fu
 LOG_DEFAULTS = {"infeasible": 0.0}  # a column a log may lack: steps without an admissible action (shielded runs)
 FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir", "device")  # how, not what: free on resume
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
+BEFORE_SETTING = {"shield": False}  # settings added later, as a run saved before they existed trained: no shield
 
 
 class CheckpointError(ValueError):

@@ -147,8 +147,9 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
 
 def settings_differ(args: pasac_lag.Args, saved: dict) -> str | None:
     """The first setting (besides ``pasac_lag.FREE_ON_RESUME``) where a saved run's args differ from ``args``, as
-    'name saved != ours'; a setting the saved run lacks differs too (a run of an older version is never reused)."""
-    ours = dataclasses.asdict(args)
+    'name saved != ours'; a setting the saved run lacks differs too (a run of an older version is never reused),
+    unless ``pasac_lag.BEFORE_SETTING`` says how runs trained before it existed."""
+    ours, saved = dataclasses.asdict(args), {**pasac_lag.BEFORE_SETTING, **saved}
     absent = [k for k in ours if k not in saved and k not in pasac_lag.FREE_ON_RESUME]
     if absent:  # saved by an older version, e.g. selected on another rule: never mixed into a sweep
         return f"{absent[0]} absent from the saved run's settings"

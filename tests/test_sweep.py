@@ -66,6 +66,12 @@ def test_finished_runs_are_skipped_and_exports_carry_log_and_command(tmp_path):
     del ckpt["args"]["device"]
     torch.save(ckpt, export)
     assert sweep.plan(cfg, TINY)[0] == []
+    # one saved before `shield` existed trained without it: this sweep's, and not a shielded sweep's
+    del ckpt["args"]["shield"]
+    torch.save(ckpt, export)
+    assert sweep.plan(cfg, TINY)[0] == []
+    with pytest.raises(ValueError, match=r"trained with other settings \(shield False != True\)"):
+        sweep.plan(cfg, {**TINY, "shield": True})
     # an export lost, its run folder kept: exported again from the folder, no training
     export.unlink()
     third = sweep.sweep(cfg, TINY, say=lambda line: None)
