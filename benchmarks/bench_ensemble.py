@@ -5,9 +5,11 @@ side by side mean anything); medians are reported:
 - ``training``: the whole loop (env steps, gradient steps, validation, checkpoints) on the ``tiny`` cycle, rounds
   after the first timed; aggregate updates/s and env steps/s are summed over the K runs.
 - ``gradient_step``: ``Agent.update`` against ``Ensemble.update`` alone, on filled buffers.
-One torch thread.
+One torch thread by default; ``--threads N`` gives both K = 1 and K = K the same N (one run's small matrix products
+gain little from a second thread, the ensemble's larger ones more).
 
     python benchmarks/bench_ensemble.py --json
+    python benchmarks/bench_ensemble.py --json --threads 2
 """
 from __future__ import annotations
 
@@ -71,11 +73,15 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=4, help="training rounds of num_envs episodes (default: 4)")
     parser.add_argument("--steps", type=int, default=100, help="timed gradient steps per repeat (default: 100)")
     parser.add_argument("--k", type=int, default=3, help="runs in the ensemble (default: 3)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads, the same for K = 1 and K (default: 1)")
     ns = parser.parse_args()
-    torch.set_num_threads(1)
+    for name, least in (("repeats", 1), ("rounds", 2), ("steps", 1), ("k", 2), ("threads", 1)):
+        if getattr(ns, name) < least:
+            parser.error(f"--{name} must be at least {least}, got {getattr(ns, name)}")
+    torch.set_num_threads(ns.threads)
     base = pl.Args()
     args = pl.Args(cycle="tiny", learning_starts=0, total_episodes=ns.rounds * base.num_envs, progress=False,
-                   checkpoint_every=1000)
+                   checkpoint_every=1000, threads=ns.threads)
     ks = (1, ns.k)
     train_rates = {k: ([], []) for k in ks}
     step_rates = {k: [] for k in ks}
@@ -96,7 +102,7 @@ def main() -> None:
         one, many = rates
         out[part]["ratio_median"] = round(med(np.array(many) / np.array(one)), 2)  # per interleaved repeat
     out.update(k=ns.k, cycle=args.cycle, num_envs=args.num_envs, updates_per_transition=args.updates_per_transition,
-               batch_size=args.batch_size, hidden=args.resolved_hidden(), repeats=ns.repeats, threads=1)
+               batch_size=args.batch_size, hidden=args.resolved_hidden(), repeats=ns.repeats, threads=ns.threads)
     print(json.dumps(out) if ns.json else json.dumps(out, indent=2))
 
 
