@@ -5,8 +5,7 @@ side by side mean anything); medians are reported:
 - ``training``: the whole loop (env steps, gradient steps, validation, checkpoints) on the ``tiny`` cycle, rounds
   after the first timed; aggregate updates/s and env steps/s are summed over the K runs.
 - ``gradient_step``: ``Agent.update`` against ``Ensemble.update`` alone, on filled buffers.
-One torch thread by default; ``--threads N`` gives both K = 1 and K = K the same N (one run's small matrix products
-gain little from a second thread, the ensemble's larger ones more).
+One torch thread by default; ``--threads N`` gives the single run and the ensemble the same N threads.
 
     python benchmarks/bench_ensemble.py --json
     python benchmarks/bench_ensemble.py --json --threads 2

@@ -70,8 +70,8 @@ def test_finished_runs_are_skipped_and_exports_carry_log_and_command(tmp_path):
     del ckpt["args"]["shield"]
     torch.save(ckpt, export)
     assert sweep.plan(cfg, TINY)[0] == []
-    with pytest.raises(ValueError, match=r"trained with other settings \(shield False != True\)"):
-        sweep.plan(cfg, {**TINY, "shield": True})
+    with pytest.raises(ValueError, match=r"pasac_seed1.pt exists, trained with other settings \(shield False != "):
+        sweep.plan(config(tmp_path, evaluate=False, algos=("pasac",), seeds=(1,)), {**TINY, "shield": True})
     # an export lost, its run folder kept: exported again from the folder, no training
     export.unlink()
     third = sweep.sweep(cfg, TINY, say=lambda line: None)
