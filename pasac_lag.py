@@ -56,6 +56,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import fcntl
+import functools
 import json
 import math
 import sys
@@ -88,10 +89,11 @@ PRESETS = {
         "select_best": False,  # the last policy, no selection
         "loss_on_regen": False,  # Eq. (29) as printed
         "gamma": 0.99,  # silent: the SAC convention
-        "updates_per_transition": 0.125,  # Alg. 1: one per step; forced by compute (README, "The two tracks")
+        "updates_per_transition": 1.0,  # Alg. 1, l.8-14: one gradient step per transition
     },
 }
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
+COMPILE_PAYS = 20_000  # gradient steps: compiling costs 15-30 s here, the time of about 5 000 eager steps
 
 
 @dataclass
@@ -170,6 +172,11 @@ class Args:
     """Save a resumable checkpoint every this many rounds of num_envs episodes."""
     run_dir: str = ""
     """Output folder (log CSV, checkpoints); '' = runs/<algo>_<cycle>_seed<seed>."""
+    compile: bool = True
+    """Compile the whole gradient step (``update``) as one graph with torch.compile where it pays: runs of at least
+    ``COMPILE_PAYS`` gradient steps (our choice, for speed: about 3x the updates/s of eager on this CPU,
+    benchmarks/bench_train.py); eager with a warning where compilation fails. Compiled and eager agree to float
+    rounding, not bit for bit (tests/test_pasac_lag.py)."""
     threads: int = 1
     """torch threads (small nets are fastest on one thread; two runs can share the two cores)."""
     device: str = "cpu"
@@ -223,9 +230,8 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, obs_offset, obs_scale):
         super().__init__()
-        # in-place ReLUs: the same values, less memory traffic (the layers' backward never needs their output)
-        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
-                                 nn.ReLU(inplace=True))
+        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden),
+                                 nn.ReLU())
         self.mu = nn.Linear(hidden, act_dim)
         self.log_std = nn.Linear(hidden, act_dim)
         self.register_buffer("obs_offset", torch.tensor(obs_offset, dtype=torch.float32))
@@ -285,242 +291,215 @@ class Critics(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(n_members, n_in, n_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(n_members, 1, n_out).uniform_(-bound, bound)))
 
-    @classmethod
-    def joined(cls, parts: list[Critics]) -> Critics:
-        """One Critics of the members of all ``parts`` in order (copies of their weights)."""
-        whole = cls.__new__(cls)
-        nn.Module.__init__(whole)
-        for name in ("weights", "biases"):
-            setattr(whole, name, nn.ParameterList([torch.cat([p.detach() for p in ps])
-                                                   for ps in zip(*(getattr(c, name) for c in parts))]))
-        return whole
-
-    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
-        """x: (B, in) shared by all members, or (E, B, in). Returns (E, B). ``detach``: no grad to weights."""
-        n = len(self.weights)
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, in), shared by all members. Returns (E, B)."""
+        x = x.expand(self.weights[0].shape[0], *x.shape)
         for k, (w, b) in enumerate(zip(self.weights, self.biases)):
-            if detach:
-                w, b = w.detach(), b.detach()
-            x = torch.baddbmm(b, x.expand(w.shape[0], *x.shape[-2:]), w) if x.dim() == 2 else torch.baddbmm(b, x, w)
-            if k < n - 1:
-                x = F.relu(x, inplace=True)
+            x = torch.baddbmm(b, x, w)
+            if k < len(self.weights) - 1:
+                x = F.relu(x)
         return x.squeeze(-1)
 
 
-# --- Agent state and one gradient step (Alg. 1, l.8-14) -----------------------------------------------------
+# --- One run's state, and one gradient step of it (Alg. 1, l.8-14) -------------------------------------------
 
 class Agent:
-    """Networks, targets, optimizers, alpha and lam of one run."""
+    """One run: the networks as templates (``actor``, ``critics``: their own weights unused) and ``state``, a
+    plain dict of tensors (weights theta, w, targets w-, Adam moments, log alpha, lam, the step count) that the
+    pure function ``update`` maps to the next. ``step`` is ``update`` bound to this agent, eager or (``compiled``)
+    compiled whole."""
 
-    def __init__(self, args: Args):
+    def __init__(self, args: Args, compiled: bool = False):
         self.args = args
         self.lagrangian = args.algo == "pasac-lag"
-        hidden = args.resolved_hidden()
-        obs_dim, act_dim = hm.OBS_DIM, hm.ACTION_DIM
-        # Alg. 1, l.1: actor, twin Q critics and (PASAC-Lag) the cost critic Q_phi as member 2
-        self.actor = Actor(obs_dim, act_dim, hidden, args.obs_offset, args.obs_scale)
-        self.critics = Critics(3 if self.lagrangian else 2, obs_dim + act_dim, hidden)
-        # Alg. 1, l.2: targets start as copies
-        self.critics_target = Critics(3 if self.lagrangian else 2, obs_dim + act_dim, hidden)
-        self.critics_target.load_state_dict(self.critics.state_dict())
-        self.critics_target.requires_grad_(False)
         self.device = torch.device(args.device)
-        for net in (self.actor, self.critics, self.critics_target):  # initialized on the CPU, the same on any device
-            net.to(self.device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.lr)
-        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=args.lr)
-        self.log_alpha = torch.tensor(math.log(args.alpha_init), device=self.device, requires_grad=args.autotune_alpha)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=args.lr) if args.autotune_alpha else None
-        self.lam = torch.tensor(float(args.lam_init), device=self.device)
-        self._online = list(self.critics.parameters())
-        self._target = list(self.critics_target.parameters())
+        hidden = args.resolved_hidden()
+        # Alg. 1, l.1: actor, twin Q critics and (PASAC-Lag) the cost critic Q_phi as member 2
+        self.actor = Actor(hm.OBS_DIM, hm.ACTION_DIM, hidden, args.obs_offset, args.obs_scale).to(self.device)
+        self.critics = Critics(3 if self.lagrangian else 2, hm.OBS_DIM + hm.ACTION_DIM, hidden).to(self.device)
+        trained = {"actor": _weights(self.actor), "critics": _weights(self.critics),
+                   "log_alpha": {"log_alpha": torch.tensor(math.log(args.alpha_init), device=self.device)}}
+        zeros = {group: {k: torch.zeros_like(v) for k, v in p.items()} for group, p in trained.items()}
+        self.state = {**trained, "critics_target": {k: v.clone() for k, v in trained["critics"].items()},  # l.2
+                      "lam": torch.tensor(float(args.lam_init), device=self.device),
+                      "step": torch.zeros((), device=self.device), "m": zeros,
+                      "v": {g: {k: v.clone() for k, v in p.items()} for g, p in zeros.items()}}
+        self.step = step_function(self, compiled=compiled)
 
     @property
     def alpha(self) -> float:
-        return float(self.log_alpha.detach().exp())
+        return float(self.state["log_alpha"]["log_alpha"].exp())
 
-    def critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.actor.normalize(obs), act], dim=-1)
+    @property
+    def lam(self) -> float:
+        return float(self.state["lam"])
 
-    def policy(self, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """a~ ~ pi_theta(.|s) for pre-drawn noise delta, and log pi(a~|s) (Eq. 17)."""
-        return squash(*self.actor(obs), delta)
-
-    def q(self, obs: torch.Tensor, act: torch.Tensor, target: bool = False, detach: bool = False) -> torch.Tensor:
-        """(Q_w1, Q_w2[, Q_phi])(s, a) of the online (or target) critics: (E, B)."""
-        return (self.critics_target if target else self.critics)(self.critic_input(obs, act), detach=detach)
-
-    def actor_loss(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``actor_loss`` (Eqs. 17, 23, 25) with the noise drawn from ``gen``."""
-        return actor_loss(self, obs, noise((obs.shape[0], hm.ACTION_DIM), gen, self.device))
-
-    def update(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
-        """One gradient step of Alg. 1 (l.9-14) on a minibatch (s_i, a_i, r_i, c_i, s_{i+1}); returns log scalars."""
-        delta_next = noise((obs_next.shape[0], hm.ACTION_DIM), gen, self.device)  # a_{i+1} of l.9, then a~_i
-        delta = noise((obs.shape[0], hm.ACTION_DIM), gen, self.device)
-        return {k: float(v) for k, v in gradient_step(self, obs, act, rew, cost, obs_next, delta_next, delta).items()}
-
-    # --- checkpoints (plain dicts of tensors and numbers) ------------------------------------------------
-    def state_dict(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(), "critics": self.critics.state_dict(),
-            "critics_target": self.critics_target.state_dict(), "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
-            "alpha_opt": self.alpha_opt.state_dict() if self.alpha_opt else None, "lam": self.lam.clone(),
-        }
-
-    def load_state_dict(self, sd: dict) -> None:
-        self.actor.load_state_dict(sd["actor"])
-        self.critics.load_state_dict(sd["critics"])
-        self.critics_target.load_state_dict(sd["critics_target"])
-        self.actor_opt.load_state_dict(sd["actor_opt"])
-        self.critic_opt.load_state_dict(sd["critic_opt"])
-        with torch.no_grad():
-            self.log_alpha.copy_(sd["log_alpha"])
-        if self.alpha_opt is not None:
-            self.alpha_opt.load_state_dict(sd["alpha_opt"])
-        self.lam = sd["lam"].to(self.device, copy=True)
-
-
-class Ensemble:
-    """K runs of one setting (seeds) stepped as one batched network: the same ``gradient_step`` with a leading run
-    axis. The actors' weights are stacked (K, ...), the critics' members concatenated (K x E members); Adam is
-    elementwise, so one optimizer over stacked weights steps each run as its own would. Holds copies: ``pull``
-    writes the state back into the runs' own ``Agent`` objects (actors for acting, all of it for checkpoints)."""
-
-    def __init__(self, agents: list[Agent]):
-        self.agents, self.args, self.lagrangian, k = agents, agents[0].args, agents[0].lagrangian, len(agents)
-        self.normalize = agents[0].actor.normalize  # the same obs scale in every run
-        self.actor = [torch.stack(ps).detach().requires_grad_() for ps in zip(*(a.actor.parameters() for a in agents))]
-        self.critics, self.critics_target = (Critics.joined([getattr(a, n) for a in agents])
-                                             for n in ("critics", "critics_target"))
-        self.critics_target.requires_grad_(False)
-        self.log_alpha = torch.stack([a.log_alpha.detach() for a in agents]).requires_grad_(self.args.autotune_alpha)
-        self.lam = torch.stack([a.lam for a in agents])
-        # foreach: on CPU the same per-tensor kernels as Agent's Adam (the same bits), with fewer Python calls
-        self.actor_opt = torch.optim.Adam(self.actor, lr=self.args.lr, foreach=True)
-        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=self.args.lr, foreach=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.args.lr) if self.args.autotune_alpha else None
-        self._online, self._target = list(self.critics.parameters()), list(self.critics_target.parameters())
-        self.n_members = self.critics.weights[0].shape[0] // k
-        for whole, name in self._optimizers():  # a resumed run's Adam moments (the step count is common), joined
-            parts = [getattr(a, name) for a in agents]
-            for w, ps in zip(whole.param_groups[0]["params"], zip(*(o.param_groups[0]["params"] for o in parts))):
-                states = [o.state[p] for o, p in zip(parts, ps) if p in o.state]
-                if states:
-                    whole.state[w] = {n: v.clone() if n == "step" else torch.cat([s[n].reshape(-1, *w.shape[1:])
-                                                                                  for s in states])
-                                      for n, v in states[0].items()}
-
-    def _optimizers(self):
-        return [(o, n) for o, n in ((self.actor_opt, "actor_opt"), (self.critic_opt, "critic_opt"),
-                                    (self.alpha_opt, "alpha_opt")) if o is not None]
-
-    def critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.normalize(obs), act], dim=-1)
-
-    def policy(self, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``Agent.policy`` of every run: obs (K, B, 6) -> a~, log pi (K, B, 7), (K, B); ``Actor.forward`` stacked."""
-        w0, b0, w1, b1, w_mu, b_mu, w_std, b_std = self.actor
-        linear = lambda x, w, b: torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))  # noqa: E731
-        h = F.relu(linear(F.relu(linear(self.normalize(obs), w0, b0), inplace=True), w1, b1), inplace=True)
-        return squash(linear(h, w_mu, b_mu), linear(h, w_std, b_std).clamp(LOG_STD_MIN, LOG_STD_MAX), delta)
-
-    def q(self, obs: torch.Tensor, act: torch.Tensor, target: bool = False, detach: bool = False) -> torch.Tensor:
-        """``Agent.q`` of every run: (K, E, B)."""
-        x = self.critic_input(obs, act)
-        k, e = x.shape[0], self.n_members
-        x = x.unsqueeze(1).expand(k, e, *x.shape[1:]).reshape(k * e, *x.shape[1:])
-        return (self.critics_target if target else self.critics)(x, detach=detach).view(k, e, -1)
-
-    def update(self, buffers: list[Replay], gens: list[torch.Generator], batch_size: int) -> dict:
-        """One gradient step of every run, each on its own minibatch and noise, drawn in ``Agent.update``'s order."""
-        draws = []
-        for buffer, gen in zip(buffers, gens):
-            batch = buffer.sample(batch_size, gen)
-            draws.append((*batch, *(noise((batch_size, hm.ACTION_DIM), gen, self.lam.device) for _ in range(2))))
-        return gradient_step(self, *(torch.stack(x) for x in zip(*draws)))
+    def sample(self, obs: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """a~ ~ pi_theta(.|s) with the noise drawn from ``gen`` (Alg. 1, l.4), and log pi(a~|s)."""
+        return policy(self, self.state["actor"], obs, noise((obs.shape[0], hm.ACTION_DIM), gen, self.device))
 
     @torch.no_grad()
-    def pull(self, actors_only: bool = False) -> None:
-        """Write the ensemble's state into the runs' own agents: the actors, or (checkpoints) everything."""
-        k = len(self.agents)
-        member = lambda whole, i, like: whole.unflatten(0, (k, -1))[i].view_as(like)  # noqa: E731
-        for i, agent in enumerate(self.agents):
-            pairs = list(zip(self.actor, agent.actor.parameters()))
-            if not actors_only:
-                pairs += [*zip(self._online, agent._online), *zip(self._target, agent._target),
-                          (self.log_alpha, agent.log_alpha)]
-                agent.lam = self.lam[i].clone()
-                for whole, part_name in self._optimizers():
-                    part = getattr(agent, part_name)
-                    for w, p in zip(whole.param_groups[0]["params"], part.param_groups[0]["params"]):
-                        if w in whole.state:
-                            part.state[p] = {n: v.clone() if n == "step" else member(v, i, p).clone()
-                                             for n, v in whole.state[w].items()}
-            for whole, part in pairs:
-                part.copy_(member(whole, i, part))
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action tanh(mu(s)) for evaluation; obs (N, 6) -> action (N, 7)."""
+        obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        mu, _ = torch.func.functional_call(self.actor, self.state["actor"], (obs,))
+        return torch.tanh(mu).cpu().numpy().astype(np.float64)
+
+    def actor_weights(self) -> dict:
+        """The actor's state dict (weights theta and observation scale) as ``Actor.load_state_dict`` takes it."""
+        return {**self.actor.state_dict(), **self.state["actor"]}
+
+    def update(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
+        """One gradient step (Alg. 1, l.9-14) on a minibatch (s_i, a_i, r_i, c_i, s_{i+1}), the noise of a_{i+1} and
+        a~_i drawn from ``gen`` in that order; returns the log scalars."""
+        delta_next, delta = (noise((len(rew), hm.ACTION_DIM), gen, self.device) for _ in range(2))
+        self.state, logs = self.step(self.state, obs, act, rew, cost, obs_next, delta_next, delta)
+        return {k: float(v) for k, v in logs.items()}
+
+    def state_dict(self) -> dict:
+        return _tree(torch.clone, self.state)
+
+    def load_state_dict(self, sd: dict) -> None:
+        if _tree(lambda t: t.shape, sd) != _tree(lambda t: t.shape, self.state):
+            raise CheckpointError("agent state: its tensors do not match this run's networks (an older version's "
+                                  "state.pt, or other settings); start anew")
+        self.state = _tree(lambda t: t.to(self.device, copy=True), sd)
 
 
-def actor_loss(net, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """-(1/(1+lam)) * mean(min_j Q_wj(s, a~) - alpha log pi(a~|s) - lam (Q_phi(s, a~) - eps)), Eqs. (23), (25).
-
-    ``net`` is an ``Agent`` (obs (B, 6), the loss a scalar) or an ``Ensemble`` (a leading run axis: obs (K, B, 6),
-    one loss per run). Returns (loss, log pi(a~|s), Q_phi(s, a~) of the current policy, 0 for PASAC). The critics
-    are evaluated with detached weights: this loss moves the actor only. Adam divides by the gradient's running
-    RMS, so the factor 1/(1+lam) mostly cancels in the step; what it keeps is the objective as a convex mix of the
-    soft Q and the cost terms (weights 1/(1+lam), lam/(1+lam))."""
-    act_new, logp = net.policy(obs, delta)
-    q1, q2, *qc = net.q(obs, act_new, detach=True).unbind(-2)
-    objective = torch.min(q1, q2) - net.log_alpha.detach().exp()[..., None] * logp  # Eq. (17)
-    if not net.lagrangian:
-        return -objective.mean(-1), logp, torch.zeros(())
-    objective = objective - net.lam[..., None] * (qc[0] - net.args.cost_limit)  # Eq. (23)
-    return -objective.mean(-1) / (1.0 + net.lam), logp, qc[0].detach()  # Eq. (25)
+def _weights(net: nn.Module) -> dict:
+    return {k: v.detach().clone() for k, v in net.named_parameters()}
 
 
-def _descend(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-    """One optimizer step on ``loss`` (one per run: their parameters are disjoint, so the sum steps each alone)."""
-    opt.zero_grad(set_to_none=True)
-    loss.sum().backward()
-    opt.step()
+def _tree(fn, tree):
+    """``fn`` on every tensor of nested dicts, the same nesting back."""
+    return {k: _tree(fn, v) for k, v in tree.items()} if isinstance(tree, dict) else fn(tree)
 
 
-def gradient_step(net, obs, act, rew, cost, obs_next, delta_next, delta) -> dict:
-    """One gradient step of Alg. 1 (l.9-14) of an ``Agent`` or, with a leading run axis, an ``Ensemble``, on a
-    minibatch (s_i, a_i, r_i, c_i, s_{i+1}) and the pre-drawn noise of a_{i+1} and a~_i; returns log tensors."""
-    cfg = net.args
-    alpha = net.log_alpha.detach().exp()[..., None]
-    # Alg. 1, l.9 (and the cost target of l.11): a_{i+1} ~ pi(.|s_{i+1}) from the current policy
-    with torch.no_grad():
-        act_next, logp_next = net.policy(obs_next, delta_next)
-        q1_next, q2_next, *qc_next = net.q(obs_next, act_next, target=True).unbind(-2)
-        y = rew + cfg.gamma * (torch.min(q1_next, q2_next) - alpha * logp_next)  # Eq. (15)
-        targets = [y, y]
-        if net.lagrangian:
-            targets.append(cost + cfg.gamma * qc_next[0])  # Alg. 1, l.11 target: no entropy term on cost
-    # Alg. 1, l.10-11: one step on Q_w1, Q_w2 (and Q_phi), evaluated as one batched network
-    critic_loss = ((net.q(obs, act) - torch.stack(targets, -2)) ** 2).mean(-1).sum(-1)  # Eq. (13), summed
-    _descend(net.critic_opt, critic_loss)
+def policy(agent: Agent, theta: dict, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """a~ = tanh(mu_theta(s) + sigma_theta(s) delta) for pre-drawn noise delta, and log pi(a~|s) (Eq. 17)."""
+    return squash(*torch.func.functional_call(agent.actor, theta, (obs,)), delta)
 
-    # Alg. 1, l.12: actor step on the Lagrangian (Eq. 23), rescaled by 1/(1+lam) (Eq. 25)
-    loss, logp, qc_pi = actor_loss(net, obs, delta)
-    _descend(net.actor_opt, loss)
-    if net.alpha_opt is not None:  # our choice: tune alpha towards the target entropy
-        _descend(net.alpha_opt, -(net.log_alpha[..., None] * (logp.detach() + cfg.target_entropy)).mean(-1))
 
-    # Alg. 1, l.13: soft target update of w1-, w2- (and phi-)
-    with torch.no_grad():
-        torch._foreach_lerp_(net._target, net._online, cfg.tau)
-    # Alg. 1, l.14 / Eq. (26): lam <- max(0, lam - eta * mean(eps - Q_phi)). Q_phi at the buffer's a_i as
-    # printed (lam_on_policy=False), or (our choice) at the current policy's a~_i: the buffer's actions
-    # measure old behaviour, and with eps = 0 they keep lam rising while the buffer remembers early violations.
-    qc_mean = torch.zeros(())
-    if net.lagrangian:
-        qc = qc_pi if cfg.lam_on_policy else net.q(obs, act, detach=True)[..., 2, :]  # after l.11
-        qc_mean = qc.mean(-1).double()  # the step in float64, rounded once to float32
-        net.lam = torch.clamp(net.lam - (cfg.lam_lr * (cfg.cost_limit - qc_mean)).float(), min=0.0)
-    return {"critic_loss": critic_loss.detach(), "qc": qc_mean}
+def q_values(agent: Agent, w: dict, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """(Q_w1, Q_w2[, Q_phi])(s, a) of the critic weights ``w``: (E, B)."""
+    return torch.func.functional_call(agent.critics, w, (torch.cat([agent.actor.normalize(obs), act], -1),))
+
+
+def adam(p: dict, g: dict, m: dict, v: dict, step: torch.Tensor, lr: float, b1: float = 0.9, b2: float = 0.999,
+         eps: float = 1e-8) -> tuple[dict, dict, dict]:
+    """One Adam step (Kingma and Ba 2015; torch.optim.Adam's defaults and order of operations) of the tensors
+    ``p`` with gradients ``g`` and moments ``m``, ``v``; ``step`` (a tensor) numbers this step from 1."""
+    m = {k: m[k].lerp(g[k], 1 - b1) for k in p}
+    v = {k: v[k] * b2 + (1 - b2) * g[k] * g[k] for k in p}
+    bc1, bc2 = 1 - b1 ** step, 1 - b2 ** step
+    return {k: p[k] - lr / bc1 * m[k] / (v[k].sqrt() / bc2.sqrt() + eps) for k in p}, m, v
+
+
+def critic_loss(agent: Agent, w: dict, obs, act, y, y_c) -> torch.Tensor:
+    """Alg. 1, l.10-11: the squared TD errors of Eq. (13) of Q_w1, Q_w2 against y (and of Q_phi against the cost
+    target y_c), summed over the members."""
+    q1, q2, *qc = q_values(agent, w, obs, act)
+    return sum(((q - target) ** 2).mean() for q, target in zip((q1, q2, *qc), (y, y, *y_c)))
+
+
+def actor_loss(agent: Agent, theta: dict, w: dict, alpha, lam, obs, delta) -> tuple[torch.Tensor, tuple]:
+    """Alg. 1, l.12: -(1/(1+lam)) mean(min_j Q_wj(s, a~) - alpha log pi(a~|s) - lam (Q_phi(s, a~) - eps)), Eqs. (23)
+    and (25), with a~ = a~_theta(s, delta) and the critics ``w`` held fixed; PASAC: lam = 0, no cost term. Returns
+    (loss, (log pi(a~|s), Q_phi(s, a~))). Adam divides by the gradient's running RMS, so the factor 1/(1+lam) mostly
+    cancels in the step; what it keeps is the objective as a convex mix of the soft Q and the cost terms (weights
+    1/(1+lam), lam/(1+lam))."""
+    act_new, logp = policy(agent, theta, obs, delta)
+    q1, q2, *qc = q_values(agent, w, obs, act_new)
+    objective = torch.min(q1, q2) - alpha * logp  # Eq. (17)
+    if not agent.lagrangian:
+        return -objective.mean(), (logp, torch.zeros_like(logp))
+    objective = objective - lam * (qc[0] - agent.args.cost_limit)  # Eq. (23)
+    return -objective.mean() / (1 + lam), (logp, qc[0])  # Eq. (25)
+
+
+def update(agent: Agent, state: dict, obs, act, rew, cost, obs_next, delta_next, delta) -> tuple[dict, dict]:
+    """One gradient step of Alg. 1, l.9-14 for one run: (the next state, log scalars) from the state, a minibatch
+    (s_i, a_i, r_i, c_i, s_{i+1}) and the pre-drawn noise of a_{i+1} and a~_i. Pure: ``agent`` gives only the
+    network templates and settings, so torch.compile takes the step whole and torch.func.vmap over stacked states
+    steps several runs at once."""
+    cfg, lagrangian = agent.args, agent.lagrangian
+    theta, w, w_target, lam = state["actor"], state["critics"], state["critics_target"], state["lam"]
+    log_alpha, m, v = state["log_alpha"], state["m"], state["v"]
+    alpha, step = log_alpha["log_alpha"].exp(), state["step"] + 1
+
+    # Alg. 1, l.9: a_{i+1} ~ pi_theta(.|s_{i+1}); y_i = r_i + gamma (min_j Q_wj-(s', a') - alpha log pi(a'|s'))
+    act_next, logp_next = policy(agent, theta, obs_next, delta_next)
+    q1_next, q2_next, *qc_next = q_values(agent, w_target, obs_next, act_next)
+    y = rew + cfg.gamma * (torch.min(q1_next, q2_next) - alpha * logp_next)  # Eq. (15)
+    y_c = [cost + cfg.gamma * qc_next[0]] if lagrangian else []  # l.11's target: no entropy term on cost
+
+    # Alg. 1, l.10-11: one descent step on w1, w2 (and phi)
+    grad_w, loss_q = torch.func.grad_and_value(critic_loss, argnums=1)(agent, w, obs, act, y, y_c)
+    w, m_w, v_w = adam(w, grad_w, m["critics"], v["critics"], step, cfg.lr)
+
+    # Alg. 1, l.12: one ascent step on the actor's rescaled Lagrangian, the critics as just updated
+    grad_theta, (_, (logp, qc_pi)) = torch.func.grad_and_value(actor_loss, argnums=1, has_aux=True)(
+        agent, theta, w, alpha, lam, obs, delta)
+    theta, m_theta, v_theta = adam(theta, grad_theta, m["actor"], v["actor"], step, cfg.lr)
+
+    # our choice: the temperature descends -log alpha (log pi + H_target) towards the target entropy (SAC)
+    m_alpha, v_alpha = m["log_alpha"], v["log_alpha"]
+    if cfg.autotune_alpha:
+        grad_alpha = {"log_alpha": -(logp + cfg.target_entropy).mean()}
+        log_alpha, m_alpha, v_alpha = adam(log_alpha, grad_alpha, m_alpha, v_alpha, step, cfg.lr)
+
+    # Alg. 1, l.13: w- <- tau w + (1 - tau) w- (the critics after l.10-11)
+    w_target = {k: w_target[k].lerp(w[k], cfg.tau) for k in w}
+
+    # Alg. 1, l.14 / Eq. (26): lam <- max(0, lam - eta mean(eps - Q_phi)), the projection max(0, .) ours. Q_phi at
+    # the buffer's a_i as printed (lam_on_policy=False), or (our choice) at the current policy's a~_i: the buffer's
+    # actions measure old behaviour, and with eps = 0 they keep lam rising while the buffer remembers violations.
+    qc_buffer = q_values(agent, w, obs, act)[2].mean() if lagrangian else torch.zeros_like(lam)  # phi after l.11
+    if lagrangian:
+        qc = qc_pi.mean() if cfg.lam_on_policy else qc_buffer
+        lam = torch.clamp(lam - cfg.lam_lr * (cfg.cost_limit - qc), min=0.0)
+
+    new = {"actor": theta, "critics": w, "critics_target": w_target, "log_alpha": log_alpha, "lam": lam,
+           "step": step, "m": {"actor": m_theta, "critics": m_w, "log_alpha": m_alpha},
+           "v": {"actor": v_theta, "critics": v_w, "log_alpha": v_alpha}}
+    return new, {"critic_loss": loss_q, "qc_buffer": qc_buffer, "qc_policy": qc_pi.mean()}
+
+
+def step_function(agent: Agent, runs: int = 0, compiled: bool = True):
+    """``update`` bound to ``agent``'s templates and settings; ``runs`` > 0: vmapped over that many stacked states
+    (``stack``); ``compiled``: one torch.compile graph, or eager where compilation fails (a one-line warning)."""
+    fn = functools.partial(update, agent)
+    fn = torch.func.vmap(fn) if runs else fn
+    return _CompiledOrEager(fn) if compiled else fn
+
+
+class _CompiledOrEager:
+    """``torch.compile(fn, fullgraph=True)``; if its first call fails (no C compiler, say), ``fn`` eager from then on."""
+
+    def __init__(self, fn):
+        self.eager, self.fn, self.compiled = fn, torch.compile(fn, fullgraph=True), None
+
+    def __call__(self, *inputs):
+        if self.compiled is None:
+            try:
+                out, self.compiled = self.fn(*inputs), True
+                return out
+            except Exception as exc:  # torch raises many types: a missing compiler, an unsupported operation, ...
+                print(f"torch.compile unavailable ({type(exc).__name__}: {str(exc).splitlines()[0][:120]}); "
+                      "the gradient step runs eager", file=sys.stderr)
+                self.fn, self.compiled = self.eager, False
+        return self.fn(*inputs)
+
+
+def stack(states: list[dict]) -> dict:
+    """K runs' states as one, each tensor with a leading run axis (``step_function(agent, runs=K)`` steps it)."""
+    return {k: stack([s[k] for s in states]) for k in states[0]} if isinstance(states[0], dict) else \
+        torch.stack(states)
+
+
+def unstack(state: dict, i: int) -> dict:
+    """Run ``i``'s state out of a stacked one (views)."""
+    return _tree(lambda t: t[i], state)
 
 
 class Replay:
@@ -559,9 +538,12 @@ class Replay:
 # --- Training loop (Alg. 1, l.3-15) and its book-keeping ----------------------------------------------------
 
 LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fuel_kg", "soc_final",
-              "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "val_fuel_kg", "val_cost", "val_score", "infeasible")
-LOG_DEFAULTS = {"infeasible": 0.0}  # a column a log may lack: steps without an admissible action (shielded runs)
-FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir", "device")  # how, not what: free on resume
+              "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "val_fuel_kg", "val_cost", "val_score", "infeasible",
+              "qc_buffer", "qc_policy")
+#: columns a shipped log may lack: steps without an admissible action (shielded runs); the round's mean Q_phi
+#: (logs written before it was logged)
+LOG_DEFAULTS = {"infeasible": 0.0, "qc_buffer": math.nan, "qc_policy": math.nan}
+FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir", "device", "compile")  # how, not what: free on resume
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
 BEFORE_SETTING = {"shield": False}  # settings added later, as a run saved before they existed trained: no shield
 
@@ -652,7 +634,7 @@ class Run:
                 "np_rng": json.dumps(self.rng.bit_generator.state),
                 "env_rngs": json.dumps([r.bit_generator.state for r in self.env.env._rngs]),
                 "env_state": {k: torch.as_tensor(v) for k, v in self.env.env.snapshot().items()},
-                "actor": self.agent.actor.state_dict(), "rows": self.rows,
+                "actor": self.agent.actor_weights(), "rows": self.rows,
                 **{k: getattr(self, k) for k in ("round", "env_steps", "updates", "update_credit", "wall_s",
                                                   "best_score", "best_round", "best")}}
 
@@ -680,7 +662,9 @@ def _open_run(args: Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
     params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
     env = hm.HEVVectorEnv(args.num_envs, config=hm.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale),
                           params=params, autoreset_mode="same_step")
-    run = Run(args, run_dir, params, env, Agent(args), Replay(args.buffer_size, args.device),
+    steps = args.total_episodes * env.env.cursor.n_steps * args.updates_per_transition  # gradient steps planned
+    run = Run(args, run_dir, params, env, Agent(args, args.compile and steps >= COMPILE_PAYS),
+              Replay(args.buffer_size, args.device),
               torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed),
               shield_mod.Shield(params, env.dt) if args.shield else None)
     if not resume:
@@ -759,13 +743,20 @@ def _select_action(run: Run) -> tuple[np.ndarray, np.ndarray]:
         act = run.rng.uniform(-1.0, 1.0, (run.args.num_envs, hm.ACTION_DIM))
     else:
         with torch.no_grad():
-            act = run.agent.actor.sample(torch.as_tensor(run.obs, dtype=torch.float32, device=run.agent.device),
-                                         run.gen)[0]
+            act = run.agent.sample(torch.as_tensor(run.obs, dtype=torch.float32, device=run.agent.device),
+                                   run.gen)[0]
         act = act.cpu().numpy().astype(np.float64)
     if run.shield is None:
         return act, np.zeros(run.args.num_envs)
     act, info = run.shield(run.obs, act)
     return act, info["infeasible"]
+
+
+def _minibatch(run: Run) -> tuple[torch.Tensor, ...]:
+    """Alg. 1, l.8: B transitions (s_i, a_i, r_i, c_i, s_{i+1}) from D, then the noise of a_{i+1} and a~_i, all drawn
+    from the run's generator (``Agent.update``'s order)."""
+    batch = run.buffer.sample(run.args.batch_size, run.gen)
+    return (*batch, *(noise((run.args.batch_size, hm.ACTION_DIM), run.gen, run.agent.device) for _ in range(2)))
 
 
 def _updates_due(run: Run) -> int:
@@ -813,7 +804,10 @@ def train_many(runs_args: list[Args], resume: bool = False, max_rounds: int | No
         if len({(run.round, run.env_steps) for run in runs}) > 1:
             raise CheckpointError("--resume: the runs stand at different rounds "
                                   f"{[run.round for run in runs]}; resume them one by one")
-        ensemble = Ensemble([run.agent for run in runs]) if len(runs) > 1 else None
+        # several runs: their states stacked, one vmapped step of the same ``update``; else the run's own step
+        ensemble = stack([run.agent.state for run in runs]) if len(runs) > 1 else None
+        step_all = (step_function(runs[0].agent, len(runs), isinstance(runs[0].agent.step, _CompiledOrEager))
+                    if ensemble is not None else None)
         p_ref = hm.reference_penalty(runs[0].params)
         rounds = math.ceil(args.total_episodes / args.num_envs)
         end_round = rounds if max_rounds is None else min(rounds, runs[0].round + max_rounds)
@@ -822,6 +816,7 @@ def train_many(runs_args: list[Args], resume: bool = False, max_rounds: int | No
             episodes = [{k: np.zeros(args.num_envs) for k in ("return", "cost", "fuel_kg", "psi_tm", "psi_omega",
                                                               "psi_soc", "infeasible")} for _ in runs]
             soc_final = [None] * len(runs)
+            qc_sum, updates = torch.zeros(len(runs), 2), runs[0].updates  # the round's mean Q_phi, logged by lam
             for _ in range(runs[0].env.env.cursor.n_steps):
                 for k, (run, episode) in enumerate(zip(runs, episodes)):
                     act, infeasible = _select_action(run)  # Alg. 1, l.4
@@ -838,21 +833,25 @@ def train_many(runs_args: list[Args], resume: bool = False, max_rounds: int | No
                 due = [_updates_due(run) for run in runs][0]  # the same in every run: one setting, in lockstep
                 for _ in range(due):  # l.8-14: sample B transitions, one gradient step
                     if ensemble is None:
-                        runs[0].agent.update(*runs[0].buffer.sample(args.batch_size, runs[0].gen), runs[0].gen)
+                        agent = runs[0].agent
+                        agent.state, logs = agent.step(agent.state, *_minibatch(runs[0]))
                     else:
-                        ensemble.update([run.buffer for run in runs], [run.gen for run in runs], args.batch_size)
-                if ensemble is not None and due:
-                    ensemble.pull(actors_only=True)  # the runs act with their updated actors
-            if ensemble is not None:
-                ensemble.pull()  # all of it, for validation, checkpoint and export
-            for run, episode, soc, start, rng in zip(runs, episodes, soc_final, t0, torch_rngs):
+                        ensemble, logs = step_all(ensemble, *map(torch.stack, zip(*map(_minibatch, runs))))
+                    qc_sum += torch.stack([logs["qc_buffer"], logs["qc_policy"]], -1)
+                if ensemble is not None and due:  # the runs act with their updated actors
+                    for i, run in enumerate(runs):
+                        run.agent.state = unstack(ensemble, i)
+            updates = runs[0].updates - updates
+            for run, episode, soc, start, rng, qc in zip(runs, episodes, soc_final, t0, torch_rngs,
+                                                          qc_sum / max(updates, 1)):
                 run.wall_s = time.perf_counter() - start
                 torch.set_rng_state(rng)
-                _end_round(run, episode, soc)
+                _end_round(run, episode, soc, qc.tolist() if updates else [math.nan] * 2)
+        compiled = bool(getattr(step_all or runs[0].agent.step, "compiled", False))  # False: eager, or fell back
         results = []
         for run, rng in zip(runs, torch_rngs):
             torch.set_rng_state(rng)  # the run's own global generator state goes into its state.pt
-            results.append(_finish(run, rounds))
+            results.append(_finish(run, rounds, compiled))
         return results
 
 
@@ -882,11 +881,12 @@ def _accumulate(episode: dict, rew, info: dict, dt: float) -> None:
         episode[f"psi_{k}"] += info[f"cost_{k}"]
 
 
-def _end_round(run: Run, episode: dict, soc_final: np.ndarray) -> None:
-    """After each round: validation score (and the best round's actor), log rows, progress line, checkpoint."""
+def _end_round(run: Run, episode: dict, soc_final: np.ndarray, qc: list[float]) -> None:
+    """After each round: validation score (and the best round's actor), log rows, progress line, checkpoint.
+    ``qc``: the round's mean Q_phi at the buffer's a_i and at the policy's a~_i (Alg. 1, l.14's two readings)."""
     args, agent = run.args, run.agent
     run.round += 1
-    actor = agent.actor.act if run.shield is None else lambda obs: run.shield(obs, agent.actor.act(obs))[0]
+    actor = agent.act if run.shield is None else lambda obs: run.shield(obs, agent.act(obs))[0]
     val = validate(actor, args.cycle, run.params)
     if args.select_best and val["score"] < run.best_score:  # our choice: the best round on validation episodes
         run.best_score, run.best_round = val["score"], run.round
@@ -898,25 +898,28 @@ def _end_round(run: Run, episode: dict, soc_final: np.ndarray) -> None:
             "wall_s": round(run.wall_s, 2), "soc_final": round(float(soc_final[i]), 5),
             **{k: round(float(v[i]), 5) for k, v in episode.items()},
             "lam": round(float(agent.lam), 6), "alpha": round(agent.alpha, 6),
-            "val_fuel_kg": round(val["fuel_kg"], 5), "val_cost": val["cost"], "val_score": round(val["score"], 6)})
+            "qc_buffer": round(qc[0], 5), "qc_policy": round(qc[1], 5), "val_fuel_kg": round(val["fuel_kg"], 5), "val_cost": val["cost"], "val_score": round(val["score"], 6)})
     _write_log(run.dir / "log.csv", run.rows)
+    rounds = math.ceil(args.total_episodes / args.num_envs)
     if args.progress:
-        print(f"[{args.preset} {args.algo} s{args.seed}] round {run.round} ep {run.round * args.num_envs} "
+        left = run.wall_s / run.round * (rounds - run.round)  # [s] at the run's mean time per round
+        print(f"[{args.preset} {args.algo} s{args.seed}] round {run.round}/{rounds} ({left / 60:.0f} min left) "
+              f"ep {run.round * args.num_envs} "
               f"steps {run.env_steps} upd {run.updates} {run.wall_s:.0f}s | return {episode['return'].mean():.1f} "
               f"cost {episode['cost'].mean():.1f} lam {float(agent.lam):.3f} alpha {agent.alpha:.4f} | validation "
               f"fuel {val['fuel_kg']:.4f} psi {val['cost']:.2f} score {val['score']:.4f}", file=sys.stderr, flush=True)
-    rounds = math.ceil(args.total_episodes / args.num_envs)
     if run.round % args.checkpoint_every == 0 or run.round in (1, rounds):  # round 1: resumable from the start
         _save_atomic(run.state_dict(), run.dir / "state.pt")
 
 
-def _finish(run: Run, rounds: int) -> dict:
+def _finish(run: Run, rounds: int, compiled: bool) -> dict:
     """Export the last actor (and stamp the selected one with the run's statistics) once all rounds are done."""
     state_path, policy_path, best_path = run.dir / "state.pt", run.dir / "policy.pt", run.dir / "policy_best.pt"
     if run.round < rounds:  # interrupted on purpose (max_rounds): resumable
         _save_atomic(run.state_dict(), state_path)
         return {"log": run.rows, "checkpoint": str(state_path), "policy": None}
-    meta = {"wall_s": round(run.wall_s, 1), "env_steps": run.env_steps, "updates": run.updates, "round": rounds}
+    meta = {"wall_s": round(run.wall_s, 1), "env_steps": run.env_steps, "updates": run.updates, "round": rounds,
+            "compiled": compiled}
     export_policy(run.agent, run.args, policy_path, meta)
     if run.args.select_best:
         best = load_checkpoint(best_path)
@@ -937,7 +940,7 @@ def _write_log(path: Path, rows: list[dict]) -> None:
 
 def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> dict:
     """Write the small shipped checkpoint (actor weights, args and metadata, loadable with weights_only); returns it."""
-    ckpt = {"args": asdict(args), "actor": {k: v.to("cpu", copy=True) for k, v in agent.actor.state_dict().items()},
+    ckpt = {"args": asdict(args), "actor": {k: v.to("cpu", copy=True) for k, v in agent.actor_weights().items()},
             "lam": float(agent.lam), "alpha": agent.alpha,
             "meta": {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
                      "selected_on": "validation" if args.select_best else "last round", **meta}}

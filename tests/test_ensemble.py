@@ -1,5 +1,4 @@
-"""Several runs in one process (pasac_lag.Ensemble, train_many): each run ends exactly as trained alone."""
-import copy
+"""Several runs in one process (train_many: one vmapped ``update``): each run ends exactly as trained alone."""
 import csv
 import subprocess
 import sys
@@ -31,34 +30,28 @@ def rows(path):
 
 
 @pytest.mark.parametrize("kw", [{}, {"algo": "pasac"}, {"lam_on_policy": False, "autotune_alpha": False}])
-def test_ensemble_steps_equal_single_agents_bit_for_bit(kw):
-    """N batched gradient steps on each run's own data and noise = N steps of each Agent alone, exactly."""
+def test_vmapped_steps_equal_single_agents_bit_for_bit(kw):
+    """N vmapped gradient steps of K stacked runs, each on its own data and noise, = N steps of each Agent alone:
+    the same ``update``, eager, bit for bit (weights, targets, Adam moments, alpha, lam, step count)."""
     args = pl.Args(batch_size=32, lam_lr=0.05, cost_limit=0.1, **kw)
     agents = []
     for seed in range(3):
         torch.manual_seed(seed)
         agents.append(pl.Agent(args))
-        agents[-1].lam = torch.tensor(0.3 * seed if agents[-1].lagrangian else 0.0)
-    alone = copy.deepcopy(agents)
+        agents[-1].state["lam"] = torch.tensor(0.3 * seed if agents[-1].lagrangian else 0.0)
     buffers = [filled_buffer(256, cost=0.5, seed=s) for s in range(3)]
     gens, gens_alone = ([torch.Generator().manual_seed(10 + s) for s in range(3)] for _ in range(2))
-    ensemble = pl.Ensemble(agents)
+    stacked, step = pl.stack([a.state for a in agents]), pl.step_function(agents[0], runs=3, compiled=False)
     for _ in range(20):
-        ensemble.update(buffers, gens, 32)
-        for agent, buffer, gen in zip(alone, buffers, gens_alone):
+        draws = []
+        for buffer, gen in zip(buffers, gens):  # what pasac_lag._minibatch draws, in Agent.update's order
+            draws.append((*buffer.sample(32, gen), *(torch.randn(32, 7, generator=gen) for _ in range(2))))
+        stacked, _ = step(stacked, *map(torch.stack, zip(*draws)))
+        for agent, buffer, gen in zip(agents, buffers, gens_alone):
             agent.update(*buffer.sample(32, gen), gen)
-    ensemble.pull()
-    for mine, theirs in zip(agents, alone):
-        assert same(mine.state_dict(), theirs.state_dict())  # weights, targets, Adam moments, alpha, lam
-    assert not same(agents[0].state_dict()["actor"], agents[1].state_dict()["actor"])  # the runs stay apart
-    # a resumed ensemble (joined from the agents' own state) goes on exactly as the runs alone
-    ensemble = pl.Ensemble(agents)
-    ensemble.update(buffers, gens, 32)
-    ensemble.pull()
-    for agent, buffer, gen in zip(alone, buffers, gens_alone):
-        agent.update(*buffer.sample(32, gen), gen)
-    for mine, theirs in zip(agents, alone):
-        assert same(mine.state_dict(), theirs.state_dict())
+    for i, agent in enumerate(agents):
+        assert same(pl.unstack(stacked, i), agent.state)
+    assert not same(agents[0].state["actor"], agents[1].state["actor"])  # the runs stay apart
 
 
 def test_train_many_equals_each_run_alone_and_resumes(tmp_path):

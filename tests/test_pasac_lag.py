@@ -85,54 +85,86 @@ def test_lambda_rises_with_cost_and_never_goes_negative():
     buf = filled_buffer(cost=1.0)
     for _ in range(30):  # cost critic learns Q_phi > 0 = eps, so lam must rise (Eq. 26)
         agent.update(*buf.sample(64, gen), gen)
-    lam_before = float(agent.lam)
+    lam_before = agent.lam
     out = agent.update(*buf.sample(64, gen), gen)
-    assert out["qc"] > 0 and float(agent.lam) > lam_before > 0
+    assert out["qc_policy"] > 0 and agent.lam > lam_before > 0
     # with a cost limit far above Q_phi, Eq. (26) lowers lam, and the projection stops it at 0
     agent.args.cost_limit = 1e6
     agent.update(*buf.sample(64, gen), gen)
-    assert float(agent.lam) == 0.0
+    assert agent.lam == 0.0
+
+
+def _q(w, m, x):
+    """Member m of the batched critic weights ``w`` written as a plain MLP (the oracle's own forward)."""
+    n = sum(k.startswith("weights.") for k in w)
+    for k in range(n):
+        x = x @ w[f"weights.{k}"][m] + w[f"biases.{k}"][m]
+        x = torch.relu(x) if k < n - 1 else x
+    return x.squeeze(-1)
 
 
 def test_actor_gradient_is_lagrangian_rescaled_by_one_plus_lambda():
     torch.manual_seed(0)
     agent = pl.Agent(pl.Args(cost_limit=0.5))
-    agent.lam = torch.tensor(3.0)
     obs = filled_buffer().sample(32, torch.Generator().manual_seed(2))[0]
-    loss, _, _ = agent.actor_loss(obs, torch.Generator().manual_seed(5))
-    loss.backward()
-    got = agent.actor.mu.weight.grad.clone()
-    agent.actor.zero_grad()
-    # the Lagrangian of Eq. (23), written out independently, unscaled
-    a, logp = agent.actor.sample(obs, torch.Generator().manual_seed(5))
-    q = agent.critics(agent.critic_input(obs, a))
-    alpha = agent.alpha
-    lagrangian = (torch.min(q[0], q[1]) - alpha * logp - 3.0 * (q[2] - 0.5)).mean()
+    delta = torch.randn(32, 7, generator=torch.Generator().manual_seed(5))
+    w, alpha = agent.state["critics"], 0.2
+    grad = torch.func.grad(lambda th: pl.actor_loss(agent, th, w, alpha, 3.0, obs, delta)[0])(agent.state["actor"])
+    # the Lagrangian of Eq. (23), written out independently on an nn.Module copy of the actor, unscaled
+    actor = pl.Actor(6, 7, 64, pl.Args().obs_offset, pl.Args().obs_scale)
+    actor.load_state_dict(agent.actor_weights())
+    mu, log_std = actor(obs)
+    u = mu + log_std.exp() * delta
+    logp = TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform()]).log_prob(torch.tanh(u)).sum(-1)
+    x = torch.cat([actor.normalize(obs), torch.tanh(u)], -1)
+    lagrangian = (torch.min(_q(w, 0, x), _q(w, 1, x)) - alpha * logp - 3.0 * (_q(w, 2, x) - 0.5)).mean()
     (-lagrangian).backward()
-    torch.testing.assert_close(got, agent.actor.mu.weight.grad / (1 + 3.0))
+    torch.testing.assert_close(grad["mu.weight"], actor.mu.weight.grad / (1 + 3.0), rtol=1e-4, atol=1e-6)
 
 
 def test_pasac_has_no_cost_critic_and_no_multiplier():
     agent = pl.Agent(pl.Args(algo="pasac"))
-    assert agent.critics.weights[0].shape[0] == 2
+    assert agent.state["critics"]["weights.0"].shape[0] == 2
     gen = torch.Generator().manual_seed(0)
     buf = filled_buffer(cost=1.0)
     agent.update(*buf.sample(64, gen), gen)
-    assert float(agent.lam) == 0.0
+    assert agent.lam == 0.0
 
 
 def test_soft_target_update():
     torch.manual_seed(0)
     agent = pl.Agent(pl.Args(tau=0.1))
-    with torch.no_grad():
-        for w in agent.critics_target.parameters():
-            w.add_(1.0)  # make targets differ from the online nets
-    old_target = [w.clone() for w in agent.critics_target.parameters()]
+    agent.state["critics_target"] = {k: w + 1.0 for k, w in agent.state["critics"].items()}  # targets differ
+    old_target = dict(agent.state["critics_target"])
     gen = torch.Generator().manual_seed(0)
     buf = filled_buffer()
     agent.update(*buf.sample(64, gen), gen)
-    for w_t, w_old, w in zip(agent.critics_target.parameters(), old_target, agent.critics.parameters()):
-        torch.testing.assert_close(w_t, 0.1 * w + 0.9 * w_old)  # Alg. 1, l.13
+    for k, w in agent.state["critics"].items():
+        torch.testing.assert_close(agent.state["critics_target"][k], 0.1 * w + 0.9 * old_target[k])  # Alg. 1, l.13
+
+
+def test_compiled_step_agrees_with_eager_over_300_steps():
+    """The whole step compiled (one graph) against eager, on the same minibatches and noise: float rounding only."""
+    args = pl.Args(batch_size=64, lam_lr=0.01, lam_init=0.5)
+    torch.manual_seed(0)
+    eager = pl.Agent(args)
+    compiled = pl.Agent(args, compiled=True)
+    compiled.load_state_dict(eager.state_dict())
+    before = eager.state_dict()
+    buf = filled_buffer(1024, cost=0.5)
+    gens = [torch.Generator().manual_seed(3) for _ in range(2)]
+    for _ in range(300):
+        for agent, gen in zip((eager, compiled), gens):
+            agent.update(*buf.sample(64, gen), gen)
+    assert compiled.step.compiled  # not the eager fallback
+    # Adam steps near-zero gradient entries by about lr whatever their size, so rounding differences grow into single
+    # entries; what must hold is that both took the same path: apart by under 1 % of the distance each travelled
+    for group in ("actor", "critics", "critics_target"):
+        for k, v in eager.state[group].items():
+            travelled = (v - before[group][k]).norm()
+            assert (compiled.state[group][k] - v).norm() < 0.01 * travelled, (group, k)
+    assert compiled.lam == pytest.approx(eager.lam, rel=1e-4) and eager.lam != 0.5
+    assert compiled.alpha == pytest.approx(eager.alpha, rel=1e-4)
 
 
 def _rows(path):
@@ -288,67 +320,65 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys):
     assert export.read_bytes() == b"earlier result" and not (run_dir / "log.csv").exists()
 
 
-def _q(critics, m, x):
-    """Member m of a batched critic written as a plain MLP (the oracle's own forward)."""
-    for k, (w, b) in enumerate(zip(critics.weights, critics.biases)):
-        x = x @ w[m] + b[m]
-        x = torch.relu(x) if k < len(critics.weights) - 1 else x
-    return x.squeeze(-1)
-
-
 @pytest.mark.parametrize("algo,lam_on_policy", [("pasac-lag", False), ("pasac-lag", True), ("pasac", False)])
 def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
-    """Agent.update against Alg. 1, l.9-14 written out line by line on a deep copy of the same agent."""
+    """Agent.update against Alg. 1, l.9-14 written out line by line with nn.Module copies of the networks,
+    autograd and torch.optim.Adam (the oracle of the pure update and its hand-written Adam)."""
     torch.manual_seed(0)
     args = pl.Args(algo=algo, batch_size=32, gamma=0.9, tau=0.1, lam_lr=0.05, cost_limit=0.1,
                    lam_on_policy=lam_on_policy, target_entropy=-3.0)
     agent = pl.Agent(args)
-    agent.lam = torch.tensor(0.7 if algo == "pasac-lag" else 0.0)
-    with torch.no_grad():  # targets differ from the online critics, as they do after the first steps
-        for p in agent.critics_target.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    ref = copy.deepcopy(agent)
+    lag = algo == "pasac-lag"
+    agent.state["lam"] = torch.tensor(0.7 if lag else 0.0)
+    agent.state["critics_target"] = {k: w + 0.1 * torch.randn_like(w) for k, w in agent.state["critics"].items()}
+    before = agent.state_dict()
     obs, act, rew, cost, obs_next = filled_buffer(cost=0.5).sample(32, torch.Generator().manual_seed(3))
     agent.update(obs, act, rew, cost, obs_next, torch.Generator().manual_seed(4))
 
-    gen, lag, lam = torch.Generator().manual_seed(4), algo == "pasac-lag", float(ref.lam)
-    alpha = ref.log_alpha.detach().exp()
-    x = lambda s, a: torch.cat([ref.actor.normalize(s), a], -1)
+    gen, lam, members = torch.Generator().manual_seed(4), float(before["lam"]), 3 if lag else 2
+    actor = pl.Actor(6, 7, 64 if lag else 128, args.obs_offset, args.obs_scale)
+    actor.load_state_dict({**actor.state_dict(), **before["actor"]})
+    w = {k: v.clone().requires_grad_() for k, v in before["critics"].items()}
+    w_target = before["critics_target"]
+    log_alpha = before["log_alpha"]["log_alpha"].clone().requires_grad_()
+    alpha = float(log_alpha.detach().exp())
+    critic_opt, actor_opt = torch.optim.Adam(w.values(), lr=args.lr), torch.optim.Adam(actor.parameters(), lr=args.lr)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=args.lr)
+    x = lambda s, a: torch.cat([actor.normalize(s), a], -1)
     with torch.no_grad():  # l.9: y = r + gamma (min_j Q_wj-(s', a') - alpha log pi(a'|s')); l.11: c + gamma Q_phi-(s', a')
-        a_next, logp_next = ref.actor.sample(obs_next, gen)
-        q_next = [_q(ref.critics_target, m, x(obs_next, a_next)) for m in range(3 if lag else 2)]
+        a_next, logp_next = actor.sample(obs_next, gen)
+        q_next = [_q(w_target, m, x(obs_next, a_next)) for m in range(members)]
         y = rew + 0.9 * (torch.min(q_next[0], q_next[1]) - alpha * logp_next)
         y_c = cost + 0.9 * q_next[2] if lag else None
-    q = [_q(ref.critics, m, x(obs, act)) for m in range(3 if lag else 2)]  # l.10-11: squared errors
+    q = [_q(w, m, x(obs, act)) for m in range(members)]  # l.10-11: squared errors
     loss = ((q[0] - y) ** 2).mean() + ((q[1] - y) ** 2).mean() + (((q[2] - y_c) ** 2).mean() if lag else 0.0)
-    ref.critic_opt.zero_grad()
     loss.backward()
-    ref.critic_opt.step()
-    a_new, logp = ref.actor.sample(obs, gen)  # l.12: ascent on min Q - alpha log pi - lam (Q_phi - eps), / (1 + lam)
-    with torch.no_grad():
-        frozen = copy.deepcopy(ref.critics)
-    q_new = [_q(frozen, m, x(obs, a_new)) for m in range(3 if lag else 2)]
+    critic_opt.step()
+    a_new, logp = actor.sample(obs, gen)  # l.12: ascent on min Q - alpha log pi - lam (Q_phi - eps), / (1 + lam)
+    frozen = {k: v.detach() for k, v in w.items()}
+    q_new = [_q(frozen, m, x(obs, a_new)) for m in range(members)]
     objective = torch.min(q_new[0], q_new[1]) - alpha * logp - (lam * (q_new[2] - 0.1) if lag else 0.0)
-    ref.actor_opt.zero_grad()
     (-objective.mean() / (1.0 + lam)).backward()
-    ref.actor_opt.step()
-    alpha_loss = -(ref.log_alpha * (logp.detach() - 3.0)).mean()  # SAC temperature step towards the target entropy
-    ref.alpha_opt.zero_grad()
+    actor_opt.step()
+    alpha_loss = -(log_alpha * (logp.detach() - 3.0)).mean()  # SAC temperature step towards the target entropy
     alpha_loss.backward()
-    ref.alpha_opt.step()
+    alpha_opt.step()
     with torch.no_grad():  # l.13: w- <- tau w + (1 - tau) w-
-        for t, o in zip(ref.critics_target.parameters(), ref.critics.parameters()):
-            t.copy_(0.1 * o + 0.9 * t)
+        w_target = {k: 0.1 * w[k] + 0.9 * w_target[k] for k in w}
     if lag:  # l.14: lam <- max(0, lam - eta (eps - mean Q_phi)), Q_phi at the buffer's a_i or (ours) the policy's a~_i
-        qc = (q_new[2] if lam_on_policy else _q(ref.critics, 2, x(obs, act))).detach().mean()  # phi after l.11
+        qc = (q_new[2] if lam_on_policy else _q(frozen, 2, x(obs, act))).detach().mean()  # phi after l.11
         lam = max(0.0, lam - 0.05 * (0.1 - float(qc)))
 
-    for mine, theirs in ((agent.critics, ref.critics), (agent.critics_target, ref.critics_target),
-                         (agent.actor, ref.actor)):
-        for p_mine, p_ref in zip(mine.parameters(), theirs.parameters()):
-            torch.testing.assert_close(p_mine, p_ref, rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(agent.log_alpha.detach(), ref.log_alpha.detach())
-    assert float(agent.lam) == pytest.approx(lam, rel=1e-5, abs=1e-7)
+    close = lambda a, b: torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)  # noqa: E731
+    for k in w:
+        close(agent.state["critics"][k], w[k].detach())
+        close(agent.state["critics_target"][k], w_target[k])
+        close(agent.state["m"]["critics"][k], critic_opt.state[w[k]]["exp_avg"])  # Adam's moments too
+        close(agent.state["v"]["critics"][k], critic_opt.state[w[k]]["exp_avg_sq"])
+    for k, p in actor.named_parameters():
+        close(agent.state["actor"][k], p.detach())
+    close(agent.state["log_alpha"]["log_alpha"], log_alpha.detach())
+    assert agent.lam == pytest.approx(lam, rel=1e-5, abs=1e-7)
     assert lam != 0.7 or not lag  # the multiplier moved
 
 
