@@ -22,41 +22,60 @@ TESTS = "tests/test_pasac_lag.py"
 
 #: (what the mutation does, file, the exact source text, its replacement, the tests that must catch it); a tuple
 #: of texts and one of replacements make one mutation of several edits
+#: the oracle of one gradient step (Alg. 1, l.9-14 written out with torch.optim.Adam)
+ONE_STEP = "tests/test_pasac_lag.py::test_one_update_is_algorithm_1_lines_9_to_14"
+
+#: (what the mutation does, file, the exact source text, its replacement, the tests that must catch it: files or
+#: test ids, space-separated); a tuple of texts and one of replacements make one mutation of several edits
 MUTATIONS = [
     ("l.11: entropy term added to the cost target", "pasac_lag.py",
-     "targets.append(cost + cfg.gamma * qc_next[0])",
-     "targets.append(cost + cfg.gamma * (qc_next[0] - alpha * logp_next))", TESTS),
+     "y_c = [cost + cfg.gamma * qc_next[0]]", "y_c = [cost + cfg.gamma * (qc_next[0] - alpha * logp_next)]", ONE_STEP),
     ("Eq. 15: max instead of min over the twin targets", "pasac_lag.py",
      "y = rew + cfg.gamma * (torch.min(q1_next, q2_next)", "y = rew + cfg.gamma * (torch.max(q1_next, q2_next)",
-     TESTS),
+     ONE_STEP),
     ("l.9: no entropy term in the Q target", "pasac_lag.py",
-     "(torch.min(q1_next, q2_next) - alpha * logp_next)", "(torch.min(q1_next, q2_next))", TESTS),
+     "(torch.min(q1_next, q2_next) - alpha * logp_next)", "(torch.min(q1_next, q2_next))", ONE_STEP),
     ("l.9/l.11: no target networks (targets = online critics)", "pasac_lag.py",
-     "net.q(obs_next, act_next, target=True)",
-     "net.q(obs_next, act_next, detach=True)", TESTS),
+     "q_values(agent, w_target, obs_next, act_next)", "q_values(agent, w, obs_next, act_next)", ONE_STEP),
     ("l.11: no gamma in the cost target", "pasac_lag.py",
-     "cost + cfg.gamma * qc_next[0]", "cost + qc_next[0]", TESTS),
+     "[cost + cfg.gamma * qc_next[0]]", "[cost + qc_next[0]]", ONE_STEP),
+    ("l.10: Q_w2 regressed on the cost target", "pasac_lag.py",
+     "zip((q1, q2, *qc), (y, y, *y_c))", "zip((q1, q2, *qc), (y, *y_c, *y_c))", ONE_STEP),
+    ("l.12: the actor step on the critics before l.10-11", "pasac_lag.py",
+     "agent, theta, w, alpha, lam, obs, delta)", "agent, theta, state['critics'], alpha, lam, obs, delta)", ONE_STEP),
     ("temperature loss with its sign flipped", "pasac_lag.py",
-     "_descend(net.alpha_opt, -(net.log_alpha", "_descend(net.alpha_opt, (net.log_alpha", TESTS),
+     'grad_alpha = {"log_alpha": -(logp', 'grad_alpha = {"log_alpha": (logp', ONE_STEP),
+    ("target entropy with the wrong sign", "pasac_lag.py",
+     "-(logp + cfg.target_entropy).mean()", "-(logp - cfg.target_entropy).mean()", ONE_STEP),
+    ("Adam without bias correction", "pasac_lag.py",
+     "bc1, bc2 = 1 - b1 ** step, 1 - b2 ** step", "bc1, bc2 = 1.0, 1.0", ONE_STEP),
     ("l.14: multiplier step ignores Q_phi", "pasac_lag.py",
-     "(cfg.cost_limit - qc_mean)", "(cfg.cost_limit - 0 * qc_mean)", TESTS),
+     "(cfg.cost_limit - qc), min=0.0)", "(cfg.cost_limit - 0 * qc), min=0.0)", ONE_STEP),
     ("l.14: buffer actions and policy actions swapped", "pasac_lag.py",
-     "qc = qc_pi if cfg.lam_on_policy else", "qc = qc_pi if not cfg.lam_on_policy else", TESTS),
+     "qc = qc_pi.mean() if cfg.lam_on_policy else", "qc = qc_pi.mean() if not cfg.lam_on_policy else", ONE_STEP),
     ("l.14: Q_phi of the buffer's actions before the l.11 step", "pasac_lag.py",
-     ("critic_loss = ((net.q(obs, act) - ", "else net.q(obs, act, detach=True)[..., 2, :]"),
-     ("critic_loss = (((q_pre := net.q(obs, act)) - ", "else q_pre.detach()[..., 2, :]"), TESTS),
-    ("Eq. 26: multiplier not projected onto lam >= 0", "pasac_lag.py", "min=0.0)", "min=-1e9)", TESTS),
+     "qc_buffer = q_values(agent, w, obs, act)[2]", "qc_buffer = q_values(agent, state['critics'], obs, act)[2]",
+     ONE_STEP),
+    ("Eq. 26: multiplier not projected onto lam >= 0", "pasac_lag.py", "qc), min=0.0)", "qc), min=-1e9)", "tests/test_pasac_lag.py::test_lambda_rises_with_cost_and_never_goes_negative"),
     ("Eq. 23: actor objective without the cost term", "pasac_lag.py",
-     "objective = objective - net.lam[..., None] * (qc[0] - net.args.cost_limit)", "objective = objective", TESTS),
+     "objective = objective - lam * (qc[0] - agent.args.cost_limit)", "objective = objective", ONE_STEP),
     ("Eq. 25: actor step not rescaled by 1/(1+lam)", "pasac_lag.py",
-     "return -objective.mean(-1) / (1.0 + net.lam), logp", "return -objective.mean(-1), logp", TESTS),
+     "return -objective.mean() / (1 + lam), (logp, qc[0])", "return -objective.mean(), (logp, qc[0])", "tests/test_pasac_lag.py::test_actor_gradient_is_lagrangian_rescaled_by_one_plus_lambda"),
     ("l.13: soft update with 1 - tau", "pasac_lag.py",
-     "torch._foreach_lerp_(net._target, net._online, cfg.tau)",
-     "torch._foreach_lerp_(net._target, net._online, 1.0 - cfg.tau)", TESTS),
+     "w_target[k].lerp(w[k], cfg.tau)", "w_target[k].lerp(w[k], 1.0 - cfg.tau)", ONE_STEP),
     ("Eq. 17: log-probability without the tanh correction", "pasac_lag.py",
-     "return (log_normal - log_det).sum(-1)", "return log_normal.sum(-1)", TESTS),
+     "return (log_normal - log_det).sum(-1)", "return log_normal.sum(-1)", "tests/test_pasac_lag.py::test_squashed_log_prob_matches_torch_tanh_transform"),
+    ("Eq. 17: log pi over the torque only (the six scores' entropy dropped)", "pasac_lag.py",
+     "return (log_normal - log_det).sum(-1)", "return (log_normal - log_det)[..., 6:].sum(-1)", "tests/test_pasac_lag.py::test_squashed_log_prob_matches_torch_tanh_transform"),
+    ("Eq. 17: log pi over the six scores only", "pasac_lag.py",
+     "return (log_normal - log_det).sum(-1)", "return (log_normal - log_det)[..., :6].sum(-1)", "tests/test_pasac_lag.py::test_squashed_log_prob_matches_torch_tanh_transform"),
     ("l.6: the reset observation stored as s_{t+1} at the time limit", "pasac_lag.py",
-     'obs_next=np.stack(info["final_obs"]) if trunc[0] else obs_next', "obs_next=obs_next", TESTS),
+     'obs_next=np.stack(info["final_obs"]) if trunc[0] else obs_next', "obs_next=obs_next", "tests/test_pasac_lag.py::test_time_limit_transitions_store_the_true_last_state"),
+    ("paper preset: gamma 0.5", "pasac_lag.py", '"gamma": 0.99,  # silent', '"gamma": 0.5,  # silent', "tests/test_pasac_lag.py::test_paper_preset_is_algorithm_1_as_printed"),
+    ("paper preset: a quarter gradient step per transition", "pasac_lag.py",
+     '"updates_per_transition": 1.0,  # Alg. 1', '"updates_per_transition": 0.25,  # Alg. 1', "tests/test_pasac_lag.py::test_paper_preset_is_algorithm_1_as_printed"),
+    ("validation episodes are seed 0's training episodes", "pasac_lag.py",
+     "VALIDATION_SEED = 20_240_501", "VALIDATION_SEED = 0", "tests/test_pasac_lag.py::test_validation_episodes_are_no_training_runs_episodes"),
     ("SOC price charged with the wrong sign", "hev_model.py",
      "return reward - drawn / dt * reward_scale", "return reward + drawn / dt * reward_scale", TESTS),
     ("paper preset trains on the SOC price", "pasac_lag.py",
@@ -86,7 +105,7 @@ def run_one(src: str, old: str, new: str, tests: str) -> str:
                 return f"NOT APPLIED ({o!r} found {text.count(o)} times)"
             text = text.replace(o, n)
         path.write_text(text)
-        out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", tests],
+        out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests.split()],
                              cwd=tmp, capture_output=True, text=True, env={**os.environ, "HEV_QUICK": "1"})
         failed = [line.split("::")[-1].split(" ")[0] for line in out.stdout.splitlines() if line.startswith("FAILED")]
         return f"caught by {failed[0]}" if out.returncode != 0 and failed else (
@@ -98,8 +117,10 @@ def main() -> int:
     parser.add_argument("--json", action="store_true", help="print the table as JSON")
     parser.add_argument("--only", default="", help="run only the mutations whose description contains this text")
     ns = parser.parse_args()
-    rows = [{"mutation": what, "file": src, "result": run_one(src, old, new, tests)}
-            for what, src, old, new, tests in MUTATIONS if ns.only in what]
+    chosen = [m for m in MUTATIONS if ns.only in m[0]]
+    if not chosen:
+        parser.error(f"--only: no mutation's description contains {ns.only!r}")
+    rows = [{"mutation": what, "file": src, "result": run_one(src, old, new, tests)} for what, src, old, new, tests in chosen]
     if ns.json:
         print(json.dumps(rows, indent=1))
     else:

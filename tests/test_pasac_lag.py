@@ -392,6 +392,16 @@ def test_validation_episodes_are_not_the_reported_runs():
     assert pl.validate(actor, "tiny", params) == val  # the same episodes every round
 
 
+def test_validation_episodes_are_no_training_runs_episodes():
+    """Training run ``seed`` resets its num_envs environments with seeds seed * 1000 + i; validation draws from its
+    own seed, so no validation episode (start, SOC) is a first episode of seeds 0-9."""
+    val = {tuple(x) for x in zip(*(pl.validate(lambda o: np.zeros((len(o), 7)), "whvc", hm.HEVParams())[k]
+                                   for k in ("start", "soc_start")))}
+    for seed in range(10):
+        _, info = hm.HEVVecEnv(20, hm.EnvConfig(cycle="whvc")).reset(seed=seed * 1000)
+        assert not val & set(zip(info["start"].tolist(), info["soc"].tolist())), seed
+
+
 def test_time_limit_transitions_store_the_true_last_state(tmp_path):
     pl.train(tiny_args(tmp_path, total_episodes=16, learning_starts=10_000))
     buf = torch.load(tmp_path / "run" / "state.pt", weights_only=True)["buffer"]
@@ -415,6 +425,8 @@ def test_paper_preset_is_algorithm_1_as_printed():
     assert (paper.soc_value, paper.lam_on_policy, paper.learning_starts, paper.select_best, paper.loss_on_regen,
             paper.preset, paper.seed) == (0.0, False, 0, False, False, "paper", 2)
     assert paper.total_episodes == 3000 == math.ceil(paper.total_episodes / paper.num_envs) * paper.num_envs
+    assert paper.updates_per_transition == 1.0  # Alg. 1, l.8-14: one gradient step per transition
+    assert paper.gamma == 0.99 and project.gamma == 0.5  # silent in the paper: the SAC convention; ours
     assert (project.soc_value, project.lam_on_policy, project.select_best, project.loss_on_regen) == (
         hm.K_EQ, True, True, True)
     assert paper.resolved_run_dir() == Path("runs/paper/pasac-lag_whvc_seed2")
