@@ -2,15 +2,15 @@
 
 Paper map
 ---------
-Sec. 3.2.1, Eqs. (13)-(15)  twin soft Q critics, min-target             -> ``gradient_step`` (critic block)
+Sec. 3.2.1, Eqs. (13)-(15)  twin soft Q critics, min-target             -> ``update`` (l.9), ``critic_loss``
 Sec. 3.2.2, Eqs. (16)-(17)  entropy-regularized actor, reparameterized  -> ``actor_loss``, ``squash``
 Sec. 3.2.3, Eqs. (18)-(20)  composite action: 6 joint scores + torque   -> ``Actor``, ``hev_model.decode_action``
 Sec. 3.3,  Eqs. (21)-(26)   Lagrangian: cost critic, rescaled actor
-                            step, multiplier step                       -> ``gradient_step``, ``actor_loss``
+                            step, multiplier step                       -> ``update`` (l.11, l.14), ``actor_loss``
 Sec. 5.1,  Eqs. (40)-(43)   PASAC baseline: penalty reward              -> ``hev_model.penalty``
 
-Algorithm 1 (PASAC-Lag), as implemented in ``train_many`` / ``gradient_step``
-----------------------------------------------------------------------------
+Algorithm 1 (PASAC-Lag), as implemented in ``train_many`` (l.1-8) / ``update`` (l.9-14)
+--------------------------------------------------------------------------------------
  1  initialize Q_w1, Q_w2, actor pi_theta, cost critic Q_phi
  2  initialize targets w1- <- w1, w2- <- w2, phi- <- phi
  3  for t = 1..T:
@@ -31,23 +31,29 @@ PASAC is the same loop without lines 11 and 14 (no cost critic, lam = 0) on the 
 Two tracks (``PRESETS``, ``args_for``, ``--preset``)
 --------------------------------------------------
 paper:   Alg. 1 as printed: r_i = Eq. (36) (PASAC: Eq. 40), l.14 on the buffer's a_i, a_t ~ pi_theta from the
-         first step, 3000 episodes, the last policy, Eq. (29) as printed (``loss_on_regen=False``).
+         first step, one gradient step per transition, 3000 episodes, the last policy, Eq. (29) as printed
+         (``loss_on_regen=False``).
 project: our defaults, each departure named in its field's docstring and the README's decisions: a SOC price in
          r_i (``soc_value``), l.14 on the current policy's a~_i (``lam_on_policy``), gamma 0.5, 2048 episodes,
-         the round with the best score on validation episodes (``validate``, ``select_best``).
-Both: ``updates_per_transition`` gradient steps per transition (Alg. 1: one; ours 1/8, forced by compute).
+         the round with the best score on validation episodes (``validate``, ``select_best``), 1/8 gradient
+         step per transition (``updates_per_transition``, chosen for compute before the step was compiled).
+Where the paper is silent, both: gamma (paper 0.99, the SAC convention), the projection max(0, .) of lam, the
+log-std clamp [-5, 2], a FIFO D of 10^6 transitions (the SAC convention; a paper run stores 2.7 M), alpha tuned
+towards a target entropy of -7 with the critics' learning rate.
 
 Symbols (paper -> code)
 -----------------------
-pi_theta -> ``Actor``; Q_w1, Q_w2, Q_phi -> ``q1, q2, qc``: members 0, 1, 2 of ``Critics`` (one batched network);
+pi_theta -> ``Actor`` with weights theta = ``state["actor"]``; Q_w1, Q_w2, Q_phi -> ``q1, q2, qc``: members 0, 1, 2
+of ``Critics`` (one batched network) with weights w = ``state["critics"]``, targets ``state["critics_target"]``;
 alpha -> ``alpha`` (entropy temperature, tuned: our choice); lam -> ``lam``; eps -> ``cost_limit``;
 eta -> ``lam_lr``; beta = zeta = lr -> ``lr``; tau -> ``tau``; gamma -> ``gamma``; B -> ``batch_size``.
 
 Implementation choices for speed (this runs on a 2-core CPU): experience from ``num_envs`` environments in
 lockstep (``hev_model.HEVVectorEnv``), the two or three critics evaluated as one batched (ensemble) network, one
 Adam over all critics (Adam is elementwise, so this equals separate optimizers), a preallocated replay buffer,
-and one torch thread per process. Several seeds can train in one process (``train_many``, ``--seeds``): the same
-``gradient_step`` with a leading run axis over an ``Ensemble`` of stacked weights, each run as trained alone.
+and one torch thread per process. ``update`` is one pure function of one run's state, compiled as one graph
+(``Args.compile``, about 3x eager here); several seeds train in one process (``train_many``, ``--seeds``) by
+``torch.func.vmap`` of the same function over their stacked states, each run as trained alone.
 
 CLI: ``python pasac_lag.py train [--preset paper] --algo pasac-lag --seed 0 [--run-dir runs/X] [--resume]``;
 ``--seeds 0 1 2 --run-dir 'runs/X_seed{seed}'`` for several in one process."""
@@ -77,7 +83,7 @@ import shield as shield_mod
 
 ALGOS = ("pasac", "pasac-lag")
 #: The paper track: Alg. 1, Eq. 36 / Eq. 40 and Eq. 29 as printed. Where the paper is silent the value is the SAC
-#: convention or forced by compute, one line each (README, "The two tracks").
+#: convention, one line each (README, "The two tracks").
 PRESETS = {
     "project": {},
     "paper": {
@@ -786,9 +792,9 @@ def train(args: Args, resume: bool = False, max_rounds: int | None = None,
 def train_many(runs_args: list[Args], resume: bool = False, max_rounds: int | None = None,
                allow_changes: tuple[str, ...] = ()) -> list[dict]:
     """``train`` for K runs of one setting that differ only in ``seed`` and ``run_dir``, in one process: their
-    environments step in lockstep and their gradient steps run batched as one ``Ensemble``. Each run keeps its own
-    networks, optimizers, buffer, generators, folder, log, checkpoint and exported policies, and ends exactly as
-    trained alone (bit for bit: tests/test_ensemble.py). Returns ``train``'s result per run."""
+    environments step in lockstep and their gradient steps run as one vmapped ``update``. Each run keeps its own
+    state, buffer, generators, folder, log, checkpoint and exported policies, and ends as trained alone (eager: bit
+    for bit, tests/test_ensemble.py; compiled: to float rounding). Returns ``train``'s result per run."""
     for args in runs_args:
         args.validate()
     dirs = _check_ensemble(runs_args, resume)
