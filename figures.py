@@ -3,6 +3,7 @@
 Paper map
 ---------
 Sec. 5.2, Fig. 6    reward and cost over episodes, mean +- std of 3 seeds  -> ``plot_fig6`` (from the logs)
+Sec. 3.3, Eq. (26)  lambda beside the cost critic's mean, per round       -> ``multiplier_trace``, ``plot_multiplier``
 Sec. 5.3, Fig. 7    SOC trajectories, DP vs PASAC vs PASAC-Lag, WHVC        -> ``plot_fig7``
 Sec. 5.3, Fig. 8    least-squares line of fuel against Delta SOC           -> ``plot_fig8``
 Sec. 5.3, Fig. 9    engine torque, motor torque, gear, clutch, RL vs DP     -> ``plot_fig9``
@@ -24,6 +25,43 @@ import hev_model as hm
 from tables import ALGOS, LABELS, seeds_text, show_path
 
 COLORS = {"dp": "black", "pasac-lag": "tab:blue", "pasac": "tab:orange"}
+
+
+def multiplier_trace(log: dict, lam_lr: float, cost_limit: float = 0.0) -> dict[str, np.ndarray]:
+    """Per round of a PASAC-Lag log: its last episode, lambda, and the round's mean Q_phi at the buffer's actions a_i
+    and at the policy's actions a~_i (Alg. 1, l.14's two readings; NaN where not logged). A log written before Q_phi
+    was logged still gives the reading its multiplier stepped on: Eq. (26) summed over the round's n steps, lambda
+    positive throughout, is mean Q_phi = eps + (lam_end - lam_start) / (eta n) (NaN where lambda touched 0)."""
+    last = np.flatnonzero(np.diff(log["env_steps"], append=np.inf) != 0)  # each round's last row
+    lam, n = log["lam"][last], np.diff(log["updates"][last], prepend=0.0)
+    lam_start = np.concatenate([[np.nan], lam[:-1]])  # the first round starts from lam_init: not in the log
+    stepped = cost_limit + (lam - lam_start) / (lam_lr * np.where(n > 0, n, np.nan))
+    stepped[(lam <= 0) | (lam_start <= 0)] = np.nan
+    return {"episode": log["episode"][last], "lam": lam, "qc_buffer": log["qc_buffer"][last],
+            "qc_policy": log["qc_policy"][last], "qc_stepped": stepped}
+
+
+def plot_multiplier(traces: dict, buffer_rounds: float | None = None):
+    """lambda and the cost critic's mean Q_phi per round, one line per run; ``traces``: {label: multiplier_trace}.
+    Q_phi is drawn at the buffer's actions as logged, else as read from the multiplier's step (dashed), and at the
+    policy's actions (dotted) where logged. ``buffer_rounds``: the episode where D is full and starts forgetting."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.6))
+    for (label, t), color in zip(traces.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4):
+        axes[0].plot(t["episode"], t["lam"], color=color, lw=1.2, label=label)
+        logged = np.isfinite(t["qc_buffer"]).any()
+        axes[1].plot(t["episode"], t["qc_buffer"] if logged else t["qc_stepped"], color=color, lw=1.0,
+                     ls="-" if logged else "--", label=f"{label}: a_i" + ("" if logged else " (from lambda's step)"))
+        if np.isfinite(t["qc_policy"]).any():
+            axes[1].plot(t["episode"], t["qc_policy"], color=color, lw=0.8, ls=":", label=f"{label}: a~_i")
+    axes[0].set(xlabel="episode", ylabel="lambda", title="multiplier (Eq. 26)")
+    axes[1].axhline(0.0, color="grey", lw=0.6)
+    axes[1].set(xlabel="episode", ylabel="mean Q_phi", title="cost critic on the minibatch, mean per round")
+    for ax in axes:
+        if buffer_rounds is not None:
+            ax.axvline(buffer_rounds, color="grey", lw=0.6, ls="--")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
 
 
 def trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
