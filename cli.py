@@ -95,14 +95,23 @@ def fail(message: str, prog: str | None = None) -> None:
     sys.exit(2)
 
 
-def atomic_write(path: Path, write: Callable[[str], object]) -> None:
-    """``write(tmp)`` to a temporary file beside path, then rename it over path: a failed write leaves no file."""
+def atomic_write(path: Path, write: Callable[[str], object], exclusive: bool = False) -> None:
+    """``write(tmp)`` to a temporary file beside path, then rename it over path: a failed write leaves no file.
+    ``exclusive``: link it to path only if path does not exist at that moment (FileExistsError otherwise), so a
+    finished result written meanwhile by another process is never replaced."""
     fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:
         write(tmp)
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
+        if not exclusive:
+            os.replace(tmp, path)
+        else:
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                raise FileExistsError(f"{path} exists (written since this command started); pass --force to "
+                                      "overwrite it") from None
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)

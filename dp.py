@@ -533,11 +533,12 @@ class DPResult:
     loss_on_regen: bool  # HEVParams.loss_on_regen used
     holes: int  # infeasible grid nodes inside the boundary lines (0: the interval assumption held)
 
-    def save(self, path: str | Path) -> None:
-        """Write a .npz of plain arrays plus a small JSON meta (atomic: a failed write leaves no file)."""
+    def save(self, path: str | Path, exclusive: bool = False) -> None:
+        """Write a .npz of plain arrays plus a small JSON meta (atomic: a failed write leaves no file; ``exclusive``:
+        never over a file that exists when the write ends)."""
         meta = np.array(json.dumps({k: getattr(self, k) for k in _META}, allow_nan=False))
         cli.atomic_write(Path(path), lambda tmp: np.savez_compressed(tmp, meta=meta, **{k: getattr(self, k)
-                                                                                   for k in _ARRAYS}))
+                                                                                   for k in _ARRAYS}), exclusive)
 
     @classmethod
     def load(cls, path: str | Path) -> "DPResult":
@@ -693,7 +694,7 @@ def main(argv: list[str] | None = None) -> None:
         raise ValueError(f"--save {ns.save}: the file name must end in .npz")
     res = solve(args, params)
     if ns.save is not None:
-        res.save(ns.save)
+        res.save(ns.save, exclusive=not ns.force)  # a file another process saved during the solve is kept
     print(json.dumps(summary(res)) if ns.json else "\n".join(f"{k:>14}: {v}" for k, v in summary(res).items()))
 
 

@@ -954,13 +954,19 @@ def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> dict:
     return ckpt
 
 
-def export_selected(ckpt: dict, log_text: str, export: Path, command: str) -> None:
+def export_selected(ckpt: dict, log_text: str, export: Path, command: str, force: bool = False) -> None:
     """Ship a policy checkpoint: ``export`` (stamped with the ``command`` that trains it) and its training log
-    ``<export stem>_log.csv`` beside it, the log first, each written atomically."""
+    ``<export stem>_log.csv`` beside it, the log first, each written atomically; without ``force`` neither may exist
+    when it is written (FileExistsError, and a log written here is taken back)."""
     ckpt["meta"]["command"] = command
     export.parent.mkdir(parents=True, exist_ok=True)
-    cli.atomic_write(export.with_name(export.stem + "_log.csv"), lambda tmp: Path(tmp).write_text(log_text))
-    _save_atomic(ckpt, export)
+    log = export.with_name(export.stem + "_log.csv")
+    cli.atomic_write(log, lambda tmp: Path(tmp).write_text(log_text), exclusive=not force)
+    try:
+        cli.atomic_write(export, lambda tmp: torch.save(ckpt, tmp), exclusive=not force)
+    except FileExistsError:
+        log.unlink() if not force else None
+        raise
 
 
 def load_policy(path: str | Path):
@@ -1036,11 +1042,15 @@ def main(argv: list[str] | None = None) -> None:
                 raise FileExistsError(f"--export: {path} exists; pass --force to overwrite it")
             if path.is_dir():
                 raise IsADirectoryError(f"--export: {path} is a folder")
+            run_dirs = [a.resolved_run_dir().resolve() for a, _ in runs]
+            if any(d == path.resolve().parent or d in path.resolve().parents for d in run_dirs):
+                raise ValueError(f"--export: {path} lies inside a run folder ({run_dirs[0]}...), whose files the run "
+                                 "owns; export elsewhere (e.g. checkpoints/)")
     results = train_many([args for args, _ in runs], resume=ns.resume, allow_changes=tuple(ns.allow_change))
     for (args, export), result in zip(runs, results):
         if export is not None:
             export_selected(load_checkpoint(result["selected"]), (args.resolved_run_dir() / "log.csv").read_text(),
-                            export, "python pasac_lag.py " + " ".join(argv))
+                            export, "python pasac_lag.py " + " ".join(argv), ns.force)
         print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
 
 

@@ -249,7 +249,7 @@ def write_export(job: Job, result: dict, force: bool) -> None:
     if job.export.exists() and not force:
         raise FileExistsError(f"{tables.show_path(job.export)}: appeared while the run trained; not overwritten")
     ckpt = torch.load(io.BytesIO(result["policy"]), map_location="cpu", weights_only=True)
-    pasac_lag.export_selected(ckpt, result["log"], job.export, job.command)
+    pasac_lag.export_selected(ckpt, result["log"], job.export, job.command, force)
 
 
 def train_all(jobs: list[Job], config: SweepConfig, say: Callable[[str], None] = print) -> dict:

@@ -34,6 +34,20 @@ def test_atomic_write_replaces_whole_or_leaves_the_old_file(tmp_path):
     assert path.read_text() == "first" and [p.name for p in tmp_path.iterdir()] == ["out.json"]
 
 
+def test_exclusive_write_never_replaces_a_file_written_meanwhile(tmp_path):
+    path = tmp_path / "result.npz"
+
+    def write(tmp):  # another process finishes its result while this one is still writing
+        path.write_text("the other process's finished result")
+        Path(tmp).write_text("mine")
+
+    with pytest.raises(FileExistsError, match="written since this command started"):
+        cli.atomic_write(path, write, exclusive=True)
+    assert path.read_text() == "the other process's finished result" and len(list(tmp_path.iterdir())) == 1
+    cli.atomic_write(tmp_path / "new.npz", lambda tmp: Path(tmp).write_text("mine"), exclusive=True)
+    assert (tmp_path / "new.npz").read_text() == "mine"
+
+
 def test_guard_turns_a_user_error_into_one_line_and_exit_2(capsys):
     @cli.guard
     def main():

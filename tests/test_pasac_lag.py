@@ -318,6 +318,31 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys):
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
     assert export.read_bytes() == b"earlier result" and not (run_dir / "log.csv").exists()
+    for inside in (run_dir / "state.pt", run_dir / "sub" / "x.pt"):  # the run's own files are never an export
+        with pytest.raises(SystemExit) as exit_info:
+            pl.main(common + ["--export", str(inside)])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and "lies inside a run folder" in err, err
+    assert not run_dir.exists()
+
+
+def test_export_written_meanwhile_by_another_run_is_kept(tmp_path, monkeypatch):
+    """The existence check at start is not enough: an export that appears while the run trains stays as it is."""
+    export = tmp_path / "ship" / "x.pt"
+    train = pl.train_many
+
+    def train_while_another_exports(*a, **kw):
+        out = train(*a, **kw)
+        export.parent.mkdir(parents=True)
+        export.write_bytes(b"the other run's export")
+        return out
+
+    monkeypatch.setattr(pl, "train_many", train_while_another_exports)
+    with pytest.raises(SystemExit) as exit_info:
+        pl.main(["train", "--cycle", "tiny", "--total-episodes", "8", "--num-envs", "8", "--batch-size", "32",
+                 "--run-dir", str(tmp_path / "run"), "--progress", "false", "--export", str(export)])
+    assert exit_info.value.code == 2
+    assert export.read_bytes() == b"the other run's export" and not (tmp_path / "ship" / "x_log.csv").exists()
 
 
 @pytest.mark.parametrize("algo,lam_on_policy", [("pasac-lag", False), ("pasac-lag", True), ("pasac", False)])
