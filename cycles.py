@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import math
 from dataclasses import dataclass
@@ -75,6 +76,13 @@ class Cycle:
 
     def __len__(self) -> int:
         return len(self.time)
+
+    @property
+    def digest(self) -> str:
+        """A content hash of the trace (SHA-256 of its times and speeds as float64), first 16 hex digits: what a
+        saved result records, so that a reader can tell an edited CSV or another cycle under the same name."""
+        data = np.ascontiguousarray(np.stack([self.time, self.speed]), dtype=np.float64)
+        return hashlib.sha256(data.tobytes()).hexdigest()[:16]
 
 
 class CycleError(ValueError):

@@ -505,7 +505,8 @@ def forward(tables: StageTables, ctg: CostToGo, args: DPArgs, params: hm.HEVPara
 # --- Result, solve, replay ----------------------------------------------------------------------------------
 
 _ARRAYS = ("soc", "gear", "clutch", "shift", "t_e", "t_m", "t_b", "fuel_rate", "omega_e", "v")
-_META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen", "holes")
+_META = ("fuel_kg", "soc_final", "value_kg", "solve_s", "n_soc", "te_step", "cycle", "args", "loss_on_regen", "holes",
+         "cycle_digest")
 
 
 @dataclass
@@ -532,6 +533,7 @@ class DPResult:
     args: dict  # the DPArgs used
     loss_on_regen: bool  # HEVParams.loss_on_regen used
     holes: int  # infeasible grid nodes inside the boundary lines (0: the interval assumption held)
+    cycle_digest: str = ""  # ``cycles.Cycle.digest`` of the whole trace solved on ('' in results saved before it)
 
     def save(self, path: str | Path, exclusive: bool = False) -> None:
         """Write a .npz of plain arrays plus a small JSON meta (atomic: a failed write leaves no file; ``exclusive``:
@@ -552,7 +554,8 @@ class DPResult:
                 if missing:
                     raise ValueError(f"missing arrays {missing}")
                 meta = json.loads(str(z["meta"]))
-                return cls(**{k: z[k] for k in _ARRAYS}, **{k: meta[k] for k in _META})
+                return cls(**{k: z[k] for k in _ARRAYS}, **{k: meta[k] for k in _META if k != "cycle_digest"},
+                           cycle_digest=meta.get("cycle_digest", ""))
         except Exception as exc:  # a truncated zip, bad JSON, a missing key: all "not a DP result"
             raise ValueError(f"{path}: not a DP result ({type(exc).__name__}: {exc})") from None
 
@@ -562,7 +565,8 @@ def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
     ValueError on bad arguments, ``InfeasibleError`` if no input sequence meets the constraints."""
     p = params or hm.HEVParams()
     check_args(args, p)
-    cycle = _prefix(cycles_mod.load(args.cycle), args.n_steps)
+    whole = cycles_mod.load(args.cycle)
+    cycle = _prefix(whole, args.n_steps)
     t0 = time.perf_counter()
     tables = stage_tables(p, cycle, args.te_step)
     candidates = [stage_candidates(tables, k) for k in range(tables.n_steps)]
@@ -579,7 +583,7 @@ def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
                     fuel_kg=float(np.sum(d.fuel_rate) * tables.dt), soc_final=float(pol.soc[-1]),
                     value_kg=value, solve_s=solve_s, n_soc=args.n_soc, te_step=float(args.te_step),
                     cycle=tables.cycle, args=asdict(args), loss_on_regen=p.loss_on_regen,
-                    holes=interior_holes(ctg, grid))
+                    holes=interior_holes(ctg, grid), cycle_digest=whole.digest)
 
 
 def replay(result: DPResult, params: hm.HEVParams | None = None) -> dict:

@@ -252,10 +252,27 @@ def load_dp(cycle_name: str, results_dir: str | Path = RESULTS_DIR):
         raise FileNotFoundError(f"DP result {path} not found: solve it first with `{solve}` (the gap to DP needs "
                                 "DP's fuel and final SOC)")
     try:
-        return dp.DPResult.load(path)
+        res = dp.DPResult.load(path)
     except (ValueError, TypeError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:  # corrupt or old
         raise ValueError(f"DP result {path} cannot be read ({type(exc).__name__}: {exc}); re-solve it with "
                          f"`{solve}`") from None
+    check_dp(res, cycle_name, f"DP result {path}", solve)
+    return res
+
+
+def check_dp(res, cycle_name: str, what: str, solve: str = "") -> None:
+    """Refuse a DP reference that is not of ``cycle_name`` (another cycle's result under its name, or a trace edited
+    since the solve: the recorded ``cycle_digest``) or whose fuel and final SOC are no optimum's (not finite, fuel
+    not positive), in one line naming both sides."""
+    cycle, hint = cycles_mod.load(cycle_name), f"; re-solve it with `{solve}`" if solve else ""
+    if str(res.cycle) != cycle.name:
+        raise ValueError(f"{what}: solved on cycle {res.cycle!r}, not {cycle.name!r}{hint}")
+    if getattr(res, "cycle_digest", "") and res.cycle_digest != cycle.digest:
+        raise ValueError(f"{what}: solved on a {cycle.name} trace with digest {res.cycle_digest}, the cycle now has "
+                         f"{cycle.digest} (its file changed since){hint}")
+    if not (math.isfinite(res.fuel_kg) and res.fuel_kg > 0 and math.isfinite(res.soc_final) and
+            0 <= res.soc_final <= 1):
+        raise ValueError(f"{what}: fuel {res.fuel_kg!r} kg and final SOC {res.soc_final!r} are no DP optimum{hint}")
 
 
 def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=None,

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import baselines
+import cycles
 import dp
 import evaluation as ev
 import hev_model as hm
@@ -227,3 +228,27 @@ def test_load_dp_hint_solves_the_folders_track(tmp_path):
         ev.load_dp("tiny", tmp_path)
     with pytest.raises(FileNotFoundError, match=r"python dp.py --cycle tiny --preset paper --save"):
         ev.load_dp("tiny", tmp_path / "paper")
+
+
+def test_load_dp_checks_what_the_file_says_it_is(tmp_path):
+    """A DP reference is trusted by what it records, not by its file name: the cycle, the trace's digest, an optimum."""
+    res = dp.solve(dp.DPArgs(cycle="tiny"))
+    assert res.cycle_digest == cycles.load("tiny").digest
+    res.save(tmp_path / "dp_whvc.npz")  # the tiny cycle's result under WHVC's name
+    with pytest.raises(ValueError, match="solved on cycle 'tiny', not 'whvc'"):
+        ev.load_dp("whvc", tmp_path)
+    trace = tmp_path / "mine.csv"
+    speeds = lambda k: "".join(f"{t},{min(t, 20 - t) * k}\n" for t in range(21))  # noqa: E731 (0 at both ends)
+    trace.write_text("time_s,speed_kmh\n" + speeds(3.0))
+    edited = dp.solve(dp.DPArgs(cycle=str(trace)))
+    trace.write_text("time_s,speed_kmh\n" + speeds(3.1))  # edited in place after the solve
+    edited.save(tmp_path / f"dp_{edited.cycle}.npz")
+    with pytest.raises(ValueError, match=r"digest .*, the cycle now has .* \(its file changed since\)"):
+        ev.load_dp(str(trace), tmp_path)
+    for fuel in (-0.7, 0.0):
+        res.fuel_kg = fuel
+        res.save(tmp_path / "dp_tiny.npz")
+        with pytest.raises(ValueError, match="are no DP optimum"):
+            ev.load_dp("tiny", tmp_path)
+    with pytest.raises(ValueError, match="are no DP optimum"):  # a NaN cannot be saved (strict JSON meta)
+        ev.check_dp(SimpleNamespace(cycle="tiny", cycle_digest="", fuel_kg=float("nan"), soc_final=0.6), "tiny", "x")
