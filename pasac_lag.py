@@ -393,8 +393,9 @@ def q_values(agent: Agent, w: dict, obs: torch.Tensor, act: torch.Tensor) -> tor
 
 def adam(p: dict, g: dict, m: dict, v: dict, step: torch.Tensor, lr: float, b1: float = 0.9, b2: float = 0.999,
          eps: float = 1e-8) -> tuple[dict, dict, dict]:
-    """One Adam step (Kingma and Ba 2015; torch.optim.Adam's defaults and order of operations) of the tensors
-    ``p`` with gradients ``g`` and moments ``m``, ``v``; ``step`` (a tensor) numbers this step from 1."""
+    """One Adam step (Kingma and Ba 2015; torch.optim.Adam's defaults and order of operations, equal to rounding) of
+    the tensors ``p`` with gradients ``g`` and moments ``m``, ``v``; ``step`` (a float32 tensor, exact up to 2^24
+    steps, so one graph serves every step) numbers this step from 1."""
     m = {k: m[k].lerp(g[k], 1 - b1) for k in p}
     v = {k: v[k] * b2 + (1 - b2) * g[k] * g[k] for k in p}
     bc1, bc2 = 1 - b1 ** step, 1 - b2 ** step

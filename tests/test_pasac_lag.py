@@ -165,6 +165,16 @@ def test_compiled_step_agrees_with_eager_over_300_steps():
             assert (compiled.state[group][k] - v).norm() < 0.01 * travelled, (group, k)
     assert compiled.lam == pytest.approx(eager.lam, rel=1e-4) and eager.lam != 0.5
     assert compiled.alpha == pytest.approx(eager.alpha, rel=1e-4)
+    # the compiled vmapped step of train_many: two runs stacked, the first of them the run above
+    other = pl.Agent(args)
+    stacked = pl.stack([pl.Agent(args).state if i else pl._tree(lambda t: t.clone(), before) for i in range(2)])
+    step, gens = pl.step_function(other, runs=2, compiled=True), [torch.Generator().manual_seed(s) for s in (3, 9)]
+    for _ in range(300):
+        draws = [(*buf.sample(64, gen), *(torch.randn(64, 7, generator=gen) for _ in range(2))) for gen in gens]
+        stacked, _ = step(stacked, *map(torch.stack, zip(*draws)))
+    assert step.compiled
+    for k, v in eager.state["actor"].items():
+        assert (stacked["actor"][k][0] - v).norm() < 0.01 * (v - before["actor"][k]).norm(), k
 
 
 def _rows(path):
@@ -402,7 +412,10 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
         close(agent.state["v"]["critics"][k], critic_opt.state[w[k]]["exp_avg_sq"])
     for k, p in actor.named_parameters():
         close(agent.state["actor"][k], p.detach())
+        close(agent.state["m"]["actor"][k], actor_opt.state[p]["exp_avg"])
+        close(agent.state["v"]["actor"][k], actor_opt.state[p]["exp_avg_sq"])
     close(agent.state["log_alpha"]["log_alpha"], log_alpha.detach())
+    close(agent.state["m"]["log_alpha"]["log_alpha"], alpha_opt.state[log_alpha]["exp_avg"])
     assert agent.lam == pytest.approx(lam, rel=1e-5, abs=1e-7)
     assert lam != 0.7 or not lag  # the multiplier moved
 
