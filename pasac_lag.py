@@ -552,6 +552,7 @@ LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fu
 LOG_DEFAULTS = {"infeasible": 0.0, "qc_buffer": math.nan, "qc_policy": math.nan}
 FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir", "device", "compile")  # how, not what: free on resume
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
+IDENTITY_FIELDS = ("seed", "cycle", "preset")  # they say which run it is: never change, even when asked
 BEFORE_SETTING = {"shield": False}  # settings added later, as a run saved before they existed trained: no shield
 
 
@@ -636,7 +637,8 @@ class Run:
     best_round: int = 0
 
     def state_dict(self) -> dict:
-        return {"args": asdict(self.args), "agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(),
+        return {"args": asdict(self.args), "cycle_digest": cycles_mod.load(self.args.cycle).digest,
+                "agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(),
                 "torch_gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
                 "np_rng": json.dumps(self.rng.bit_generator.state),
                 "env_rngs": json.dumps([r.bit_generator.state for r in self.env.env._rngs]),
@@ -686,6 +688,14 @@ def _open_run(args: Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
         raise CheckpointError(f"checkpoint {state_path}: written by an older version (no log rows); start anew")
     manifest = _read_json(run_dir / "manifest.json")
     changes = _check_resume(asdict(args), manifest["args"], allow_changes, run_dir)
+    for k in IDENTITY_FIELDS + SHAPE_FIELDS:  # a state.pt copied in from another run is not this run's
+        if k in ckpt["args"] and ckpt["args"][k] != manifest["args"].get(k):
+            raise CheckpointError(f"{state_path}: the state of another run ({k} {ckpt['args'][k]!r}; the run's "
+                                  f"manifest.json says {manifest['args'].get(k)!r})")
+    digest = cycles_mod.load(args.cycle).digest
+    if ckpt.get("cycle_digest", digest) != digest:
+        raise CheckpointError(f"{state_path}: trained on a {args.cycle} trace with digest {ckpt['cycle_digest']}, "
+                              f"the cycle now has {digest} (its file changed since the run started)")
     done, rounds = ckpt["round"], math.ceil(args.total_episodes / args.num_envs)
     if rounds <= done:
         raise CheckpointError(f"{run_dir}: {done * args.num_envs} episodes are done; total_episodes="
@@ -708,9 +718,16 @@ def changed_settings(new: dict, saved: dict) -> dict:
 
 
 def _check_resume(new: dict, saved: dict, allow: tuple[str, ...], run_dir: Path) -> dict:
-    """The settings a resume changes, {name: [old, new]}; refuses any not in ``allow`` or FREE_ON_RESUME."""
+    """The settings a resume changes, {name: [old, new]}; refuses any not in ``allow`` or FREE_ON_RESUME, an
+    ``allow`` that names no setting, and a change of what fixes the run's shapes or identity."""
+    names = {f.name for f in fields(Args)}
+    for k in allow:
+        if k not in names:
+            raise CheckpointError(f"--allow-change {k}: not a setting (one of {', '.join(sorted(names))})")
+        if k in SHAPE_FIELDS + IDENTITY_FIELDS:
+            raise CheckpointError(f"--allow-change {k}: {k} is fixed for the life of a run; start a new run instead")
     changed = changed_settings(new, saved)
-    fixed = [k for k in changed if k in SHAPE_FIELDS]
+    fixed = [k for k in changed if k in SHAPE_FIELDS + IDENTITY_FIELDS]
     asked = [k for k in changed if k not in FREE_ON_RESUME and k not in allow]
     if fixed or asked:
         k = (fixed or asked)[0]
@@ -950,6 +967,7 @@ def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> dict:
     ckpt = {"args": asdict(args), "actor": {k: v.to("cpu", copy=True) for k, v in agent.actor_weights().items()},
             "lam": float(agent.lam), "alpha": agent.alpha,
             "meta": {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
+                     "cycle_digest": cycles_mod.load(args.cycle).digest,
                      "selected_on": "validation" if args.select_best else "last round", **meta}}
     _save_atomic(ckpt, Path(path))
     return ckpt

@@ -58,12 +58,25 @@ CASES = [
      "clear", "corrupt/log.csv"),
     ("run folders", "--export onto an existing checkpoint", TINY_TRAIN + ["--run-dir", "r2", "--export", "ship.pt"],
      "clear", "ship.pt"),
+    ("run folders", "--export into the run's own folder", TINY_TRAIN + ["--run-dir", "r3", "--export", "r3/state.pt"],
+     "clear", None),
+    ("run folders", "--resume --allow-change seed", TINY_TRAIN + ["--resume", "--seed", "4", "--allow-change", "seed",
+                                                                  "--total-episodes", "16", "--run-dir", "half"],
+     "clear", "half/log.csv"),
+    ("run folders", "--resume --allow-change cycle", TINY_TRAIN + ["--resume", "--allow-change", "cycle",
+                                                                   "--total-episodes", "16", "--run-dir", "half"],
+     "clear", "half/log.csv"),
+    ("run folders", "--resume --allow-change zzz", TINY_TRAIN + ["--resume", "--allow-change", "zzz",
+                                                                 "--total-episodes", "16", "--run-dir", "half"],
+     "clear", "half/log.csv"),
     ("run folders", "--resume of a cut log", TINY_TRAIN + ["--resume", "--total-episodes", "16", "--run-dir", "cut"],
      "accepted", None),
     ("dp", "--te-step 1000", ["dp.py", "--cycle", "tiny", "--te-step", "1000"], "clear", None),
     ("dp", "--n-soc 1", ["dp.py", "--cycle", "tiny", "--n-soc", "1"], "clear", None),
     ("dp", "--save into a missing folder", ["dp.py", "--cycle", "tiny", "--save", "nodir/x.npz"], "clear", None),
     ("dp", "--save onto an existing file", ["dp.py", "--cycle", "tiny", "--save", "ship.pt"], "clear", "ship.pt"),
+    ("dp", "another cycle's DP result under dp_whvc.npz", ["policies.py", "--baseline", "rule", "--cycle", "whvc",
+                                                          "--results-dir", "swapped"], "clear", None),
     ("dp", "cycle name in upper case", ["dp.py", "--cycle", "TINY", "--json"], "accepted", None),
     ("dp", "--charge-sustaining maybe", ["dp.py", "--cycle", "tiny", "--charge-sustaining", "maybe"], "clear", None),
     ("evaluation", "--checkpoint missing", ["policies.py", "--checkpoint", "missing.pt", "--cycle", "whvc"], "clear",
@@ -78,6 +91,8 @@ CASES = [
      "checkpoints/pasac-lag_seed0.pt"),
     ("main job", "a truncated results/dp_whvc.npz", ["reproduce.py", "--no-figures", "--preset", "project",
                                                     "--results", "badresults", "--cycles", "whvc"], "accepted",
+     None),
+    ("benchmarks", "mutations.py --only zzz (matches none)", ["benchmarks/mutations.py", "--only", "zzz"], "clear",
      None),
     ("environment", "EnvConfig(reward_scale=nan)",
      PY + ["import hev_model as hm; hm.EnvConfig(reward_scale=float('nan'))"], "clear", None),
@@ -103,6 +118,8 @@ def _prepare(tmp: Path) -> None:
                                                                  enumerate([0, 3, 8, 12, 14, 12, 8, 4, 0, 0])))
     (tmp / "ship.pt").write_bytes(b"an earlier result")
     shutil.copytree(ROOT / "results", tmp / "badresults")
+    (tmp / "swapped").mkdir()
+    shutil.copy2(ROOT / "results" / "dp_hd_udds.npz", tmp / "swapped" / "dp_whvc.npz")  # HD-UDDS's under WHVC's name
     whvc = tmp / "badresults" / "dp_whvc.npz"
     whvc.write_bytes(whvc.read_bytes()[:1000])  # truncated
     env = {**os.environ, "PYTHONPATH": str(tmp)}

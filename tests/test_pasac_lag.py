@@ -287,6 +287,18 @@ def test_resume_refuses_changed_settings_and_finished_runs(tmp_path):
         pl.train(tiny_args(tmp_path, total_episodes=16, gamma=0.9), resume=True)
     with pytest.raises(pl.CheckpointError, match="num_envs"):  # shapes never change, even when allowed
         pl.train(tiny_args(tmp_path, total_episodes=16, num_envs=4), resume=True, allow_changes=("num_envs",))
+    with pytest.raises(pl.CheckpointError, match="--allow-change zzz: not a setting"):
+        pl.train(tiny_args(tmp_path, total_episodes=16), resume=True, allow_changes=("zzz",))
+    for k, v in (("seed", 4), ("cycle", "whvc")):  # what the run is never changes, even when asked
+        with pytest.raises(pl.CheckpointError, match=f"{k} is fixed for the life of a run"):
+            pl.train(tiny_args(tmp_path, total_episodes=16, **{k: v}), resume=True, allow_changes=(k,))
+    other = tiny_args(tmp_path / "other", total_episodes=16, seed=3)
+    pl.train(other, max_rounds=1)
+    state, mine = tmp_path / "run" / "state.pt", (tmp_path / "run" / "state.pt").read_bytes()
+    state.write_bytes((tmp_path / "other" / "run" / "state.pt").read_bytes())  # another seed's state copied in
+    with pytest.raises(pl.CheckpointError, match="the state of another run .seed 3; the run's manifest.json says 0"):
+        pl.train(tiny_args(tmp_path, total_episodes=16), resume=True)
+    state.write_bytes(mine)
     with pytest.raises(pl.CheckpointError, match="8 episodes are done"):
         pl.train(tiny_args(tmp_path, total_episodes=8), resume=True, allow_changes=("total_episodes",))
     pl.train(tiny_args(tmp_path, total_episodes=16, gamma=0.9), resume=True, allow_changes=("gamma",))
@@ -494,3 +506,18 @@ def test_validation_score_against_a_plain_loop():
     val = pl.validate(actor, "tiny", params, n=3, seed=7)
     assert val["fuel_kg"] == fuel.mean() and val["cost"] == psi.mean()
     assert val["score"] == (psi + fuel + hm.K_EQ * (soc_start - info["soc"])).mean()
+
+
+def test_resume_refuses_a_cycle_edited_since_the_run_started(tmp_path):
+    trace = tmp_path / "mine.csv"
+    speeds = lambda k: "".join(f"{t},{min(t, 30 - t) * k}\n" for t in range(31))  # noqa: E731 (0 at both ends)
+    trace.write_text("time_s,speed_kmh\n" + speeds(2.0))
+    args = tiny_args(tmp_path, cycle=str(trace), total_episodes=16)
+    pl.train(args, max_rounds=1)
+    assert torch.load(tmp_path / "run" / "state.pt", weights_only=True)["cycle_digest"] == \
+        pl.cycles_mod.load(str(trace)).digest
+    trace.write_text("time_s,speed_kmh\n" + speeds(2.5))  # edited in place
+    log = (tmp_path / "run" / "log.csv").read_text()
+    with pytest.raises(pl.CheckpointError, match="its file changed since the run started"):
+        pl.train(args, resume=True)
+    assert (tmp_path / "run" / "log.csv").read_text() == log  # nothing rewritten before the checks
