@@ -65,6 +65,7 @@ import fcntl
 import functools
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -99,6 +100,7 @@ PRESETS = {
     },
 }
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
+REPLAY_FLOATS = 2 * hm.OBS_DIM + hm.ACTION_DIM + 2  # float32 numbers per stored transition (s, a, r, c, s')
 COMPILE_PAYS = 20_000  # gradient steps: compiling costs 15-30 s here, the time of about 5 000 eager steps
 
 
@@ -210,14 +212,17 @@ class Args:
             raise ValueError(f"device: expected 'cpu' or a CUDA device torch can see, got {self.device!r} "
                              f"(CUDA available: {torch.cuda.is_available()})")
         inf = math.inf
-        ranges = {  # name: (low, high, brackets); every number must also be finite
-            "total_episodes": (1, inf, "[)"), "num_envs": (1, inf, "[)"), "batch_size": (1, inf, "[)"),
-            "buffer_size": (self.batch_size, inf, "[)"), "checkpoint_every": (1, inf, "[)"), "threads": (1, inf, "[)"),
-            "hidden": (0, inf, "[)"), "learning_starts": (0, inf, "[)"), "updates_per_transition": (0, inf, "()"),
-            "lr": (0, 1, "(]"), "gamma": (0, 1, "()"), "tau": (0, 1, "(]"), "alpha_init": (0, inf, "()"),
-            "target_entropy": (-inf, inf, "()"), "cost_limit": (0, inf, "[)"), "lam_init": (0, inf, "[)"),
-            "lam_lr": (0, inf, "[)"), "reward_scale": (0, inf, "()"), "soc_value": (0, inf, "[)"),
-            "soc_slope": (0, 1, "[]")}
+        # name: (low, high, brackets); every number must also be finite. Upper bounds: our choice, far beyond any
+        # setting that trains (a larger one diverges to NaN or exhausts memory before it says so)
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # [B]
+        ranges = {
+            "total_episodes": (1, 10**7, "[]"), "num_envs": (1, 4096, "[]"), "batch_size": (1, 65536, "[]"),
+            "buffer_size": (self.batch_size, ram // 2 // (4 * REPLAY_FLOATS), "[]"), "checkpoint_every": (1, inf, "[)"),
+            "threads": (1, 256, "[]"), "hidden": (0, 4096, "[]"), "learning_starts": (0, inf, "[)"),
+            "updates_per_transition": (0, 64, "(]"), "lr": (0, 1, "(]"), "gamma": (0, 1, "()"), "tau": (0, 1, "(]"),
+            "alpha_init": (0, 100, "(]"), "target_entropy": (-100, 100, "[]"), "cost_limit": (0, 1e6, "[]"),
+            "lam_init": (0, 1e6, "[]"), "lam_lr": (0, 10, "[]"), "reward_scale": (0, 1e6, "(]"),
+            "soc_value": (0, 100, "[]"), "soc_slope": (0, 1, "[]")}
         for name, (low, high, b) in ranges.items():
             v = getattr(self, name)
             inside = (v >= low if b[0] == "[" else v > low) and (v <= high if b[1] == "]" else v < high)
@@ -560,6 +565,18 @@ class CheckpointError(ValueError):
     """A checkpoint or run folder is missing, unreadable, busy or does not match the run's settings."""
 
 
+class DivergenceError(ValueError):
+    """Training produced a non-finite weight, moment, temperature or multiplier."""
+
+
+def _finite(tree: dict, prefix: str = "") -> dict[str, bool]:
+    """{path: all entries finite} for every tensor of nested dicts."""
+    out = {}
+    for k, v in tree.items():
+        out.update(_finite(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": bool(v.isfinite().all())})
+    return out
+
+
 def _save_atomic(obj: dict, path: Path) -> None:
     cli.atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
@@ -770,10 +787,27 @@ def _select_action(run: Run) -> tuple[np.ndarray, np.ndarray]:
             act = run.agent.sample(torch.as_tensor(run.obs, dtype=torch.float32, device=run.agent.device),
                                    run.gen)[0]
         act = act.cpu().numpy().astype(np.float64)
+        if not np.isfinite(act).all():
+            _check_finite(run, run.round + 1)
     if run.shield is None:
         return act, np.zeros(run.args.num_envs)
     act, info = run.shield(run.obs, act)
     return act, info["infeasible"]
+
+
+def _check_finite(run: Run, round_: int) -> None:
+    """Stop a run whose state went non-finite with a line naming the round, the quantities and the settings most
+    likely at fault; its state.pt (written only after this check) is the last good one, resumable with a fix."""
+    state = run.agent.state
+    first = ("lam", "log_alpha", "critics", "actor")  # the scalars first: where a divergence usually starts
+    bad = [k for k, ok in _finite({k: state[k] for k in (*first, *(k for k in state if k not in first))}).items()
+           if not ok]
+    if bad:
+        a = run.args
+        raise DivergenceError(f"{run.dir}: diverged in round {round_}: {', '.join(bad[:3])} not finite (lr {a.lr}, "
+                              f"reward_scale {a.reward_scale}, alpha_init {a.alpha_init}, lam_lr {a.lam_lr}, "
+                              f"soc_value {a.soc_value}); state.pt holds the last good round: resume it with "
+                              "--allow-change and a smaller setting")
 
 
 def _minibatch(run: Run) -> tuple[torch.Tensor, ...]:
@@ -910,6 +944,7 @@ def _end_round(run: Run, episode: dict, soc_final: np.ndarray, qc: list[float]) 
     ``qc``: the round's mean Q_phi at the buffer's a_i and at the policy's a~_i (Alg. 1, l.14's two readings)."""
     args, agent = run.args, run.agent
     run.round += 1
+    _check_finite(run, run.round)  # before this round's checkpoint: state.pt stays the last good one
     actor = agent.act if run.shield is None else lambda obs: run.shield(obs, agent.act(obs))[0]
     val = validate(actor, args.cycle, run.params)
     if args.select_best and val["score"] < run.best_score:  # our choice: the best round on validation episodes
@@ -1002,6 +1037,9 @@ def load_policy(path: str | Path):
         actor.load_state_dict(ckpt["actor"])
     except RuntimeError as exc:
         raise CheckpointError(f"checkpoint {path}: actor weights do not match its args ({exc})") from None
+    bad = [k for k, ok in _finite(dict(actor.state_dict())).items() if not ok]
+    if bad:
+        raise CheckpointError(f"checkpoint {path}: actor weights {', '.join(bad)} are not finite (a diverged run)")
     actor.eval()
     meta = {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
             **ckpt.get("meta", {}), "loss_on_regen": args.loss_on_regen}

@@ -67,8 +67,8 @@ class SweepConfig:
     cycles: tuple = tables.TABLE_CYCLES
     """Cycles every policy is evaluated on: whvc (Table 3), the other four (Table 4)."""
     ensemble: int = 1
-    """Runs of one algorithm per task, trained as one batched ensemble (``pasac_lag.train_many``: each as trained
-    alone, more updates/s per CPU: benchmarks/bench_ensemble.py); an error in one fails its task's runs."""
+    """Runs of one algorithm per task, trained as one vmapped step (``pasac_lag.train_many``: each as trained
+    alone, more updates/s per CPU: benchmarks/bench_train.py); an error in one fails its task's runs."""
     num_cpus: int = 0
     """CPUs of the local Ray instance = runs at a time, one torch thread each; 0 = every core."""
     address: str = ""

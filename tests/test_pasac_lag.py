@@ -521,3 +521,26 @@ def test_resume_refuses_a_cycle_edited_since_the_run_started(tmp_path):
     with pytest.raises(pl.CheckpointError, match="its file changed since the run started"):
         pl.train(args, resume=True)
     assert (tmp_path / "run" / "log.csv").read_text() == log  # nothing rewritten before the checks
+
+
+def test_divergence_stops_the_run_with_its_round_and_keeps_the_last_good_state(tmp_path, monkeypatch):
+    args = tiny_args(tmp_path, total_episodes=24)
+    pl.train(args, max_rounds=1)
+    good = (tmp_path / "run" / "state.pt").read_bytes()
+    real = pl.update
+
+    def blows_up(agent, state, *batch):
+        new, logs = real(agent, state, *batch)
+        return {**new, "lam": new["lam"] * float("nan")}, logs
+
+    monkeypatch.setattr(pl, "update", blows_up)
+    with pytest.raises(pl.DivergenceError, match=r"diverged in round 2: lam, .* not finite \(lr 0.0003"):
+        pl.train(args, resume=True)
+    assert (tmp_path / "run" / "state.pt").read_bytes() == good  # the last good checkpoint stays
+    monkeypatch.undo()
+    assert pl.train(args, resume=True)["policy"] is not None  # and resumes
+    ckpt = torch.load(tmp_path / "run" / "policy.pt", weights_only=True)
+    ckpt["actor"]["mu.weight"][0, 0] = float("nan")
+    torch.save(ckpt, tmp_path / "nan.pt")
+    with pytest.raises(pl.CheckpointError, match=r"nan.pt: actor weights mu.weight are not finite"):
+        pl.load_policy(tmp_path / "nan.pt")
