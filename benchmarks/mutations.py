@@ -18,7 +18,6 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-TESTS = "tests/test_pasac_lag.py"
 
 #: (what the mutation does, file, the exact source text, its replacement, the tests that must catch it); a tuple
 #: of texts and one of replacements make one mutation of several edits
@@ -77,14 +76,14 @@ MUTATIONS = [
     ("validation episodes are seed 0's training episodes", "pasac_lag.py",
      "VALIDATION_SEED = 20_240_501", "VALIDATION_SEED = 0", "tests/test_pasac_lag.py::test_validation_episodes_are_no_training_runs_episodes"),
     ("SOC price charged with the wrong sign", "hev_model.py",
-     "return reward - drawn / dt * reward_scale", "return reward + drawn / dt * reward_scale", TESTS),
+     "return reward - drawn / dt * reward_scale", "return reward + drawn / dt * reward_scale", "tests/test_pasac_lag.py::test_training_reward_charges_soc_drawn_and_pasac_penalty"),
     ("paper preset trains on the SOC price", "pasac_lag.py",
-     '"soc_value": 0.0,  # Eq. (36)', '"soc_value": 0.45,  # Eq. (36)', TESTS),
+     '"soc_value": 0.0,  # Eq. (36)', '"soc_value": 0.45,  # Eq. (36)', "tests/test_pasac_lag.py::test_paper_preset_is_algorithm_1_as_printed"),
     ("shielded training ignores the shield", "pasac_lag.py",
-     "    if run.shield is None:\n        return act", "    if True:\n        return act", TESTS),
+     "    if run.shield is None:\n        return act", "    if True:\n        return act", "tests/test_pasac_lag.py::test_shielded_training_stores_only_admissible_actions"),
     ("selection scored on the nominal run instead of validation episodes", "pasac_lag.py",
      'drawn["soc"], params, time_policy=False, start=drawn["start"])',
-     "np.full(n, 0.6), params, time_policy=False, start=np.zeros(n, int))", TESTS),
+     "np.full(n, 0.6), params, time_policy=False, start=np.zeros(n, int))", "tests/test_pasac_lag.py::test_validation_episodes_are_not_the_reported_runs tests/test_pasac_lag.py::test_validation_score_against_a_plain_loop"),
     ("Sec. 5.3: SOC fit on 6 instead of 7 points", "evaluation.py",
      "keep = (np.arange(len(dsoc)) != nominal) | fit_nominal",
      "keep = ((np.arange(len(dsoc)) != nominal) | fit_nominal) & (np.arange(len(dsoc)) > 0)", "tests/test_evaluation.py"),
