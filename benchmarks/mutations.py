@@ -118,7 +118,8 @@ def main() -> int:
     ns = parser.parse_args()
     chosen = [m for m in MUTATIONS if ns.only in m[0]]
     if not chosen:
-        parser.error(f"--only: no mutation's description contains {ns.only!r}")
+        print(f"mutations.py: error: --only: no mutation's description contains {ns.only!r}", file=sys.stderr)
+        return 2
     rows = [{"mutation": what, "file": src, "result": run_one(src, old, new, tests)} for what, src, old, new, tests in chosen]
     if ns.json:
         print(json.dumps(rows, indent=1))
