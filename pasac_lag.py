@@ -1009,18 +1009,14 @@ def export_policy(agent: Agent, args: Args, path: Path, meta: dict) -> dict:
 
 
 def export_selected(ckpt: dict, log_text: str, export: Path, command: str, force: bool = False) -> None:
-    """Ship a policy checkpoint: ``export`` (stamped with the ``command`` that trains it) and its training log
-    ``<export stem>_log.csv`` beside it, the log first, each written atomically; without ``force`` neither may exist
-    when it is written (FileExistsError, and a log written here is taken back)."""
+    """Ship a policy checkpoint: ``export`` (stamped with the ``command`` that trains it), then its training log
+    ``<export stem>_log.csv`` beside it, each written atomically. Without ``force`` the checkpoint is created only if
+    none exists when it is written (FileExistsError: a finished export is never replaced, and nothing is written);
+    the log then replaces any orphan of an export interrupted before."""
     ckpt["meta"]["command"] = command
     export.parent.mkdir(parents=True, exist_ok=True)
-    log = export.with_name(export.stem + "_log.csv")
-    cli.atomic_write(log, lambda tmp: Path(tmp).write_text(log_text), exclusive=not force)
-    try:
-        cli.atomic_write(export, lambda tmp: torch.save(ckpt, tmp), exclusive=not force)
-    except FileExistsError:
-        log.unlink() if not force else None
-        raise
+    cli.atomic_write(export, lambda tmp: torch.save(ckpt, tmp), exclusive=not force)
+    cli.atomic_write(export.with_name(export.stem + "_log.csv"), lambda tmp: Path(tmp).write_text(log_text))
 
 
 def load_policy(path: str | Path):
