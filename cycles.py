@@ -104,7 +104,7 @@ def read_csv(path: str | Path, name: str | None = None) -> Cycle:
     if not path.is_file():
         raise CycleError(f"{path}: file not found" if not path.exists() else f"{path}: not a file")
     try:
-        with path.open(newline="", encoding="utf-8") as f:
+        with path.open(newline="", encoding="utf-8-sig") as f:  # -sig: a byte-order mark (Excel's UTF-8) is no text
             rows = list(csv.reader(f))
     except (UnicodeDecodeError, csv.Error) as exc:
         raise CycleError(f"{path}: not a text CSV file ({exc})") from None
@@ -116,6 +116,8 @@ def read_csv(path: str | Path, name: str | None = None) -> Cycle:
         if len(row) < 2:
             raise CycleError(f"{path}: row {row_no}: expected 2 columns (time_s, speed_kmh), got {row}")
         try:
+            if "_" in row[0] + row[1]:  # Python's float() reads '1_0' as 10: no CSV number has an underscore
+                raise ValueError
             t, v = float(row[0]), float(row[1])
         except ValueError:
             raise CycleError(f"{path}: row {row_no}: not a number: {row}") from None

@@ -228,6 +228,9 @@ class Args:
             inside = (v >= low if b[0] == "[" else v > low) and (v <= high if b[1] == "]" else v < high)
             if not (math.isfinite(v) and inside):
                 raise ValueError(f"{name}: must lie in {b[0]}{low}, {high}{b[1]}, got {v!r}")
+        if self.total_episodes % self.num_envs:
+            raise ValueError(f"total_episodes: must be a multiple of num_envs (episodes run in rounds of num_envs), "
+                             f"got {self.total_episodes} with num_envs {self.num_envs}")
         for name in ("obs_scale", "obs_offset"):
             v = np.asarray(getattr(self, name), dtype=float)
             if v.shape != (hm.OBS_DIM,) or not np.all(np.isfinite(v)) or (name == "obs_scale" and np.any(v <= 0)):
@@ -1085,10 +1088,10 @@ def main(argv: list[str] | None = None) -> None:
     chosen = {k: v for k, v in vars(cli.build(Args, ns)).items() if k in given}
     runs = []
     for seed in seeds:
-        fill = lambda text: text.replace("{seed}", str(seed)) if seed is not None else text  # noqa: E731
+        s = str(chosen.get("seed", Args.seed) if seed is None else seed)  # a {seed} template takes --seed too
         mine = {**chosen, **({"seed": seed} if seed is not None else {}),
-                **({"run_dir": fill(chosen["run_dir"])} if "run_dir" in chosen else {})}
-        runs.append((_cli_args(mine, ns.resume), Path(fill(ns.export)) if ns.export else None))
+                **({"run_dir": chosen["run_dir"].replace("{seed}", s)} if "run_dir" in chosen else {})}
+        runs.append((_cli_args(mine, ns.resume), Path(ns.export.replace("{seed}", s)) if ns.export else None))
     for _, export in runs:  # checked before any training
         for path in (export, export.with_name(export.stem + "_log.csv")) if export is not None else ():
             if path.exists() and not ns.force:

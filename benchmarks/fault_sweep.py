@@ -49,6 +49,12 @@ CASES = [
     ("cycles", "9999 km/h sample", TINY_TRAIN + ["--cycle", "fast.csv", "--run-dir", "r1"], "clear", None),
     ("cycles", "trace not ending at standstill", TINY_TRAIN + ["--cycle", "moving.csv", "--run-dir", "r1"], "clear",
      None),
+    ("cycles", "a cell 1_0 (float() reads 10)", TINY_TRAIN + ["--cycle", "underscore.csv", "--run-dir", "r1"], "clear",
+     None),
+    ("cycles", "a CSV with a UTF-8 byte-order mark (Excel)", TINY_TRAIN + ["--cycle", "bom.csv", "--run-dir", "bom"],
+     "accepted", None),
+    ("settings", "--num-envs 3 --total-episodes 4", TINY_TRAIN + ["--num-envs", "3", "--total-episodes", "4",
+                                                                   "--run-dir", "r1"], "clear", None),
     ("cycles", "a user's own CSV", TINY_TRAIN + ["--cycle", "own.csv", "--run-dir", "own"], "accepted", None),
     ("run folders", "--resume with nothing to resume", TINY_TRAIN + ["--resume", "--run-dir", "empty"], "clear", None),
     ("run folders", "a second run into a used folder", TINY_TRAIN + ["--run-dir", "done"], "clear", "done/log.csv"),
@@ -122,6 +128,8 @@ def _prepare(tmp: Path) -> None:
     (tmp / "own.csv").write_text("time_s,speed_kmh\n" + "".join(f"{t},{v}\n" for t, v in
                                                                  enumerate([0, 3, 8, 12, 14, 12, 8, 4, 0, 0])))
     (tmp / "ship.pt").write_bytes(b"an earlier result")
+    (tmp / "underscore.csv").write_text("time_s,speed_kmh\n0,0\n1,1_0\n2,0\n")
+    (tmp / "bom.csv").write_bytes(b"\xef\xbb\xbf" + (tmp / "own.csv").read_bytes())
     shutil.copytree(ROOT / "results", tmp / "badresults")
     (tmp / "swapped").mkdir()
     shutil.copy2(ROOT / "results" / "dp_hd_udds.npz", tmp / "swapped" / "dp_whvc.npz")  # HD-UDDS's under WHVC's name

@@ -227,6 +227,7 @@ def test_time_offset_is_removed(tmp_path):
     ("time_s,speed_kmh\n0,0\n1,nan\n2,0\n", 3, "NaN"),
     ("time_s,speed_kmh\n0,0\n1,inf\n2,0\n", 3, "infinite"),
     ("time_s,speed_kmh\n0,0\n1,fast\n2,0\n", 3, "not a number"),
+    ("time_s,speed_kmh\n0,0\n1,1_0\n2,0\n", 3, "not a number"),  # float() would read 10
     ("time_s,speed_kmh\n0,0\n1,5\n2,-1\n3,0\n", 4, "speed -1.0 km/h outside [0, 150] km/h"),
     # plausibility: 150 km/h, 5 m/s^2 (18 km/h within 1 s), standstill at both ends
     ("time_s,speed_kmh\n0,0\n1,5\n2,9999\n3,0\n", 4, "speed 9999.0 km/h outside [0, 150] km/h"),
@@ -245,6 +246,12 @@ def test_malformed_file_names_file_and_row(tmp_path, text, row, words):
     assert str(path) in msg
     assert f"row {row}:" in msg
     assert words in msg
+
+
+def test_a_byte_order_mark_is_not_part_of_the_header(tmp_path):
+    path = tmp_path / "excel.csv"
+    path.write_bytes(b"\xef\xbb\xbftime_s,speed_kmh\r\n0,0\r\n1,3.6\r\n2,0\r\n")  # as Excel saves UTF-8 CSV
+    np.testing.assert_allclose(cycles.read_csv(path).speed, [0.0, 1.0, 0.0])
 
 
 def test_too_short_and_missing_file(tmp_path):

@@ -544,3 +544,15 @@ def test_divergence_stops_the_run_with_its_round_and_keeps_the_last_good_state(t
     torch.save(ckpt, tmp_path / "nan.pt")
     with pytest.raises(pl.CheckpointError, match=r"nan.pt: actor weights mu.weight are not finite"):
         pl.load_policy(tmp_path / "nan.pt")
+
+
+def test_cli_fills_a_seed_template_from_seed_and_refuses_partial_rounds(tmp_path, capsys):
+    common = ["train", "--cycle", "tiny", "--num-envs", "8", "--batch-size", "32", "--progress", "false"]
+    pl.main(common + ["--total-episodes", "8", "--seed", "3", "--run-dir", str(tmp_path / "r{seed}"),
+                      "--export", str(tmp_path / "x_{seed}.pt")])
+    assert (tmp_path / "r3" / "log.csv").is_file() and (tmp_path / "x_3.pt").is_file()
+    assert not list(tmp_path.glob("*{seed}*"))
+    with pytest.raises(SystemExit) as exit_info:  # 4 episodes in rounds of 3 would train 6
+        pl.main(["train", "--cycle", "tiny", "--num-envs", "3", "--total-episodes", "4", "--run-dir",
+                 str(tmp_path / "odd")])
+    assert exit_info.value.code == 2 and "must be a multiple of num_envs" in capsys.readouterr().err
