@@ -1042,6 +1042,10 @@ def load_policy(path: str | Path):
     actor.eval()
     meta = {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
             **ckpt.get("meta", {}), "loss_on_regen": args.loss_on_regen}
+    for k in ("algo", "seed", "cycle", "track"):  # the meta a table reports must be what the args trained
+        if meta[k] != {"track": args.preset}.get(k, getattr(args, k, None)):
+            raise CheckpointError(f"checkpoint {path}: its meta says {k} {meta[k]!r}, its settings "
+                                  f"{getattr(args, 'preset' if k == 'track' else k)!r}")
     return actor.act, meta
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -246,6 +247,10 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"{flag} {path}: not a folder")
     if not ns.checkpoints.is_dir():
         parser.error(f"--checkpoints {ns.checkpoints}: no such folder")
+    if ns.no_figures and "--figures" in (argv if argv is not None else sys.argv[1:]):
+        parser.error("--no-figures and --figures: choose one")
+    if ns.figure_seed < 0:
+        parser.error(f"--figure-seed: must be >= 0, got {ns.figure_seed}")
     figures = None if ns.no_figures else ns.figures
     if figures is not None and figures.exists() and not figures.is_dir():  # checked before any evaluation
         parser.error(f"--figures {figures}: exists and is not a folder")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -178,8 +179,10 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
             value = r.get(k, pasac_lag.LOG_DEFAULTS.get(k))  # None: the row is cut short
             try:
                 out[k][i] = float(value)
+                if not (math.isfinite(out[k][i]) or k in ("qc_buffer", "qc_policy")):  # NaN there: not logged
+                    raise ValueError
             except (TypeError, ValueError):
-                what = "cut short" if value is None else f"{value!r} is not a number"
+                what = "cut short" if value is None else f"{value!r} is not a finite number"
                 raise ValueError(f"training log {name}: row {i + 2}, column {k!r}: {what}") from None
     return out
 

@@ -28,7 +28,7 @@ def test_checkpoint_track_and_physics_come_from_its_file(checkpoint, tmp_path):
     import torch
 
     ckpt = torch.load(checkpoint, weights_only=True)
-    ckpt["args"]["loss_on_regen"] = False
+    ckpt["args"].update(loss_on_regen=False, preset="paper")
     ckpt.setdefault("meta", {})["track"] = "paper"
     torch.save(ckpt, tmp_path / "paper.pt")
     loaded = policies.load(tmp_path / "paper.pt")
@@ -37,6 +37,10 @@ def test_checkpoint_track_and_physics_come_from_its_file(checkpoint, tmp_path):
     torch.save(ckpt, tmp_path / "bad.pt")
     with pytest.raises(pasac_lag.CheckpointError, match="track 'other'"):
         policies.load(tmp_path / "bad.pt")
+    ckpt["meta"].update(track="paper", seed=ckpt["args"]["seed"] + 1)  # another seed's meta on these weights
+    torch.save(ckpt, tmp_path / "mixed.pt")
+    with pytest.raises(pasac_lag.CheckpointError, match="its meta says seed .*, its settings"):
+        policies.load(tmp_path / "mixed.pt")
 
 
 def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):

@@ -109,6 +109,13 @@ def test_read_log_names_the_bad_column_and_row(shipped, tmp_path):
         w.writerows(rows)
     with pytest.raises(ValueError, match=r"bad.csv: row 5, column 'cost'"):
         tb.read_log(bad)
+    rows[3]["cost"], rows[2]["wall_s"] = "1", "nan"  # Table 2 would print "nan"
+    with bad.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(ValueError, match=r"bad.csv: row 4, column 'wall_s': 'nan' is not a finite number"):
+        tb.read_log(bad)
     (tmp_path / "short.csv").write_text("episode,wall_s\n1,2\n")
     with pytest.raises(ValueError, match="missing columns"):
         tb.read_log(tmp_path / "short.csv")
@@ -347,7 +354,7 @@ def test_paper_track_evaluates_each_checkpoint_on_its_physics(shipped, tmp_path)
     ckpt.mkdir(parents=True)
     results.mkdir(parents=True)
     state = torch.load(shipped.ckpt / "pasac-lag_seed0.pt", weights_only=True)
-    state["args"]["loss_on_regen"] = False
+    state["args"].update(loss_on_regen=False, preset="paper")
     state.setdefault("meta", {})["track"] = "paper"
     torch.save(state, ckpt / "pasac-lag_seed0.pt")
     paper_physics = tb.hm.HEVParams(loss_on_regen=False)
