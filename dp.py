@@ -230,8 +230,14 @@ class Candidates(NamedTuple):
 
 
 def stage_candidates(tables: StageTables, k: int) -> Candidates:
-    """Feasible inputs of stage k; of equal (gear, P_b) only the cheapest is kept (same SOC', more fuel)."""
+    """Feasible inputs of stage k; of equal (gear, P_b) only the cheapest is kept (same SOC', more fuel).
+    ``InfeasibleError`` naming the step where no input meets the limits (a demand beyond the truck: the environment
+    would drive it with violations counted, DP has no optimum to offer)."""
     g, u = np.nonzero(tables.feasible[k])
+    if g.size == 0:
+        raise InfeasibleError(f"cycle {tables.cycle}: step {k} (t = {k * tables.dt:g} s, {tables.v[k] * 3.6:.1f} km/h, "
+                              f"{tables.a[k]:+.2f} m/s^2): no gear, clutch and torque meets the limits (engine and "
+                              "motor torque, engine speed); the demand is beyond the truck, so DP has no optimum")
     fuel, p_batt = tables.fuel[k, g, u], tables.p_batt[k, g, u]
     order = np.lexsort((fuel, p_batt, g))  # by gear, then P_b, then fuel (stable: then lowest u)
     g, u, fuel, p_batt = g[order], u[order], fuel[order], p_batt[order]

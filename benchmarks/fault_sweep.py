@@ -88,6 +88,7 @@ CASES = [
     ("dp", "--save onto an existing file", ["dp.py", "--cycle", "tiny", "--save", "ship.pt"], "clear", "ship.pt"),
     ("dp", "another cycle's DP result under dp_whvc.npz", ["policies.py", "--baseline", "rule", "--cycle", "whvc",
                                                           "--results-dir", "swapped"], "clear", None),
+    ("dp", "a demand beyond the truck (car-like accelerations)", ["dp.py", "--cycle", "hard.csv"], "clear", None),
     ("dp", "cycle name in upper case", ["dp.py", "--cycle", "TINY", "--json"], "accepted", None),
     ("dp", "--charge-sustaining maybe", ["dp.py", "--cycle", "tiny", "--charge-sustaining", "maybe"], "clear", None),
     ("evaluation", "--checkpoint missing", ["policies.py", "--checkpoint", "missing.pt", "--cycle", "whvc"], "clear",
@@ -131,6 +132,8 @@ def _prepare(tmp: Path) -> None:
     (tmp / "own.csv").write_text("time_s,speed_kmh\n" + "".join(f"{t},{v}\n" for t, v in
                                                                  enumerate([0, 3, 8, 12, 14, 12, 8, 4, 0, 0])))
     (tmp / "ship.pt").write_bytes(b"an earlier result")
+    (tmp / "hard.csv").write_text("time_s,speed_kmh\n" + "".join(f"{t},{v}\n" for t, v in enumerate(
+        [0, 16, 32, 48, 64, 80, 96, 96, 80, 64, 48, 32, 16, 0])))
     (tmp / "underscore.csv").write_text("time_s,speed_kmh\n0,0\n1,1_0\n2,0\n")
     (tmp / "bom.csv").write_bytes(b"\xef\xbb\xbf" + (tmp / "own.csv").read_bytes())
     shutil.copytree(ROOT / "results", tmp / "badresults")

@@ -524,3 +524,13 @@ def test_infeasible_final_constraint_raises():
     # 0.8 cannot be reached from 0.6 in 5 s: the forward pass must say so, not return a violating trajectory
     with pytest.raises(RuntimeError, match="no input keeps the problem feasible"):
         dp.solve(dp.DPArgs(cycle="tiny", n_steps=5, soc_final_min=0.8), P)
+
+
+def test_a_demand_beyond_the_truck_names_its_step(tmp_path):
+    """A car-like trace (16 km/h more every second up to 96 km/h) asks more than engine and motor can give: DP
+    refuses in one line naming the step, its speed and acceleration, never a raw IndexError."""
+    v = [0, 16, 32, 48, 64, 80, 96, 96, 80, 64, 48, 32, 16, 0]
+    path = tmp_path / "hard.csv"
+    path.write_text("time_s,speed_kmh\n" + "".join(f"{t},{x}\n" for t, x in enumerate(v)))
+    with pytest.raises(dp.InfeasibleError, match=r"step 2 \(t = 2 s, 40.0 km/h, \+4.44 m/s\^2\): no gear, clutch"):
+        dp.solve(dp.DPArgs(cycle=str(path)))
