@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -688,6 +689,8 @@ def parser() -> cli.Parser:
 def main(argv: list[str] | None = None) -> None:
     ns = parser().parse_args(argv)
     args = cli.build(DPArgs, ns)
+    if ns.paper_eq29 and ns.preset != "paper" and "--preset" in (argv if argv is not None else sys.argv[1:]):
+        raise ValueError(f"--paper-eq29 is --preset paper: it contradicts --preset {ns.preset}")
     track = "paper" if ns.paper_eq29 else ns.preset
     params = params_for(track)
     check_args(args, params)

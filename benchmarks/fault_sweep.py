@@ -89,6 +89,8 @@ CASES = [
     ("dp", "another cycle's DP result under dp_whvc.npz", ["policies.py", "--baseline", "rule", "--cycle", "whvc",
                                                           "--results-dir", "swapped"], "clear", None),
     ("dp", "a demand beyond the truck (car-like accelerations)", ["dp.py", "--cycle", "hard.csv"], "clear", None),
+    ("dp", "--preset project --paper-eq29", ["dp.py", "--cycle", "tiny", "--preset", "project", "--paper-eq29"],
+     "clear", None),
     ("dp", "cycle name in upper case", ["dp.py", "--cycle", "TINY", "--json"], "accepted", None),
     ("dp", "--charge-sustaining maybe", ["dp.py", "--cycle", "tiny", "--charge-sustaining", "maybe"], "clear", None),
     ("evaluation", "--checkpoint missing", ["policies.py", "--checkpoint", "missing.pt", "--cycle", "whvc"], "clear",
