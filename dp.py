@@ -77,6 +77,7 @@ RESULTS = {"project": Path(__file__).resolve().parent / "results",
            "paper": Path(__file__).resolve().parent / "results" / "paper"}
 #: Our limit on the SOC grid: J is stored as (steps + 1) x 6 x n_soc float64 (HHDDT at 10,000: 0.9 GB).
 MAX_N_SOC = 10_000
+MIN_TE_STEP = 0.5  # [Nm] our choice: 1151 inputs a stage; the tables grow as 1 / te_step (5 Nm: 117)
 #: Steps per ``hev_model.drivetrain`` call in ``stage_tables``: bounds its temporaries (our choice).
 STEP_BLOCK = 64
 #: Our choice: no P_b up to this fraction of the least E^2 / (4 R_b) on the nodes and on this many points of the
@@ -150,8 +151,9 @@ def check_args(args: DPArgs, params: hm.HEVParams) -> None:
     for name, ok, valid in (
             ("cycle", isinstance(args.cycle, str) and args.cycle != "", "a cycle name or CSV path"),
             ("n_soc", num(args.n_soc, 2, MAX_N_SOC, i), f"an integer in 2..{MAX_N_SOC}"),
-            ("te_step", num(args.te_step, 0.0, te_top) and args.te_step > 0,
-             f"a number of Nm in (0, {te_top:g}] (above it the grid holds T_e = 0 only)"),
+            ("te_step", num(args.te_step, MIN_TE_STEP, te_top),
+             f"a number of Nm in [{MIN_TE_STEP:g}, {te_top:g}] (above it the grid holds T_e = 0 only; below, the "
+             "stage tables outgrow this machine's memory)"),
             ("soc0", num(args.soc0, params.soc_min, params.soc_max), f"within {window}"),
             ("gear0", num(args.gear0, 0, hm.N_GEARS - 1, i), f"a gear index 0..{hm.N_GEARS - 1}"),
             ("soc_final_min", num(args.soc_final_min, params.soc_min, params.soc_max), f"within {window}"),

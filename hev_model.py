@@ -44,7 +44,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import NamedTuple
 
@@ -147,6 +147,21 @@ class HEVParams:
     driving, multiplies when braking); the paper's Eq. (29) as printed divides in both directions."""
     maps: dict = field(default_factory=_maps, repr=False, compare=False)
     """Component maps (Figs. 3-4) and driveline data (gear ratios, idle point, cell count, capacity)."""
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("maps", "loss_on_regen"):
+                continue
+            number = isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and math.isfinite(v)
+            if not (number and (f.name == "grade" or v > 0 or (f.name.startswith("soc") and v == 0))):
+                raise ValueError(f"HEVParams.{f.name}: must be a finite number{'' if f.name == 'grade' else ' > 0'}, "
+                                 f"got {v!r}")
+        if not 0.0 <= self.soc_min < self.soc0 < self.soc_max <= 1.0:
+            raise ValueError(f"HEVParams: needs 0 <= soc_min < soc0 < soc_max <= 1, got soc_min {self.soc_min}, "
+                             f"soc0 {self.soc0}, soc_max {self.soc_max}")
+        if not {0.0 < self.eta_f <= 1.0, 0.0 < self.eta_g <= 1.0} == {True}:
+            raise ValueError(f"HEVParams: efficiencies must lie in (0, 1], got eta_f {self.eta_f}, eta_g {self.eta_g}")
 
     # the driveline data of the maps, by name
     gear_ratios = property(lambda self: self.maps["gear_ratios"])  # i_g of gears 1..6 [-]
@@ -420,6 +435,8 @@ class EnvConfig:
     """Sec. 5.1: initial SOC ~ U[SOC_min, SOC_max] and start time ~ U over the cycle at each reset."""
 
     def __post_init__(self):
+        if not isinstance(self.cycle, (str, Path)) or not str(self.cycle):
+            raise ValueError(f"cycle: expected a cycle name or a CSV path, got {self.cycle!r}")
         if not (isinstance(self.reward_scale, (int, float, np.number)) and math.isfinite(self.reward_scale)
                 and self.reward_scale > 0):
             raise ValueError(f"reward_scale must be a finite number > 0, got {self.reward_scale!r}")
@@ -465,6 +482,20 @@ def initial_gear(p: HEVParams, v: np.ndarray) -> np.ndarray:
 RESET_OPTIONS = ("soc0", "start")
 
 
+MAX_ENVS = 1_000_000  # our choice: each environment holds a generator of about 1 kB besides its state
+
+
+def _option(options: dict, key: str, n: int, kind: type) -> np.ndarray:
+    """A reset option as n numbers of ``kind`` (one for all, or one each); booleans, strings, non-integers for int,
+    NaN and wrong lengths are a ValueError naming the option."""
+    v = np.asarray(options[key])
+    ok = v.dtype.kind in ("iu" if kind is int else "iuf") and v.shape in ((), (n,)) and np.all(np.isfinite(v))
+    if not ok:
+        raise ValueError(f"options[{key!r}]: expected one {'integer' if kind is int else 'number'} or {n}, got "
+                         f"{options[key]!r}")
+    return np.broadcast_to(v, (n,))
+
+
 class HEVVecEnv:
     """N independent episodes in lockstep on numpy arrays (same physics calls as the scalar env).
     ``step`` returns ``(obs, reward, cost, terminated, truncated, info)`` with leading dimension N. All episodes
@@ -472,8 +503,9 @@ class HEVVecEnv:
     (``HEVVectorEnv`` resets by itself)."""
 
     def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None):
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool) and
+                1 <= num_envs <= MAX_ENVS):
+            raise ValueError(f"num_envs: must be an integer in 1..{MAX_ENVS}, got {num_envs!r}")
         self.num_envs, self.config, self.params = num_envs, config or EnvConfig(), params or HEVParams()
         self.cycle = cycles_mod.load(self.config.cycle)
         self.cursor = Cursor(self.cycle)
@@ -491,25 +523,31 @@ class HEVVecEnv:
         """Start N episodes. ``seed``: int (env i gets seed + i) or a list of N seeds.
         ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index."""
         options = {} if options is None else options
-        if not isinstance(options, dict) or set(options) - set(RESET_OPTIONS):
+        if not isinstance(options, dict):
+            raise ValueError(f"options: expected a dict; valid keys: {', '.join(RESET_OPTIONS)}, got {options!r}")
+        if set(options) - set(RESET_OPTIONS):
             bad = sorted(set(options) - set(RESET_OPTIONS)) if isinstance(options, dict) else options
             raise ValueError(f"options: unknown key(s) {bad}; valid keys: {', '.join(RESET_OPTIONS)}")
         n = self.num_envs
         if seed is not None:
-            seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(n)]
-            if len(seeds) != n:
+            is_seed = lambda s: isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0  # noqa: E731
+            seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(n)] \
+                if is_seed(seed) else None
+            if seeds is not None and len(seeds) != n:
                 raise ValueError(f"seed: expected {n} seeds, got {len(seeds)}")
+            if seeds is None or not all(map(is_seed, seeds)):
+                raise ValueError(f"seed: expected a non-negative integer or a list of {n}, got {seed!r}")
             self._rngs = [np.random.default_rng(s) for s in seeds]
         p, c = self.params, self.cursor
         soc0, start = np.full(n, p.soc0), np.zeros(n, dtype=np.intp)
         for i, rng in enumerate(self._rngs if self.config.random_reset else ()):  # the draws of N scalar envs
             soc0[i], start[i] = rng.uniform(p.soc_min, p.soc_max), rng.integers(0, c.n_steps)
         if "soc0" in options:
-            soc0[:] = options["soc0"]
+            soc0[:] = _option(options, "soc0", n, float)
             if not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
                 raise ValueError(f"options['soc0'] must lie in [0, 1], got {options['soc0']}")
         if "start" in options:
-            start[:] = options["start"]
+            start[:] = _option(options, "start", n, int)
             if not np.all((start >= 0) & (start < c.n_steps)):
                 raise ValueError(f"options['start'] must lie in [0, {c.n_steps}), got {options['start']}")
         self.start, self.t, self.idx, self.soc = start, 0, start.copy(), soc0
@@ -523,7 +561,16 @@ class HEVVecEnv:
                 "gear": self.gear.copy(), "clutch": self.clutch.copy()}
 
     def restore(self, state: dict) -> np.ndarray:
-        """Continue from a ``snapshot``; returns the observation."""
+        """Continue from a ``snapshot``; returns the observation. A state that no episode can be in is a ValueError
+        naming the entry."""
+        n, c = self.num_envs, self.cursor
+        for k, low, high in (("start", 0, c.n_steps - 1), ("gear", 0, N_GEARS - 1), ("clutch", 0, 1),
+                             ("soc", 0.0, 1.0)):
+            v = np.asarray(state[k])
+            if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v < low) or np.any(v > high):
+                raise ValueError(f"restore: state[{k!r}] must be {n} values in [{low}, {high}], got {state[k]!r}")
+        if not 0 <= int(state["t"]) < c.n_steps:
+            raise ValueError(f"restore: state['t'] must lie in [0, {c.n_steps}), got {state['t']!r}")
         self.start, self.gear, self.clutch = (np.asarray(state[k], dtype=np.intp) for k in ("start", "gear", "clutch"))
         self.t, self.soc = int(state["t"]), np.asarray(state["soc"], dtype=float)
         self.idx = (self.start + self.t) % self.cursor.n_steps

@@ -113,6 +113,16 @@ CASES = [
      None),
     ("environment", "EnvConfig(reward_scale=nan)",
      PY + ["import hev_model as hm; hm.EnvConfig(reward_scale=float('nan'))"], "clear", None),
+    ("environment", "make_vec(num_envs=10**9)",
+     PY + ["import gymnasium, hev_model; gymnasium.make_vec('HEVTruck-v0', num_envs=10**9)"], "clear", None),
+    ("environment", "HEVParams(mass=-5000)", PY + ["import hev_model as hm; hm.HEVParams(mass=-5000)"], "clear", None),
+    ("environment", "reset(seed=True)", PY + ["import hev_model as hm; hm.HEVEnv().reset(seed=True)"], "clear", None),
+    ("environment", "reset(options={'start': 2.7})",
+     PY + ["import hev_model as hm; hm.HEVEnv().reset(options={'start': 2.7})"], "clear", None),
+    ("environment", "restore with gear 9", PY + ["import numpy as np, hev_model as hm; e = hm.HEVVecEnv(1); e.reset(); "
+                                                 "e.restore({**e.snapshot(), 'gear': np.array([9])})"], "clear", None),
+    ("environment", "EnvConfig(cycle=None)", PY + ["import hev_model as hm; hm.EnvConfig(cycle=None)"], "clear", None),
+    ("dp", "--te-step 1e-9 (a grid beyond memory)", ["dp.py", "--cycle", "tiny", "--te-step", "1e-9"], "clear", None),
     ("environment", "reset(options={'soc_0': 0.5})",
      PY + ["import hev_model as hm; hm.HEVEnv().reset(options={'soc_0': 0.5})"], "clear", None),
 ]

@@ -8,6 +8,8 @@ Oracles used here, none of them calls the formula under test:
 - the PASAC penalty of Eqs. (40)-(43) worked by hand for each branch.
 """
 
+import re
+
 import numpy as np
 import pytest
 
@@ -689,3 +691,35 @@ def test_snapshot_restore_replays_the_episode():
     for a, b in zip(first, second):
         for x, y in zip(a[:5], b[:5]):
             np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda: hm.HEVVecEnv(2.5), "num_envs: must be an integer"),
+    (lambda: hm.HEVVecEnv("2"), "num_envs: must be an integer"),
+    (lambda: hm.HEVVecEnv(10**9), "num_envs: must be an integer in 1..1000000"),
+    (lambda: hm.EnvConfig(cycle=None), "cycle: expected a cycle name or a CSV path"),
+    (lambda: hm.HEVParams(mass=-5000), "HEVParams.mass: must be a finite number > 0"),
+    (lambda: hm.HEVParams(mass=float("nan")), "HEVParams.mass"),
+    (lambda: hm.HEVParams(soc_min=0.8, soc_max=0.4), "needs 0 <= soc_min < soc0 < soc_max <= 1"),
+    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(seed=True), "seed: expected a non-negative integer"),
+    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(seed="abc"), "seed: expected"),
+    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(seed=-1), "seed: expected"),
+    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options={"start": 2.7}), "options['start']: expected"),
+    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options={"start": True}), "options['start']"),
+    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options={"soc0": float("nan")}), "options['soc0']"),
+    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options={"soc0": [0.5, 0.6]}), "expected one number or 3"),
+    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options="soc0"), "options: expected a dict; valid keys"),
+])
+def test_bad_environment_inputs_name_the_argument(make, words):
+    with pytest.raises(ValueError, match=re.escape(words)):
+        make()
+
+
+def test_restore_refuses_a_state_no_episode_can_be_in():
+    env = hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny"))
+    env.reset(seed=0)
+    state = env.snapshot()
+    np.testing.assert_array_equal(env.restore(state), env._obs())  # a real state restores
+    for key, value in (("gear", np.array([9, 0, 0])), ("soc", np.array([0.5, 2.0, 0.5])), ("start", np.zeros(2))):
+        with pytest.raises(ValueError, match=re.escape(f"restore: state[{key!r}]")):
+            env.restore({**state, key: value})
