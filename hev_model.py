@@ -631,6 +631,12 @@ class HEVEnv:
 REWARDS = ("eq36", "soc_price")
 
 
+def _no_render(render_mode) -> None:
+    """Gymnasium passes ``render_mode``; these environments draw nothing (notebooks plot ``info`` instead)."""
+    if render_mode is not None:
+        raise ValueError(f"render_mode: these environments do not render (render_modes []), got {render_mode!r}")
+
+
 def _gym_config(cycle: str | None, reward: str, config: EnvConfig | None) -> EnvConfig:
     if reward not in REWARDS:
         raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {reward!r}")
@@ -662,7 +668,8 @@ class GymHEVEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, cycle: str | None = None, reward: str = "eq36", config: EnvConfig | None = None,
-                 params: HEVParams | None = None):
+                 params: HEVParams | None = None, render_mode: str | None = None):
+        _no_render(render_mode)
         self.env = HEVEnv(_gym_config(cycle, reward, config), params)
         self.reward, self.config, self.params, self.dt = reward, self.env.config, self.env.params, self.env.cycle.dt
         self.observation_space, self.action_space = _spaces(self.params)
@@ -700,7 +707,8 @@ class HEVVectorEnv(gym.vector.VectorEnv):
 
     def __init__(self, num_envs: int = 1, cycle: str | None = None, reward: str = "eq36",
                  config: EnvConfig | None = None, params: HEVParams | None = None,
-                 autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP):
+                 autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP, render_mode: str | None = None):
+        _no_render(render_mode)
         modes = {"nextstep": AutoresetMode.NEXT_STEP, "samestep": AutoresetMode.SAME_STEP}
         mode = modes.get(str(getattr(autoreset_mode, "value", autoreset_mode)).lower().replace("_", ""))
         if mode is None:

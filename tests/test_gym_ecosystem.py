@@ -206,3 +206,11 @@ def test_sb3_sac_example_runs_and_is_evaluated():
                          capture_output=True, text=True)
     assert out.returncode == 2 and "total_timesteps must be >= 1, got 0" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_render_mode_none_is_accepted_and_any_other_refused():
+    env = gym.make("HEVTruck-v0", cycle="tiny", render_mode=None)
+    assert env.reset(seed=0)[0].shape == (6,)
+    assert gym.make_vec("HEVTruck-v0", num_envs=2, cycle="tiny", render_mode=None).num_envs == 2
+    with pytest.raises(ValueError, match="render_mode: these environments do not render"):
+        hm.GymHEVEnv(cycle="tiny", render_mode="human")
