@@ -101,19 +101,20 @@ def test_read_log_names_the_bad_column_and_row(shipped, tmp_path):
     log = tb.read_log(good)
     assert set(log) == set(pasac_lag.LOG_FIELDS) and len(log["episode"]) == 8
     rows = list(csv.DictReader(good.open()))
-    rows[3]["cost"] = "oops"
     bad = tmp_path / "bad.csv"
-    with bad.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+
+    def write(rows):
+        with bad.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+
+    rows[3]["cost"] = "oops"
+    write(rows)
     with pytest.raises(ValueError, match=r"bad.csv: row 5, column 'cost'"):
         tb.read_log(bad)
     rows[3]["cost"], rows[2]["wall_s"] = "1", "nan"  # Table 2 would print "nan"
-    with bad.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write(rows)
     with pytest.raises(ValueError, match=r"bad.csv: row 4, column 'wall_s': 'nan' is not a finite number"):
         tb.read_log(bad)
     (tmp_path / "short.csv").write_text("episode,wall_s\n1,2\n")
