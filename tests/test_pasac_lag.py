@@ -556,3 +556,23 @@ def test_cli_fills_a_seed_template_from_seed_and_refuses_partial_rounds(tmp_path
         pl.main(["train", "--cycle", "tiny", "--num-envs", "3", "--total-episodes", "4", "--run-dir",
                  str(tmp_path / "odd")])
     assert exit_info.value.code == 2 and "must be a multiple of num_envs" in capsys.readouterr().err
+
+
+def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch, capsys):
+    """Where torch.compile cannot build the step (a machine without a C compiler), the run goes on eager."""
+    def no_compiler(fn, **kw):
+        def fails(*a):
+            raise RuntimeError("no C compiler found\n(details)")
+        return fails
+
+    monkeypatch.setattr(torch, "compile", no_compiler)
+    torch.manual_seed(0)
+    agent, eager = pl.Agent(pl.Args(batch_size=32), compiled=True), pl.Agent(pl.Args(batch_size=32))
+    eager.load_state_dict(agent.state_dict())
+    buf, gens = filled_buffer(256), [torch.Generator().manual_seed(1) for _ in range(2)]
+    for _ in range(3):
+        for a, gen in zip((agent, eager), gens):
+            a.update(*buf.sample(32, gen), gen)
+    assert agent.step.compiled is False
+    assert capsys.readouterr().err.count("torch.compile unavailable (RuntimeError: no C compiler found)") == 1
+    assert all(torch.equal(agent.state["actor"][k], v) for k, v in eager.state["actor"].items())
