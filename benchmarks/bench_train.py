@@ -3,7 +3,8 @@
 Every rate is the same work: the paper preset's PASAC-Lag (64 hidden units, three critics) at batch 256 on one
 torch thread, on a filled replay buffer, through ``Agent.update`` (one run) or the vmapped step of
 ``pasac_lag.train_many`` (K runs, each on its own minibatch and noise). The first call of a compiled step
-compiles it; its time is reported apart and the rates are timed after it. Repeated in this one process; medians.
+compiles it; its time in the first repeat is reported apart (later repeats find the compiled graph cached) and the
+rates are timed after it. Repeated in this one process; medians.
 
     python benchmarks/bench_train.py --json
     python benchmarks/bench_train.py --json --device cuda    # where a GPU is
@@ -91,7 +92,7 @@ def main() -> None:
     out = {"updates_per_s": {c: round(r, 1) for c, r in med.items()},
            "compiled_over_eager": round(med["compiled"] / med["eager"], 2),
            f"vmapped_compiled_K={ns.k}_over_K=1": round(med[f"vmapped_compiled_K={ns.k}"] / med["compiled"], 2),
-           "first_call_s": {c: round(statistics.median(f), 1) for c, f in firsts.items() if cases[c][1]},
+           "first_call_s": {c: round(f[0], 1) for c, f in firsts.items() if cases[c][1]},  # later repeats: cached
            "batch_size": args.batch_size, "hidden": args.resolved_hidden(), "algo": args.algo,
            "threads": ns.threads, "repeats": ns.repeats, "steps": ns.steps, "device": ns.device,
            "torch": torch.__version__}
