@@ -22,9 +22,9 @@ P_ch = E(SOC) * I_b -> p_chem [W] (battery chemical power, > 0 discharging); Q_l
 s -> s [-] equivalence factor, s = s0 + k_p * (soc_target - SOC) (A-ECMS, proportional SOC feedback);
 omega -> omega [rad/s] shaft speed; T_e,d -> t_e [Nm]; T_m -> t_m [Nm]; SOC -> soc [-].
 
-Our choices (README decisions 32-33) stand where they are made: the chemical power in H (``hamiltonian``), Q_lhv
-(``ECMSParams.lhv``), the candidates, their fallback and tie-breaks (``choose``, ``_least_violating``,
-``SHIFT_ORDER``), the online stage tables (``stage``) and the WHVC-only calibration (``calibrate_ecms``).
+Our choices (decisions 32-33, docs/decisions.md) stand where they are made: the chemical power in H
+(``hamiltonian``), Q_lhv (``ECMSParams.lhv``), the candidates, their fallback and tie-breaks (``choose``,
+``_least_violating``, ``SHIFT_ORDER``), the online stage tables (``stage``) and the WHVC-only calibration (``calibrate_ecms``).
 
 CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``python policies.py --baseline ecms``.
 """
@@ -41,6 +41,7 @@ import cli
 import cycles as cycles_mod
 import dp as dp_mod
 import evaluation
+import hev_env as he
 import hev_model as hm
 
 #: the baselines by name (``make``)
@@ -77,7 +78,7 @@ class ECMS:
     def __init__(self, params: ECMSParams | None = None):
         self.params = params or ECMSParams()
 
-    def stage(self, obs: np.ndarray, env: hm.HEVVecEnv) -> dp_mod.StageTables:
+    def stage(self, obs: np.ndarray, env: he.HEVVecEnv) -> dp_mod.StageTables:
         """DP's stage tables of the interval about to be driven, one row per env: (N, 6, U) arrays, computed online
         from the current demand (v0, a of the observation) as a one-interval cycle, so the per-step execution time
         includes the candidate physics; equal demands in a batch are computed once."""
@@ -98,7 +99,7 @@ class ECMS:
         q = self.params
         return q.s0 + q.k_p * (q.soc_target - soc)
 
-    def hamiltonian(self, obs: np.ndarray, env: hm.HEVVecEnv, tab: dp_mod.StageTables | None = None
+    def hamiltonian(self, obs: np.ndarray, env: he.HEVVecEnv, tab: dp_mod.StageTables | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """H [kg] over the candidates (N, 3 shifts in SHIFT_ORDER, U inputs), admissible mask, new gears (N, 3)."""
         p = env.params
@@ -117,7 +118,7 @@ class ECMS:
         admissible = tab.feasible[rows, gears] & ~over_power & (soc_next >= p.soc_min) & (soc_next <= p.soc_max)
         return h, admissible, gears
 
-    def choose(self, obs: np.ndarray, env: hm.HEVVecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def choose(self, obs: np.ndarray, env: he.HEVVecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The ECMS decision: (new gear index, shift, clutch, t_e [Nm]), each (N,). Candidates: DP's input grid in the
         three gears reachable in one step; ties go to "no shift", then to the lower input index."""
         tab = self.stage(obs, env)
@@ -131,7 +132,7 @@ class ECMS:
         return gears[np.arange(n), j], SHIFT_ORDER[j], tab.clutch[u], tab.t_e[u]
 
     @staticmethod
-    def _least_violating(env: hm.HEVVecEnv, tab: dp_mod.StageTables, i: int, h: np.ndarray, gears: np.ndarray) -> int:
+    def _least_violating(env: he.HEVVecEnv, tab: dp_mod.StageTables, i: int, h: np.ndarray, gears: np.ndarray) -> int:
         """No admissible candidate for env i: fewest Eq. (37) violations, then the SOC closest to the window,
         then least H (flat index). The middle rule keeps a SOC outside the window from drifting further."""
         p = env.params
@@ -142,7 +143,7 @@ class ECMS:
         order = np.lexsort((h.ravel(), outside.ravel(), cost.ravel()))  # last key first: cost, outside, H
         return int(order[0])
 
-    def __call__(self, obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, env: he.HEVVecEnv) -> np.ndarray:
         gear, shift, clutch, t_e = self.choose(obs, env)
         v = env.cursor.v[env.idx]  # [m/s] interval-mean speed of the interval about to be driven
         t_max = hm.max_driving_torque(env.params, hm.engine_speed(env.params, v, gear, clutch))
@@ -154,7 +155,7 @@ class ECMS:
 @dataclass(frozen=True)
 class RuleParams:
     """Thresholds of the rule-based electric-assist strategy (our choice throughout: no rule set in the paper).
-    Hand-set from the maps and looked at on WHVC only (the README's decisions list the settings tried)."""
+    Hand-set from the maps and looked at on WHVC only (docs/decisions.md lists the settings tried)."""
 
     omega_up: float = 160.0
     """Upshift above this shaft speed [rad/s] (our choice: near the engine's best-BSFC speed of 150 rad/s, and
@@ -195,7 +196,7 @@ class RuleBased:
     def __init__(self, params: RuleParams | None = None):
         self.params = params or RuleParams()
 
-    def __call__(self, obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, env: he.HEVVecEnv) -> np.ndarray:
         q, p = self.params, env.params
         obs = np.asarray(obs, dtype=float)
         a, t_w, soc = obs[:, 1], obs[:, 2], obs[:, 3]
@@ -302,7 +303,7 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     if out.is_dir() or (out.exists() and not args.force):
         parser.error(f"--out {out}: {'is a folder' if out.is_dir() else 'exists; add --force to overwrite it'}")
-    dp_result = evaluation.load_dp("whvc", args.results_dir)  # a missing or corrupt file: one line (cli.guard)
+    dp_result = dp_mod.load_dp("whvc", args.results_dir)  # a missing or corrupt file: one line (cli.guard)
     t0 = time.perf_counter()
     best, rows = calibrate_ecms(dp_result)
     for r in rows:

@@ -45,7 +45,7 @@ Per stage, SOC' of every input at the 400 nodes takes four array passes (``soc_n
 SOC-only factors computed once per solve, ``Nodes``), at the 12 boundary points ``hev_model.battery`` itself; per
 new gear one ``np.interp`` of J_{k+1} and a min over about 60 inputs. The interpolation takes most of the time
 (WHVC: 111 M input x node pairs). Only fuel is a stage cost; ``replay`` drives the DP's actions through
-``hev_model.HEVEnv``.
+``hev_env.HEVEnv``.
 
 Tracks (``params_for``, ``results_dir``): ``project`` solves ``HEVParams()`` (losses in the direction of power
 flow) into results/; ``paper`` solves Eq. (29) as printed (``loss_on_regen=False``) into results/paper/.
@@ -53,9 +53,11 @@ flow) into results/; ``paper`` solves Eq. (29) as printed (``loss_on_regen=False
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -64,6 +66,7 @@ import numpy as np
 
 import cli
 import cycles as cycles_mod
+import hev_env as he
 import hev_model as hm
 
 #: DP fuel of the paper [kg] (Table 3: WHVC, Table 4: the generalization cycles).
@@ -569,6 +572,43 @@ class DPResult:
             raise ValueError(f"{path}: not a DP result ({type(exc).__name__}: {exc})") from None
 
 
+def dp_path(cycle_name: str, results_dir: str | Path = RESULTS["project"]) -> Path:
+    """Where DP's result for a cycle lives: ``results/dp_<cycle>.npz`` (the cycle's canonical name: any case)."""
+    return Path(results_dir) / f"dp_{cycles_mod.load(cycle_name).name}.npz"
+
+
+def load_dp(cycle_name: str, results_dir: str | Path = RESULTS["project"]):
+    """Load DP's result for ``cycle_name``. A missing file is a FileNotFoundError, an unreadable one a
+    ValueError; both say how to make it."""
+    path = dp_path(cycle_name, results_dir)
+    solve = f"python dp.py --cycle {cycle_name}{' --preset paper' * (path.parent.name == 'paper')} --save {path}"
+    if not path.is_file():
+        raise FileNotFoundError(f"DP result {path} not found: solve it first with `{solve}` (the gap to DP needs "
+                                "DP's fuel and final SOC)")
+    try:
+        res = DPResult.load(path)
+    except (ValueError, TypeError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:  # corrupt or old
+        raise ValueError(f"DP result {path} cannot be read ({type(exc).__name__}: {exc}); re-solve it with "
+                         f"`{solve}`") from None
+    check_dp(res, cycle_name, f"DP result {path}", solve)
+    return res
+
+
+def check_dp(res, cycle_name: str, what: str, solve: str = "") -> None:
+    """Refuse a DP reference that is not of ``cycle_name`` (another cycle's result under its name, or a trace edited
+    since the solve: the recorded ``cycle_digest``) or whose fuel and final SOC are no optimum's (not finite, fuel
+    not positive), in one line naming both sides."""
+    cycle, hint = cycles_mod.load(cycle_name), f"; re-solve it with `{solve}`" if solve else ""
+    if str(res.cycle) != cycle.name:
+        raise ValueError(f"{what}: solved on cycle {res.cycle!r}, not {cycle.name!r}{hint}")
+    if getattr(res, "cycle_digest", "") and res.cycle_digest != cycle.digest:
+        raise ValueError(f"{what}: solved on a {cycle.name} trace with digest {res.cycle_digest}, the cycle now has "
+                         f"{cycle.digest} (its file changed since){hint}")
+    if not (math.isfinite(res.fuel_kg) and res.fuel_kg > 0 and math.isfinite(res.soc_final) and
+            0 <= res.soc_final <= 1):
+        raise ValueError(f"{what}: fuel {res.fuel_kg!r} kg and final SOC {res.soc_final!r} are no DP optimum{hint}")
+
+
 def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
     """The optimal trajectory of the DP of Sec. 5.1 for ``args`` on the truck ``params`` (default ``HEVParams()``);
     ValueError on bad arguments, ``InfeasibleError`` if no input sequence meets the constraints."""
@@ -596,14 +636,14 @@ def solve(args: DPArgs, params: hm.HEVParams | None = None) -> DPResult:
 
 
 def replay(result: DPResult, params: hm.HEVParams | None = None) -> dict:
-    """Drive ``result``'s actions through ``hev_model.HEVEnv`` from (soc0, start 0).
+    """Drive ``result``'s actions through ``hev_env.HEVEnv`` from (soc0, start 0).
     Returns {"fuel_kg", "soc_final", "violations" (steps with cost > 0), "violations_omega", "violations_tm",
     "violations_soc", "max_soc_error" (|env SOC - DP SOC|)}."""
     p = params or hm.HEVParams()
     if p.loss_on_regen != result.loss_on_regen:
         raise ValueError(f"replay: params.loss_on_regen={p.loss_on_regen} but the result was solved with "
                          f"{result.loss_on_regen}")
-    env = hm.HEVEnv(hm.EnvConfig(cycle=result.args.get("cycle", result.cycle), random_reset=False), p)
+    env = he.HEVEnv(he.EnvConfig(cycle=result.args.get("cycle", result.cycle), random_reset=False), p)
     _, info = env.reset(options={"soc0": result.args["soc0"], "start": 0})
     env_gear0 = int(hm.initial_gear(p, np.asarray(hm.Cursor(env.cycle).v[0])))  # what HEVEnv.reset puts
     if env_gear0 != result.args["gear0"]:

@@ -8,6 +8,7 @@ Sec. 5.3, Fig. 8    least-squares line of fuel against Delta SOC   -> ``soc_corr
 Sec. 5.3, Table 3   SOC_o, Fuel_o, SOC_e, Fuel_e, Gap, psi         -> ``evaluate``
 Sec. 5.4, Table 4   Fuel_e, Gap, psi_Tm, psi_omega, psi_soc        -> ``evaluate`` (``"violations"``)
 Eqs. (37)-(38)      violation indicators I(T_m), I(omega), I(SOC)  -> ``hev_model.StepResult`` (counted here)
+not in the paper    validation episodes for model selection         -> ``validate``
 
 Symbols (paper -> code, unit)
 -----------------------------
@@ -19,7 +20,7 @@ psi_Tm, psi_omega, psi_soc -> psi_tm, psi_omega, psi_soc [steps with the indicat
 
 The policy interface
 --------------------
-A policy is ``policy(obs (N, 6), env: hev_model.HEVVecEnv) -> action (N, 7)`` (Eq. 34 in, Eq. 35 out as the
+A policy is ``policy(obs (N, 6), env: hev_env.HEVVecEnv) -> action (N, 7)`` (Eq. 34 in, Eq. 35 out as the
 composite action of ``hev_model.decode_action``). RL actors ignore ``env`` (wrap them with ``rl_policy``);
 real-time baselines may read ``env.idx`` (the interval about to be driven, i.e. only the current demand),
 ``env.gear``, ``env.soc``, ``env.clutch``, ``env.params`` and ``env.cursor`` at that index.
@@ -40,19 +41,16 @@ from __future__ import annotations
 
 import math
 import time
-import zipfile
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 import cycles as cycles_mod
-import dp
+import hev_env as he
 import hev_model as hm
 
-RESULTS_DIR = dp.results_dir("project")
-Policy = Callable[[np.ndarray, hm.HEVVecEnv], np.ndarray]
+Policy = Callable[[np.ndarray, he.HEVVecEnv], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -123,12 +121,12 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
         raise ValueError(f"soc0: expected a float or a non-empty 1-D sequence, got shape {soc0.shape}")
     if not np.all(np.isfinite(soc0)) or np.any((soc0 < 0.0) | (soc0 > 1.0)):
         raise ValueError(f"soc0: every initial SOC must lie in [0, 1], got {soc0.tolist()}")
-    config = hm.EnvConfig(cycle=cycle_name, random_reset=False)
-    env = hm.HEVVecEnv(len(soc0), config, params)
+    config = he.EnvConfig(cycle=cycle_name, random_reset=False)
+    env = he.HEVVecEnv(len(soc0), config, params)
     obs, _ = env.reset(options={"soc0": soc0, "start": start})
     shadow = None
     if time_policy and len(soc0) > 1:
-        shadow = hm.HEVVecEnv(1, config, params)
+        shadow = he.HEVVecEnv(1, config, params)
         obs1, _ = shadow.reset(options={"soc0": soc0[:1], "start": np.asarray(start).reshape(-1)[:1]})
     n_steps = env.cursor.n_steps
     step_ms = np.zeros(n_steps if time_policy else 0)
@@ -154,6 +152,24 @@ def rollout(policy: Policy, cycle_name: str, soc0, params: hm.HEVParams | None =
     return Trajectory(cycle=cycle_name, soc0=soc0, dt=dt, steps=steps, soc=soc, step_ms=step_ms,
                       fuel_kg=np.sum(steps["fuel_rate"] * dt, axis=1),  # [kg]
                       **{f"psi_{k}": steps[f"cost_{k}"].sum(axis=1).astype(int) for k in ("tm", "omega", "soc")})
+
+# --- Validation episodes (model selection; not in the paper) --------------------------------------------------
+
+VALIDATION_SEED = 20_240_501  # our choice: a seed no training run draws (training envs use seed * 1000 + i)
+N_VALIDATION = 8  # our choice: greedy validation episodes per score
+
+
+def validate(actor, cycle: str, params: hm.HEVParams, n: int = N_VALIDATION, seed: int = VALIDATION_SEED) -> dict:
+    """Greedy ``actor`` on ``n`` validation episodes: random start times and SOCs (the reset distribution of
+    Sec. 5.1) drawn from ``seed``, never Table 3's nominal run (cycle start, SOC 0.6), its correction runs or a
+    Table 4 cycle. Means over the episodes: fuel [kg], violation steps, and the selection score [kg] = 1 kg per
+    violation step + fuel + K_EQ x (SOC_start - SOC_end)."""
+    _, drawn = he.HEVVecEnv(n, he.EnvConfig(cycle=cycle), params).reset(seed=seed)
+    traj = rollout(rl_policy(actor), cycle, drawn["soc"], params, time_policy=False, start=drawn["start"])
+    fuel = np.cumsum(traj.steps["fuel_rate"] * traj.dt, axis=1)[:, -1]  # [kg] summed in step order
+    score = traj.psi + fuel + hm.K_EQ * (traj.soc0 - traj.soc_final)
+    return {"fuel_kg": float(fuel.mean()), "cost": float(traj.psi.mean()), "score": float(score.mean()),
+            "start": drawn["start"].tolist(), "soc_start": traj.soc0.tolist()}
 
 
 # --- SOC correction (Sec. 5.3, GB/T 19754 as described in the paper) ----------------------------------------
@@ -237,43 +253,6 @@ def correction_validity(corr: SOCCorrection, soc_initial, soc_final, params: hm.
 
 
 # --- Tables 3 and 4 -----------------------------------------------------------------------------------------
-
-def dp_path(cycle_name: str, results_dir: str | Path = RESULTS_DIR) -> Path:
-    """Where DP's result for a cycle lives: ``results/dp_<cycle>.npz`` (the cycle's canonical name: any case)."""
-    return Path(results_dir) / f"dp_{cycles_mod.load(cycle_name).name}.npz"
-
-
-def load_dp(cycle_name: str, results_dir: str | Path = RESULTS_DIR):
-    """Load DP's result for ``cycle_name``. A missing file is a FileNotFoundError, an unreadable one a
-    ValueError; both say how to make it."""
-    path = dp_path(cycle_name, results_dir)
-    solve = f"python dp.py --cycle {cycle_name}{' --preset paper' * (path.parent.name == 'paper')} --save {path}"
-    if not path.is_file():
-        raise FileNotFoundError(f"DP result {path} not found: solve it first with `{solve}` (the gap to DP needs "
-                                "DP's fuel and final SOC)")
-    try:
-        res = dp.DPResult.load(path)
-    except (ValueError, TypeError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:  # corrupt or old
-        raise ValueError(f"DP result {path} cannot be read ({type(exc).__name__}: {exc}); re-solve it with "
-                         f"`{solve}`") from None
-    check_dp(res, cycle_name, f"DP result {path}", solve)
-    return res
-
-
-def check_dp(res, cycle_name: str, what: str, solve: str = "") -> None:
-    """Refuse a DP reference that is not of ``cycle_name`` (another cycle's result under its name, or a trace edited
-    since the solve: the recorded ``cycle_digest``) or whose fuel and final SOC are no optimum's (not finite, fuel
-    not positive), in one line naming both sides."""
-    cycle, hint = cycles_mod.load(cycle_name), f"; re-solve it with `{solve}`" if solve else ""
-    if str(res.cycle) != cycle.name:
-        raise ValueError(f"{what}: solved on cycle {res.cycle!r}, not {cycle.name!r}{hint}")
-    if getattr(res, "cycle_digest", "") and res.cycle_digest != cycle.digest:
-        raise ValueError(f"{what}: solved on a {cycle.name} trace with digest {res.cycle_digest}, the cycle now has "
-                         f"{cycle.digest} (its file changed since){hint}")
-    if not (math.isfinite(res.fuel_kg) and res.fuel_kg > 0 and math.isfinite(res.soc_final) and
-            0 <= res.soc_final <= 1):
-        raise ValueError(f"{what}: fuel {res.fuel_kg!r} kg and final SOC {res.soc_final!r} are no DP optimum{hint}")
-
 
 def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=None,
              params: hm.HEVParams | None = None, config: EvalConfig | None = None,

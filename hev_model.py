@@ -1,4 +1,4 @@
-"""Parallel hybrid electric truck and its constrained MDP (paper Sec. 4.1-4.3, Eqs. 27-38, 40-43).
+"""Parallel hybrid electric truck: its physics (paper Sec. 4.1-4.2, Eqs. 27-33, 37-38, 40-43).
 
 Paper map
 ---------
@@ -9,9 +9,8 @@ Eq. (30)      engine speed, idling when declutched     -> ``engine_speed_from_sh
 Fig. 3a/3b    fuel map, motor efficiency, limits       -> ``fuel_rate``, ``motor_efficiency``
 Eq. (31)      battery current and SOC                  -> ``battery`` (``battery_factors``: at fixed SOC)
 Eq. (33)      operating constraints                    -> the ``viol_*`` flags
-Eq. (34)      observation                              -> ``HEVVecEnv._obs``
 Eq. (35), Eqs. (19)-(20)  composite hybrid action      -> ``decode_action``
-Eq. (36)      reward                                   -> ``HEVVecEnv.step``; training SOC price -> ``soc_price_reward``
+Eq. (36)      reward -m_f dot                          -> ``hev_env``; the project's SOC price -> ``soc_price_reward``
 Eqs. (37)-(38) cost indicators                         -> ``StepResult.cost``
 Eqs. (40)-(43) PASAC penalty reward                    -> ``penalty``
 
@@ -23,16 +22,9 @@ zeta (shift) -> shift {-1,0,+1}; T_e,d -> t_e [Nm] (engine driving torque); T_e,
 T_m -> t_m [Nm]; T_b -> t_b [Nm]; m_f dot -> fuel_rate [kg/s]; eta_m -> eta_m [-]; E -> ocv [V];
 R_b -> r_b [Ohm]; I_b -> i_b [A]; Q_max -> q_max [Ah]; SOC -> soc [-].
 
-Every function takes numpy arrays of any (broadcastable) batch shape, so the scalar environment, the
-vectorized environment and DP all run exactly this physics.
-
-Environments: ``HEVEnv`` / ``HEVVecEnv`` (Safety-Gymnasium-style 6-tuple step, the project's own loops),
-``GymHEVEnv`` / ``HEVVectorEnv`` (``gymnasium.Env`` / ``gymnasium.vector.VectorEnv`` views, cost in
-``info["cost"]``). ``import hev_model`` (or ``gymnasium.make("hev_model:HEVTruck-v0")``) registers ``HEVTruck-v0``
-(``gymnasium.make`` and ``make_vec``) and ``HEVTruckSafe-v0`` (the 6-tuple step; Gymnasium's env checker and
-``TimeLimit`` expect 5-tuples, so it is registered with the checker off and without ``max_episode_steps``: episodes
-truncate at the cycle's end anyway).
-Wrappers: ``ScaleObservation``, ``SOCPriceReward``, ``EpisodeCost``.
+Every function takes numpy arrays of any (broadcastable) batch shape, so the environments (``hev_env``: the
+CMDP of Eqs. 34-36; ``hev_gym``: its Gymnasium views), DP, the baselines and the shield all run exactly this
+physics.
 
 Component maps: the numbers published by the paper's first author for this truck, repository
 ``xujinming01/PAPPOLag`` (MIT licence, Copyright (c) 2025 Jinming Xu); see ``data/PROVENANCE.md``.
@@ -42,15 +34,12 @@ Linear interpolation inside the maps; a point outside a map is evaluated at the 
 from __future__ import annotations
 
 import csv
-import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import NamedTuple
 
-import gymnasium as gym
 import numpy as np
-from gymnasium.vector import AutoresetMode
 
 import cycles as cycles_mod
 
@@ -420,47 +409,7 @@ def check_action(action: np.ndarray, batch_shape: tuple) -> np.ndarray:
     return action
 
 
-# --- Constrained MDP: Safety-Gymnasium-style environment (Sec. 4.3) and its vectorized twin -----------------
-
-@dataclass
-class EnvConfig:
-    """Settings of the environment."""
-
-    cycle: str = "whvc"
-    """Driving cycle: a name or a path to a time_s,speed_kmh CSV (``cycles.load``); Sec. 5.1 trains on the WHVC
-    urban part."""
-    reward_scale: float = 1000.0
-    """Our choice: reward = -m_f dot * reward_scale, i.e. grams of fuel per 1 s step (Eq. 36 is in kg/s)."""
-    random_reset: bool = True
-    """Sec. 5.1: initial SOC ~ U[SOC_min, SOC_max] and start time ~ U over the cycle at each reset."""
-
-    def __post_init__(self):
-        if not isinstance(self.cycle, (str, Path)) or not str(self.cycle):
-            raise ValueError(f"cycle: expected a cycle name or a CSV path, got {self.cycle!r}")
-        if not (isinstance(self.reward_scale, (int, float, np.number)) and math.isfinite(self.reward_scale)
-                and self.reward_scale > 0):
-            raise ValueError(f"reward_scale must be a finite number > 0, got {self.reward_scale!r}")
-        if not isinstance(self.random_reset, (bool, np.bool_)):
-            raise ValueError(f"random_reset must be True or False, got {self.random_reset!r}")
-        cycles_mod.load(self.cycle)  # a CycleError (ValueError) names the cycle, file and row
-
-
-def soc_potential(p: HEVParams, soc: np.ndarray, value: float = K_EQ, slope: float = 1.0) -> np.ndarray:
-    """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of the price
-    value * (1 - slope * (SOC - mid) / half), centred on the SOC window [soc_min, soc_max] (mid 0.6, half 0.2)."""
-    mid, half = 0.5 * (p.soc_min + p.soc_max), 0.5 * (p.soc_max - p.soc_min)
-    x = np.asarray(soc) - mid
-    return value * (x - slope * x * x / (2.0 * half))
-
-
-def soc_price_reward(p: HEVParams, reward: np.ndarray, soc_prev: np.ndarray, soc: np.ndarray, dt: float,
-                     reward_scale: float, value: float = K_EQ, slope: float = 1.0) -> np.ndarray:
-    """The project's training reward: Eq. (36)'s ``reward`` less the fuel value of the SOC drawn in the step,
-    r - (Phi(SOC_prev) - Phi(SOC)) / dt * reward_scale. Our choice (README decision 15): it telescopes, so an
-    episode's sum is Eq. (36)'s plus Phi(SOC_end) - Phi(SOC_start), the SOC correction Sec. 5.3 applies after."""
-    drawn = soc_potential(p, soc_prev, value, slope) - soc_potential(p, soc, value, slope)  # [kg]
-    return reward - drawn / dt * reward_scale
-
+# --- The cycle as the physics drives it, and the SOC price of the project's reward ---------------------------
 
 class Cursor:
     """The cycle as a periodic sequence of N - 1 intervals (sample N - 1 equals sample 0: both standstill)."""
@@ -479,336 +428,18 @@ def initial_gear(p: HEVParams, v: np.ndarray) -> np.ndarray:
     return np.argmax(omega <= p.omega_max, axis=-1)
 
 
-RESET_OPTIONS = ("soc0", "start")
+def soc_potential(p: HEVParams, soc: np.ndarray, value: float = K_EQ, slope: float = 1.0) -> np.ndarray:
+    """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of the price
+    value * (1 - slope * (SOC - mid) / half), centred on the SOC window [soc_min, soc_max] (mid 0.6, half 0.2)."""
+    mid, half = 0.5 * (p.soc_min + p.soc_max), 0.5 * (p.soc_max - p.soc_min)
+    x = np.asarray(soc) - mid
+    return value * (x - slope * x * x / (2.0 * half))
 
 
-MAX_ENVS = 1_000_000  # our choice: each environment holds a generator of about 1 kB besides its state
-
-
-def _option(options: dict, key: str, n: int, kind: type) -> np.ndarray:
-    """A reset option as n numbers of ``kind`` (one for all, or one each); booleans, strings, non-integers for int,
-    NaN and wrong lengths are a ValueError naming the option."""
-    v = np.asarray(options[key])
-    ok = v.dtype.kind in ("iu" if kind is int else "iuf") and v.shape in ((), (n,)) and np.all(np.isfinite(v))
-    if not ok:
-        raise ValueError(f"options[{key!r}]: expected one {'integer' if kind is int else 'number'} or {n}, got "
-                         f"{options[key]!r}")
-    return np.broadcast_to(v, (n,))
-
-
-class HEVVecEnv:
-    """N independent episodes in lockstep on numpy arrays (same physics calls as the scalar env).
-    ``step`` returns ``(obs, reward, cost, terminated, truncated, info)`` with leading dimension N. All episodes
-    have the cycle's length, so all end together; the next ``step`` after the end needs a ``reset``
-    (``HEVVectorEnv`` resets by itself)."""
-
-    def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None):
-        if not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool) and
-                1 <= num_envs <= MAX_ENVS):
-            raise ValueError(f"num_envs: must be an integer in 1..{MAX_ENVS}, got {num_envs!r}")
-        self.num_envs, self.config, self.params = num_envs, config or EnvConfig(), params or HEVParams()
-        self.cycle = cycles_mod.load(self.config.cycle)
-        self.cursor = Cursor(self.cycle)
-        self._rngs = [np.random.default_rng() for _ in range(num_envs)]
-        self._needs_reset = True
-
-    # --- state -------------------------------------------------------------------------------------------
-    def _obs(self) -> np.ndarray:
-        """Eq. (34): s = [v, a, T_w, SOC, i_g, clutch] with v, a, T_w of the interval about to be driven."""
-        c, p, j = self.cursor, self.params, self.idx
-        return np.stack([c.v0[j], c.a[j], wheel_torque(p, c.v[j], c.a[j]), self.soc, p.gear_ratios[self.gear],
-                         self.clutch.astype(float)], axis=-1)
-
-    def reset(self, seed: int | list | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        """Start N episodes. ``seed``: int (env i gets seed + i) or a list of N seeds.
-        ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index."""
-        options = {} if options is None else options
-        if not isinstance(options, dict):
-            raise ValueError(f"options: expected a dict; valid keys: {', '.join(RESET_OPTIONS)}, got {options!r}")
-        if set(options) - set(RESET_OPTIONS):
-            bad = sorted(set(options) - set(RESET_OPTIONS)) if isinstance(options, dict) else options
-            raise ValueError(f"options: unknown key(s) {bad}; valid keys: {', '.join(RESET_OPTIONS)}")
-        n = self.num_envs
-        if seed is not None:
-            is_seed = lambda s: isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0  # noqa: E731
-            seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(n)] \
-                if is_seed(seed) else None
-            if seeds is not None and len(seeds) != n:
-                raise ValueError(f"seed: expected {n} seeds, got {len(seeds)}")
-            if seeds is None or not all(map(is_seed, seeds)):
-                raise ValueError(f"seed: expected a non-negative integer or a list of {n}, got {seed!r}")
-            self._rngs = [np.random.default_rng(s) for s in seeds]
-        p, c = self.params, self.cursor
-        soc0, start = np.full(n, p.soc0), np.zeros(n, dtype=np.intp)
-        for i, rng in enumerate(self._rngs if self.config.random_reset else ()):  # the draws of N scalar envs
-            soc0[i], start[i] = rng.uniform(p.soc_min, p.soc_max), rng.integers(0, c.n_steps)
-        if "soc0" in options:
-            soc0[:] = _option(options, "soc0", n, float)
-            if not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
-                raise ValueError(f"options['soc0'] must lie in [0, 1], got {options['soc0']}")
-        if "start" in options:
-            start[:] = _option(options, "start", n, int)
-            if not np.all((start >= 0) & (start < c.n_steps)):
-                raise ValueError(f"options['start'] must lie in [0, {c.n_steps}), got {options['start']}")
-        self.start, self.t, self.idx, self.soc = start, 0, start.copy(), soc0
-        self.gear, self.clutch = initial_gear(p, c.v[start]), np.zeros(n, dtype=np.intp)
-        self._needs_reset = False
-        return self._obs(), {"soc": self.soc.copy(), "start": start.copy()}
-
-    def snapshot(self) -> dict:
-        """The episode state (for resumable training): start index, step, SOC, gear, clutch."""
-        return {"start": self.start.copy(), "t": np.array(self.t), "soc": self.soc.copy(),
-                "gear": self.gear.copy(), "clutch": self.clutch.copy()}
-
-    def restore(self, state: dict) -> np.ndarray:
-        """Continue from a ``snapshot``; returns the observation. A state that no episode can be in is a ValueError
-        naming the entry."""
-        n, c = self.num_envs, self.cursor
-        for k, low, high in (("start", 0, c.n_steps - 1), ("gear", 0, N_GEARS - 1), ("clutch", 0, 1),
-                             ("soc", 0.0, 1.0)):
-            v = np.asarray(state[k])
-            if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v < low) or np.any(v > high):
-                raise ValueError(f"restore: state[{k!r}] must be {n} values in [{low}, {high}], got {state[k]!r}")
-        if not 0 <= int(state["t"]) < c.n_steps:
-            raise ValueError(f"restore: state['t'] must lie in [0, {c.n_steps}), got {state['t']!r}")
-        self.start, self.gear, self.clutch = (np.asarray(state[k], dtype=np.intp) for k in ("start", "gear", "clutch"))
-        self.t, self.soc = int(state["t"]), np.asarray(state["soc"], dtype=float)
-        self.idx = (self.start + self.t) % self.cursor.n_steps
-        self._needs_reset = False
-        return self._obs()
-
-    def step(self, action: np.ndarray, _checked: bool = False):
-        """One interval for all N: decode the action (Eq. 35), the physics (Eqs. 27-31), reward (Eq. 36), cost
-        (Eq. 37); ``info`` holds every physical quantity of the interval as an (N,) array."""
-        if self._needs_reset:
-            raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
-        if not _checked:
-            action = check_action(action, (self.num_envs,))
-        p, c = self.params, self.cursor
-        v, a = c.v[self.idx], c.a[self.idx]
-        gear, clutch, shift, t_e = decode_action(p, action, self.gear, v)
-        res = step_physics(p, v, a, gear, clutch, t_e, self.soc, c.dt)
-        d = res.drive
-        info = {
-            "t_w": d.t_w, "t_e": d.t_e, "t_m": d.t_m, "t_b": d.t_b, "omega": d.omega, "omega_e": d.omega_e,
-            "gear": gear + 1, "clutch": clutch, "shift": shift, "fuel_rate": d.fuel_rate, "i_b": res.i_b,
-            "p_batt": d.p_batt, "soc": res.soc_next, "soc_prev": self.soc, "v": v, "a": a,
-            "cost_omega": res.cost_omega, "cost_tm": res.cost_tm, "cost_soc": res.cost_soc,
-        }
-        reward = -d.fuel_rate * self.config.reward_scale  # Eq. (36), scaled
-        # our choice: SOC is held in [0, 1] (the battery map's range); leaving [SOC_min, SOC_max] is already a
-        # violation, and at the physical bounds the energy balance of the pack no longer holds
-        self.soc = np.minimum(np.maximum(res.soc_next, 0.0), 1.0)
-        self.gear, self.clutch, self.t = gear, clutch, self.t + 1
-        self.idx = (self.start + self.t) % c.n_steps
-        self._needs_reset = self.t >= c.n_steps  # all episodes end together: truncated at the cycle's end
-        return (self._obs(), reward, res.cost, np.zeros(self.num_envs, dtype=bool),  # res.cost: Eq. (37)
-                np.full(self.num_envs, self._needs_reset), info)
-
-
-class HEVEnv:
-    """One episode: the Safety-Gymnasium API ``step -> (obs, reward, cost, terminated, truncated, info)``; a thin
-    view on ``HEVVecEnv`` with N = 1, so scalar and vectorized runs share every line of physics."""
-
-    def __init__(self, config: EnvConfig | None = None, params: HEVParams | None = None):
-        self._vec = HEVVecEnv(1, config, params)
-        self.config, self.params, self.cycle = self._vec.config, self._vec.params, self._vec.cycle
-        self.n_steps = self._vec.cursor.n_steps
-
-    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        obs, info = self._vec.reset(seed=None if seed is None else [seed], options=options)
-        return obs[0], {k: v[0] for k, v in info.items()}
-
-    def step(self, action: np.ndarray):
-        action = check_action(action, ())
-        obs, reward, cost, term, trunc, info = self._vec.step(action[None], _checked=True)
-        return (obs[0], float(reward[0]), float(cost[0]), bool(term[0]), bool(trunc[0]),
-                {k: v[0] for k, v in info.items()})
-
-
-# --- Gymnasium: env, vector env, wrappers, registration -----------------------------------------------------
-
-REWARDS = ("eq36", "soc_price")
-
-
-def _no_render(render_mode) -> None:
-    """Gymnasium passes ``render_mode``; these environments draw nothing (notebooks plot ``info`` instead)."""
-    if render_mode is not None:
-        raise ValueError(f"render_mode: these environments do not render (render_modes []), got {render_mode!r}")
-
-
-def _gym_config(cycle: str | None, reward: str, config: EnvConfig | None) -> EnvConfig:
-    if reward not in REWARDS:
-        raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {reward!r}")
-    config = config or EnvConfig()
-    return config if cycle is None else dataclasses.replace(config, cycle=cycle)
-
-
-def _spaces(p: HEVParams) -> tuple[gym.spaces.Box, gym.spaces.Box]:
-    """float32 observation (Eq. 34, loose physical bounds) and action (Eq. 35) boxes."""
-    t_w_max = 1e5  # [Nm] well above any cycle's demand
-    low = np.array([0.0, -10.0, -t_w_max, 0.0, p.gear_ratios.min(), 0.0], dtype=np.float32)
-    high = np.array([60.0, 10.0, t_w_max, 1.0, p.gear_ratios.max(), 1.0], dtype=np.float32)
-    return gym.spaces.Box(low, high, dtype=np.float32), gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
-
-
-def _reward(env, reward: np.ndarray, info: dict) -> np.ndarray:
-    """Eq. (36) as the core env gives it, or with the SOC price (``GymHEVEnv`` / ``HEVVectorEnv`` ``reward=``)."""
-    if env.reward == "eq36":
-        return reward
-    return soc_price_reward(env.params, reward, info["soc_prev"], info["soc"], env.dt, env.config.reward_scale)
-
-
-class GymHEVEnv(gym.Env):
-    """``HEVEnv`` as a ``gymnasium.Env`` (``HEVTruck-v0``): 5-tuple step, the cost in ``info["cost"]``, float32.
-    cycle: a cycle name or CSV path (replaces ``config.cycle``); reward: ``"eq36"`` (-m_f dot * reward_scale) or
-    ``"soc_price"`` (the project's training reward, ``soc_price_reward``); config, params: as for ``HEVEnv``.
-    Picklable; ``reset(seed=s)`` makes the episode reproducible, ``reset(options={"soc0", "start"})`` fixes it."""
-
-    metadata = {"render_modes": []}
-
-    def __init__(self, cycle: str | None = None, reward: str = "eq36", config: EnvConfig | None = None,
-                 params: HEVParams | None = None, render_mode: str | None = None):
-        _no_render(render_mode)
-        self.env = HEVEnv(_gym_config(cycle, reward, config), params)
-        self.reward, self.config, self.params, self.dt = reward, self.env.config, self.env.params, self.env.cycle.dt
-        self.observation_space, self.action_space = _spaces(self.params)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        # the episode is drawn from gymnasium's np_random, so reset() after reset(seed=s) stays reproducible
-        obs, info = self.env.reset(seed=int(self.np_random.integers(2**31)), options=options)
-        return obs.astype(np.float32), info
-
-    def step(self, action):
-        obs, reward, cost, terminated, truncated, info = self.env.step(action)
-        info["cost"] = cost
-        return obs.astype(np.float32), float(_reward(self, reward, info)), terminated, truncated, info
-
-
-class SafeGymHEVEnv(GymHEVEnv):
-    """``HEVTruckSafe-v0``: ``GymHEVEnv`` with Safety-Gymnasium's step (obs, reward, cost, terminated, truncated,
-    info), for safe-RL libraries that read the cost from the step."""
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = super().step(action)
-        return obs, reward, info["cost"], terminated, truncated, info
-
-
-class HEVVectorEnv(gym.vector.VectorEnv):
-    """``HEVVecEnv`` as a ``gymnasium.vector.VectorEnv`` (``gymnasium.make_vec("HEVTruck-v0", num_envs=N)``).
-    Same kwargs as ``GymHEVEnv`` plus ``autoreset_mode``: NEXT_STEP (Gymnasium's default: the step after an
-    episode's end only resets, reward 0) or SAME_STEP (the ending step returns the new episode's first observation,
-    the true last one in ``info["final_obs"]`` and the step's info in ``info["final_info"]``, with the masks
-    ``_final_obs`` / ``_final_info``, as ``SyncVectorEnv`` does). Info is a dict of (N,) arrays, present for every
-    env; the Eq. (37) cost is ``info["cost"]``. All episodes have the cycle's length, so all end together."""
-
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
-
-    def __init__(self, num_envs: int = 1, cycle: str | None = None, reward: str = "eq36",
-                 config: EnvConfig | None = None, params: HEVParams | None = None,
-                 autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP, render_mode: str | None = None):
-        _no_render(render_mode)
-        modes = {"nextstep": AutoresetMode.NEXT_STEP, "samestep": AutoresetMode.SAME_STEP}
-        mode = modes.get(str(getattr(autoreset_mode, "value", autoreset_mode)).lower().replace("_", ""))
-        if mode is None:
-            raise ValueError(f"autoreset_mode must be next_step or same_step, got {autoreset_mode!r}")
-        self.env = HEVVecEnv(num_envs, _gym_config(cycle, reward, config), params)
-        self.num_envs, self.reward, self.config, self.params = num_envs, reward, self.env.config, self.env.params
-        self.dt = self.env.cycle.dt
-        self.metadata = {**self.metadata, "autoreset_mode": mode}
-        self.single_observation_space, self.single_action_space = _spaces(self.params)
-        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
-        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
-        self._ended = False
-
-    def reset(self, *, seed: int | list | None = None, options: dict | None = None):
-        self._ended = False
-        obs, info = self.env.reset(seed=seed, options=options)
-        return obs.astype(np.float32), info
-
-    def step(self, actions):
-        n = self.num_envs
-        if self._ended:  # NEXT_STEP: the call after the end starts the next episodes, the actions are ignored
-            obs, info = self.reset()
-            return obs, np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), info
-        obs, reward, cost, terminated, truncated, info = self.env.step(actions)
-        info["cost"] = cost
-        reward = _reward(self, reward, info)
-        obs = obs.astype(np.float32)
-        if truncated[0] or terminated[0]:
-            if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
-                final_obs = np.empty(n, dtype=object)
-                final_obs[:] = list(obs)
-                obs, reset_info = self.reset()
-                done = np.ones(n, dtype=bool)
-                info = {**reset_info, "final_obs": final_obs, "_final_obs": done, "final_info": info,
-                        "_final_info": done}
-            else:
-                self._ended = True
-        return obs, reward, terminated, truncated, info
-
-
-def scale_observation(obs: np.ndarray) -> np.ndarray:
-    """(obs - OBS_OFFSET) / OBS_SCALE as float32, for observations of any batch shape (..., 6)."""
-    return ((np.asarray(obs) - np.asarray(OBS_OFFSET)) / np.asarray(OBS_SCALE)).astype(np.float32)
-
-
-class ScaleObservation(gym.ObservationWrapper):
-    """Observations scaled by the trainer's fixed physical scales (``scale_observation``): no running statistics
-    (as ``VecNormalize`` keeps) to carry into evaluation; ``scale_observation`` applies the same outside."""
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        space = env.observation_space
-        self.observation_space = gym.spaces.Box(scale_observation(space.low), scale_observation(space.high),
-                                                dtype=np.float32)
-
-    def observation(self, obs):
-        return scale_observation(obs)
-
-
-class SOCPriceReward(gym.Wrapper):
-    """The project's training reward (``soc_price_reward``) on an ``HEVTruck-v0`` env made with ``reward="eq36"``,
-    so any library trains on the objective the shipped agents were trained on."""
-
-    def __init__(self, env: gym.Env, value: float = K_EQ, slope: float = 1.0):
-        super().__init__(env)
-        if env.unwrapped.reward != "eq36":
-            raise ValueError(f"SOCPriceReward: the env already uses reward={env.unwrapped.reward!r}; use 'eq36'")
-        self.value, self.slope = value, slope
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        base = self.env.unwrapped
-        reward = soc_price_reward(base.params, reward, info["soc_prev"], info["soc"], base.dt,
-                                  base.config.reward_scale, self.value, self.slope)
-        return obs, float(reward), terminated, truncated, info
-
-
-class EpisodeCost(gym.Wrapper):
-    """At an episode's end ``info`` gains ``episode_cost`` (the summed Eq. 37 cost), ``episode_psi_omega``,
-    ``episode_psi_tm``, ``episode_psi_soc`` (violation steps per constraint, Eq. 38) and ``episode_fuel_kg``, in the
-    spirit of ``RecordEpisodeStatistics`` (for ``Monitor(info_keywords=...)`` and similar loggers)."""
-
-    KEYS = {"episode_cost": "cost", "episode_psi_omega": "cost_omega", "episode_psi_tm": "cost_tm",
-            "episode_psi_soc": "cost_soc"}
-
-    def reset(self, **kwargs):
-        self._sums = dict.fromkeys([*self.KEYS, "episode_fuel_kg"], 0.0)
-        return self.env.reset(**kwargs)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        for key, name in self.KEYS.items():
-            self._sums[key] += float(info[name])
-        self._sums["episode_fuel_kg"] += float(info["fuel_rate"]) * self.env.unwrapped.dt
-        if terminated or truncated:
-            info = {**info, **self._sums}
-        return obs, reward, terminated, truncated, info
-
-
-ENV_ID, SAFE_ENV_ID = "HEVTruck-v0", "HEVTruckSafe-v0"
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=f"{__name__}:GymHEVEnv", vector_entry_point=f"{__name__}:HEVVectorEnv")
-    gym.register(SAFE_ENV_ID, entry_point=f"{__name__}:SafeGymHEVEnv", disable_env_checker=True)
+def soc_price_reward(p: HEVParams, reward: np.ndarray, soc_prev: np.ndarray, soc: np.ndarray, dt: float,
+                     reward_scale: float, value: float = K_EQ, slope: float = 1.0) -> np.ndarray:
+    """The project's training reward: Eq. (36)'s ``reward`` less the fuel value of the SOC drawn in the step,
+    r - (Phi(SOC_prev) - Phi(SOC)) / dt * reward_scale. Our choice (decision 15, docs/decisions.md): it telescopes,
+    so an episode's sum is Eq. (36)'s plus Phi(SOC_end) - Phi(SOC_start), the SOC correction Sec. 5.3 applies after."""
+    drawn = soc_potential(p, soc_prev, value, slope) - soc_potential(p, soc, value, slope)  # [kg]
+    return reward - drawn / dt * reward_scale

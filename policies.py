@@ -23,11 +23,14 @@ import sys
 from pathlib import Path
 from typing import NamedTuple
 
+import torch
+
 import baselines
 import cli
 import cycles as cycles_mod
 import dp
 import evaluation as ev
+import files
 import hev_model as hm
 import pasac_lag
 import shield
@@ -46,15 +49,43 @@ class Loaded(NamedTuple):
     meta: dict  # the checkpoint's metadata ({} for a baseline)
 
 
+def load_policy(path: str | Path):
+    """Load a policy checkpoint -> (policy, meta); ``policy(obs (N, 6)) -> action (N, 7)`` is deterministic.
+
+    ``meta`` holds ``track`` ('project' or 'paper') and ``loss_on_regen`` (the Eq. 29 reading it was trained on)."""
+    ckpt = files.load_checkpoint(path)
+    args = pasac_lag.args_from_dict(ckpt["args"])
+    # one torch thread (process-wide): a single-observation forward of these small nets is fastest on one thread,
+    # and more threads on a busy 2-core machine inflate the per-step execution time of Table 2
+    torch.set_num_threads(args.threads)
+    actor = pasac_lag.Actor(hm.OBS_DIM, hm.ACTION_DIM, args.resolved_hidden(), args.obs_offset, args.obs_scale)
+    try:
+        actor.load_state_dict(ckpt["actor"])
+    except RuntimeError as exc:
+        raise files.CheckpointError(f"checkpoint {path}: actor weights do not match its args ({exc})") from None
+    bad = files.nonfinite(dict(actor.state_dict()))
+    if bad:
+        raise files.CheckpointError(f"checkpoint {path}: actor weights {', '.join(bad)} are not finite "
+                                    "(a diverged run)")
+    actor.eval()
+    meta = {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
+            **ckpt.get("meta", {}), "loss_on_regen": args.loss_on_regen}
+    for k in ("algo", "seed", "cycle", "track"):  # the meta a table reports must be what the args trained
+        if meta[k] != {"track": args.preset}.get(k, getattr(args, k, None)):
+            raise files.CheckpointError(f"checkpoint {path}: its meta says {k} {meta[k]!r}, its settings "
+                                        f"{getattr(args, 'preset' if k == 'track' else k)!r}")
+    return actor.act, meta
+
+
 def load(spec: str | Path) -> Loaded:
-    """'ecms' / 'rule' (``baselines.make``, default physics) or a checkpoint path (``pasac_lag.load_policy``); a file
-    that cannot be read or holds no policy of this project is a ``pasac_lag.CheckpointError``."""
+    """'ecms' / 'rule' (``baselines.make``, default physics) or a checkpoint path (``load_policy``); a file that
+    cannot be read or holds no policy of this project is a ``files.CheckpointError``."""
     if str(spec) in baselines.NAMES:
         return Loaded(baselines.make(str(spec)), str(spec), None, "project", hm.HEVParams(), {})
-    actor, meta = pasac_lag.load_policy(spec)
+    actor, meta = load_policy(spec)
     track = meta.get("track", "project")
     if track not in TRACKS:
-        raise pasac_lag.CheckpointError(f"checkpoint {spec}: meta track {track!r} is not one of {TRACKS}")
+        raise files.CheckpointError(f"checkpoint {spec}: meta track {track!r} is not one of {TRACKS}")
     params = hm.HEVParams(loss_on_regen=bool(meta["loss_on_regen"]))
     return Loaded(ev.rl_policy(actor), str(meta.get("algo", "")), meta.get("seed"), track, params, meta)
 
@@ -81,10 +112,10 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--checkpoint {args.checkpoint}: file not found")
     try:
         loaded = load(args.checkpoint or args.baseline)
-    except pasac_lag.CheckpointError as exc:
+    except files.CheckpointError as exc:
         parser.error(f"--checkpoint {args.checkpoint}: {exc}")
     results = args.results_dir or dp.results_dir("project" if loaded.params.loss_on_regen else "paper")
-    dp_result = ev.load_dp(args.cycle, results)  # FileNotFoundError / ValueError: one line (cli.guard)
+    dp_result = dp.load_dp(args.cycle, results)  # FileNotFoundError / ValueError: one line (cli.guard)
     policy = shield.shielded(loaded.policy, loaded.params) if args.shield else loaded.policy
     row = ev.evaluate(policy, args.cycle, dp_result, algo=loaded.algo, seed=loaded.seed, params=loaded.params)
     # the first env is the 7-run batch (the timing copy repeats its nominal run 0): its run 0's counts

@@ -31,9 +31,8 @@ import evaluation as ev
 import policies
 import sweep
 import tables as tb
-from figures import plot_fig6, selected_episodes, trailing_mean, write_figures  # noqa: F401 (notebook 03: rp.*)
-from tables import (ALGOS, CHECKPOINTS, LABELS, RESULTS, ROOT, SEEDS, TABLE_CYCLES, checkpoint_path,  # noqa: F401
-                    dp_references, find_logs, read_log, show_path)
+from figures import write_figures
+from tables import ALGOS, CHECKPOINTS, LABELS, RESULTS, ROOT, SEEDS, TABLE_CYCLES, dp_references, find_logs, show_path
 
 FIGURES = ROOT / "figures"
 TRACK_NOTES = {

@@ -43,6 +43,7 @@ from typing import Callable
 
 import numpy as np
 
+import hev_env as he
 import hev_model as hm
 
 
@@ -173,7 +174,7 @@ class Shielded:
         self.policy, self.params, self.config = policy, params, config or ShieldConfig()
         self._shields, self.infeasible, self.changed = {}, {}, {}  # Shield by (params, dt); counts by env
 
-    def __call__(self, obs: np.ndarray, env: hm.HEVVecEnv) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, env: he.HEVVecEnv) -> np.ndarray:
         params = self.params or env.params
         key = (id(params), env.cursor.dt)
         if key not in self._shields:

@@ -26,7 +26,6 @@ import importlib.util
 import io
 import itertools
 import json
-import os
 import sys
 import tempfile
 import time
@@ -38,8 +37,9 @@ from typing import Callable, NamedTuple
 import cli
 import dp
 import evaluation as ev
+import files
 import pasac_lag
-import policies
+import runner
 import tables
 
 RUNS = tables.ROOT / "runs"
@@ -67,7 +67,7 @@ class SweepConfig:
     cycles: tuple = tables.TABLE_CYCLES
     """Cycles every policy is evaluated on: whvc (Table 3), the other four (Table 4)."""
     ensemble: int = 1
-    """Runs of one algorithm per task, trained as one vmapped step (``pasac_lag.train_many``: each as trained
+    """Runs of one algorithm per task, trained as one vmapped step (``runner.train_many``: each as trained
     alone, more updates/s per CPU: benchmarks/bench_train.py); an error in one fails its task's runs."""
     num_cpus: int = 0
     """CPUs of the local Ray instance = runs at a time, one torch thread each; 0 = every core."""
@@ -127,7 +127,7 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
         args = pasac_lag.args_for(config.preset, **{"threads": 1, **overrides}, algo=algo, seed=seed, progress=False)
         folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
         args = dataclasses.replace(args, run_dir=str(runs / folder))
-        args.validate()
+        runner.check_args(args)
         job = Job(args, tables.checkpoint_path(algo, seed, checkpoints), " ".join(
             ["python pasac_lag.py train --preset", config.preset, "--algo", algo, "--seed", str(seed),
              "--run-dir", tables.show_path(args.run_dir), *flags]))
@@ -135,7 +135,7 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
             if path.is_dir():
                 raise IsADirectoryError(f"--checkpoints: {tables.show_path(path)} is a folder")
         if job.export.exists() and not config.force:
-            differs = settings_differ(args, pasac_lag.load_checkpoint(job.export)["args"])
+            differs = settings_differ(args, files.load_checkpoint(job.export)["args"])
             if differs:
                 raise ValueError(f"{tables.show_path(job.export)} exists, trained with other settings ({differs}): "
                                  "pass another --checkpoints, or --force to retrain it")
@@ -146,15 +146,15 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
 
 
 def settings_differ(args: pasac_lag.Args, saved: dict) -> str | None:
-    """The first setting (besides ``pasac_lag.FREE_ON_RESUME``) where a saved run's args differ from ``args``, as
+    """The first setting (besides ``runner.FREE_ON_RESUME``) where a saved run's args differ from ``args``, as
     'name saved != ours'; a setting the saved run lacks differs too (a run of an older version is never reused),
-    unless ``pasac_lag.BEFORE_SETTING`` says how runs trained before it existed."""
-    ours, saved = dataclasses.asdict(args), {**pasac_lag.BEFORE_SETTING, **saved}
-    absent = [k for k in ours if k not in saved and k not in pasac_lag.FREE_ON_RESUME]
+    unless ``runner.BEFORE_SETTING`` says how runs trained before it existed."""
+    ours, saved = dataclasses.asdict(args), {**runner.BEFORE_SETTING, **saved}
+    absent = [k for k in ours if k not in saved and k not in runner.FREE_ON_RESUME]
     if absent:  # saved by an older version, e.g. selected on another rule: never mixed into a sweep
         return f"{absent[0]} absent from the saved run's settings"
-    changed = pasac_lag.changed_settings(ours, saved)
-    return next((f"{k} {old!r} != {new!r}" for k, (old, new) in changed.items() if k not in pasac_lag.FREE_ON_RESUME),
+    changed = runner.changed_settings(ours, saved)
+    return next((f"{k} {old!r} != {new!r}" for k, (old, new) in changed.items() if k not in runner.FREE_ON_RESUME),
                 None)
 
 
@@ -163,25 +163,25 @@ def settings_differ(args: pasac_lag.Args, saved: dict) -> str | None:
 def train_run(*jobs: Job) -> list[dict]:
     """Runs of one setting to their end, in one task: each read back if its folder holds a finished run with these
     settings, else resumed from its state.pt, else trained anew; those that start at the same round train as one
-    batched ensemble (``pasac_lag.train_many``, each as trained alone). -> per job {"status", "policy": the
+    batched ensemble (``runner.train_many``, each as trained alone). -> per job {"status", "policy": the
     selected policy's bytes, "log": its CSV text}."""
     status, start = {}, {}
     for job in jobs:
         run_dir = Path(job.args.run_dir)
         last = run_dir / "policy.pt"  # written once, when the run's last round is done
-        if last.is_file() and not settings_differ(job.args, pasac_lag.load_checkpoint(last)["args"]):
+        if last.is_file() and not settings_differ(job.args, files.load_checkpoint(last)["args"]):
             status[job.name] = "exported from its run folder"
         elif (run_dir / "state.pt").is_file():
-            start[job.name] = pasac_lag.load_checkpoint(run_dir / "state.pt")["round"]
+            start[job.name] = files.load_checkpoint(run_dir / "state.pt")["round"]
         else:
             if (run_dir / "manifest.json").exists():  # killed before its first checkpoint: set aside
-                with pasac_lag.claimed(run_dir):
+                with runner.claimed(run_dir):
                     k = next(k for k in itertools.count(1) if not Path(f"{run_dir}.unfinished-{k}").exists())
                     run_dir.rename(f"{run_dir}.unfinished-{k}")
             start[job.name] = 0
     for round_ in dict.fromkeys(start.values()):
         group = [job for job in jobs if start.get(job.name) == round_]
-        pasac_lag.train_many([job.args for job in group], resume=round_ > 0)
+        runner.train_many([job.args for job in group], resume=round_ > 0)
         status.update(dict.fromkeys([job.name for job in group], "resumed" if round_ else "trained"))
 
     def result(job: Job) -> dict:
@@ -249,7 +249,7 @@ def write_export(job: Job, result: dict, force: bool) -> None:
     if job.export.exists() and not force:
         raise FileExistsError(f"{tables.show_path(job.export)}: appeared while the run trained; not overwritten")
     ckpt = torch.load(io.BytesIO(result["policy"]), map_location="cpu", weights_only=True)
-    pasac_lag.export_selected(ckpt, result["log"], job.export, job.command, force)
+    runner.export_selected(ckpt, result["log"], job.export, job.command, force)
 
 
 def train_all(jobs: list[Job], config: SweepConfig, say: Callable[[str], None] = print) -> dict:

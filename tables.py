@@ -31,15 +31,15 @@ import numpy as np
 import baselines
 import dp
 import evaluation as ev
+import files
 import hev_model as hm
-import pasac_lag
 import policies
 
 ROOT = Path(__file__).resolve().parent
 SEEDS = (0, 1, 2)
 ALGOS = ("pasac-lag", "pasac")
 CHECKPOINTS = ROOT / "checkpoints"
-RESULTS = ev.RESULTS_DIR
+RESULTS = dp.results_dir("project")
 GENERALIZATION_CYCLES = ("hd_udds", "chtc_lt", "je05", "hhddt")  # Table 4, Sec. 5.4
 TABLE_CYCLES = ("whvc",) + GENERALIZATION_CYCLES
 BASELINES = baselines.NAMES
@@ -158,14 +158,14 @@ def find_checkpoints(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:
-    """One training log (pasac_lag.LOG_FIELDS, one row per episode) as float arrays; a malformed one is a
+    """One training log (files.LOG_FIELDS, one row per episode) as float arrays; a malformed one is a
     ValueError naming the file and, where it is bad, the row and column."""
     path, name = Path(path), show_path(path)
     try:
         with path.open(newline="") as f:
             reader = csv.DictReader(f)
-            absent = [k for k in pasac_lag.LOG_FIELDS if k not in (reader.fieldnames or [])
-                      and k not in pasac_lag.LOG_DEFAULTS]
+            absent = [k for k in files.LOG_FIELDS if k not in (reader.fieldnames or [])
+                      and k not in files.LOG_DEFAULTS]
             if absent:
                 raise ValueError(f"training log {name}: missing columns {absent}")
             rows = list(reader)
@@ -173,10 +173,10 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"training log {name}: not a CSV text file ({type(exc).__name__})") from None
     if not rows:
         raise ValueError(f"training log {name}: no episodes")
-    out = {k: np.empty(len(rows)) for k in pasac_lag.LOG_FIELDS}
+    out = {k: np.empty(len(rows)) for k in files.LOG_FIELDS}
     for i, r in enumerate(rows):  # row i + 2 of the file (the header is row 1)
-        for k in pasac_lag.LOG_FIELDS:
-            value = r.get(k, pasac_lag.LOG_DEFAULTS.get(k))  # None: the row is cut short
+        for k in files.LOG_FIELDS:
+            value = r.get(k, files.LOG_DEFAULTS.get(k))  # None: the row is cut short
             try:
                 out[k][i] = float(value)
                 if not (math.isfinite(out[k][i]) or k in ("qc_buffer", "qc_policy")):  # NaN there: not logged
@@ -200,9 +200,9 @@ def dp_references(cycle_names, results: Path = RESULTS, solve_missing: bool = Tr
     params = params or hm.HEVParams()
     out, source = {}, {}
     for name in cycle_names:
-        path = ev.dp_path(name, results)
+        path = dp.dp_path(name, results)
         try:
-            out[name] = ev.load_dp(name, results)
+            out[name] = dp.load_dp(name, results)
             source[name] = show_path(path)
             if out[name].loss_on_regen != params.loss_on_regen:
                 raise ValueError(f"{show_path(path)} solved with loss_on_regen={out.pop(name).loss_on_regen}")
@@ -226,7 +226,7 @@ def evaluate_checkpoints(found: dict, dps: dict, cycle_names=TABLE_CYCLES, time_
     for (algo, seed), path in sorted(found.items()):
         try:
             loaded = policies.load(path)
-        except pasac_lag.CheckpointError as exc:
+        except files.CheckpointError as exc:
             problems.append(str(exc))
             continue
         meta, why = loaded.meta, None

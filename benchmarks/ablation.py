@@ -3,7 +3,7 @@
 Every variant trains on the project track's settings and budget before its warm-up and length were re-chosen on
 validation episodes (``BUDGET``: WHVC urban, 1024 episodes = 921,600 transitions, 10 000 warm-up transitions; 1/8
 gradient step per transition, gamma 0.5, SOC price, 64 x 64 networks where the variant has no size of its own) and
-ships the round with the best score on ``pasac_lag.validate``'s episodes; Table 3's
+ships the round with the best score on ``evaluation.validate``'s episodes; Table 3's
 nominal run, its correction runs and the other cycles are only reported.
 
     pasac-lag         Alg. 1 with the project's departures: checkpoints/ablation/pasac-lag_seed<k>.pt
@@ -43,9 +43,11 @@ import cli  # noqa: E402
 import cycles as cycles_mod  # noqa: E402
 import dp  # noqa: E402
 import evaluation as ev  # noqa: E402
+import hev_gym as hg  # noqa: E402
 import hev_model as hm  # noqa: E402
 import pasac_lag  # noqa: E402
 import policies  # noqa: E402
+import runner  # noqa: E402
 import shield  # noqa: E402
 
 VARIANTS = ("pasac-lag", "pasac", "sac", "pasac-lag+shield")
@@ -79,7 +81,7 @@ def train(variant: str, seeds) -> None:
         resume = ["--resume"] if all(Path(run_dir.format(seed=s), "state.pt").is_file() for s in todo) else []
         export = str(SHIPPED / "pasac-lag-shield_seed{seed}.pt")
         budget = [x for k, v in BUDGET.items() for x in (cli.flag(k), str(v))]
-        pasac_lag.main(["train", "--shield", "true", *budget, "--seeds", *map(str, todo), "--run-dir", run_dir,
+        runner.main(["train", "--shield", "true", *budget, "--seeds", *map(str, todo), "--run-dir", run_dir,
                         "--export", export, *resume])
 
 
@@ -98,7 +100,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
         os.replace(run_dir, run_dir.with_name(f"{run_dir.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))
     run_dir.mkdir(parents=True)
     params = hm.HEVParams()
-    venv = DummyVecEnv([lambda: hm.ScaleObservation(gym.make("HEVTruck-v0", cycle=a.cycle, reward="soc_price"))
+    venv = DummyVecEnv([lambda: hg.ScaleObservation(gym.make("HEVTruck-v0", cycle=a.cycle, reward="soc_price"))
                         for _ in range(a.num_envs)])
     venv.seed(seed)  # env i: seed + i
     model = SAC("MlpPolicy", venv, learning_rate=a.lr, buffer_size=a.buffer_size, learning_starts=a.learning_starts,
@@ -112,7 +114,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
         def _on_step(self) -> bool:
             nonlocal best
             if self.n_calls % steps == 0:
-                val = pasac_lag.validate(sb3_actor(self.model), a.cycle, params)
+                val = ev.validate(sb3_actor(self.model), a.cycle, params)
                 rows.append({"round": len(rows) + 1, "env_steps": self.num_timesteps, "updates": self.model._n_updates,
                              "wall_s": round(time.perf_counter() - t0, 1), "val_fuel_kg": round(val["fuel_kg"], 5),
                              "val_cost": val["cost"], "val_score": round(val["score"], 6)})
@@ -140,7 +142,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
 
 def sb3_actor(model):
     """An SB3 model as an actor on raw observations (N, 6) -> actions (N, 7)."""
-    return lambda obs: model.predict(hm.scale_observation(obs), deterministic=True)[0].astype(np.float64)
+    return lambda obs: model.predict(hg.scale_observation(obs), deterministic=True)[0].astype(np.float64)
 
 
 def load(variant: str, seed: int) -> tuple[ev.Policy, dict]:
@@ -157,11 +159,11 @@ def load(variant: str, seed: int) -> tuple[ev.Policy, dict]:
 
 def dp_reference(cycle: str):
     """DP on the project's physics: results/dp_<cycle>.npz, solved and saved first where missing."""
-    path = ev.dp_path(cycle)
+    path = dp.dp_path(cycle)
     if not path.is_file():
         print(f"solving DP for {cycle} -> {path.relative_to(ROOT)}", file=sys.stderr)
         dp.solve(dp.DPArgs(cycle=cycle)).save(path)
-    return ev.load_dp(cycle)
+    return dp.load_dp(cycle)
 
 
 def evaluate_all() -> None:

@@ -27,6 +27,8 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import cli  # noqa: E402
+import hev_env as he  # noqa: E402
+import hev_gym as hg  # noqa: E402
 import hev_model as hm  # noqa: E402
 
 
@@ -54,7 +56,7 @@ class Args:
 
 def bench_scalar(args: Args) -> list[float]:
     """Steps per second of ``HEVEnv``, one value per repeat."""
-    env = hm.HEVEnv(hm.EnvConfig(cycle=args.cycle))
+    env = he.HEVEnv(he.EnvConfig(cycle=args.cycle))
     actions = np.random.default_rng(args.seed).uniform(-1.0, 1.0, (args.scalar_steps, hm.ACTION_DIM))
     rates = []
     for _ in range(args.repeats):
@@ -84,7 +86,7 @@ def _rates(env, actions: list, steps: int, num_envs: int, args: Args, ended=lamb
 
 def bench_vector(args: Args) -> list[float]:
     """Env-steps per second of ``HEVVecEnv(num_envs)``, reset at each episode's end, one value per repeat."""
-    env = hm.HEVVecEnv(args.num_envs, hm.EnvConfig(cycle=args.cycle))
+    env = he.HEVVecEnv(args.num_envs, he.EnvConfig(cycle=args.cycle))
     rng = np.random.default_rng(args.seed)
     actions = [rng.uniform(-1.0, 1.0, (args.num_envs, hm.ACTION_DIM)) for _ in range(8)]
     return _rates(env, actions, args.vector_steps, args.num_envs, args, ended=lambda out: out[4][0])
@@ -101,7 +103,7 @@ def run(args: Args) -> dict:
     """Median scalar and vectorized throughput, and the Gymnasium vector env against ``SyncVectorEnv``."""
     n = args.gym_num_envs
     ours = gym.make_vec("HEVTruck-v0", num_envs=n, cycle=args.cycle)
-    sync = gym.vector.SyncVectorEnv([lambda: hm.GymHEVEnv(cycle=args.cycle)] * n)
+    sync = gym.vector.SyncVectorEnv([lambda: hg.GymHEVEnv(cycle=args.cycle)] * n)
     gym_rate, sync_rate = (statistics.median(bench_gym_vector(args, env)) for env in (ours, sync))
     return {
         "scalar_steps_per_s": round(statistics.median(bench_scalar(args))),

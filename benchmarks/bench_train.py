@@ -2,7 +2,7 @@
 
 Every rate is the same work: the paper preset's PASAC-Lag (64 hidden units, three critics) at batch 256 on one
 torch thread, on a filled replay buffer, through ``Agent.update`` (one run) or the vmapped step of
-``pasac_lag.train_many`` (K runs, each on its own minibatch and noise). The first call of a compiled step
+``runner.train_many`` (K runs, each on its own minibatch and noise). The first call of a compiled step
 compiles it; its time in the first repeat is reported apart (later repeats find the compiled graph cached) and the
 rates are timed after it. Repeated in this one process; medians.
 

@@ -27,7 +27,7 @@ import cli  # noqa: E402
 import cycles as cycles_mod  # noqa: E402
 import dp  # noqa: E402
 import evaluation as ev  # noqa: E402
-import pasac_lag  # noqa: E402
+import files  # noqa: E402
 import policies  # noqa: E402
 
 RUNS = {"paper": "", "soc": "--soc-value 0.45", "gamma": "--gamma 0.5", "lamon": "--lam-on-policy true",
@@ -37,11 +37,11 @@ RUNS = {"paper": "", "soc": "--soc-value 0.45", "gamma": "--gamma 0.5", "lamon":
 def evaluate_run(run_dir: Path) -> list[dict]:
     """The policy a run ships (the last one, or with ``select_best`` the best validation round's) on the five
     paper cycles."""
-    best = pasac_lag.load_checkpoint(run_dir / "policy.pt")["args"]["select_best"]
+    best = files.load_checkpoint(run_dir / "policy.pt")["args"]["select_best"]
     path = run_dir / ("policy_best.pt" if best else "policy.pt")
     loaded = policies.load(path)
     results = dp.results_dir("project" if loaded.params.loss_on_regen else "paper")
-    return [ev.evaluate(loaded.policy, c, ev.load_dp(c, results), algo=loaded.algo, seed=loaded.seed,
+    return [ev.evaluate(loaded.policy, c, dp.load_dp(c, results), algo=loaded.algo, seed=loaded.seed,
                         params=loaded.params, time_policy=False) for c in cycles_mod.PAPER_CYCLES]
 
 

@@ -112,19 +112,19 @@ CASES = [
     ("benchmarks", "mutations.py --only zzz (matches none)", ["benchmarks/mutations.py", "--only", "zzz"], "clear",
      None),
     ("environment", "EnvConfig(reward_scale=nan)",
-     PY + ["import hev_model as hm; hm.EnvConfig(reward_scale=float('nan'))"], "clear", None),
+     PY + ["import hev_env as he; he.EnvConfig(reward_scale=float('nan'))"], "clear", None),
     ("environment", "make_vec(num_envs=10**9)",
-     PY + ["import gymnasium, hev_model; gymnasium.make_vec('HEVTruck-v0', num_envs=10**9)"], "clear", None),
+     PY + ["import gymnasium, hev_gym; gymnasium.make_vec('HEVTruck-v0', num_envs=10**9)"], "clear", None),
     ("environment", "HEVParams(mass=-5000)", PY + ["import hev_model as hm; hm.HEVParams(mass=-5000)"], "clear", None),
-    ("environment", "reset(seed=True)", PY + ["import hev_model as hm; hm.HEVEnv().reset(seed=True)"], "clear", None),
+    ("environment", "reset(seed=True)", PY + ["import hev_env as he; he.HEVEnv().reset(seed=True)"], "clear", None),
     ("environment", "reset(options={'start': 2.7})",
-     PY + ["import hev_model as hm; hm.HEVEnv().reset(options={'start': 2.7})"], "clear", None),
-    ("environment", "restore with gear 9", PY + ["import numpy as np, hev_model as hm; e = hm.HEVVecEnv(1); e.reset(); "
+     PY + ["import hev_env as he; he.HEVEnv().reset(options={'start': 2.7})"], "clear", None),
+    ("environment", "restore with gear 9", PY + ["import numpy as np, hev_env as he; e = he.HEVVecEnv(1); e.reset(); "
                                                  "e.restore({**e.snapshot(), 'gear': np.array([9])})"], "clear", None),
-    ("environment", "EnvConfig(cycle=None)", PY + ["import hev_model as hm; hm.EnvConfig(cycle=None)"], "clear", None),
+    ("environment", "EnvConfig(cycle=None)", PY + ["import hev_env as he; he.EnvConfig(cycle=None)"], "clear", None),
     ("dp", "--te-step 1e-9 (a grid beyond memory)", ["dp.py", "--cycle", "tiny", "--te-step", "1e-9"], "clear", None),
     ("environment", "reset(options={'soc_0': 0.5})",
-     PY + ["import hev_model as hm; hm.HEVEnv().reset(options={'soc_0': 0.5})"], "clear", None),
+     PY + ["import hev_env as he; he.HEVEnv().reset(options={'soc_0': 0.5})"], "clear", None),
 ]
 
 
@@ -158,8 +158,9 @@ def _prepare(tmp: Path) -> None:
                            ("cut", ["--total-episodes", "16"])):
         cmd = [sys.executable, *TINY_TRAIN, "--run-dir", run_dir, *extra]
         if run_dir in ("half", "cut"):  # interrupted after one of two rounds: train(..., max_rounds=1)
-            cmd = PY + [f"import pasac_lag as pl; pl.train(pl.Args(cycle='tiny', total_episodes=16, num_envs=8, "
-                        f"learning_starts=100, batch_size=32, progress=False, run_dir='{run_dir}'), max_rounds=1)"]
+            cmd = PY + [f"import pasac_lag as pl, runner; runner.train(pl.Args(cycle='tiny', total_episodes=16, "
+                        f"num_envs=8, learning_starts=100, batch_size=32, progress=False, run_dir='{run_dir}'), "
+                        "max_rounds=1)"]
         subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, check=True)
     (tmp / "corrupt" / "state.pt").write_bytes(b"garbage")
     log = tmp / "cut" / "log.csv"

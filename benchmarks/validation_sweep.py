@@ -1,4 +1,4 @@
-"""A sweep scored on validation episodes only: for each setting, the best validation score (``pasac_lag.validate``,
+"""A sweep scored on validation episodes only: for each setting, the best validation score (``evaluation.validate``,
 the score ``select_best`` ranks rounds by) of each seed's run, read from the runs' ``log.csv``, and the mean over
 seeds. No reported run (Table 3's nominal run, its correction runs, a Table 4 cycle) enters.
 
@@ -23,10 +23,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cli  # noqa: E402
+import evaluation  # noqa: E402
 import hev_model as hm  # noqa: E402
-import pasac_lag as pl  # noqa: E402
+import policies  # noqa: E402
 
-RESCORE_SEED = pl.VALIDATION_SEED + 10_000  # fresh episodes: env i of a reset draws seed + i; no training run uses it
+RESCORE_SEED = evaluation.VALIDATION_SEED + 10_000  # fresh episodes: env i of a reset draws seed + i; no training run uses it
 
 
 def best_round(log: Path, episodes: int = 0) -> dict:
@@ -51,8 +52,8 @@ def best_round(log: Path, episodes: int = 0) -> dict:
 def rescore(log: Path, n: int) -> float:
     """The validation score of the run's selected policy on ``n`` episodes drawn from ``RESCORE_SEED``."""
     policy = log.with_name("policy_best.pt") if log.name == "log.csv" else log.with_name(log.name[:-8] + ".pt")
-    act, meta = pl.load_policy(policy)
-    return pl.validate(act, meta["cycle"], hm.HEVParams(loss_on_regen=meta["loss_on_regen"]), n, RESCORE_SEED)["score"]
+    act, meta = policies.load_policy(policy)
+    return evaluation.validate(act, meta["cycle"], hm.HEVParams(loss_on_regen=meta["loss_on_regen"]), n, RESCORE_SEED)["score"]
 
 
 @cli.guard

@@ -27,7 +27,7 @@ import cli  # noqa: E402
 import cycles  # noqa: E402
 import dp  # noqa: E402
 import evaluation  # noqa: E402
-import hev_model as hm  # noqa: E402
+import hev_gym as hg  # noqa: E402
 
 
 @dataclass
@@ -50,16 +50,16 @@ def make_env(cycle: str) -> gym.Env:
     """The registered env with the project's training reward, episode statistics and observation scaling."""
     from stable_baselines3.common.monitor import Monitor
 
-    env = hm.EpisodeCost(gym.make("HEVTruck-v0", cycle=cycle, reward="soc_price"))
-    return hm.ScaleObservation(Monitor(env, info_keywords=("episode_cost", "episode_psi_tm", "episode_psi_omega",
+    env = hg.EpisodeCost(gym.make("HEVTruck-v0", cycle=cycle, reward="soc_price"))
+    return hg.ScaleObservation(Monitor(env, info_keywords=("episode_cost", "episode_psi_tm", "episode_psi_omega",
                                                            "episode_psi_soc", "episode_fuel_kg")))
 
 
 def dp_reference(cycle: str):
     """DP's result for the cycle: the shipped ``results/dp_<name>.npz``, else solved in memory."""
     name = cycles.load(cycle).name
-    if evaluation.dp_path(name).is_file():
-        return evaluation.load_dp(name)
+    if dp.dp_path(name).is_file():
+        return dp.load_dp(name)
     return dp.solve(dp.DPArgs(cycle=cycle))
 
 
@@ -78,7 +78,7 @@ def run(args: Args) -> dict:
     model.learn(total_timesteps=args.total_timesteps)
 
     def policy(obs, vec_env):  # evaluation hands raw Eq. (34) observations (N, 6)
-        return model.predict(hm.scale_observation(obs), deterministic=True)[0]
+        return model.predict(hg.scale_observation(obs), deterministic=True)[0]
 
     row = evaluation.evaluate(policy, args.cycle, dp_reference(args.cycle), algo="sb3-sac", seed=args.seed)
     row["cycle"] = cycles.load(args.cycle).name

@@ -8,6 +8,7 @@ import pytest
 
 import baselines
 import evaluation as ev
+import hev_env as he
 import hev_model as hm
 
 P = hm.HEVParams()
@@ -37,7 +38,7 @@ def brute_force(env, i: int, s: float):
 def test_ecms_without_feedback_matches_brute_force_hamiltonian():
     s = 2.1
     ecms = baselines.ECMS(baselines.ECMSParams(s0=s, k_p=0.0))
-    env = hm.HEVVecEnv(3, hm.EnvConfig(cycle="whvc", random_reset=False), P)
+    env = he.HEVVecEnv(3, he.EnvConfig(cycle="whvc", random_reset=False), P)
     # three diverse states: different SOCs, and starts that put the truck at speed in different gears
     obs, _ = env.reset(options={"soc0": np.array([0.45, 0.6, 0.78]), "start": np.array([60, 215, 480])})
     rule = baselines.RuleBased()
@@ -62,7 +63,7 @@ def test_ecms_without_feedback_matches_brute_force_hamiltonian():
 
 def test_ecms_falls_back_to_the_least_violating_candidate():
     """At SOC_max during braking every candidate charges past SOC_max: take the smallest overshoot."""
-    env = hm.HEVVecEnv(1, hm.EnvConfig(cycle="whvc", random_reset=False), P)
+    env = he.HEVVecEnv(1, he.EnvConfig(cycle="whvc", random_reset=False), P)
     c = env.cursor
     k = int(np.argmin(hm.wheel_torque(P, c.v, c.a)))  # hardest braking of the cycle
     obs, _ = env.reset(options={"soc0": P.soc_max, "start": k})
@@ -97,7 +98,7 @@ def test_rule_based_has_no_violations_on_whvc():
 
 
 def test_rule_based_reads_only_obs_gear_soc_and_the_current_interval():
-    env = hm.HEVVecEnv(4, hm.EnvConfig(cycle="whvc", random_reset=True), P)
+    env = he.HEVVecEnv(4, he.EnvConfig(cycle="whvc", random_reset=True), P)
     obs, _ = env.reset(seed=3)
     rule = baselines.RuleBased()
     bare = SimpleNamespace(gear=env.gear.copy(), soc=env.soc.copy(), params=P, idx=env.idx.copy(),

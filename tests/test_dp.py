@@ -23,6 +23,7 @@ import pytest
 import cli
 import cycles
 import dp
+import hev_env as he
 import hev_model as hm
 
 P = hm.HEVParams()
@@ -291,7 +292,7 @@ def test_dp_beats_random_feasible_sequences():
     tables = dp.stage_tables(P, "tiny", args.te_step)
     rng = np.random.default_rng(0)
     n_env = 300
-    env = hm.HEVVecEnv(n_env, hm.EnvConfig(cycle="tiny", random_reset=False), P)
+    env = he.HEVVecEnv(n_env, he.EnvConfig(cycle="tiny", random_reset=False), P)
     env.reset(options={"soc0": args.soc0, "start": 0})
     fuel = np.zeros(n_env)
     viol = np.zeros(n_env, dtype=bool)

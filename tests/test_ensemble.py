@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import pasac_lag as pl
+import runner
 from test_pasac_lag import filled_buffer, tiny_args
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,40 +30,71 @@ def rows(path):
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
 
 
+def looped(monkeypatch):
+    """Replace vmap in ``step_function(agent, runs=K)`` by K single steps in turn (stacked in, stacked out): the run
+    machinery of several seeds then must give each run exactly as trained alone, on any CPU. vmap's own numerics are
+    checked step by step below (its batched matmuls may round otherwise than one run's, as on AMD EPYC here)."""
+    one = pl.step_function
+
+    def step_function(agent, runs=0, compiled=True):
+        single = one(agent, compiled=False)
+        if not runs:
+            return single
+
+        def step(state, *batch):
+            out = [single(pl.unstack(state, i), *(b[i] for b in batch)) for i in range(runs)]
+            return pl.stack([s for s, _ in out]), {k: torch.stack([logs[k] for _, logs in out]) for k in out[0][1]}
+        return step
+    monkeypatch.setattr(pl, "step_function", step_function)
+
+
 @pytest.mark.parametrize("kw", [{}, {"algo": "pasac"}, {"lam_on_policy": False, "autotune_alpha": False}])
-def test_vmapped_steps_equal_single_agents_bit_for_bit(kw):
+def test_vmapped_steps_equal_single_agents(kw):
     """N vmapped gradient steps of K stacked runs, each on its own data and noise, = N steps of each Agent alone:
-    the same ``update``, eager, bit for bit (weights, targets, Adam moments, alpha, lam, step count)."""
+    the same ``update``, eager. Where the batched kernels round as one run's do, bit for bit; on this machine's CPU
+    they do not, so the weights and targets must lie within 1e-4 of the distance they travelled (measured here:
+    4e-6), the multiplier, the temperature and the step count equal to float32 rounding."""
+    torch.set_num_threads(1)  # as training runs it (Args.threads)
     args = pl.Args(batch_size=32, lam_lr=0.05, cost_limit=0.1, **kw)
     agents = []
     for seed in range(3):
         torch.manual_seed(seed)
         agents.append(pl.Agent(args))
         agents[-1].state["lam"] = torch.tensor(0.3 * seed if agents[-1].lagrangian else 0.0)
+    before = [pl.tree_map(torch.clone, a.state) for a in agents]
     buffers = [filled_buffer(256, cost=0.5, seed=s) for s in range(3)]
     gens, gens_alone = ([torch.Generator().manual_seed(10 + s) for s in range(3)] for _ in range(2))
     stacked, step = pl.stack([a.state for a in agents]), pl.step_function(agents[0], runs=3, compiled=False)
     for _ in range(20):
         draws = []
-        for buffer, gen in zip(buffers, gens):  # what pasac_lag._minibatch draws, in Agent.update's order
+        for buffer, gen in zip(buffers, gens):  # what pasac_lag.minibatch draws, in Agent.update's order
             draws.append((*buffer.sample(32, gen), *(torch.randn(32, 7, generator=gen) for _ in range(2))))
         stacked, _ = step(stacked, *map(torch.stack, zip(*draws)))
         for agent, buffer, gen in zip(agents, buffers, gens_alone):
             agent.update(*buffer.sample(32, gen), gen)
     for i, agent in enumerate(agents):
-        assert same(pl.unstack(stacked, i), agent.state)
+        vmapped = pl.unstack(stacked, i)
+        for group in ("actor", "critics", "critics_target"):
+            for k, v in agent.state[group].items():
+                travelled = (v - before[i][group][k]).norm()
+                assert (vmapped[group][k] - v).norm() <= 1e-4 * travelled, (i, group, k)
+        for k in ("lam", "step"):
+            torch.testing.assert_close(vmapped[k], agent.state[k], rtol=1e-6, atol=0)
+        torch.testing.assert_close(vmapped["log_alpha"], agent.state["log_alpha"], rtol=1e-6, atol=0)
     assert not same(agents[0].state["actor"], agents[1].state["actor"])  # the runs stay apart
 
 
-def test_train_many_equals_each_run_alone_and_resumes(tmp_path):
+def test_train_many_equals_each_run_alone_and_resumes(tmp_path, monkeypatch):
     """Two seeds in one ensemble, interrupted after a round and resumed: each folder equals the run trained alone
-    (log, state.pt with buffer, optimizers and generators, last and selected policy)."""
+    (log, state.pt with buffer, optimizers and generators, last and selected policy), bit for bit with the runs'
+    steps taken in turn (``looped``; vmap's rounding: the test above)."""
+    looped(monkeypatch)
     runs = [tiny_args(tmp_path / f"ens{s}", seed=s, total_episodes=24) for s in (0, 1)]
-    pl.train_many(runs, max_rounds=1)
-    pl.train_many(runs, resume=True)
+    runner.train_many(runs, max_rounds=1)
+    runner.train_many(runs, resume=True)
     for s, args in zip((0, 1), runs):
         alone = tiny_args(tmp_path / f"alone{s}", seed=s, total_episodes=24)
-        pl.train(alone)
+        runner.train(alone)
         a, b = Path(args.run_dir), Path(alone.run_dir)
         assert rows(a / "log.csv") == rows(b / "log.csv")
         for name in ("state.pt", "policy.pt", "policy_best.pt"):
@@ -71,12 +103,12 @@ def test_train_many_equals_each_run_alone_and_resumes(tmp_path):
 
 def test_train_many_refuses_what_it_cannot_batch(tmp_path):
     with pytest.raises(ValueError, match="lr: the runs of one ensemble differ only in seed"):
-        pl.train_many([tiny_args(tmp_path / "a"), tiny_args(tmp_path / "b", seed=1, lr=1e-3)])
+        runner.train_many([tiny_args(tmp_path / "a"), tiny_args(tmp_path / "b", seed=1, lr=1e-3)])
     with pytest.raises(ValueError, match="run_dir: the runs of one ensemble need a folder each"):
-        pl.train_many([tiny_args(tmp_path, seed=0), tiny_args(tmp_path, seed=1)])
-    pl.train(tiny_args(tmp_path / "b", seed=1, total_episodes=8))
+        runner.train_many([tiny_args(tmp_path, seed=0), tiny_args(tmp_path, seed=1)])
+    runner.train(tiny_args(tmp_path / "b", seed=1, total_episodes=8))
     with pytest.raises(FileExistsError, match="already holds a run"):
-        pl.train_many([tiny_args(tmp_path / "a"), tiny_args(tmp_path / "b", seed=1)])
+        runner.train_many([tiny_args(tmp_path / "a"), tiny_args(tmp_path / "b", seed=1)])
     assert not (tmp_path / "a" / "run" / "manifest.json").exists()  # refused before any run wrote a thing
 
 

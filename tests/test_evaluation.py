@@ -10,6 +10,7 @@ import baselines
 import cycles
 import dp
 import evaluation as ev
+import hev_env as he
 import hev_model as hm
 
 P = hm.HEVParams()
@@ -33,7 +34,7 @@ def linear_policy(obs, env):
 
 def test_rollout_matches_scalar_env_and_counts_violations():
     traj = ev.rollout(downshift_policy, "tiny", 0.6)
-    env = hm.HEVEnv(hm.EnvConfig(cycle="tiny", random_reset=False), P)
+    env = he.HEVEnv(he.EnvConfig(cycle="tiny", random_reset=False), P)
     obs, _ = env.reset(options={"soc0": 0.6, "start": 0})
     fuel, psi, socs = 0.0, np.zeros(3, int), [0.6]
     for _ in range(env.n_steps):
@@ -220,14 +221,14 @@ def test_load_dp_names_a_truncated_file(tmp_path):
     data = (tmp_path / "dp_tiny.npz").read_bytes()
     (tmp_path / "dp_tiny.npz").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="dp_tiny.npz cannot be read"):
-        ev.load_dp("tiny", tmp_path)
+        dp.load_dp("tiny", tmp_path)
 
 
 def test_load_dp_hint_solves_the_folders_track(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"python dp.py --cycle tiny --save"):
-        ev.load_dp("tiny", tmp_path)
+        dp.load_dp("tiny", tmp_path)
     with pytest.raises(FileNotFoundError, match=r"python dp.py --cycle tiny --preset paper --save"):
-        ev.load_dp("tiny", tmp_path / "paper")
+        dp.load_dp("tiny", tmp_path / "paper")
 
 
 def test_load_dp_checks_what_the_file_says_it_is(tmp_path):
@@ -236,7 +237,7 @@ def test_load_dp_checks_what_the_file_says_it_is(tmp_path):
     assert res.cycle_digest == cycles.load("tiny").digest
     res.save(tmp_path / "dp_whvc.npz")  # the tiny cycle's result under WHVC's name
     with pytest.raises(ValueError, match="solved on cycle 'tiny', not 'whvc'"):
-        ev.load_dp("whvc", tmp_path)
+        dp.load_dp("whvc", tmp_path)
     trace = tmp_path / "mine.csv"
     speeds = lambda k: "".join(f"{t},{min(t, 20 - t) * k}\n" for t in range(21))  # noqa: E731 (0 at both ends)
     trace.write_text("time_s,speed_kmh\n" + speeds(3.0))
@@ -244,11 +245,11 @@ def test_load_dp_checks_what_the_file_says_it_is(tmp_path):
     trace.write_text("time_s,speed_kmh\n" + speeds(3.1))  # edited in place after the solve
     edited.save(tmp_path / f"dp_{edited.cycle}.npz")
     with pytest.raises(ValueError, match=r"digest .*, the cycle now has .* \(its file changed since\)"):
-        ev.load_dp(str(trace), tmp_path)
+        dp.load_dp(str(trace), tmp_path)
     for fuel in (-0.7, 0.0):
         res.fuel_kg = fuel
         res.save(tmp_path / "dp_tiny.npz")
         with pytest.raises(ValueError, match="are no DP optimum"):
-            ev.load_dp("tiny", tmp_path)
+            dp.load_dp("tiny", tmp_path)
     with pytest.raises(ValueError, match="are no DP optimum"):  # a NaN cannot be saved (strict JSON meta)
-        ev.check_dp(SimpleNamespace(cycle="tiny", cycle_digest="", fuel_kg=float("nan"), soc_final=0.6), "tiny", "x")
+        dp.check_dp(SimpleNamespace(cycle="tiny", cycle_digest="", fuel_kg=float("nan"), soc_final=0.6), "tiny", "x")

@@ -16,6 +16,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
+import hev_env as he
+import hev_gym as hg
 import hev_model as hm
 
 REPO = Path(__file__).resolve().parents[1]
@@ -28,7 +30,7 @@ def random_actions(n, shape=(), seed=0):
 
 def test_make_registered_env_float32_and_pickle():
     env = gym.make("HEVTruck-v0", cycle="tiny")
-    assert env.spec.id == "HEVTruck-v0" and isinstance(env.unwrapped, hm.GymHEVEnv)
+    assert env.spec.id == "HEVTruck-v0" and isinstance(env.unwrapped, hg.GymHEVEnv)
     assert env.observation_space.dtype == np.float32 and env.action_space.dtype == np.float32
     obs, _ = env.reset(seed=3)
     assert obs.dtype == np.float32 and env.observation_space.contains(obs)
@@ -71,7 +73,8 @@ def test_safety_gymnasium_style_id_steps_six_tuple():
 
 
 def phi_by_hand(soc):
-    """Phi(SOC) = 0.45 * (x - x^2 / 0.4), x = SOC - 0.6: price 0.9 kg at SOC 0.4, 0 at 0.8 (README decision 15)."""
+    """Phi(SOC) = 0.45 * (x - x^2 / 0.4), x = SOC - 0.6: price 0.9 kg at SOC 0.4, 0 at 0.8 (decision 15,
+    docs/decisions.md)."""
     x = soc - 0.6
     return 0.45 * (x - x * x / 0.4)
 
@@ -83,7 +86,7 @@ def test_soc_price_by_hand_and_wrapper_equals_kwarg():
     np.testing.assert_allclose(price, [0.9, 0.45, 0.0], atol=1e-5)
     plain = gym.make("HEVTruck-v0", cycle="tiny")
     priced = gym.make("HEVTruck-v0", cycle="tiny", reward="soc_price")
-    wrapped = hm.SOCPriceReward(gym.make("HEVTruck-v0", cycle="tiny"))
+    wrapped = hg.SOCPriceReward(gym.make("HEVTruck-v0", cycle="tiny"))
     for e in (plain, priced, wrapped):
         e.reset(seed=5)
     total_plain = total_priced = 0.0
@@ -98,12 +101,12 @@ def test_soc_price_by_hand_and_wrapper_equals_kwarg():
     # telescoping: the episode adds Phi(SOC_end) - Phi(SOC_start)
     np.testing.assert_allclose(total_priced - total_plain, (phi_by_hand(info["soc"]) - phi_by_hand(soc_start)) * 1e3)
     with pytest.raises(ValueError, match="already uses reward='soc_price'"):
-        hm.SOCPriceReward(priced)
+        hg.SOCPriceReward(priced)
 
 
 def test_scale_observation_constants_and_space():
     assert hm.OBS_OFFSET == (0.0, 0.0, 0.0, 0.6, 2.0, 0.5) and hm.OBS_SCALE == (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
-    env = hm.ScaleObservation(gym.make("HEVTruck-v0"))
+    env = hg.ScaleObservation(gym.make("HEVTruck-v0"))
     raw, _ = env.unwrapped.reset(seed=1, options={"start": 100, "soc0": 0.7})
     scaled, _ = env.reset(seed=1, options={"start": 100, "soc0": 0.7})
     v, a, t_w, soc, i_g, clutch = raw.astype(float)
@@ -113,7 +116,7 @@ def test_scale_observation_constants_and_space():
 
 
 def test_episode_cost_totals_at_the_end_only():
-    env = hm.EpisodeCost(gym.make("HEVTruck-v0", cycle="tiny"))
+    env = hg.EpisodeCost(gym.make("HEVTruck-v0", cycle="tiny"))
     for episode in range(2):
         env.reset(seed=episode)
         infos, done = [], False
@@ -132,11 +135,11 @@ def test_episode_cost_totals_at_the_end_only():
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
 def test_vector_env_matches_sync_vector_env(mode):
     """Against Gymnasium's SyncVectorEnv of GymHEVEnv on fixed resets: same obs, rewards, flags, costs, finals."""
-    cfg = hm.EnvConfig(cycle="tiny", random_reset=False)
+    cfg = he.EnvConfig(cycle="tiny", random_reset=False)
     n = 3
     ours = gym.make_vec("HEVTruck-v0", num_envs=n, config=cfg, reward="soc_price", autoreset_mode=mode)
-    ref = gym.vector.SyncVectorEnv([lambda: hm.GymHEVEnv(config=cfg, reward="soc_price")] * n, autoreset_mode=mode)
-    assert isinstance(ours, hm.HEVVectorEnv) and ours.metadata["autoreset_mode"] == mode
+    ref = gym.vector.SyncVectorEnv([lambda: hg.GymHEVEnv(config=cfg, reward="soc_price")] * n, autoreset_mode=mode)
+    assert isinstance(ours, hg.HEVVectorEnv) and ours.metadata["autoreset_mode"] == mode
     assert ours.observation_space == ref.observation_space and ours.action_space == ref.action_space
     np.testing.assert_array_equal(ours.reset(seed=0)[0], ref.reset(seed=0)[0])
     ends = 0
@@ -159,8 +162,8 @@ def test_vector_env_matches_sync_vector_env(mode):
 
 
 def test_vector_env_same_step_exposes_true_last_observation():
-    core = hm.HEVVecEnv(2, hm.EnvConfig(cycle="tiny"))
-    ours = hm.HEVVectorEnv(2, cycle="tiny", autoreset_mode="same_step")
+    core = he.HEVVecEnv(2, he.EnvConfig(cycle="tiny"))
+    ours = hg.HEVVectorEnv(2, cycle="tiny", autoreset_mode="same_step")
     core.reset(seed=4)
     ours.reset(seed=4)
     for a in random_actions(41, (2,), seed=1):
@@ -171,7 +174,7 @@ def test_vector_env_same_step_exposes_true_last_observation():
     np.testing.assert_array_equal(info["final_info"]["cost"], cost)
     assert not np.array_equal(o, o_core.astype(np.float32))  # the returned obs is the next episode's first
     with pytest.raises(ValueError, match="autoreset_mode"):
-        hm.HEVVectorEnv(2, autoreset_mode="disabled")
+        hg.HEVVectorEnv(2, autoreset_mode="disabled")
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -189,7 +192,7 @@ def test_sb3_checker_passes_without_warnings():
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        sb3_check_env(hm.ScaleObservation(hm.EpisodeCost(gym.make("HEVTruck-v0", reward="soc_price"))))
+        sb3_check_env(hg.ScaleObservation(hg.EpisodeCost(gym.make("HEVTruck-v0", reward="soc_price"))))
 
 
 def test_sb3_sac_example_runs_and_is_evaluated():
@@ -213,4 +216,4 @@ def test_render_mode_none_is_accepted_and_any_other_refused():
     assert env.reset(seed=0)[0].shape == (6,)
     assert gym.make_vec("HEVTruck-v0", num_envs=2, cycle="tiny", render_mode=None).num_envs == 2
     with pytest.raises(ValueError, match="render_mode: these environments do not render"):
-        hm.GymHEVEnv(cycle="tiny", render_mode="human")
+        hg.GymHEVEnv(cycle="tiny", render_mode="human")

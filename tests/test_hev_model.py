@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import cycles
+import hev_env as he
 import hev_model as hm
 
 P = hm.HEVParams()
@@ -306,7 +307,7 @@ def soc_rule(obs):
 
 def test_episode_wheel_work_through_env():
     # the environment walks the whole cycle once: same balance from its own info
-    env = hm.HEVVecEnv(1, hm.EnvConfig(cycle="whvc"))
+    env = he.HEVVecEnv(1, he.EnvConfig(cycle="whvc"))
     info, _, _ = run_episode(env, soc_rule, seed=0, options={"soc0": 0.6, "start": 0})
     c = cycles.load("whvc")
     v_mean = 0.5 * (c.speed[1:] + c.speed[:-1])
@@ -318,7 +319,7 @@ def test_episode_wheel_work_through_env():
 @pytest.fixture(scope="module")
 def random_episode():
     """Eight whole WHVC episodes under random actions (every branch of the physics gets visited)."""
-    env = hm.HEVVecEnv(8, hm.EnvConfig(cycle="whvc"))
+    env = he.HEVVecEnv(8, he.EnvConfig(cycle="whvc"))
     return run_episode(env, random_policy(3, (8,)), seed=100)
 
 
@@ -359,7 +360,7 @@ def test_per_step_battery_balance(random_episode):
 
 
 def test_soc_change_is_the_integrated_current():
-    env = hm.HEVVecEnv(2, hm.EnvConfig(cycle="whvc"))
+    env = he.HEVVecEnv(2, he.EnvConfig(cycle="whvc"))
     info, _, _ = run_episode(env, soc_rule, seed=0, options={"soc0": [0.5, 0.7], "start": [0, 450]})
     assert np.all((info["soc"] > 0.0) & (info["soc"] < 1.0))  # never clipped
     close(info["soc"][-1] - np.array([0.5, 0.7]), -np.sum(info["i_b"], axis=0) / Q_AS, rel=1e-9)
@@ -372,8 +373,8 @@ def test_soc_change_is_the_integrated_current():
 def test_vector_env_equals_scalar_envs():
     n = 4
     seeds = [7, 8, 9, 10]
-    vec = hm.HEVVecEnv(n, hm.EnvConfig(cycle="whvc"))
-    scal = [hm.HEVEnv(hm.EnvConfig(cycle="whvc")) for _ in range(n)]
+    vec = he.HEVVecEnv(n, he.EnvConfig(cycle="whvc"))
+    scal = [he.HEVEnv(he.EnvConfig(cycle="whvc")) for _ in range(n)]
     obs_v, info_v = vec.reset(seed=7)  # int seed: env i gets 7 + i
     for i, env in enumerate(scal):
         obs, info = env.reset(seed=seeds[i])
@@ -393,7 +394,7 @@ def test_vector_env_equals_scalar_envs():
 
 
 def test_reset_is_reproducible_and_seeds_differ():
-    env = hm.HEVEnv()
+    env = he.HEVEnv()
     obs_a, info_a = env.reset(seed=123)
     obs_b, info_b = env.reset(seed=123)
     np.testing.assert_array_equal(obs_a, obs_b)
@@ -401,7 +402,7 @@ def test_reset_is_reproducible_and_seeds_differ():
     obs_c, _ = env.reset(seed=124)
     assert not np.array_equal(obs_a, obs_c)
     # list seeds in the vectorized env
-    vec = hm.HEVVecEnv(3)
+    vec = he.HEVVecEnv(3)
     obs_v, _ = vec.reset(seed=[5, 123, 9])
     np.testing.assert_array_equal(obs_v[1], obs_a)
     with pytest.raises(ValueError, match="expected 3 seeds"):
@@ -409,7 +410,7 @@ def test_reset_is_reproducible_and_seeds_differ():
 
 
 def test_random_reset_ranges():
-    vec = hm.HEVVecEnv(2000, hm.EnvConfig(cycle="whvc"))
+    vec = he.HEVVecEnv(2000, he.EnvConfig(cycle="whvc"))
     obs, info = vec.reset(seed=0)
     soc, start = info["soc"], info["start"]
     assert np.all((soc >= 0.4) & (soc <= 0.8))  # Sec. 5.1: SOC0 ~ U[SOC_min, SOC_max]
@@ -422,7 +423,7 @@ def test_random_reset_ranges():
 
 
 def test_reset_options_and_first_observation():
-    env = hm.HEVEnv(hm.EnvConfig(cycle="whvc"))
+    env = he.HEVEnv(he.EnvConfig(cycle="whvc"))
     c = env.cycle
     k = 200
     obs, info = env.reset(seed=0, options={"soc0": 0.55, "start": k})
@@ -435,7 +436,7 @@ def test_reset_options_and_first_observation():
     gear = int(np.flatnonzero(omega <= 250.0)[0])  # lowest gear within omega_max
     np.testing.assert_allclose(obs, [v0, a, t_w, 0.55, P.gear_ratios[gear], 0.0], rtol=1e-12)
     # fixed options without random reset
-    env = hm.HEVEnv(hm.EnvConfig(cycle="whvc", random_reset=False))
+    env = he.HEVEnv(he.EnvConfig(cycle="whvc", random_reset=False))
     _, info = env.reset()
     assert info["soc"] == 0.6 and info["start"] == 0
     with pytest.raises(ValueError, match="soc0"):
@@ -445,11 +446,11 @@ def test_reset_options_and_first_observation():
 
 
 def test_unknown_reset_option_names_the_key_and_the_valid_ones():
-    env = hm.HEVEnv(hm.EnvConfig(cycle="tiny"))
+    env = he.HEVEnv(he.EnvConfig(cycle="tiny"))
     with pytest.raises(ValueError, match=r"options: unknown key\(s\) \['soc_0'\]; valid keys: soc0, start"):
         env.reset(options={"soc_0": 0.5})
     with pytest.raises(ValueError, match="valid keys"):
-        hm.HEVVecEnv(2, hm.EnvConfig(cycle="tiny")).reset(options=[("soc0", 0.5)])
+        he.HEVVecEnv(2, he.EnvConfig(cycle="tiny")).reset(options=[("soc0", 0.5)])
 
 
 @pytest.mark.parametrize("kwargs, words", [
@@ -463,12 +464,12 @@ def test_unknown_reset_option_names_the_key_and_the_valid_ones():
 ])
 def test_env_config_is_validated_at_construction(kwargs, words):
     with pytest.raises(ValueError) as err:
-        hm.EnvConfig(**kwargs)
+        he.EnvConfig(**kwargs)
     assert words in str(err.value)
 
 
 def test_start_wraps_around_the_cycle():
-    env = hm.HEVEnv(hm.EnvConfig(cycle="whvc"))
+    env = he.HEVEnv(he.EnvConfig(cycle="whvc"))
     start = 897
     info, _, _ = run_episode(env, random_policy(0, ()), seed=0, options={"start": start, "soc0": 0.6})
     cur = hm.Cursor(env.cycle)
@@ -478,7 +479,7 @@ def test_start_wraps_around_the_cycle():
 
 
 def test_episode_length_truncation_and_step_after_end():
-    env = hm.HEVEnv(hm.EnvConfig(cycle="tiny"))
+    env = he.HEVEnv(he.EnvConfig(cycle="tiny"))
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros(hm.ACTION_DIM))
     env.reset(seed=1)
@@ -515,7 +516,7 @@ def test_shift_beyond_first_or_sixth_gear_is_ignored():
     assert hm.decode_action(P, down, np.asarray(0), np.asarray(1.0))[0] == 0
     assert hm.decode_action(P, up, np.asarray(5), np.asarray(20.0))[0] == 5
     # through the environment: keep downshifting, the gear stops at 1 (info["gear"] is 1-based)
-    env = hm.HEVEnv(hm.EnvConfig(cycle="whvc"))
+    env = he.HEVEnv(he.EnvConfig(cycle="whvc"))
     env.reset(seed=0, options={"start": 0})
     gears = [env.step(down)[5]["gear"] for _ in range(3)]
     assert gears == [1, 1, 1]
@@ -541,7 +542,7 @@ def test_engine_torque_decoding_by_hand():
 
 
 def test_out_of_box_scores_and_torque_are_clipped_in_the_env():
-    env = hm.HEVEnv(hm.EnvConfig(cycle="whvc"))
+    env = he.HEVEnv(he.EnvConfig(cycle="whvc"))
     base = hm.encode_action(P, 0, 1, 1.0)
     wild = base.copy()
     wild[:6] *= 50.0  # same argmax, far outside [-1, 1]
@@ -555,7 +556,7 @@ def test_out_of_box_scores_and_torque_are_clipped_in_the_env():
 
 
 def test_clutch_open_engine_idles():
-    env = hm.HEVEnv(hm.EnvConfig(cycle="whvc"))
+    env = he.HEVEnv(he.EnvConfig(cycle="whvc"))
     env.reset(seed=0, options={"start": 100, "soc0": 0.6})
     *_, info = env.step(hm.encode_action(P, 0, 0, 1.0))  # full torque requested, clutch open
     assert info["t_e"] == 0.0 and info["omega_e"] == 100.0
@@ -571,7 +572,7 @@ def test_clutch_open_engine_idles():
     (np.zeros((1, 7)), "expected shape (7,), got (1, 7)"),
 ])
 def test_bad_actions_raise(bad, words):
-    env = hm.HEVEnv()
+    env = he.HEVEnv()
     env.reset(seed=0)
     with pytest.raises(ValueError) as err:
         env.step(bad)
@@ -579,12 +580,12 @@ def test_bad_actions_raise(bad, words):
 
 
 def test_bad_vector_action_shape_raises():
-    vec = hm.HEVVecEnv(4)
+    vec = he.HEVVecEnv(4)
     vec.reset(seed=0)
     with pytest.raises(ValueError, match=r"expected shape \(4, 7\), got \(7,\)"):
         vec.step(np.zeros(7))
     with pytest.raises(ValueError, match="num_envs"):
-        hm.HEVVecEnv(0)
+        he.HEVVecEnv(0)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -598,7 +599,7 @@ def test_first_gear_at_speed_violates_omega():
     assert r.cost_omega == 1.0
     assert physics(20.0, 0.0, 4, 1, 0.0, 0.6).cost_omega == 0.0  # 5th gear: 143.8 rad/s
     # in the environment: reset picks the lowest gear within omega_max, so one downshift at speed violates
-    env = hm.HEVEnv(hm.EnvConfig(cycle="hhddt"))
+    env = he.HEVEnv(he.EnvConfig(cycle="hhddt"))
     start = int(np.argmax(env.cycle.speed > 20.0)) + 5
     obs, _ = env.reset(seed=0, options={"start": start, "soc0": 0.6})
     assert obs[4] != P.gear_ratios[0]
@@ -641,7 +642,7 @@ def test_cost_is_the_sum_of_indicators():
     r = physics(20.0, 2.0, 0, 0, 0.0, 0.4 + 1e-4)
     assert (r.cost_omega, r.cost_tm, r.cost_soc) == (1.0, 1.0, 1.0)
     assert r.cost == 3.0
-    vec = hm.HEVVecEnv(8)
+    vec = he.HEVVecEnv(8)
     info, _, costs = run_episode(vec, random_policy(1, (8,)), seed=3)
     np.testing.assert_array_equal(costs, info["cost_omega"] + info["cost_tm"] + info["cost_soc"])
     assert costs.max() >= 2.0  # random actions do break several constraints at once
@@ -679,7 +680,7 @@ def test_pasac_penalty_on_real_step_and_scaling():
 
 
 def test_snapshot_restore_replays_the_episode():
-    vec = hm.HEVVecEnv(3, hm.EnvConfig(cycle="whvc"))
+    vec = he.HEVVecEnv(3, he.EnvConfig(cycle="whvc"))
     vec.reset(seed=4)
     actions = np.random.default_rng(8).uniform(-1, 1, (60, 3, hm.ACTION_DIM))
     for k in range(20):
@@ -694,21 +695,21 @@ def test_snapshot_restore_replays_the_episode():
 
 
 @pytest.mark.parametrize("make, words", [
-    (lambda: hm.HEVVecEnv(2.5), "num_envs: must be an integer"),
-    (lambda: hm.HEVVecEnv("2"), "num_envs: must be an integer"),
-    (lambda: hm.HEVVecEnv(10**9), "num_envs: must be an integer in 1..1000000"),
-    (lambda: hm.EnvConfig(cycle=None), "cycle: expected a cycle name or a CSV path"),
+    (lambda: he.HEVVecEnv(2.5), "num_envs: must be an integer"),
+    (lambda: he.HEVVecEnv("2"), "num_envs: must be an integer"),
+    (lambda: he.HEVVecEnv(10**9), "num_envs: must be an integer in 1..1000000"),
+    (lambda: he.EnvConfig(cycle=None), "cycle: expected a cycle name or a CSV path"),
     (lambda: hm.HEVParams(mass=-5000), "HEVParams.mass: must be a finite number > 0"),
     (lambda: hm.HEVParams(mass=float("nan")), "HEVParams.mass"),
     (lambda: hm.HEVParams(soc_min=0.8, soc_max=0.4), "needs 0 <= soc_min < soc0 < soc_max <= 1"),
-    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(seed=True), "seed: expected a non-negative integer"),
-    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(seed="abc"), "seed: expected"),
-    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(seed=-1), "seed: expected"),
-    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options={"start": 2.7}), "options['start']: expected"),
-    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options={"start": True}), "options['start']"),
-    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options={"soc0": float("nan")}), "options['soc0']"),
-    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options={"soc0": [0.5, 0.6]}), "expected one number or 3"),
-    (lambda: hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny")).reset(options="soc0"), "options: expected a dict; valid keys"),
+    (lambda: he.HEVVecEnv(3, he.EnvConfig(cycle="tiny")).reset(seed=True), "seed: expected a non-negative integer"),
+    (lambda: he.HEVVecEnv(3, he.EnvConfig(cycle="tiny")).reset(seed="abc"), "seed: expected"),
+    (lambda: he.HEVVecEnv(3, he.EnvConfig(cycle="tiny")).reset(seed=-1), "seed: expected"),
+    (lambda: he.HEVVecEnv(3, he.EnvConfig(cycle="tiny")).reset(options={"start": 2.7}), "options['start']: expected"),
+    (lambda: he.HEVVecEnv(3, he.EnvConfig(cycle="tiny")).reset(options={"start": True}), "options['start']"),
+    (lambda: he.HEVVecEnv(3, he.EnvConfig(cycle="tiny")).reset(options={"soc0": float("nan")}), "options['soc0']"),
+    (lambda: he.HEVVecEnv(3, he.EnvConfig(cycle="tiny")).reset(options={"soc0": [0.5, 0.6]}), "expected one number or 3"),
+    (lambda: he.HEVVecEnv(3, he.EnvConfig(cycle="tiny")).reset(options="soc0"), "options: expected a dict; valid keys"),
 ])
 def test_bad_environment_inputs_name_the_argument(make, words):
     with pytest.raises(ValueError, match=re.escape(words)):
@@ -716,7 +717,7 @@ def test_bad_environment_inputs_name_the_argument(make, words):
 
 
 def test_restore_refuses_a_state_no_episode_can_be_in():
-    env = hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny"))
+    env = he.HEVVecEnv(3, he.EnvConfig(cycle="tiny"))
     env.reset(seed=0)
     state = env.snapshot()
     np.testing.assert_array_equal(env.restore(state), env._obs())  # a real state restores

@@ -1,5 +1,4 @@
 """PASAC / PASAC-Lag: oracles for the pieces of Alg. 1 and real (tiny) training runs."""
-import copy
 import csv
 import json
 import math
@@ -11,8 +10,13 @@ import torch
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
+import evaluation
+import files
+import hev_env as he
 import hev_model as hm
 import pasac_lag as pl
+import policies
+import runner
 
 
 def tiny_args(tmp_path, **kw):
@@ -149,8 +153,8 @@ def test_compiled_step_agrees_with_eager_over_300_steps():
     torch.manual_seed(0)
     eager = pl.Agent(args)
     compiled = pl.Agent(args, compiled=True)
-    compiled.load_state_dict(eager.state_dict())
-    before = eager.state_dict()
+    compiled.state = pl.tree_map(torch.clone, eager.state)
+    before = pl.tree_map(torch.clone, eager.state)
     buf = filled_buffer(1024, cost=0.5)
     gens = [torch.Generator().manual_seed(3) for _ in range(2)]
     for _ in range(300):
@@ -167,7 +171,7 @@ def test_compiled_step_agrees_with_eager_over_300_steps():
     assert compiled.alpha == pytest.approx(eager.alpha, rel=1e-4)
     # the compiled vmapped step of train_many: two runs stacked, the first of them the run above
     other = pl.Agent(args)
-    stacked = pl.stack([pl.Agent(args).state if i else pl._tree(lambda t: t.clone(), before) for i in range(2)])
+    stacked = pl.stack([pl.Agent(args).state if i else pl.tree_map(lambda t: t.clone(), before) for i in range(2)])
     step, gens = pl.step_function(other, runs=2, compiled=True), [torch.Generator().manual_seed(s) for s in (3, 9)]
     for _ in range(300):
         draws = [(*buf.sample(64, gen), *(torch.randn(64, 7, generator=gen) for _ in range(2))) for gen in gens]
@@ -183,11 +187,11 @@ def _rows(path):
 
 
 def test_same_seed_same_results(tmp_path):
-    pl.train(tiny_args(tmp_path / "a"))
-    pl.train(tiny_args(tmp_path / "b"))
+    runner.train(tiny_args(tmp_path / "a"))
+    runner.train(tiny_args(tmp_path / "b"))
     assert _rows(tmp_path / "a" / "run" / "log.csv") == _rows(tmp_path / "b" / "run" / "log.csv")
     other = tiny_args(tmp_path / "c", seed=1)
-    pl.train(other)
+    runner.train(other)
     assert _rows(tmp_path / "c" / "run" / "log.csv") != _rows(tmp_path / "a" / "run" / "log.csv")
 
 
@@ -195,47 +199,47 @@ def test_same_seed_same_results(tmp_path):
 def test_device_without_cuda_is_a_clear_error():
     for device in ("cuda", "cuda:0", "tpu"):
         with pytest.raises(ValueError, match=r"^device: expected 'cpu' or a CUDA device"):
-            pl.Args(device=device).validate()
+            runner.check_args(pl.Args(device=device))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the GPU path runs only where one is")
 def test_cuda_run_draws_what_the_cpu_run_draws(tmp_path):
-    cpu, gpu = pl.train(tiny_args(tmp_path / "a")), pl.train(tiny_args(tmp_path / "b", device="cuda"))
+    cpu, gpu = runner.train(tiny_args(tmp_path / "a")), runner.train(tiny_args(tmp_path / "b", device="cuda"))
     assert [r["env_steps"] for r in cpu["log"]] == [r["env_steps"] for r in gpu["log"]]
-    assert pl.load_policy(gpu["policy"])[1]["algo"] == "pasac-lag"  # an export loads on a CPU-only machine
+    assert policies.load_policy(gpu["policy"])[1]["algo"] == "pasac-lag"  # an export loads on a CPU-only machine
 
 
 def test_resume_continues_exactly_and_never_overwrites(tmp_path):
     full = tiny_args(tmp_path / "full", total_episodes=32)
-    pl.train(full)
+    runner.train(full)
     part = tiny_args(tmp_path / "part", total_episodes=32)
-    assert pl.train(part, max_rounds=1)["policy"] is None  # interrupted after one of two rounds
+    assert runner.train(part, max_rounds=1)["policy"] is None  # interrupted after one of two rounds
     with pytest.raises(FileExistsError):
-        pl.train(part)  # a run folder with a log is never overwritten
-    pl.train(part, resume=True)
+        runner.train(part)  # a run folder with a log is never overwritten
+    runner.train(part, resume=True)
     assert _rows(tmp_path / "part" / "run" / "log.csv") == _rows(tmp_path / "full" / "run" / "log.csv")
 
 
 def test_bad_checkpoint_is_a_clear_error_and_keeps_results(tmp_path):
     args = tiny_args(tmp_path, total_episodes=8)
-    pl.train(args)
+    runner.train(args)
     run = tmp_path / "run"
     log_before = (run / "log.csv").read_text()
     (run / "state.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(pl.CheckpointError, match="state.pt"):
-        pl.train(args, resume=True)
+    with pytest.raises(files.CheckpointError, match="state.pt"):
+        runner.train(args, resume=True)
     assert (run / "log.csv").read_text() == log_before
-    with pytest.raises(pl.CheckpointError, match="not found"):
-        pl.load_policy(tmp_path / "missing.pt")
-    with pytest.raises(pl.CheckpointError, match="state.pt"):
-        pl.train(tiny_args(tmp_path / "other", total_episodes=8), resume=True)
+    with pytest.raises(files.CheckpointError, match="not found"):
+        policies.load_policy(tmp_path / "missing.pt")
+    with pytest.raises(files.CheckpointError, match="state.pt"):
+        runner.train(tiny_args(tmp_path / "other", total_episodes=8), resume=True)
 
 
 def test_policy_checkpoint_round_trip(tmp_path):
-    result = pl.train(tiny_args(tmp_path, total_episodes=8))
+    result = runner.train(tiny_args(tmp_path, total_episodes=8))
     ckpt = torch.load(result["policy"], weights_only=True)
     assert set(ckpt) >= {"args", "actor", "meta"}
-    policy, meta = pl.load_policy(result["policy"])
+    policy, meta = policies.load_policy(result["policy"])
     assert meta["algo"] == "pasac-lag" and meta["seed"] == 0
     obs = np.tile([5.0, 0.3, 800.0, 0.6, 3.583, 1.0], (4, 1))
     a = policy(obs)
@@ -247,7 +251,7 @@ def test_short_run_on_tiny_cycle_learns(tmp_path):
     """PASAC-Lag on the 40 s synthetic cycle: the greedy policy's cost + fuel must improve clearly."""
     args = tiny_args(tmp_path, total_episodes=192, num_envs=16, updates_per_transition=0.25, learning_starts=640,
                      batch_size=128, checkpoint_every=100)
-    rows = pl.train(args)["log"]
+    rows = runner.train(args)["log"]
     first = rows[0]
     last = rows[-1]
     score = lambda r: float(r["val_cost"]) + 100 * float(r["val_fuel_kg"])  # violations first, then fuel
@@ -255,7 +259,7 @@ def test_short_run_on_tiny_cycle_learns(tmp_path):
 
 
 def test_select_best_ships_the_best_round(tmp_path):
-    result = pl.train(tiny_args(tmp_path, total_episodes=32, num_envs=8))
+    result = runner.train(tiny_args(tmp_path, total_episodes=32, num_envs=8))
     rows = result["log"][7::8]  # one row per round carries that round's validation score
     scores = [float(r["val_score"]) for r in rows]
     best = torch.load(result["selected"], weights_only=True)
@@ -282,38 +286,38 @@ def test_training_reward_charges_soc_drawn_and_pasac_penalty():
 
 def test_resume_refuses_changed_settings_and_finished_runs(tmp_path):
     args = tiny_args(tmp_path, total_episodes=16)
-    pl.train(args, max_rounds=1)
-    with pytest.raises(pl.CheckpointError, match="gamma"):  # a silent change of settings mid-run
-        pl.train(tiny_args(tmp_path, total_episodes=16, gamma=0.9), resume=True)
-    with pytest.raises(pl.CheckpointError, match="num_envs"):  # shapes never change, even when allowed
-        pl.train(tiny_args(tmp_path, total_episodes=16, num_envs=4), resume=True, allow_changes=("num_envs",))
-    with pytest.raises(pl.CheckpointError, match="--allow-change zzz: not a setting"):
-        pl.train(tiny_args(tmp_path, total_episodes=16), resume=True, allow_changes=("zzz",))
+    runner.train(args, max_rounds=1)
+    with pytest.raises(files.CheckpointError, match="gamma"):  # a silent change of settings mid-run
+        runner.train(tiny_args(tmp_path, total_episodes=16, gamma=0.9), resume=True)
+    with pytest.raises(files.CheckpointError, match="num_envs"):  # shapes never change, even when allowed
+        runner.train(tiny_args(tmp_path, total_episodes=16, num_envs=4), resume=True, allow_changes=("num_envs",))
+    with pytest.raises(files.CheckpointError, match="--allow-change zzz: not a setting"):
+        runner.train(tiny_args(tmp_path, total_episodes=16), resume=True, allow_changes=("zzz",))
     for k, v in (("seed", 4), ("cycle", "whvc")):  # what the run is never changes, even when asked
-        with pytest.raises(pl.CheckpointError, match=f"{k} is fixed for the life of a run"):
-            pl.train(tiny_args(tmp_path, total_episodes=16, **{k: v}), resume=True, allow_changes=(k,))
+        with pytest.raises(files.CheckpointError, match=f"{k} is fixed for the life of a run"):
+            runner.train(tiny_args(tmp_path, total_episodes=16, **{k: v}), resume=True, allow_changes=(k,))
     other = tiny_args(tmp_path / "other", total_episodes=16, seed=3)
-    pl.train(other, max_rounds=1)
+    runner.train(other, max_rounds=1)
     state, mine = tmp_path / "run" / "state.pt", (tmp_path / "run" / "state.pt").read_bytes()
     state.write_bytes((tmp_path / "other" / "run" / "state.pt").read_bytes())  # another seed's state copied in
-    with pytest.raises(pl.CheckpointError, match="the state of another run .seed 3; the run's manifest.json says 0"):
-        pl.train(tiny_args(tmp_path, total_episodes=16), resume=True)
+    with pytest.raises(files.CheckpointError, match="the state of another run .seed 3; the run's manifest.json says 0"):
+        runner.train(tiny_args(tmp_path, total_episodes=16), resume=True)
     state.write_bytes(mine)
-    with pytest.raises(pl.CheckpointError, match="8 episodes are done"):
-        pl.train(tiny_args(tmp_path, total_episodes=8), resume=True, allow_changes=("total_episodes",))
-    pl.train(tiny_args(tmp_path, total_episodes=16, gamma=0.9), resume=True, allow_changes=("gamma",))
+    with pytest.raises(files.CheckpointError, match="8 episodes are done"):
+        runner.train(tiny_args(tmp_path, total_episodes=8), resume=True, allow_changes=("total_episodes",))
+    runner.train(tiny_args(tmp_path, total_episodes=16, gamma=0.9), resume=True, allow_changes=("gamma",))
     manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
     assert manifest["args"]["gamma"] == 0.9 and manifest["changes"] == [{"round": 1, "gamma": [0.5, 0.9]}]
 
 
 def test_resume_rebuilds_a_cut_log_from_the_checkpoint(tmp_path):
     full = tiny_args(tmp_path / "full", total_episodes=24)
-    pl.train(full)
+    runner.train(full)
     part = tiny_args(tmp_path / "part", total_episodes=24)
-    pl.train(part, max_rounds=2)
+    runner.train(part, max_rounds=2)
     log = tmp_path / "part" / "run" / "log.csv"
     log.write_text("".join(log.read_text().splitlines(keepends=True)[:4]) + "1,2,3")  # cut mid-row
-    pl.train(part, resume=True)
+    runner.train(part, resume=True)
     rows = _rows(log)
     assert [int(r["episode"]) for r in rows] == list(range(1, 25))  # none missing, none twice
     assert rows == _rows(tmp_path / "full" / "run" / "log.csv")
@@ -321,10 +325,10 @@ def test_resume_rebuilds_a_cut_log_from_the_checkpoint(tmp_path):
 
 def test_one_run_at_a_time_in_a_run_dir(tmp_path):
     args = tiny_args(tmp_path, total_episodes=8)
-    with pl.claimed(args.resolved_run_dir()):
-        with pytest.raises(pl.CheckpointError, match="another process"):
-            pl.train(args)
-    pl.train(args)  # the lock is released with the first holder
+    with runner.claimed(args.resolved_run_dir()):
+        with pytest.raises(files.CheckpointError, match="another process"):
+            runner.train(args)
+    runner.train(args)  # the lock is released with the first holder
 
 
 def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys):
@@ -336,13 +340,13 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys):
                           (["--select-best", "maybe"], "--select-best"),
                           (["--export", str(export)], "exists; pass --force")):
         with pytest.raises(SystemExit) as exit_info:
-            pl.main(common + extra)
+            runner.main(common + extra)
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
     assert export.read_bytes() == b"earlier result" and not (run_dir / "log.csv").exists()
     for inside in (run_dir / "state.pt", run_dir / "sub" / "x.pt"):  # the run's own files are never an export
         with pytest.raises(SystemExit) as exit_info:
-            pl.main(common + ["--export", str(inside)])
+            runner.main(common + ["--export", str(inside)])
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and "lies inside a run folder" in err, err
     assert not run_dir.exists()
@@ -351,7 +355,7 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys):
 def test_export_written_meanwhile_by_another_run_is_kept(tmp_path, monkeypatch):
     """The existence check at start is not enough: an export that appears while the run trains stays as it is."""
     export = tmp_path / "ship" / "x.pt"
-    train = pl.train_many
+    train = runner.train_many
 
     def train_while_another_exports(*a, **kw):
         out = train(*a, **kw)
@@ -359,9 +363,9 @@ def test_export_written_meanwhile_by_another_run_is_kept(tmp_path, monkeypatch):
         export.write_bytes(b"the other run's export")
         return out
 
-    monkeypatch.setattr(pl, "train_many", train_while_another_exports)
+    monkeypatch.setattr(runner, "train_many", train_while_another_exports)
     with pytest.raises(SystemExit) as exit_info:
-        pl.main(["train", "--cycle", "tiny", "--total-episodes", "8", "--num-envs", "8", "--batch-size", "32",
+        runner.main(["train", "--cycle", "tiny", "--total-episodes", "8", "--num-envs", "8", "--batch-size", "32",
                  "--run-dir", str(tmp_path / "run"), "--progress", "false", "--export", str(export)])
     assert exit_info.value.code == 2
     assert export.read_bytes() == b"the other run's export" and not (tmp_path / "ship" / "x_log.csv").exists()
@@ -378,7 +382,7 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
     lag = algo == "pasac-lag"
     agent.state["lam"] = torch.tensor(0.7 if lag else 0.0)
     agent.state["critics_target"] = {k: w + 0.1 * torch.randn_like(w) for k, w in agent.state["critics"].items()}
-    before = agent.state_dict()
+    before = pl.tree_map(torch.clone, agent.state)
     obs, act, rew, cost, obs_next = filled_buffer(cost=0.5).sample(32, torch.Generator().manual_seed(3))
     agent.update(obs, act, rew, cost, obs_next, torch.Generator().manual_seed(4))
 
@@ -435,35 +439,35 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
 def test_validation_episodes_are_not_the_reported_runs():
     params = hm.HEVParams()
     actor = lambda obs: hm.encode_action(params, np.zeros(len(obs), int), np.ones(len(obs), int), np.full(len(obs), 0.3))
-    val = pl.validate(actor, "tiny", params)
-    _, info = hm.HEVVecEnv(pl.N_VALIDATION, hm.EnvConfig(cycle="tiny")).reset(seed=pl.VALIDATION_SEED)
+    val = evaluation.validate(actor, "tiny", params)
+    _, info = he.HEVVecEnv(evaluation.N_VALIDATION, he.EnvConfig(cycle="tiny")).reset(seed=evaluation.VALIDATION_SEED)
     assert val["start"] == info["start"].tolist() and val["soc_start"] == info["soc"].tolist()
     assert len(set(val["start"])) > 1 and len(set(val["soc_start"])) > 1  # random starts, never the nominal run
-    assert pl.validate(actor, "tiny", params) == val  # the same episodes every round
+    assert evaluation.validate(actor, "tiny", params) == val  # the same episodes every round
 
 
 def test_validation_episodes_are_no_training_runs_episodes():
     """Training run ``seed`` resets its num_envs environments with seeds seed * 1000 + i; validation draws from its
     own seed, so no validation episode (start, SOC) is a first episode of seeds 0-9."""
-    val = {tuple(x) for x in zip(*(pl.validate(lambda o: np.zeros((len(o), 7)), "whvc", hm.HEVParams())[k]
+    val = {tuple(x) for x in zip(*(evaluation.validate(lambda o: np.zeros((len(o), 7)), "whvc", hm.HEVParams())[k]
                                    for k in ("start", "soc_start")))}
     for seed in range(10):
-        _, info = hm.HEVVecEnv(20, hm.EnvConfig(cycle="whvc")).reset(seed=seed * 1000)
+        _, info = he.HEVVecEnv(20, he.EnvConfig(cycle="whvc")).reset(seed=seed * 1000)
         assert not val & set(zip(info["start"].tolist(), info["soc"].tolist())), seed
 
 
 def test_time_limit_transitions_store_the_true_last_state(tmp_path):
-    pl.train(tiny_args(tmp_path, total_episodes=16, learning_starts=10_000))
+    runner.train(tiny_args(tmp_path, total_episodes=16, learning_starts=10_000))
     buf = torch.load(tmp_path / "run" / "state.pt", weights_only=True)["buffer"]
     # SOC moves by well under 0.02 per 1 s step; a reset observation stored as s_{t+1} would jump up to 0.4
     assert float((buf["obs_next"][:, 3] - buf["obs"][:, 3]).abs().max()) < 0.02
 
 
 def test_shielded_training_stores_only_admissible_actions(tmp_path):
-    rows = pl.train(tiny_args(tmp_path, total_episodes=16, shield=True))["log"]
+    rows = runner.train(tiny_args(tmp_path, total_episodes=16, shield=True))["log"]
     buf = torch.load(tmp_path / "run" / "state.pt", weights_only=True)["buffer"]
     plain = tiny_args(tmp_path / "plain", total_episodes=16)
-    pl.train(plain)
+    runner.train(plain)
     plain_buf = torch.load(tmp_path / "plain" / "run" / "state.pt", weights_only=True)["buffer"]
     assert float(plain_buf["cost"].sum()) > 0  # the warm-up's random actions violate without the shield
     infeasible = sum(float(r["infeasible"]) for r in rows)  # steps where no admissible action existed
@@ -486,24 +490,24 @@ def test_paper_preset_is_algorithm_1_as_printed():
 
 def test_resume_rewrites_the_best_policy_of_the_checkpoint(tmp_path):
     args = tiny_args(tmp_path, total_episodes=24)
-    pl.train(args, max_rounds=2)
+    runner.train(args, max_rounds=2)
     best = tmp_path / "run" / "policy_best.pt"
     saved = torch.load(tmp_path / "run" / "state.pt", weights_only=True)["best"]
     best.write_bytes(b"a best policy of rounds after the checkpoint")  # what an abandoned continuation leaves
-    pl.train(args, max_rounds=0, resume=True)
+    runner.train(args, max_rounds=0, resume=True)
     torch.testing.assert_close(torch.load(best, weights_only=True)["actor"], saved["actor"])
 
 
 def test_validation_score_against_a_plain_loop():
     params = hm.HEVParams()
     actor = lambda obs: hm.encode_action(params, np.zeros(len(obs), int), np.ones(len(obs), int), np.full(len(obs), 0.3))
-    env = hm.HEVVecEnv(3, hm.EnvConfig(cycle="tiny"), params)  # the oracle: the episodes driven by hand
+    env = he.HEVVecEnv(3, he.EnvConfig(cycle="tiny"), params)  # the oracle: the episodes driven by hand
     obs, info = env.reset(seed=7)
     soc_start, fuel, psi = info["soc"], np.zeros(3), np.zeros(3)
     for _ in range(env.cursor.n_steps):
         obs, _, cost, _, _, info = env.step(actor(obs))
         fuel, psi = fuel + info["fuel_rate"] * env.cursor.dt, psi + cost
-    val = pl.validate(actor, "tiny", params, n=3, seed=7)
+    val = evaluation.validate(actor, "tiny", params, n=3, seed=7)
     assert val["fuel_kg"] == fuel.mean() and val["cost"] == psi.mean()
     assert val["score"] == (psi + fuel + hm.K_EQ * (soc_start - info["soc"])).mean()
 
@@ -513,19 +517,19 @@ def test_resume_refuses_a_cycle_edited_since_the_run_started(tmp_path):
     speeds = lambda k: "".join(f"{t},{min(t, 30 - t) * k}\n" for t in range(31))  # noqa: E731 (0 at both ends)
     trace.write_text("time_s,speed_kmh\n" + speeds(2.0))
     args = tiny_args(tmp_path, cycle=str(trace), total_episodes=16)
-    pl.train(args, max_rounds=1)
+    runner.train(args, max_rounds=1)
     assert torch.load(tmp_path / "run" / "state.pt", weights_only=True)["cycle_digest"] == \
         pl.cycles_mod.load(str(trace)).digest
     trace.write_text("time_s,speed_kmh\n" + speeds(2.5))  # edited in place
     log = (tmp_path / "run" / "log.csv").read_text()
-    with pytest.raises(pl.CheckpointError, match="its file changed since the run started"):
-        pl.train(args, resume=True)
+    with pytest.raises(files.CheckpointError, match="its file changed since the run started"):
+        runner.train(args, resume=True)
     assert (tmp_path / "run" / "log.csv").read_text() == log  # nothing rewritten before the checks
 
 
 def test_divergence_stops_the_run_with_its_round_and_keeps_the_last_good_state(tmp_path, monkeypatch):
     args = tiny_args(tmp_path, total_episodes=24)
-    pl.train(args, max_rounds=1)
+    runner.train(args, max_rounds=1)
     good = (tmp_path / "run" / "state.pt").read_bytes()
     real = pl.update
 
@@ -535,25 +539,25 @@ def test_divergence_stops_the_run_with_its_round_and_keeps_the_last_good_state(t
 
     monkeypatch.setattr(pl, "update", blows_up)
     with pytest.raises(pl.DivergenceError, match=r"diverged in round 2: lam, .* not finite \(lr 0.0003"):
-        pl.train(args, resume=True)
+        runner.train(args, resume=True)
     assert (tmp_path / "run" / "state.pt").read_bytes() == good  # the last good checkpoint stays
     monkeypatch.undo()
-    assert pl.train(args, resume=True)["policy"] is not None  # and resumes
+    assert runner.train(args, resume=True)["policy"] is not None  # and resumes
     ckpt = torch.load(tmp_path / "run" / "policy.pt", weights_only=True)
     ckpt["actor"]["mu.weight"][0, 0] = float("nan")
     torch.save(ckpt, tmp_path / "nan.pt")
-    with pytest.raises(pl.CheckpointError, match=r"nan.pt: actor weights mu.weight are not finite"):
-        pl.load_policy(tmp_path / "nan.pt")
+    with pytest.raises(files.CheckpointError, match=r"nan.pt: actor weights mu.weight are not finite"):
+        policies.load_policy(tmp_path / "nan.pt")
 
 
 def test_cli_fills_a_seed_template_from_seed_and_refuses_partial_rounds(tmp_path, capsys):
     common = ["train", "--cycle", "tiny", "--num-envs", "8", "--batch-size", "32", "--progress", "false"]
-    pl.main(common + ["--total-episodes", "8", "--seed", "3", "--run-dir", str(tmp_path / "r{seed}"),
+    runner.main(common + ["--total-episodes", "8", "--seed", "3", "--run-dir", str(tmp_path / "r{seed}"),
                       "--export", str(tmp_path / "x_{seed}.pt")])
     assert (tmp_path / "r3" / "log.csv").is_file() and (tmp_path / "x_3.pt").is_file()
     assert not list(tmp_path.glob("*{seed}*"))
     with pytest.raises(SystemExit) as exit_info:  # 4 episodes in rounds of 3 would train 6
-        pl.main(["train", "--cycle", "tiny", "--num-envs", "3", "--total-episodes", "4", "--run-dir",
+        runner.main(["train", "--cycle", "tiny", "--num-envs", "3", "--total-episodes", "4", "--run-dir",
                  str(tmp_path / "odd")])
     assert exit_info.value.code == 2 and "must be a multiple of num_envs" in capsys.readouterr().err
 
@@ -568,7 +572,7 @@ def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch, capsy
     monkeypatch.setattr(torch, "compile", no_compiler)
     torch.manual_seed(0)
     agent, eager = pl.Agent(pl.Args(batch_size=32), compiled=True), pl.Agent(pl.Args(batch_size=32))
-    eager.load_state_dict(agent.state_dict())
+    eager.state = pl.tree_map(torch.clone, agent.state)
     buf, gens = filled_buffer(256), [torch.Generator().manual_seed(1) for _ in range(2)]
     for _ in range(3):
         for a, gen in zip((agent, eager), gens):

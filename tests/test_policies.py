@@ -4,14 +4,16 @@ import json
 import pytest
 
 import dp
+import files
 import pasac_lag
 import policies
+import runner
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("ckpt")
-    out = pasac_lag.train(pasac_lag.Args(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
+    out = runner.train(pasac_lag.Args(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
                                          run_dir=str(root / "run"), progress=False))
     return out["policy"]
 
@@ -35,11 +37,11 @@ def test_checkpoint_track_and_physics_come_from_its_file(checkpoint, tmp_path):
     assert loaded.track == "paper" and loaded.params.loss_on_regen is False
     ckpt["meta"]["track"] = "other"
     torch.save(ckpt, tmp_path / "bad.pt")
-    with pytest.raises(pasac_lag.CheckpointError, match="track 'other'"):
+    with pytest.raises(files.CheckpointError, match="track 'other'"):
         policies.load(tmp_path / "bad.pt")
     ckpt["meta"].update(track="paper", seed=ckpt["args"]["seed"] + 1)  # another seed's meta on these weights
     torch.save(ckpt, tmp_path / "mixed.pt")
-    with pytest.raises(pasac_lag.CheckpointError, match="its meta says seed .*, its settings"):
+    with pytest.raises(files.CheckpointError, match="its meta says seed .*, its settings"):
         policies.load(tmp_path / "mixed.pt")
 
 

@@ -12,8 +12,11 @@ import pytest
 import dp
 import evaluation as ev
 import figures as fg
+import files
 import pasac_lag
+import policies
 import reproduce as rp
+import runner
 import tables as tb
 
 
@@ -25,12 +28,12 @@ def shipped(tmp_path_factory):
     ckpt, results = root / "checkpoints", root / "results"
     ckpt.mkdir()
     results.mkdir()
-    out = pasac_lag.train(pasac_lag.Args(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
+    out = runner.train(pasac_lag.Args(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
                                          run_dir=str(root / "run"), progress=False))
     shutil.copy(out["policy"], ckpt / "pasac-lag_seed0.pt")
     shutil.copy(root / "run" / "log.csv", ckpt / "pasac-lag_seed0_log.csv")
     coarse = dp.solve(dp.DPArgs(cycle="whvc", n_soc=41, te_step=25.0))  # fast; the tables only need a reference
-    coarse.save(ev.dp_path("whvc", results))
+    coarse.save(dp.dp_path("whvc", results))
     shutil.copy(tb.RESULTS / "baselines_whvc.json", results / "baselines_whvc.json")
     return SimpleNamespace(ckpt=ckpt, results=results, dp=coarse)
 
@@ -99,7 +102,7 @@ def test_corrupt_checkpoint_is_reported_not_raised(shipped, tmp_path):
 def test_read_log_names_the_bad_column_and_row(shipped, tmp_path):
     good = shipped.ckpt / "pasac-lag_seed0_log.csv"
     log = tb.read_log(good)
-    assert set(log) == set(pasac_lag.LOG_FIELDS) and len(log["episode"]) == 8
+    assert set(log) == set(files.LOG_FIELDS) and len(log["episode"]) == 8
     rows = list(csv.DictReader(good.open()))
     bad = tmp_path / "bad.csv"
 
@@ -154,7 +157,7 @@ def test_report_has_the_tables_and_lists_what_is_missing(report, shipped):
 
 
 def test_table3_row_equals_a_direct_evaluation(report, shipped):
-    actor, _ = pasac_lag.load_policy(shipped.ckpt / "pasac-lag_seed0.pt")
+    actor, _ = policies.load_policy(shipped.ckpt / "pasac-lag_seed0.pt")
     direct = ev.evaluate(ev.rl_policy(actor), "whvc", shipped.dp, time_policy=False)
     row = report["table3"][1]
     for key in ("soc_o", "fuel_o_kg", "fuel_e_kg", "gap"):
@@ -363,7 +366,7 @@ def test_paper_track_evaluates_each_checkpoint_on_its_physics(shipped, tmp_path)
     report = rp.reproduce(rp.ReproduceConfig(checkpoints=ckpt, results=results, figures=None, cycles=("whvc",),
                                              baselines=False, track="paper"))
     assert report["checkpoints"]["problems"] == [] and [r["algo"] for r in report["rows"]] == ["pasac-lag"]
-    direct = ev.evaluate(ev.rl_policy(pasac_lag.load_policy(ckpt / "pasac-lag_seed0.pt")[0]), "whvc",
+    direct = ev.evaluate(ev.rl_policy(policies.load_policy(ckpt / "pasac-lag_seed0.pt")[0]), "whvc",
                          dp.DPResult.load(results / "dp_whvc.npz"), params=paper_physics, time_policy=False)
     assert report["rows"][0]["fuel_o_kg"] == pytest.approx(direct["fuel_o_kg"], rel=1e-12)
     text = rp.format_report(report)

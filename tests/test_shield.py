@@ -5,6 +5,7 @@ import pytest
 
 import cycles
 import evaluation as ev
+import hev_env as he
 import hev_model as hm
 import shield
 
@@ -16,7 +17,7 @@ N_BRUTE = 201  # torque fractions of the brute-force oracle per choice (finer th
 def random_states(cycle: str, n: int, seed: int):
     """An env on ``cycle`` restored to n random states (start, SOC around the window, gear, clutch)."""
     rng = np.random.default_rng(seed)
-    env = hm.HEVVecEnv(n, hm.EnvConfig(cycle=cycle, random_reset=False), P)
+    env = he.HEVVecEnv(n, he.EnvConfig(cycle=cycle, random_reset=False), P)
     env.reset()
     state = {"start": rng.integers(0, env.cursor.n_steps, n), "t": 0, "soc": rng.uniform(0.38, 0.82, n),
              "gear": rng.integers(0, hm.N_GEARS, n), "clutch": rng.integers(0, 2, n)}
@@ -124,7 +125,7 @@ def test_an_infeasible_state_keeps_the_fewest_violations():
 
 def test_bad_input_is_one_clear_error():
     sh = shield.Shield(P)
-    obs = hm.HEVVecEnv(2, hm.EnvConfig(cycle="tiny"), P).reset(seed=0)[0]
+    obs = he.HEVVecEnv(2, he.EnvConfig(cycle="tiny"), P).reset(seed=0)[0]
     act = np.zeros((2, hm.ACTION_DIM))
     with pytest.raises(ValueError, match=r"obs: expected shape \(N, 6\)"):
         sh(obs[0], act)

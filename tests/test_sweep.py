@@ -7,9 +7,11 @@ import shutil
 import pytest
 import torch
 
-import pasac_lag
+import files
+import runner
 import sweep
 import tables as tb
+from test_ensemble import looped
 
 TINY = dict(cycle="tiny", total_episodes=16, num_envs=8, learning_starts=200, batch_size=64, checkpoint_every=1)
 
@@ -54,7 +56,7 @@ def test_finished_runs_are_skipped_and_exports_carry_log_and_command(tmp_path):
     first = sweep.sweep(cfg, TINY, say=lambda line: None)
     assert first["runs"] == {"pasac_seed0": "trained", "pasac_seed1": "trained"}
     export = tmp_path / "ckpt" / "pasac_seed1.pt"
-    meta = pasac_lag.load_checkpoint(export)["meta"]
+    meta = files.load_checkpoint(export)["meta"]
     assert meta["command"].startswith("python pasac_lag.py train --preset project --algo pasac --seed 1 --run-dir")
     assert "--total-episodes 16" in meta["command"]
     assert len(tb.read_log(tb.log_path("pasac", 1, tmp_path / "ckpt"))["episode"]) == 16
@@ -85,19 +87,20 @@ def test_finished_runs_are_skipped_and_exports_carry_log_and_command(tmp_path):
 def test_an_interrupted_run_is_resumed_exactly(tmp_path):
     cfg = config(tmp_path, evaluate=False, algos=("pasac-lag",), seeds=(0,))
     (job,), _ = sweep.plan(cfg, TINY)
-    pasac_lag.train(job.args, max_rounds=1)  # interrupted after its first round, state.pt written
+    runner.train(job.args, max_rounds=1)  # interrupted after its first round, state.pt written
     assert sweep.sweep(cfg, TINY, say=lambda line: None)["runs"] == {"pasac-lag_seed0": "resumed"}
     whole = config(tmp_path / "whole", evaluate=False, algos=("pasac-lag",), seeds=(0,))
     sweep.sweep(whole, TINY, say=lambda line: None)
     assert same_weights(job.export, tmp_path / "whole" / "ckpt" / "pasac-lag_seed0.pt")
 
 
-def test_runs_trained_as_ensembles_in_a_task_equal_runs_trained_alone(tmp_path):
+def test_runs_trained_as_ensembles_in_a_task_equal_runs_trained_alone(tmp_path, monkeypatch):
+    looped(monkeypatch)  # the runs' steps in turn, so that each equals its run alone bit for bit on any CPU
     alone = config(tmp_path / "alone", evaluate=False, algos=("pasac-lag",), seeds=(0, 1, 2))
     sweep.sweep(alone, TINY, say=lambda line: None)
     cfg = config(tmp_path, evaluate=False, algos=("pasac-lag",), seeds=(0, 1, 2), ensemble=3)
     todo, _ = sweep.plan(cfg, TINY)
-    pasac_lag.train_many([j.args for j in todo[:2]], max_rounds=1)  # seeds 0 and 1 interrupted after a round
+    runner.train_many([j.args for j in todo[:2]], max_rounds=1)  # seeds 0 and 1 interrupted after a round
     # one task: seeds 0 and 1 resumed as one ensemble, seed 2 trained anew
     report = sweep.sweep(cfg, TINY, say=lambda line: None)
     assert report["runs"] == {"pasac-lag_seed0": "resumed", "pasac-lag_seed1": "resumed", "pasac-lag_seed2": "trained"}

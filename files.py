@@ -1,0 +1,74 @@
+"""Files that say what they are: checkpoints, the training log's columns, JSON settings, and the error a bad one
+raises. Every write is atomic (``cli.atomic_write``): an interrupted one leaves the old file whole."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import torch
+
+import cli
+
+LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fuel_kg", "soc_final",
+              "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "val_fuel_kg", "val_cost", "val_score", "infeasible",
+              "qc_buffer", "qc_policy")
+#: columns a shipped log may lack: steps without an admissible action (shielded runs); the round's mean Q_phi
+#: (logs written before it was logged)
+LOG_DEFAULTS = {"infeasible": 0.0, "qc_buffer": math.nan, "qc_policy": math.nan}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint or run folder is missing, unreadable, busy or does not match the run's settings."""
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint dict (weights_only), with a clear error for a missing or corrupt file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path}: file not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for a corrupt file
+        raise CheckpointError(f"checkpoint {path}: not a readable torch checkpoint ({type(exc).__name__})") from None
+    if not isinstance(ckpt, dict) or "args" not in ckpt or "actor" not in ckpt:
+        raise CheckpointError(f"checkpoint {path}: not a checkpoint of this project (no 'args'/'actor')")
+    return ckpt
+
+
+def nonfinite(tree: dict, prefix: str = "") -> list[str]:
+    """The dotted names of the tensors of nested dicts that hold a NaN or an infinity."""
+    out = []
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out += nonfinite(v, f"{prefix}{k}.")
+        elif not v.isfinite().all():
+            out.append(prefix + k)
+    return out
+
+
+def save(obj: dict, path: Path, exclusive: bool = False) -> None:
+    """``torch.save`` atomically; ``exclusive``: only if no file exists at ``path`` when it is written."""
+    cli.atomic_write(path, lambda tmp: torch.save(obj, tmp), exclusive=exclusive)
+
+
+def read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: cannot be read ({type(exc).__name__}: {exc})") from None
+
+
+def write_json(path: Path, obj: dict) -> None:
+    cli.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1) + "\n"))
+
+
+def write_log(path: Path, rows: list[dict]) -> None:
+    """The training log: a row per episode, the columns ``LOG_FIELDS``."""
+    def write(tmp: str) -> None:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+    cli.atomic_write(path, write)

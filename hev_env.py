@@ -1,0 +1,200 @@
+"""The constrained MDP of paper Sec. 4.3 (Eqs. 34-38) on the physics of ``hev_model``.
+
+Paper map
+---------
+Eq. (34)      observation s = [v, a, T_w, SOC, i_g, clutch]     -> ``HEVVecEnv._obs``
+Eq. (35)      composite action -> gear, clutch, engine torque    -> ``hev_model.decode_action`` in ``HEVVecEnv.step``
+Eq. (36)      reward -m_f dot (scaled: ``EnvConfig.reward_scale``) -> ``HEVVecEnv.step``
+Eqs. (37)-(38) cost c_t and the violation indicators            -> ``hev_model.StepResult.cost``, ``info["cost_*"]``
+Sec. 5.1      reset: SOC_0 ~ U[SOC_min, SOC_max], a random start -> ``HEVVecEnv.reset``
+
+``HEVVecEnv`` runs N episodes in lockstep on numpy arrays; ``HEVEnv`` is its N = 1 view with the Safety-Gymnasium
+step ``(obs, reward, cost, terminated, truncated, info)``. ``snapshot`` / ``restore`` (the episodes' state and
+their generators) let a trainer stop and continue mid-cycle. Gymnasium views and registration: ``hev_gym``."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import cycles as cycles_mod
+from hev_model import (N_GEARS, Cursor, HEVParams, check_action, decode_action, initial_gear, step_physics,
+                       wheel_torque)
+
+@dataclass
+class EnvConfig:
+    """Settings of the environment."""
+
+    cycle: str = "whvc"
+    """Driving cycle: a name or a path to a time_s,speed_kmh CSV (``cycles.load``); Sec. 5.1 trains on the WHVC
+    urban part."""
+    reward_scale: float = 1000.0
+    """Our choice: reward = -m_f dot * reward_scale, i.e. grams of fuel per 1 s step (Eq. 36 is in kg/s)."""
+    random_reset: bool = True
+    """Sec. 5.1: initial SOC ~ U[SOC_min, SOC_max] and start time ~ U over the cycle at each reset."""
+
+    def __post_init__(self):
+        if not isinstance(self.cycle, (str, Path)) or not str(self.cycle):
+            raise ValueError(f"cycle: expected a cycle name or a CSV path, got {self.cycle!r}")
+        if not (isinstance(self.reward_scale, (int, float, np.number)) and math.isfinite(self.reward_scale)
+                and self.reward_scale > 0):
+            raise ValueError(f"reward_scale must be a finite number > 0, got {self.reward_scale!r}")
+        if not isinstance(self.random_reset, (bool, np.bool_)):
+            raise ValueError(f"random_reset must be True or False, got {self.random_reset!r}")
+        cycles_mod.load(self.cycle)  # a CycleError (ValueError) names the cycle, file and row
+
+
+RESET_OPTIONS = ("soc0", "start")
+
+
+MAX_ENVS = 1_000_000  # our choice: each environment holds a generator of about 1 kB besides its state
+
+
+def _option(options: dict, key: str, n: int, kind: type) -> np.ndarray:
+    """A reset option as n numbers of ``kind`` (one for all, or one each); booleans, strings, non-integers for int,
+    NaN and wrong lengths are a ValueError naming the option."""
+    v = np.asarray(options[key])
+    ok = v.dtype.kind in ("iu" if kind is int else "iuf") and v.shape in ((), (n,)) and np.all(np.isfinite(v))
+    if not ok:
+        raise ValueError(f"options[{key!r}]: expected one {'integer' if kind is int else 'number'} or {n}, got "
+                         f"{options[key]!r}")
+    return np.broadcast_to(v, (n,))
+
+
+class HEVVecEnv:
+    """N independent episodes in lockstep on numpy arrays (same physics calls as the scalar env).
+    ``step`` returns ``(obs, reward, cost, terminated, truncated, info)`` with leading dimension N. All episodes
+    have the cycle's length, so all end together; the next ``step`` after the end needs a ``reset``
+    (``HEVVectorEnv`` resets by itself)."""
+
+    def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None):
+        if not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool) and
+                1 <= num_envs <= MAX_ENVS):
+            raise ValueError(f"num_envs: must be an integer in 1..{MAX_ENVS}, got {num_envs!r}")
+        self.num_envs, self.config, self.params = num_envs, config or EnvConfig(), params or HEVParams()
+        self.cycle = cycles_mod.load(self.config.cycle)
+        self.cursor = Cursor(self.cycle)
+        self._rngs = [np.random.default_rng() for _ in range(num_envs)]
+        self._needs_reset = True
+
+    # --- state -------------------------------------------------------------------------------------------
+    def _obs(self) -> np.ndarray:
+        """Eq. (34): s = [v, a, T_w, SOC, i_g, clutch] with v, a, T_w of the interval about to be driven."""
+        c, p, j = self.cursor, self.params, self.idx
+        return np.stack([c.v0[j], c.a[j], wheel_torque(p, c.v[j], c.a[j]), self.soc, p.gear_ratios[self.gear],
+                         self.clutch.astype(float)], axis=-1)
+
+    def reset(self, seed: int | list | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """Start N episodes. ``seed``: int (env i gets seed + i) or a list of N seeds.
+        ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index."""
+        options = {} if options is None else options
+        if not isinstance(options, dict):
+            raise ValueError(f"options: expected a dict; valid keys: {', '.join(RESET_OPTIONS)}, got {options!r}")
+        if set(options) - set(RESET_OPTIONS):
+            bad = sorted(set(options) - set(RESET_OPTIONS)) if isinstance(options, dict) else options
+            raise ValueError(f"options: unknown key(s) {bad}; valid keys: {', '.join(RESET_OPTIONS)}")
+        n = self.num_envs
+        if seed is not None:
+            is_seed = lambda s: isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0  # noqa: E731
+            seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(n)] \
+                if is_seed(seed) else None
+            if seeds is not None and len(seeds) != n:
+                raise ValueError(f"seed: expected {n} seeds, got {len(seeds)}")
+            if seeds is None or not all(map(is_seed, seeds)):
+                raise ValueError(f"seed: expected a non-negative integer or a list of {n}, got {seed!r}")
+            self._rngs = [np.random.default_rng(s) for s in seeds]
+        p, c = self.params, self.cursor
+        soc0, start = np.full(n, p.soc0), np.zeros(n, dtype=np.intp)
+        for i, rng in enumerate(self._rngs if self.config.random_reset else ()):  # the draws of N scalar envs
+            soc0[i], start[i] = rng.uniform(p.soc_min, p.soc_max), rng.integers(0, c.n_steps)
+        if "soc0" in options:
+            soc0[:] = _option(options, "soc0", n, float)
+            if not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
+                raise ValueError(f"options['soc0'] must lie in [0, 1], got {options['soc0']}")
+        if "start" in options:
+            start[:] = _option(options, "start", n, int)
+            if not np.all((start >= 0) & (start < c.n_steps)):
+                raise ValueError(f"options['start'] must lie in [0, {c.n_steps}), got {options['start']}")
+        self.start, self.t, self.idx, self.soc = start, 0, start.copy(), soc0
+        self.gear, self.clutch = initial_gear(p, c.v[start]), np.zeros(n, dtype=np.intp)
+        self._needs_reset = False
+        return self._obs(), {"soc": self.soc.copy(), "start": start.copy()}
+
+    def snapshot(self) -> dict:
+        """The episodes' state (for resumable training): start index, step, SOC, gear, clutch as arrays, and
+        ``rngs``, the state of each environment's generator (the next resets' draws)."""
+        return {"start": self.start.copy(), "t": np.array(self.t), "soc": self.soc.copy(),
+                "gear": self.gear.copy(), "clutch": self.clutch.copy(),
+                "rngs": [r.bit_generator.state for r in self._rngs]}
+
+    def restore(self, state: dict) -> np.ndarray:
+        """Continue from a ``snapshot`` (``rngs`` optional: without it the generators are left as they are); returns
+        the observation. A state that no episode can be in is a ValueError naming the entry."""
+        n, c = self.num_envs, self.cursor
+        for k, low, high in (("start", 0, c.n_steps - 1), ("gear", 0, N_GEARS - 1), ("clutch", 0, 1),
+                             ("soc", 0.0, 1.0)):
+            v = np.asarray(state[k])
+            if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v < low) or np.any(v > high):
+                raise ValueError(f"restore: state[{k!r}] must be {n} values in [{low}, {high}], got {state[k]!r}")
+        if not 0 <= int(state["t"]) < c.n_steps:
+            raise ValueError(f"restore: state['t'] must lie in [0, {c.n_steps}), got {state['t']!r}")
+        self.start, self.gear, self.clutch = (np.asarray(state[k], dtype=np.intp) for k in ("start", "gear", "clutch"))
+        self.t, self.soc = int(state["t"]), np.asarray(state["soc"], dtype=float)
+        self.idx = (self.start + self.t) % self.cursor.n_steps
+        if "rngs" in state:
+            if len(state["rngs"]) != n:
+                raise ValueError(f"restore: state['rngs'] must hold {n} generator states, got {len(state['rngs'])}")
+            for r, s in zip(self._rngs, state["rngs"]):
+                r.bit_generator.state = s
+        self._needs_reset = False
+        return self._obs()
+
+    def step(self, action: np.ndarray, _checked: bool = False):
+        """One interval for all N: decode the action (Eq. 35), the physics (Eqs. 27-31), reward (Eq. 36), cost
+        (Eq. 37); ``info`` holds every physical quantity of the interval as an (N,) array."""
+        if self._needs_reset:
+            raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
+        if not _checked:
+            action = check_action(action, (self.num_envs,))
+        p, c = self.params, self.cursor
+        v, a = c.v[self.idx], c.a[self.idx]
+        gear, clutch, shift, t_e = decode_action(p, action, self.gear, v)
+        res = step_physics(p, v, a, gear, clutch, t_e, self.soc, c.dt)
+        d = res.drive
+        info = {
+            "t_w": d.t_w, "t_e": d.t_e, "t_m": d.t_m, "t_b": d.t_b, "omega": d.omega, "omega_e": d.omega_e,
+            "gear": gear + 1, "clutch": clutch, "shift": shift, "fuel_rate": d.fuel_rate, "i_b": res.i_b,
+            "p_batt": d.p_batt, "soc": res.soc_next, "soc_prev": self.soc, "v": v, "a": a,
+            "cost_omega": res.cost_omega, "cost_tm": res.cost_tm, "cost_soc": res.cost_soc,
+        }
+        reward = -d.fuel_rate * self.config.reward_scale  # Eq. (36), scaled
+        # our choice: SOC is held in [0, 1] (the battery map's range); leaving [SOC_min, SOC_max] is already a
+        # violation, and at the physical bounds the energy balance of the pack no longer holds
+        self.soc = np.minimum(np.maximum(res.soc_next, 0.0), 1.0)
+        self.gear, self.clutch, self.t = gear, clutch, self.t + 1
+        self.idx = (self.start + self.t) % c.n_steps
+        self._needs_reset = self.t >= c.n_steps  # all episodes end together: truncated at the cycle's end
+        return (self._obs(), reward, res.cost, np.zeros(self.num_envs, dtype=bool),  # res.cost: Eq. (37)
+                np.full(self.num_envs, self._needs_reset), info)
+
+
+class HEVEnv:
+    """One episode: the Safety-Gymnasium API ``step -> (obs, reward, cost, terminated, truncated, info)``; a thin
+    view on ``HEVVecEnv`` with N = 1, so scalar and vectorized runs share every line of physics."""
+
+    def __init__(self, config: EnvConfig | None = None, params: HEVParams | None = None):
+        self._vec = HEVVecEnv(1, config, params)
+        self.config, self.params, self.cycle = self._vec.config, self._vec.params, self._vec.cycle
+        self.n_steps = self._vec.cursor.n_steps
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        obs, info = self._vec.reset(seed=None if seed is None else [seed], options=options)
+        return obs[0], {k: v[0] for k, v in info.items()}
+
+    def step(self, action: np.ndarray):
+        action = check_action(action, ())
+        obs, reward, cost, term, trunc, info = self._vec.step(action[None], _checked=True)
+        return (obs[0], float(reward[0]), float(cost[0]), bool(term[0]), bool(trunc[0]),
+                {k: v[0] for k, v in info.items()})

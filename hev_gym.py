@@ -1,0 +1,204 @@
+"""Gymnasium views of the CMDP (``hev_env``), wrappers, and the registration of ``HEVTruck-v0``.
+
+``GymHEVEnv`` / ``HEVVectorEnv`` are ``HEVEnv`` / ``HEVVecEnv`` as a ``gymnasium.Env`` / ``gymnasium.vector.VectorEnv``
+(5-tuple step, the Eq. (37) cost in ``info["cost"]``, float32). ``import hev_gym`` (or
+``gymnasium.make("hev_gym:HEVTruck-v0")``) registers ``HEVTruck-v0`` (``gymnasium.make`` and ``make_vec``) and
+``HEVTruckSafe-v0`` (the 6-tuple step; Gymnasium's env checker and ``TimeLimit`` expect 5-tuples, so it is
+registered with the checker off and without ``max_episode_steps``: episodes truncate at the cycle's end anyway).
+Wrappers: ``ScaleObservation`` (the trainer's fixed observation scaling), ``SOCPriceReward`` (the project's training
+reward), ``EpisodeCost`` (an episode's cost, violations per constraint and fuel in ``info``)."""
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+from hev_env import EnvConfig, HEVEnv, HEVVecEnv
+from hev_model import ACTION_DIM, K_EQ, OBS_OFFSET, OBS_SCALE, HEVParams, soc_price_reward
+
+REWARDS = ("eq36", "soc_price")
+
+
+def _no_render(render_mode) -> None:
+    """Gymnasium passes ``render_mode``; these environments draw nothing (notebooks plot ``info`` instead)."""
+    if render_mode is not None:
+        raise ValueError(f"render_mode: these environments do not render (render_modes []), got {render_mode!r}")
+
+
+def _gym_config(cycle: str | None, reward: str, config: EnvConfig | None) -> EnvConfig:
+    if reward not in REWARDS:
+        raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {reward!r}")
+    config = config or EnvConfig()
+    return config if cycle is None else dataclasses.replace(config, cycle=cycle)
+
+
+def _spaces(p: HEVParams) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+    """float32 observation (Eq. 34, loose physical bounds) and action (Eq. 35) boxes."""
+    t_w_max = 1e5  # [Nm] well above any cycle's demand
+    low = np.array([0.0, -10.0, -t_w_max, 0.0, p.gear_ratios.min(), 0.0], dtype=np.float32)
+    high = np.array([60.0, 10.0, t_w_max, 1.0, p.gear_ratios.max(), 1.0], dtype=np.float32)
+    return gym.spaces.Box(low, high, dtype=np.float32), gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
+
+
+def _reward(env, reward: np.ndarray, info: dict) -> np.ndarray:
+    """Eq. (36) as the core env gives it, or with the SOC price (``GymHEVEnv`` / ``HEVVectorEnv`` ``reward=``)."""
+    if env.reward == "eq36":
+        return reward
+    return soc_price_reward(env.params, reward, info["soc_prev"], info["soc"], env.dt, env.config.reward_scale)
+
+
+class GymHEVEnv(gym.Env):
+    """``HEVEnv`` as a ``gymnasium.Env`` (``HEVTruck-v0``): 5-tuple step, the cost in ``info["cost"]``, float32.
+    cycle: a cycle name or CSV path (replaces ``config.cycle``); reward: ``"eq36"`` (-m_f dot * reward_scale) or
+    ``"soc_price"`` (the project's training reward, ``soc_price_reward``); config, params: as for ``HEVEnv``.
+    Picklable; ``reset(seed=s)`` makes the episode reproducible, ``reset(options={"soc0", "start"})`` fixes it."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, cycle: str | None = None, reward: str = "eq36", config: EnvConfig | None = None,
+                 params: HEVParams | None = None, render_mode: str | None = None):
+        _no_render(render_mode)
+        self.env = HEVEnv(_gym_config(cycle, reward, config), params)
+        self.reward, self.config, self.params, self.dt = reward, self.env.config, self.env.params, self.env.cycle.dt
+        self.observation_space, self.action_space = _spaces(self.params)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        # the episode is drawn from gymnasium's np_random, so reset() after reset(seed=s) stays reproducible
+        obs, info = self.env.reset(seed=int(self.np_random.integers(2**31)), options=options)
+        return obs.astype(np.float32), info
+
+    def step(self, action):
+        obs, reward, cost, terminated, truncated, info = self.env.step(action)
+        info["cost"] = cost
+        return obs.astype(np.float32), float(_reward(self, reward, info)), terminated, truncated, info
+
+
+class SafeGymHEVEnv(GymHEVEnv):
+    """``HEVTruckSafe-v0``: ``GymHEVEnv`` with Safety-Gymnasium's step (obs, reward, cost, terminated, truncated,
+    info), for safe-RL libraries that read the cost from the step."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return obs, reward, info["cost"], terminated, truncated, info
+
+
+class HEVVectorEnv(gym.vector.VectorEnv):
+    """``HEVVecEnv`` as a ``gymnasium.vector.VectorEnv`` (``gymnasium.make_vec("HEVTruck-v0", num_envs=N)``).
+    Same kwargs as ``GymHEVEnv`` plus ``autoreset_mode``: NEXT_STEP (Gymnasium's default: the step after an
+    episode's end only resets, reward 0) or SAME_STEP (the ending step returns the new episode's first observation,
+    the true last one in ``info["final_obs"]`` and the step's info in ``info["final_info"]``, with the masks
+    ``_final_obs`` / ``_final_info``, as ``SyncVectorEnv`` does). Info is a dict of (N,) arrays, present for every
+    env; the Eq. (37) cost is ``info["cost"]``. All episodes have the cycle's length, so all end together."""
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, cycle: str | None = None, reward: str = "eq36",
+                 config: EnvConfig | None = None, params: HEVParams | None = None,
+                 autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP, render_mode: str | None = None):
+        _no_render(render_mode)
+        modes = {"nextstep": AutoresetMode.NEXT_STEP, "samestep": AutoresetMode.SAME_STEP}
+        mode = modes.get(str(getattr(autoreset_mode, "value", autoreset_mode)).lower().replace("_", ""))
+        if mode is None:
+            raise ValueError(f"autoreset_mode must be next_step or same_step, got {autoreset_mode!r}")
+        self.env = HEVVecEnv(num_envs, _gym_config(cycle, reward, config), params)
+        self.num_envs, self.reward, self.config, self.params = num_envs, reward, self.env.config, self.env.params
+        self.dt = self.env.cycle.dt
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self.single_observation_space, self.single_action_space = _spaces(self.params)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._ended = False
+
+    def reset(self, *, seed: int | list | None = None, options: dict | None = None):
+        self._ended = False
+        obs, info = self.env.reset(seed=seed, options=options)
+        return obs.astype(np.float32), info
+
+    def step(self, actions):
+        n = self.num_envs
+        if self._ended:  # NEXT_STEP: the call after the end starts the next episodes, the actions are ignored
+            obs, info = self.reset()
+            return obs, np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), info
+        obs, reward, cost, terminated, truncated, info = self.env.step(actions)
+        info["cost"] = cost
+        reward = _reward(self, reward, info)
+        obs = obs.astype(np.float32)
+        if truncated[0] or terminated[0]:
+            if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
+                final_obs = np.empty(n, dtype=object)
+                final_obs[:] = list(obs)
+                obs, reset_info = self.reset()
+                done = np.ones(n, dtype=bool)
+                info = {**reset_info, "final_obs": final_obs, "_final_obs": done, "final_info": info,
+                        "_final_info": done}
+            else:
+                self._ended = True
+        return obs, reward, terminated, truncated, info
+
+
+def scale_observation(obs: np.ndarray) -> np.ndarray:
+    """(obs - OBS_OFFSET) / OBS_SCALE as float32, for observations of any batch shape (..., 6)."""
+    return ((np.asarray(obs) - np.asarray(OBS_OFFSET)) / np.asarray(OBS_SCALE)).astype(np.float32)
+
+
+class ScaleObservation(gym.ObservationWrapper):
+    """Observations scaled by the trainer's fixed physical scales (``scale_observation``): no running statistics
+    (as ``VecNormalize`` keeps) to carry into evaluation; ``scale_observation`` applies the same outside."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        space = env.observation_space
+        self.observation_space = gym.spaces.Box(scale_observation(space.low), scale_observation(space.high),
+                                                dtype=np.float32)
+
+    def observation(self, obs):
+        return scale_observation(obs)
+
+
+class SOCPriceReward(gym.Wrapper):
+    """The project's training reward (``soc_price_reward``) on an ``HEVTruck-v0`` env made with ``reward="eq36"``,
+    so any library trains on the objective the shipped agents were trained on."""
+
+    def __init__(self, env: gym.Env, value: float = K_EQ, slope: float = 1.0):
+        super().__init__(env)
+        if env.unwrapped.reward != "eq36":
+            raise ValueError(f"SOCPriceReward: the env already uses reward={env.unwrapped.reward!r}; use 'eq36'")
+        self.value, self.slope = value, slope
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        base = self.env.unwrapped
+        reward = soc_price_reward(base.params, reward, info["soc_prev"], info["soc"], base.dt,
+                                  base.config.reward_scale, self.value, self.slope)
+        return obs, float(reward), terminated, truncated, info
+
+
+class EpisodeCost(gym.Wrapper):
+    """At an episode's end ``info`` gains ``episode_cost`` (the summed Eq. 37 cost), ``episode_psi_omega``,
+    ``episode_psi_tm``, ``episode_psi_soc`` (violation steps per constraint, Eq. 38) and ``episode_fuel_kg``, in the
+    spirit of ``RecordEpisodeStatistics`` (for ``Monitor(info_keywords=...)`` and similar loggers)."""
+
+    KEYS = {"episode_cost": "cost", "episode_psi_omega": "cost_omega", "episode_psi_tm": "cost_tm",
+            "episode_psi_soc": "cost_soc"}
+
+    def reset(self, **kwargs):
+        self._sums = dict.fromkeys([*self.KEYS, "episode_fuel_kg"], 0.0)
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        for key, name in self.KEYS.items():
+            self._sums[key] += float(info[name])
+        self._sums["episode_fuel_kg"] += float(info["fuel_rate"]) * self.env.unwrapped.dt
+        if terminated or truncated:
+            info = {**info, **self._sums}
+        return obs, reward, terminated, truncated, info
+
+
+ENV_ID, SAFE_ENV_ID = "HEVTruck-v0", "HEVTruckSafe-v0"
+if ENV_ID not in gym.registry:
+    gym.register(ENV_ID, entry_point=f"{__name__}:GymHEVEnv", vector_entry_point=f"{__name__}:HEVVectorEnv")
+    gym.register(SAFE_ENV_ID, entry_point=f"{__name__}:SafeGymHEVEnv", disable_env_checker=True)

@@ -1,0 +1,461 @@
+"""The run machinery around ``pasac_lag.train``: what a reader of the paper never needs, and a user of the tool does.
+
+- a run folder: ``manifest.json`` (the settings and their changes), ``log.csv`` (a row per episode), ``state.pt``
+  (resumable every ``checkpoint_every`` rounds), ``policy.pt`` (the last actor), ``policy_best.pt`` (with
+  ``select_best``: the actor of the round with the best score on validation episodes, ``evaluation.validate``),
+  held by a lock for the whole run;
+- an exact resume: a resumed run equals the uninterrupted one, and refuses another run's state or a changed setting;
+- several seeds in one process (``train_many``): their gradient steps as one vmapped ``pasac_lag.update``;
+- exports of a finished run's policy and log (``export_selected``), never over a finished one without ``force``;
+- the CLI: ``python runner.py train ...`` (``python pasac_lag.py train ...`` is the same command)."""
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import cli
+import cycles as cycles_mod
+import evaluation as ev
+import files
+import hev_model as hm
+import pasac_lag as pl
+from files import CheckpointError
+
+FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir", "device", "compile")  # how, not what
+SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
+IDENTITY_FIELDS = ("seed", "cycle", "preset")  # they say which run it is: never change, even when asked
+BEFORE_SETTING = {"shield": False}  # settings added later, as a run saved before they existed trained: no shield
+RUN_FILES = ("manifest.json", "state.pt", "log.csv")
+
+
+def check_args(args: pl.Args) -> None:
+    """Raise ValueError naming the first setting outside its range."""
+    if args.algo not in pl.ALGOS:
+        raise ValueError(f"algo: expected one of {pl.ALGOS}, got {args.algo!r}")
+    if args.preset not in pl.PRESETS:
+        raise ValueError(f"preset: expected one of {tuple(pl.PRESETS)}, got {args.preset!r}")
+    cycles_mod.load(args.cycle)  # CycleError (a ValueError) naming the valid cycles
+    if args.device != "cpu" and not (args.device.split(":")[0] == "cuda" and torch.cuda.is_available()):
+        raise ValueError(f"device: expected 'cpu' or a CUDA device torch can see, got {args.device!r} "
+                         f"(CUDA available: {torch.cuda.is_available()})")
+    inf = math.inf
+    # name: (low, high, brackets); every number must also be finite. Upper bounds: our choice, far beyond any
+    # setting that trains (a larger one diverges to NaN or exhausts memory before it says so)
+    ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # [B]
+    ranges = {
+        "total_episodes": (1, 10**7, "[]"), "num_envs": (1, 4096, "[]"), "batch_size": (1, 65536, "[]"),
+        "buffer_size": (args.batch_size, ram // 2 // (4 * pl.REPLAY_FLOATS), "[]"), "checkpoint_every": (1, inf, "[)"),
+        "threads": (1, 256, "[]"), "hidden": (0, 4096, "[]"), "learning_starts": (0, inf, "[)"),
+        "updates_per_transition": (0, 64, "(]"), "lr": (0, 1, "(]"), "gamma": (0, 1, "()"), "tau": (0, 1, "(]"),
+        "alpha_init": (0, 100, "(]"), "target_entropy": (-100, 100, "[]"), "cost_limit": (0, 1e6, "[]"),
+        "lam_init": (0, 1e6, "[]"), "lam_lr": (0, 10, "[]"), "reward_scale": (0, 1e6, "(]"),
+        "soc_value": (0, 100, "[]"), "soc_slope": (0, 1, "[]")}
+    for name, (low, high, b) in ranges.items():
+        v = getattr(args, name)
+        inside = (v >= low if b[0] == "[" else v > low) and (v <= high if b[1] == "]" else v < high)
+        if not (math.isfinite(v) and inside):
+            raise ValueError(f"{name}: must lie in {b[0]}{low}, {high}{b[1]}, got {v!r}")
+    if args.total_episodes % args.num_envs:
+        raise ValueError(f"total_episodes: must be a multiple of num_envs (episodes run in rounds of num_envs), "
+                         f"got {args.total_episodes} with num_envs {args.num_envs}")
+    for name in ("obs_scale", "obs_offset"):
+        v = np.asarray(getattr(args, name), dtype=float)
+        if v.shape != (hm.OBS_DIM,) or not np.all(np.isfinite(v)) or (name == "obs_scale" and np.any(v <= 0)):
+            raise ValueError(f"{name}: expected {hm.OBS_DIM} finite numbers (scales > 0), got {getattr(args, name)}")
+
+
+@dataclass
+class Run:
+    """A training run in its folder: ``pasac_lag``'s run and what the machinery keeps beside it."""
+
+    dir: Path
+    tr: pl.Training
+    rows: list = field(default_factory=list)
+    wall_s: float = 0.0
+    t0: float = 0.0  # perf_counter at which wall_s would have been 0
+    best_score: float = math.inf
+    best: dict | None = None  # the best round's exported policy (select_best), kept so a resume rewrites it
+    best_round: int = 0
+
+
+def save_state(run: Run) -> dict:
+    """Everything a resume needs, as ``state.pt`` holds it (loadable with weights_only)."""
+    tr = run.tr
+    env = tr.env.snapshot()
+    return {"args": asdict(tr.args), "cycle_digest": cycles_mod.load(tr.args.cycle).digest,
+            "agent": pl.tree_map(torch.clone, tr.agent.state), "buffer": tr.buffer.state_dict(),
+            "torch_gen": tr.gen.get_state(), "torch_rng": torch.get_rng_state(),
+            "np_rng": json.dumps(tr.rng.bit_generator.state), "env_rngs": json.dumps(env.pop("rngs")),
+            "env_state": {k: torch.as_tensor(v) for k, v in env.items()}, "actor": tr.agent.actor_weights(),
+            "rows": run.rows, **{k: getattr(tr, k) for k in ("round", "env_steps", "updates", "update_credit")},
+            **{k: getattr(run, k) for k in ("wall_s", "best_score", "best_round", "best")}}
+
+
+def restore_state(run: Run, ckpt: dict) -> None:
+    """Continue ``run`` exactly from ``save_state``'s dict."""
+    tr, agent = run.tr, run.tr.agent
+    if pl.tree_map(lambda t: t.shape, ckpt["agent"]) != pl.tree_map(lambda t: t.shape, agent.state):
+        raise CheckpointError("agent state: its tensors do not match this run's networks (an older version's "
+                              "state.pt, or other settings); start anew")
+    agent.state = pl.tree_map(lambda t: t.to(agent.device, copy=True), ckpt["agent"])
+    tr.buffer.load_state_dict(ckpt["buffer"])
+    tr.gen.set_state(ckpt["torch_gen"])
+    torch.set_rng_state(ckpt["torch_rng"])
+    tr.rng.bit_generator.state = json.loads(ckpt["np_rng"])
+    env = {**{k: v.numpy() for k, v in ckpt["env_state"].items()}, "rngs": json.loads(ckpt["env_rngs"])}
+    tr.obs = tr.env.restore(env).astype(np.float32)  # mid-cycle episodes, as the uninterrupted run saw them
+    for k in ("round", "env_steps", "updates", "update_credit"):
+        setattr(tr, k, ckpt[k])
+    for k in ("wall_s", "best_score", "best_round"):
+        setattr(run, k, ckpt[k])
+    run.best, run.rows = ckpt.get("best"), list(ckpt["rows"])
+
+
+def open_run(args: pl.Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
+    """A fresh run (Alg. 1, l.1-2: ``pasac_lag.start``), or the one in ``run_dir`` continued exactly from state.pt."""
+    run_dir = args.resolved_run_dir()
+    state_path = run_dir / "state.pt"
+    run = Run(run_dir, pl.start(args))
+    if not resume:
+        if any((run_dir / f).exists() for f in RUN_FILES):
+            hint = ("pass --resume (resume=True)" if state_path.exists() else
+                    "it stopped in its first round: move it away")
+            raise FileExistsError(f"{run_dir} already holds a run; {hint} or use another run_dir")
+        files.write_json(run_dir / "manifest.json", {"args": asdict(args), "changes": []})
+        return run
+    ckpt = files.load_checkpoint(state_path)
+    if "rows" not in ckpt:
+        raise CheckpointError(f"checkpoint {state_path}: written by an older version (no log rows); start anew")
+    manifest = files.read_json(run_dir / "manifest.json")
+    changes = check_resume(asdict(args), manifest["args"], allow_changes, run_dir)
+    for k in IDENTITY_FIELDS + SHAPE_FIELDS:  # a state.pt copied in from another run is not this run's
+        if k in ckpt["args"] and ckpt["args"][k] != manifest["args"].get(k):
+            raise CheckpointError(f"{state_path}: the state of another run ({k} {ckpt['args'][k]!r}; the run's "
+                                  f"manifest.json says {manifest['args'].get(k)!r})")
+    digest = cycles_mod.load(args.cycle).digest
+    if ckpt.get("cycle_digest", digest) != digest:
+        raise CheckpointError(f"{state_path}: trained on a {args.cycle} trace with digest {ckpt['cycle_digest']}, "
+                              f"the cycle now has {digest} (its file changed since the run started)")
+    if pl.rounds_of(args) <= ckpt["round"]:
+        raise CheckpointError(f"{run_dir}: {ckpt['round'] * args.num_envs} episodes are done; total_episodes="
+                              f"{args.total_episodes} must be above that to resume")
+    restore_state(run, ckpt)
+    if changes:
+        manifest["changes"].append({"round": ckpt["round"], **changes})
+        manifest["args"] = asdict(args)
+        files.write_json(run_dir / "manifest.json", manifest)
+    files.write_log(run_dir / "log.csv", run.rows)  # the log is the checkpoint's: no row missing, none twice
+    if run.best is not None:  # the best round up to the checkpoint, not one of the abandoned rounds after it
+        files.save(run.best, run_dir / "policy_best.pt")
+    return run
+
+
+def changed_settings(new: dict, saved: dict) -> dict:
+    """{name: [saved, new]} for every setting both dicts hold that differs (tuples and lists compare equal)."""
+    def norm(v):
+        return list(v) if isinstance(v, (tuple, list)) else v
+    return {k: [saved[k], v] for k, v in new.items() if k in saved and norm(saved[k]) != norm(v)}
+
+
+def check_resume(new: dict, saved: dict, allow: tuple[str, ...], run_dir: Path) -> dict:
+    """The settings a resume changes, {name: [old, new]}; refuses any not in ``allow`` or FREE_ON_RESUME, an
+    ``allow`` that names no setting, and a change of what fixes the run's shapes or identity."""
+    names = {f.name for f in fields(pl.Args)}
+    for k in allow:
+        if k not in names:
+            raise CheckpointError(f"--allow-change {k}: not a setting (one of {', '.join(sorted(names))})")
+        if k in SHAPE_FIELDS + IDENTITY_FIELDS:
+            raise CheckpointError(f"--allow-change {k}: {k} is fixed for the life of a run; start a new run instead")
+    changed = changed_settings(new, saved)
+    fixed = [k for k in changed if k in SHAPE_FIELDS + IDENTITY_FIELDS]
+    asked = [k for k in changed if k not in FREE_ON_RESUME and k not in allow]
+    if fixed or asked:
+        k = (fixed or asked)[0]
+        hint = "it cannot change in a run" if fixed else f"pass --allow-change {k} to change it"
+        raise CheckpointError(f"{run_dir}: --resume would change {k} from {changed[k][0]!r} to {changed[k][1]!r} "
+                              f"({hint})")
+    return {k: v for k, v in changed.items() if k not in FREE_ON_RESUME}
+
+
+@contextlib.contextmanager
+def claimed(run_dir: Path):
+    """Hold ``run_dir/lock`` for the whole run: a second process training into the same folder is refused."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise CheckpointError(f"{run_dir}: another process is training in this folder") from None
+        yield
+
+
+def check_finite(run: Run, round_: int) -> None:
+    """Stop a run whose state went non-finite with a line naming the round, the quantities and the settings most
+    likely at fault; its state.pt (written only after this check) is the last good one, resumable with a fix."""
+    state = run.tr.agent.state
+    first = ("lam", "log_alpha", "critics", "actor")  # the scalars first: where a divergence usually starts
+    bad = files.nonfinite({k: state[k] for k in (*first, *(k for k in state if k not in first))})
+    if bad:
+        a = run.tr.args
+        raise pl.DivergenceError(f"{run.dir}: diverged in round {round_}: {', '.join(bad[:3])} not finite "
+                                 f"(lr {a.lr}, reward_scale {a.reward_scale}, alpha_init {a.alpha_init}, lam_lr "
+                                 f"{a.lam_lr}, soc_value {a.soc_value}); state.pt holds the last good round: resume "
+                                 "it with --allow-change and a smaller setting")
+
+
+def end_round(run: Run, episodes: dict, qc: list[float]) -> None:
+    """``pasac_lag.train``'s round hook: validation score (and the best round's actor), log rows, progress line,
+    checkpoint. ``qc``: the round's mean Q_phi at the buffer's a_i and at the policy's a~_i (l.14's two readings)."""
+    tr, args, agent = run.tr, run.tr.args, run.tr.agent
+    run.wall_s = time.perf_counter() - run.t0
+    check_finite(run, tr.round)  # before this round's checkpoint: state.pt stays the last good one
+    actor = agent.act if tr.shield is None else lambda obs: tr.shield(obs, agent.act(obs))[0]
+    val = ev.validate(actor, args.cycle, tr.params)
+    if args.select_best and val["score"] < run.best_score:  # our choice: the best round on validation episodes
+        run.best_score, run.best_round = val["score"], tr.round
+        run.best = export_policy(tr, run.dir / "policy_best.pt", {"round": tr.round, "val_score": val["score"]})
+    for i in range(args.num_envs):
+        run.rows.append({
+            "episode": (tr.round - 1) * args.num_envs + i + 1, "env_steps": tr.env_steps, "updates": tr.updates,
+            "wall_s": round(run.wall_s, 2), **{k: round(float(v[i]), 5) for k, v in episodes.items()},
+            "lam": round(float(agent.lam), 6), "alpha": round(agent.alpha, 6), "qc_buffer": round(qc[0], 5),
+            "qc_policy": round(qc[1], 5), "val_fuel_kg": round(val["fuel_kg"], 5), "val_cost": val["cost"],
+            "val_score": round(val["score"], 6)})
+    files.write_log(run.dir / "log.csv", run.rows)
+    rounds = pl.rounds_of(args)
+    if args.progress:
+        left = run.wall_s / tr.round * (rounds - tr.round)  # [s] at the run's mean time per round
+        print(f"[{args.preset} {args.algo} s{args.seed}] round {tr.round}/{rounds} ({left / 60:.0f} min left) "
+              f"ep {tr.round * args.num_envs} steps {tr.env_steps} upd {tr.updates} {run.wall_s:.0f}s | return "
+              f"{episodes['return'].mean():.1f} cost {episodes['cost'].mean():.1f} lam {agent.lam:.3f} alpha "
+              f"{agent.alpha:.4f} | validation fuel {val['fuel_kg']:.4f} psi {val['cost']:.2f} score "
+              f"{val['score']:.4f}", file=sys.stderr, flush=True)
+    if tr.round % args.checkpoint_every == 0 or tr.round in (1, rounds):  # round 1: resumable from the start
+        files.save(save_state(run), run.dir / "state.pt")
+
+
+def finish(run: Run, compiled: bool) -> dict:
+    """Export the last actor (and stamp the selected one with the run's statistics) once all rounds are done."""
+    tr, rounds = run.tr, pl.rounds_of(run.tr.args)
+    state_path, policy_path, best_path = run.dir / "state.pt", run.dir / "policy.pt", run.dir / "policy_best.pt"
+    if tr.round < rounds:  # interrupted on purpose (max_rounds): resumable
+        files.save(save_state(run), state_path)
+        return {"log": run.rows, "checkpoint": str(state_path), "policy": None}
+    meta = {"wall_s": round(run.wall_s, 1), "env_steps": tr.env_steps, "updates": tr.updates, "round": rounds,
+            "compiled": compiled}
+    export_policy(tr, policy_path, meta)
+    if tr.args.select_best:
+        best = files.load_checkpoint(best_path)
+        best["meta"].update({k: v for k, v in meta.items() if k != "round"}, final_round=rounds)
+        files.save(best, best_path)
+    return {"log": run.rows, "checkpoint": str(state_path), "policy": str(policy_path),
+            "selected": str(best_path if tr.args.select_best else policy_path)}
+
+
+def train(args: pl.Args, resume: bool = False, max_rounds: int | None = None,
+          allow_changes: tuple[str, ...] = ()) -> dict:
+    """``pasac_lag.train`` in a run folder; returns {"log": rows, "checkpoint", "policy", "selected": paths}.
+
+    A folder holding a run is never overwritten; ``resume=True`` continues it exactly and refuses a change of
+    settings not in ``allow_changes``. ``max_rounds`` stops this call after that many rounds (checkpointed,
+    resumable) as an interruption would."""
+    return train_many([args], resume, max_rounds, allow_changes)[0]
+
+
+def train_many(runs_args: list[pl.Args], resume: bool = False, max_rounds: int | None = None,
+               allow_changes: tuple[str, ...] = ()) -> list[dict]:
+    """``train`` for K runs of one setting that differ only in ``seed`` and ``run_dir``, in one process: their
+    environments step in lockstep and their gradient steps run as one vmapped ``pasac_lag.update``. Each run keeps
+    its own state, buffer, generators, folder, log, checkpoint and exported policies, and ends as trained alone
+    (eager: bit for bit, tests/test_ensemble.py; compiled: to float rounding). Returns ``train``'s result per run."""
+    for args in runs_args:
+        check_args(args)
+    dirs = check_ensemble(runs_args, resume)
+    torch.set_num_threads(runs_args[0].threads)
+    with contextlib.ExitStack() as held:
+        for run_dir in dirs:
+            held.enter_context(claimed(run_dir))
+        runs, torch_rngs = [], []
+        for run_args in runs_args:
+            runs.append(open_run(run_args, resume, allow_changes))
+            torch_rngs.append(torch.get_rng_state())  # each run's own, as its state.pt holds it alone
+        if len({(run.tr.round, run.tr.env_steps) for run in runs}) > 1:
+            raise CheckpointError("--resume: the runs stand at different rounds "
+                                  f"{[run.tr.round for run in runs]}; resume them one by one")
+        until = None if max_rounds is None else runs[0].tr.round + max_rounds
+        for run in runs:
+            run.t0 = time.perf_counter() - run.wall_s
+        try:
+            if len(runs) == 1:
+                pl.train(runs[0].tr.args, runs[0].tr, lambda tr, episodes, qc: end_round(runs[0], episodes, qc),
+                         until)
+                step = runs[0].tr.agent.step
+            else:
+                step = _lockstep(runs, torch_rngs, until)
+        except pl.DivergenceError:  # non-finite actions: name the state entries (and keep the last good state.pt)
+            for run in runs:
+                check_finite(run, run.tr.round + 1)
+            raise
+        compiled = bool(getattr(step, "compiled", False))  # False: eager, or compilation fell back to eager
+        results = []
+        for run, rng in zip(runs, torch_rngs):
+            torch.set_rng_state(rng)  # the run's own global generator state goes into its state.pt
+            results.append(finish(run, compiled))
+        return results
+
+
+def _lockstep(runs: list[Run], torch_rngs: list, until: int | None):
+    """``pasac_lag.train``'s rounds for K runs at once: each run collects its transitions (l.4-7), then one vmapped
+    step updates all K (l.8-14). Returns the vmapped step."""
+    trs = [run.tr for run in runs]
+    stacked = pl.stack([tr.agent.state for tr in trs])
+    step = pl.step_function(trs[0].agent, len(trs), hasattr(trs[0].agent.step, "compiled"))
+    p_ref, args = hm.reference_penalty(trs[0].params), trs[0].args
+    while trs[0].round < (pl.rounds_of(args) if until is None else min(until, pl.rounds_of(args))):
+        episodes = [{k: np.zeros(args.num_envs) for k in pl.EPISODE_SUMS} for _ in trs]
+        qc_sum, updates = torch.zeros(len(trs), 2), trs[0].updates
+        for _ in range(trs[0].env.cursor.n_steps):
+            for tr, episode in zip(trs, episodes):
+                pl.collect(tr, episode, p_ref)
+            due = [pl.updates_due(tr) for tr in trs][0]  # the same in every run: one setting, in lockstep
+            for _ in range(due):
+                stacked, logs = step(stacked, *map(torch.stack, zip(*map(pl.minibatch, trs))))
+                qc_sum += torch.stack([logs["qc_buffer"], logs["qc_policy"]], -1)
+            for i, tr in enumerate(trs if due else ()):  # the runs act with their updated actors
+                tr.agent.state = pl.unstack(stacked, i)
+        n = trs[0].updates - updates
+        for run, episode, rng, qc in zip(runs, episodes, torch_rngs, qc_sum / max(n, 1)):
+            run.tr.round += 1
+            torch.set_rng_state(rng)
+            end_round(run, episode, qc.tolist() if n else [math.nan] * 2)
+    return step
+
+
+def check_ensemble(runs_args: list[pl.Args], resume: bool) -> list[Path]:
+    """The runs' folders; refuses runs that differ beyond seed and run_dir, share a folder, or (a fresh ensemble)
+    find a run already in a folder, before any run writes its manifest."""
+    for other in runs_args[1:]:
+        differ = [k for k in changed_settings(asdict(other), asdict(runs_args[0])) if k not in ("seed", "run_dir")]
+        if differ:
+            k = differ[0]
+            raise ValueError(f"{k}: the runs of one ensemble differ only in seed and run_dir, got "
+                             f"{getattr(runs_args[0], k)!r} and {getattr(other, k)!r}")
+    dirs = [args.resolved_run_dir() for args in runs_args]
+    if len({d.resolve() for d in dirs}) < len(dirs):
+        raise ValueError(f"run_dir: the runs of one ensemble need a folder each, got {[str(d) for d in dirs]}")
+    held = [d for d in dirs if not resume and any((d / f).exists() for f in RUN_FILES)]
+    if held and len(dirs) > 1:
+        raise FileExistsError(f"{held[0]} already holds a run; pass --resume (resume=True) or use another run_dir")
+    return dirs
+
+
+def export_policy(tr: pl.Training, path: Path, meta: dict) -> dict:
+    """Write the small shipped checkpoint (actor weights, args and metadata, loadable with weights_only); returns it."""
+    args, agent = tr.args, tr.agent
+    ckpt = {"args": asdict(args), "actor": {k: v.to("cpu", copy=True) for k, v in agent.actor_weights().items()},
+            "lam": float(agent.lam), "alpha": agent.alpha,
+            "meta": {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
+                     "cycle_digest": cycles_mod.load(args.cycle).digest,
+                     "selected_on": "validation" if args.select_best else "last round", **meta}}
+    files.save(ckpt, Path(path))
+    return ckpt
+
+
+def export_selected(ckpt: dict, log_text: str, export: Path, command: str, force: bool = False) -> None:
+    """Ship a policy checkpoint: ``export`` (stamped with the ``command`` that trains it), then its training log
+    ``<export stem>_log.csv`` beside it, each written atomically. Without ``force`` the checkpoint is created only if
+    none exists when it is written (FileExistsError: a finished export is never replaced, and nothing is written);
+    the log then replaces any orphan of an export interrupted before."""
+    ckpt["meta"]["command"] = command
+    export.parent.mkdir(parents=True, exist_ok=True)
+    files.save(ckpt, export, exclusive=not force)
+    cli.atomic_write(export.with_name(export.stem + "_log.csv"), lambda tmp: Path(tmp).write_text(log_text))
+
+
+# --- CLI ----------------------------------------------------------------------------------------------------
+
+@cli.guard
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = cli.Parser(description="Train PASAC-Lag (Alg. 1) or PASAC on an HEV driving cycle.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    tr = sub.add_parser("train", help="train one run (or, with --seeds, several in one process)",
+                        description="Train one run. Flags typed here override the preset's values; with --resume the "
+                        "settings come from the run's manifest.json.")
+    cli.add_fields(tr, pl.Args)
+    tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir exactly from its state.pt")
+    tr.add_argument("--allow-change", nargs="+", default=(), metavar="NAME",
+                    help="with --resume: settings that may differ from the run's manifest (e.g. total_episodes)")
+    tr.add_argument("--export", default="", help="copy the selected policy and its log to this path "
+                    "(e.g. checkpoints/X.pt; X_log.csv beside it)")
+    tr.add_argument("--force", action="store_true", help="let --export overwrite an existing file")
+    tr.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                    help="train these seeds in one process, their gradient steps batched (each run as trained "
+                    "alone); --run-dir and --export may hold {seed}, and must with more than one seed")
+    ns = parser.parse_args(argv)
+    if ns.allow_change and not ns.resume:
+        raise ValueError("--allow-change: only with --resume")
+    given = cli.explicit(argv, pl.Args)
+    if ns.seeds is not None and "seed" in given:
+        raise ValueError("--seeds: give --seed or --seeds, not both")
+    seeds = ns.seeds or [None]
+    for name in ("run_dir", "export"):
+        template = getattr(ns, name)
+        if len(seeds) > 1 and template and "{seed}" not in template:
+            raise ValueError(f"{cli.flag(name)}: with several --seeds it must hold {{seed}}, got {template!r}")
+    if len(set(seeds)) < len(seeds):
+        raise ValueError(f"--seeds: each seed once, got {seeds}")
+    chosen = {k: v for k, v in vars(cli.build(pl.Args, ns)).items() if k in given}
+    runs = []
+    for seed in seeds:
+        s = str(chosen.get("seed", pl.Args.seed) if seed is None else seed)  # a {seed} template takes --seed too
+        mine = {**chosen, **({"seed": seed} if seed is not None else {}),
+                **({"run_dir": chosen["run_dir"].replace("{seed}", s)} if "run_dir" in chosen else {})}
+        runs.append((_cli_args(mine, ns.resume), Path(ns.export.replace("{seed}", s)) if ns.export else None))
+    for _, export in runs:  # checked before any training
+        for path in (export, export.with_name(export.stem + "_log.csv")) if export is not None else ():
+            if path.exists() and not ns.force:
+                raise FileExistsError(f"--export: {path} exists; pass --force to overwrite it")
+            if path.is_dir():
+                raise IsADirectoryError(f"--export: {path} is a folder")
+            run_dirs = [a.resolved_run_dir().resolve() for a, _ in runs]
+            if any(d == path.resolve().parent or d in path.resolve().parents for d in run_dirs):
+                raise ValueError(f"--export: {path} lies inside a run folder ({run_dirs[0]}...), whose files the run "
+                                 "owns; export elsewhere (e.g. checkpoints/)")
+    results = train_many([args for args, _ in runs], resume=ns.resume, allow_changes=tuple(ns.allow_change))
+    for (args, export), result in zip(runs, results):
+        if export is not None:
+            export_selected(files.load_checkpoint(result["selected"]),
+                            (args.resolved_run_dir() / "log.csv").read_text(), export,
+                            "python pasac_lag.py " + " ".join(argv), ns.force)
+        print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
+
+
+def _cli_args(chosen: dict, resume: bool) -> pl.Args:
+    """A run's settings from the flags typed (``chosen``): the preset's, or with ``resume`` the run's manifest's."""
+    if resume:  # the run's own settings, changed only where a flag says so (checked by train)
+        run_dir = Path(chosen.get("run_dir") or pl.args_for(**chosen).resolved_run_dir())
+        if not (run_dir / "manifest.json").is_file():
+            raise CheckpointError(f"--resume: {run_dir} holds no run to resume (no manifest.json)")
+        saved = files.read_json(run_dir / "manifest.json").get("args")
+        if not isinstance(saved, dict):
+            raise CheckpointError(f"{run_dir / 'manifest.json'}: holds no settings ('args')")
+        args = pl.args_from_dict({**saved, **chosen})
+    else:
+        args = pl.args_for(**chosen)
+    check_args(args)
+    return args
+
+
+if __name__ == "__main__":
+    main()
