@@ -11,9 +11,11 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import errno
 import functools
 import inspect
 import os
+import shutil
 import sys
 import tempfile
 import textwrap
@@ -95,6 +97,9 @@ def fail(message: str, prog: str | None = None) -> None:
     sys.exit(2)
 
 
+DISK_FULL = 64 * 2**20  # [B] our choice: a failed write with less free space than this is named "disk full"
+
+
 def atomic_write(path: Path, write: Callable[[str], object], exclusive: bool = False) -> None:
     """``write(tmp)`` to a temporary file beside path, then rename it over path: a failed write leaves no file.
     ``exclusive``: link it to path only if path does not exist at that moment (FileExistsError otherwise), so a
@@ -102,7 +107,13 @@ def atomic_write(path: Path, write: Callable[[str], object], exclusive: bool = F
     fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:
-        write(tmp)
+        try:
+            write(tmp)
+        except Exception as exc:  # torch.save on a full disk raises a RuntimeError ("unexpected pos ...")
+            if shutil.disk_usage(path.parent).free < DISK_FULL:
+                raise OSError(errno.ENOSPC, f"{path}: the disk is full ({type(exc).__name__} while writing); nothing "
+                              "was replaced, free some space and run the command again") from None
+            raise
         os.chmod(tmp, 0o644)
         if not exclusive:
             os.replace(tmp, path)

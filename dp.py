@@ -55,7 +55,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 import time
 import zipfile
 from dataclasses import asdict, dataclass
@@ -716,7 +715,6 @@ def parser() -> cli.Parser:
                    help="the track: 'project' = HEVParams() (losses in the direction of power flow), 'paper' = Eq. "
                         "(29) as printed (HEVParams(loss_on_regen=False)) on the paper's grid, the defaults above; "
                         "results in results/ or results/paper/ (default: project)")
-    p.add_argument("--paper-eq29", action="store_true", help="alias of --preset paper (kept for old commands)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.add_argument("--save", type=Path, default=None, metavar="PATH.npz",
                    help="write the trajectory to this .npz (checked before the solve)")
@@ -731,9 +729,7 @@ def parser() -> cli.Parser:
 def main(argv: list[str] | None = None) -> None:
     ns = parser().parse_args(argv)
     args = cli.build(DPArgs, ns)
-    if ns.paper_eq29 and ns.preset != "paper" and "--preset" in (argv if argv is not None else sys.argv[1:]):
-        raise ValueError(f"--paper-eq29 is --preset paper: it contradicts --preset {ns.preset}")
-    track = "paper" if ns.paper_eq29 else ns.preset
+    track = ns.preset
     params = params_for(track)
     check_args(args, params)
     if ns.paper_cycles is not None:

@@ -3,6 +3,7 @@ raises. Every write is atomic (``cli.atomic_write``): an interrupted one leaves 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -17,6 +18,11 @@ LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fu
 #: columns a shipped log may lack: steps without an admissible action (shielded runs); the round's mean Q_phi
 #: (logs written before it was logged)
 LOG_DEFAULTS = {"infeasible": 0.0, "qc_buffer": math.nan, "qc_policy": math.nan}
+
+
+def digest(data: bytes) -> str:
+    """The first 16 hex digits of the SHA-256 of ``data``: what a file records of another it belongs to."""
+    return hashlib.sha256(data).hexdigest()[:16]
 
 
 class CheckpointError(ValueError):

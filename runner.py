@@ -372,11 +372,11 @@ def export_policy(tr: pl.Training, path: Path, meta: dict) -> dict:
 
 
 def export_selected(ckpt: dict, log_text: str, export: Path, command: str, force: bool = False) -> None:
-    """Ship a policy checkpoint: ``export`` (stamped with the ``command`` that trains it), then its training log
-    ``<export stem>_log.csv`` beside it, each written atomically. Without ``force`` the checkpoint is created only if
+    """Ship a policy checkpoint: ``export`` (stamped with the ``command`` that trains it and the digest of its log),
+    then its training log ``<export stem>_log.csv`` beside it, each written atomically. Without ``force`` the checkpoint is created only if
     none exists when it is written (FileExistsError: a finished export is never replaced, and nothing is written);
     the log then replaces any orphan of an export interrupted before."""
-    ckpt["meta"]["command"] = command
+    ckpt["meta"].update(command=command, log_digest=files.digest(log_text.encode()))  # the log says whose it is
     export.parent.mkdir(parents=True, exist_ok=True)
     files.save(ckpt, export, exclusive=not force)
     cli.atomic_write(export.with_name(export.stem + "_log.csv"), lambda tmp: Path(tmp).write_text(log_text))

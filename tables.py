@@ -188,8 +188,22 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
 
 
 def find_logs(checkpoints: Path = CHECKPOINTS, seeds=SEEDS) -> tuple[dict, list[str]]:
-    """The exported training logs that exist -> ({(algo, seed): log arrays}, [missing paths])."""
-    return _find(log_path, read_log, checkpoints, seeds)
+    """The exported training logs that exist -> ({(algo, seed): log arrays}, [missing paths]); a log that is not the
+    one its checkpoint was exported with is listed as missing, with the reason (``read_exported_log``)."""
+    return _find(log_path, read_exported_log, checkpoints, seeds)
+
+
+def read_exported_log(path: Path) -> dict[str, np.ndarray]:
+    """``read_log`` of ``<algo>_seed<k>_log.csv`` once it is checked against the digest its checkpoint beside records
+    (``meta["log_digest"]``, written by ``runner.export_selected``): another run's log under the name is refused."""
+    path = Path(path)
+    ckpt = path.with_name(path.name.removesuffix("_log.csv") + ".pt")
+    want = files.load_checkpoint(ckpt)["meta"].get("log_digest") if ckpt.is_file() else None
+    got = files.digest(path.read_bytes())
+    if want is not None and got != want:
+        raise ValueError(f"{show_path(path)}: not the log {show_path(ckpt)} was exported with (its digest {got}, the "
+                         f"checkpoint records {want}: another run's log?)")
+    return read_log(path)
 
 
 def dp_references(cycle_names, results: Path = RESULTS, solve_missing: bool = True,

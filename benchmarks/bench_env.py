@@ -101,6 +101,9 @@ def bench_gym_vector(args: Args, env: gym.vector.VectorEnv) -> list[float]:
 
 def run(args: Args) -> dict:
     """Median scalar and vectorized throughput, and the Gymnasium vector env against ``SyncVectorEnv``."""
+    for name in ("num_envs", "scalar_steps", "vector_steps", "gym_num_envs", "gym_steps", "repeats"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"{cli.flag(name)}: must be at least 1, got {getattr(args, name)}")
     n = args.gym_num_envs
     ours = gym.make_vec("HEVTruck-v0", num_envs=n, cycle=args.cycle)
     sync = gym.vector.SyncVectorEnv([lambda: hg.GymHEVEnv(cycle=args.cycle)] * n)

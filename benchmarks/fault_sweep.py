@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib.util
 import json
 import os
 import shutil
@@ -89,8 +90,8 @@ CASES = [
     ("dp", "another cycle's DP result under dp_whvc.npz", ["policies.py", "--baseline", "rule", "--cycle", "whvc",
                                                           "--results-dir", "swapped"], "clear", None),
     ("dp", "a demand beyond the truck (car-like accelerations)", ["dp.py", "--cycle", "hard.csv"], "clear", None),
-    ("dp", "--preset project --paper-eq29", ["dp.py", "--cycle", "tiny", "--preset", "project", "--paper-eq29"],
-     "clear", None),
+    ("dp", "--paper-eq29 (an alias removed: --preset paper)", ["dp.py", "--cycle", "tiny", "--paper-eq29"], "clear",
+     None),
     ("dp", "cycle name in upper case", ["dp.py", "--cycle", "TINY", "--json"], "accepted", None),
     ("dp", "--charge-sustaining maybe", ["dp.py", "--cycle", "tiny", "--charge-sustaining", "maybe"], "clear", None),
     ("evaluation", "--checkpoint missing", ["policies.py", "--checkpoint", "missing.pt", "--cycle", "whvc"], "clear",
@@ -126,6 +127,12 @@ CASES = [
     ("environment", "reset(options={'soc_0': 0.5})",
      PY + ["import hev_env as he; he.HEVEnv().reset(options={'soc_0': 0.5})"], "clear", None),
 ]
+
+
+CASES.append(("benchmarks", "bench_env.py --repeats 0", ["benchmarks/bench_env.py", "--repeats", "0"], "clear", None))
+if importlib.util.find_spec("stable_baselines3") is None:  # the install hint; with SB3 installed the run would train
+    CASES.append(("examples", "sb3_sac.py without Stable-Baselines3", ["examples/sb3_sac.py", "--cycle", "tiny"],
+                  "clear", None))
 
 
 def _digest(path: Path) -> str | None:

@@ -3,11 +3,13 @@ they form a cycle, three layering rules, and the training closure (the project's
 ``import pasac_lag`` loads, measured in a fresh interpreter): ``python benchmarks/import_graph.py``; exit 1 on a
 cycle or a broken rule. Imports inside ``if __name__ == "__main__":`` are a script's entry point, not an edge
 (``pasac_lag.py``'s hands its CLI to ``runner``)."""
+import argparse
 import ast
 import subprocess
 import sys
 from pathlib import Path
 
+argparse.ArgumentParser(description=__doc__.split(": ``python")[0]).parse_args()
 root = Path(__file__).resolve().parent.parent
 mods = sorted(p.stem for p in root.glob("*.py"))
 

@@ -13,6 +13,7 @@ CLI: ``python examples/sb3_sac.py --cycle tiny --total-timesteps 300`` prints th
 """
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import sys
@@ -89,6 +90,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = cli.Parser(description=__doc__.splitlines()[0])
     cli.add_fields(parser, Args)
     args = cli.build(Args, parser.parse_args(argv))
+    if importlib.util.find_spec("stable_baselines3") is None:
+        cli.fail("Stable-Baselines3 is not installed: pip install -r requirements-sb3.txt", "sb3_sac.py")
     row = run(args)
     print(json.dumps(row, allow_nan=False))
 

@@ -1,6 +1,8 @@
 """The shared command line (cli.py): strict booleans, one-line errors, atomic writes."""
 
 import argparse
+import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -57,3 +59,19 @@ def test_guard_turns_a_user_error_into_one_line_and_exit_2(capsys):
         main()
     assert exit_.value.code == 2
     assert capsys.readouterr().err.strip().endswith("error: --n-soc must be an integer in 2..10000, got 1")
+
+
+def test_a_write_that_fails_on_a_full_disk_says_so_and_keeps_the_old_file(tmp_path, monkeypatch):
+    path = tmp_path / "result.pt"
+    path.write_bytes(b"finished result")
+
+    def torch_save_on_a_full_disk(tmp):
+        raise RuntimeError("[enforce fail at inline_container.cc:626] . unexpected pos 64 vs 0")
+    monkeypatch.setattr(cli.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 1000, 1000))
+    full = r"result.pt: the disk is full \(RuntimeError while writing\); nothing was replaced"
+    with pytest.raises(OSError, match=full):
+        cli.atomic_write(path, torch_save_on_a_full_disk)
+    assert path.read_bytes() == b"finished result" and os.listdir(tmp_path) == ["result.pt"]
+    monkeypatch.setattr(cli.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**12, 0, 10**12))
+    with pytest.raises(RuntimeError, match="unexpected pos"):  # space left: the error is not the disk's
+        cli.atomic_write(path, torch_save_on_a_full_disk)

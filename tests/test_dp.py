@@ -501,15 +501,14 @@ def test_cli_save_checked_before_the_solve(capsys, tmp_path, monkeypatch):
     assert (tmp_path / "old.npz").read_bytes() == b"earlier result"
 
 
-def test_cli_save_force_and_paper_alias(capsys, tmp_path):
+def test_cli_save_force_and_paper_preset(capsys, tmp_path):
     path = tmp_path / "dp_tiny.npz"
     code, out, _ = _run(capsys, TINY + ["--save", str(path), "--json"])
     assert code == 0 and json.loads(out)["loss_on_regen"] is True and dp.DPResult.load(path).loss_on_regen
-    code, _, err = _run(capsys, TINY + ["--save", str(path), "--paper-eq29"])
+    code, _, err = _run(capsys, TINY + ["--save", str(path), "--preset", "paper"])
     assert code == 2 and "pass --force" in err and dp.DPResult.load(path).loss_on_regen
-    for flags in (["--paper-eq29"], ["--preset", "paper"]):
-        code, out, _ = _run(capsys, TINY + ["--save", str(path), "--force", "--json"] + flags)
-        assert code == 0 and json.loads(out)["loss_on_regen"] is False and not dp.DPResult.load(path).loss_on_regen
+    code, out, _ = _run(capsys, TINY + ["--save", str(path), "--force", "--json", "--preset", "paper"])
+    assert code == 0 and json.loads(out)["loss_on_regen"] is False and not dp.DPResult.load(path).loss_on_regen
 
 
 def test_cli_paper_cycles_refuses_existing_files_before_solving(capsys, tmp_path, monkeypatch):

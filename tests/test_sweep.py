@@ -60,6 +60,7 @@ def test_finished_runs_are_skipped_and_exports_carry_log_and_command(tmp_path):
     assert meta["command"].startswith("python pasac_lag.py train --preset project --algo pasac --seed 1 --run-dir")
     assert "--total-episodes 16" in meta["command"]
     assert len(tb.read_log(tb.log_path("pasac", 1, tmp_path / "ckpt"))["episode"]) == 16
+    assert meta["log_digest"] == files.digest(tb.log_path("pasac", 1, tmp_path / "ckpt").read_bytes())  # its own log
     before = export.read_bytes()
     again = sweep.sweep(cfg, TINY, say=lambda line: None)
     assert set(again["runs"].values()) == {"skipped: export exists"} and export.read_bytes() == before

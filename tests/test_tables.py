@@ -1,5 +1,6 @@
 """Statistics over seeds in tables.py: the percentile bootstrap against a case worked by hand, the IQM against its
 definition, and where both reach the printed tables."""
+import shutil
 from types import SimpleNamespace
 
 import numpy as np
@@ -65,3 +66,17 @@ def test_mean_rows_and_means_carry_the_interval_and_the_iqm():
     m = tb.means(t3, {})["table3"]["pasac"]
     assert m["gap_ci95"] == mean["ci95"]["gap"] and m["gap_iqm"] == mean["iqm"]["gap"] and m["n_seeds"] == 4
     assert "IQM 11.00% over 4 seeds" in tb.format_means(tb.means(t3, {}))
+
+
+def test_a_log_copied_in_from_another_run_is_refused(tmp_path):
+    """Each shipped checkpoint records the digest of the log exported beside it: another seed's log under the name is
+    skipped with a line naming both files, the checkpoint's own log is read."""
+    for name in ("pasac-lag_seed0.pt", "pasac-lag_seed0_log.csv", "pasac-lag_seed1.pt", "pasac-lag_seed1_log.csv"):
+        shutil.copy(tb.CHECKPOINTS / name, tmp_path / name)
+    logs, missing = tb.find_logs(tmp_path, seeds=(0, 1))
+    assert set(logs) == {("pasac-lag", 0), ("pasac-lag", 1)}
+    shutil.copy(tmp_path / "pasac-lag_seed1_log.csv", tmp_path / "pasac-lag_seed0_log.csv")
+    logs, missing = tb.find_logs(tmp_path, seeds=(0, 1))
+    assert set(logs) == {("pasac-lag", 1)}
+    assert any("pasac-lag_seed0_log.csv: not the log" in m and "pasac-lag_seed0.pt was exported with" in m
+               for m in missing)
