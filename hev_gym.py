@@ -78,11 +78,16 @@ class GymHEVEnv(gym.Env):
 
 class SafeGymHEVEnv(GymHEVEnv):
     """``HEVTruckSafe-v0``: ``GymHEVEnv`` with Safety-Gymnasium's step (obs, reward, cost, terminated, truncated,
-    info), for safe-RL libraries that read the cost from the step."""
+    info), for safe-RL libraries that read the cost from the step; the cost is not repeated in ``info``. Gymnasium's
+    wrappers expect 5-tuples: wrap ``HEVTruck-v0`` and put ``SafeStep`` outermost instead."""
 
     def step(self, action):
-        obs, reward, terminated, truncated, info = super().step(action)
-        return obs, reward, info["cost"], terminated, truncated, info
+        return _safe_step(*super().step(action))
+
+
+def _safe_step(obs, reward, terminated, truncated, info):
+    """A 5-tuple step whose info holds the Eq. (37) cost -> Safety-Gymnasium's 6-tuple, the cost out of info."""
+    return obs, reward, info["cost"], terminated, truncated, {k: v for k, v in info.items() if k != "cost"}
 
 
 class HEVVectorEnv(gym.vector.VectorEnv):
@@ -111,11 +116,20 @@ class HEVVectorEnv(gym.vector.VectorEnv):
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self._ended = False
+        self._np_randoms = [gym.utils.seeding.np_random()[0] for _ in range(num_envs)]
 
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):
+        """As ``SyncVectorEnv`` of ``GymHEVEnv``: ``seed`` s seeds env i with s + i (or a list, one each), and every
+        env draws its episode from its own ``np_random`` as ``GymHEVEnv.reset`` does, so the episodes are the scalar
+        envs' ones, autoresets included."""
         self._ended = False
-        obs, info = self.env.reset(seed=seed, options=options)
-        return obs.astype(np.float32), info
+        if seed is not None:
+            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer)) else seed
+            if len(seeds) != self.num_envs or not all(isinstance(s, (int, np.integer)) and s >= 0 for s in seeds):
+                raise ValueError(f"seed: expected a non-negative integer or {self.num_envs} of them, got {seed!r}")
+            self._np_randoms = [gym.utils.seeding.np_random(int(s))[0] for s in seeds]
+        obs, info = self.env.reset(seed=[int(r.integers(2**31)) for r in self._np_randoms], options=options)
+        return obs.astype(np.float32), _masked(info)
 
     def step(self, actions):
         n = self.num_envs
@@ -132,11 +146,28 @@ class HEVVectorEnv(gym.vector.VectorEnv):
                 final_obs[:] = list(obs)
                 obs, reset_info = self.reset()
                 done = np.ones(n, dtype=bool)
-                info = {**reset_info, "final_obs": final_obs, "_final_obs": done, "final_info": info,
-                        "_final_info": done}
-            else:
-                self._ended = True
-        return obs, reward, terminated, truncated, info
+                return obs, reward, terminated, truncated, {**reset_info, "final_obs": final_obs, "_final_obs": done,
+                                                            "final_info": _masked(info), "_final_info": done}
+            self._ended = True
+        return obs, reward, terminated, truncated, _masked(info)
+
+
+def _masked(info: dict) -> dict:
+    """Gymnasium's vector info: each key's (N,) array beside its mask ``_key`` (all True: every env has every key)."""
+    return {**info, **{f"_{k}": np.ones(len(v), dtype=bool) for k, v in info.items() if not k.startswith("_")}}
+
+
+class SafeStep(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Safety-Gymnasium's step (obs, reward, cost, terminated, truncated, info) of an ``HEVTruck-v0`` env and its
+    wrappers: put it outermost, since Gymnasium's wrappers (``RecordEpisodeStatistics``, ``EpisodeCost``, ...)
+    expect the 5-tuple with the cost in ``info["cost"]``."""
+
+    def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+
+    def step(self, action):
+        return _safe_step(*self.env.step(action))
 
 
 def scale_observation(obs: np.ndarray) -> np.ndarray:
@@ -144,12 +175,13 @@ def scale_observation(obs: np.ndarray) -> np.ndarray:
     return ((np.asarray(obs) - np.asarray(OBS_OFFSET)) / np.asarray(OBS_SCALE)).astype(np.float32)
 
 
-class ScaleObservation(gym.ObservationWrapper):
+class ScaleObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     """Observations scaled by the trainer's fixed physical scales (``scale_observation``): no running statistics
     (as ``VecNormalize`` keeps) to carry into evaluation; ``scale_observation`` applies the same outside."""
 
     def __init__(self, env: gym.Env):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ObservationWrapper.__init__(self, env)
         space = env.observation_space
         self.observation_space = gym.spaces.Box(scale_observation(space.low), scale_observation(space.high),
                                                 dtype=np.float32)
@@ -158,12 +190,13 @@ class ScaleObservation(gym.ObservationWrapper):
         return scale_observation(obs)
 
 
-class SOCPriceReward(gym.Wrapper):
+class SOCPriceReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """The project's training reward (``soc_price_reward``) on an ``HEVTruck-v0`` env made with ``reward="eq36"``,
     so any library trains on the objective the shipped agents were trained on."""
 
     def __init__(self, env: gym.Env, value: float = K_EQ, slope: float = 1.0):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, value=value, slope=slope)
+        gym.Wrapper.__init__(self, env)
         if env.unwrapped.reward != "eq36":
             raise ValueError(f"SOCPriceReward: the env already uses reward={env.unwrapped.reward!r}; use 'eq36'")
         self.value, self.slope = value, slope
@@ -176,13 +209,17 @@ class SOCPriceReward(gym.Wrapper):
         return obs, float(reward), terminated, truncated, info
 
 
-class EpisodeCost(gym.Wrapper):
+class EpisodeCost(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """At an episode's end ``info`` gains ``episode_cost`` (the summed Eq. 37 cost), ``episode_psi_omega``,
     ``episode_psi_tm``, ``episode_psi_soc`` (violation steps per constraint, Eq. 38) and ``episode_fuel_kg``, in the
     spirit of ``RecordEpisodeStatistics`` (for ``Monitor(info_keywords=...)`` and similar loggers)."""
 
     KEYS = {"episode_cost": "cost", "episode_psi_omega": "cost_omega", "episode_psi_tm": "cost_tm",
             "episode_psi_soc": "cost_soc"}
+
+    def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
 
     def reset(self, **kwargs):
         self._sums = dict.fromkeys([*self.KEYS, "episode_fuel_kg"], 0.0)

@@ -66,10 +66,19 @@ def test_make_kwargs_cycle_path_and_bad_values(tmp_path):
 
 
 def test_safety_gymnasium_style_id_steps_six_tuple():
+    """HEVTruckSafe-v0 steps Safety-Gymnasium's 6-tuple, the cost not repeated in info; the same from wrapped
+    HEVTruck-v0 envs with SafeStep outermost (Gymnasium's wrappers inside see 5-tuples)."""
     env = gym.make("HEVTruckSafe-v0", cycle="tiny")
+    wrapped = hg.SafeStep(gym.wrappers.RecordEpisodeStatistics(hg.EpisodeCost(gym.make("HEVTruck-v0", cycle="tiny"))))
     env.reset(seed=0)
-    obs, reward, cost, terminated, truncated, info = env.step(random_actions(1)[0])
-    assert cost == info["cost"] == info["cost_omega"] + info["cost_tm"] + info["cost_soc"]
+    wrapped.reset(seed=0)
+    for a in random_actions(41, seed=2):
+        obs, reward, cost, terminated, truncated, info = env.step(a)
+        assert "cost" not in info and cost == info["cost_omega"] + info["cost_tm"] + info["cost_soc"]
+        w_obs, w_reward, w_cost, *_, w_info = wrapped.step(a)
+        np.testing.assert_array_equal(w_obs, obs)
+        assert (w_reward, w_cost) == (reward, cost) and "cost" not in w_info
+    assert truncated and w_info["episode_cost"] > 0 and "episode" in w_info  # both wrappers' episode statistics
 
 
 def phi_by_hand(soc):
@@ -132,10 +141,13 @@ def test_episode_cost_totals_at_the_end_only():
         np.testing.assert_allclose(last["episode_fuel_kg"], sum(i["fuel_rate"] for i in infos) * 1.0)
 
 
+@pytest.mark.parametrize("random_reset", [False, True])
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
-def test_vector_env_matches_sync_vector_env(mode):
-    """Against Gymnasium's SyncVectorEnv of GymHEVEnv on fixed resets: same obs, rewards, flags, costs, finals."""
-    cfg = he.EnvConfig(cycle="tiny", random_reset=False)
+def test_vector_env_matches_sync_vector_env(mode, random_reset):
+    """Against Gymnasium's SyncVectorEnv of GymHEVEnv, seeded alike (env i from seed + i, Gymnasium's convention),
+    on fixed and on random resets (the autoresets' episodes included): same obs, rewards, flags, costs, finals, and
+    the same info keys with their ``_key`` masks."""
+    cfg = he.EnvConfig(cycle="tiny", random_reset=random_reset)
     n = 3
     ours = gym.make_vec("HEVTruck-v0", num_envs=n, config=cfg, reward="soc_price", autoreset_mode=mode)
     ref = gym.vector.SyncVectorEnv([lambda: hg.GymHEVEnv(config=cfg, reward="soc_price")] * n, autoreset_mode=mode)
@@ -150,8 +162,10 @@ def test_vector_env_matches_sync_vector_env(mode):
         np.testing.assert_allclose(r, r_ref, rtol=1e-12)
         np.testing.assert_array_equal(term, term_ref)
         np.testing.assert_array_equal(trunc, trunc_ref)
+        assert set(info) == set(info_ref)
         if "cost" in info_ref:
             np.testing.assert_array_equal(info["cost"], info_ref["cost"])
+            np.testing.assert_array_equal(info["_cost"], info_ref["_cost"])
         if "final_obs" in info_ref:
             ends += 1
             np.testing.assert_array_equal(info["_final_obs"], info_ref["_final_obs"])
@@ -164,8 +178,9 @@ def test_vector_env_matches_sync_vector_env(mode):
 def test_vector_env_same_step_exposes_true_last_observation():
     core = he.HEVVecEnv(2, he.EnvConfig(cycle="tiny"))
     ours = hg.HEVVectorEnv(2, cycle="tiny", autoreset_mode="same_step")
-    core.reset(seed=4)
     ours.reset(seed=4)
+    # the episode seeds GymHEVEnv draws from np_random seeded 4 and 5
+    core.reset(seed=[int(gym.utils.seeding.np_random(s)[0].integers(2**31)) for s in (4, 5)])
     for a in random_actions(41, (2,), seed=1):
         o_core, _, cost, _, trunc, _ = core.step(a)
         o, _, _, trunc_ours, info = ours.step(a)
@@ -217,3 +232,32 @@ def test_render_mode_none_is_accepted_and_any_other_refused():
     assert gym.make_vec("HEVTruck-v0", num_envs=2, cycle="tiny", render_mode=None).num_envs == 2
     with pytest.raises(ValueError, match="render_mode: these environments do not render"):
         hg.GymHEVEnv(cycle="tiny", render_mode="human")
+
+
+def test_wrapped_envs_pass_the_env_checker_and_remake_from_their_spec():
+    """The wrappers record their constructor arguments: Gymnasium's checker passes on each wrapped env, and
+    ``gymnasium.make(env.spec)`` rebuilds the same stack, which then steps the same episode."""
+    from gymnasium.utils.env_checker import check_env
+
+    stacks = [hg.ScaleObservation(gym.make("HEVTruck-v0", cycle="tiny")),
+              hg.SOCPriceReward(gym.make("HEVTruck-v0", cycle="tiny"), value=0.3, slope=0.5),
+              hg.ScaleObservation(hg.EpisodeCost(gym.make("HEVTruck-v0", cycle="tiny")))]
+    for env in stacks:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # any warning fails, but the note that the env is wrapped (it is)
+            warnings.filterwarnings("ignore", message=".*is different from the unwrapped version")
+            check_env(env, skip_render_check=True)
+        again = gym.make(env.spec)
+        assert [type(w) for w in _layers(again)] == [type(w) for w in _layers(env)]
+        a, b = env.reset(seed=3)[0], again.reset(seed=3)[0]
+        np.testing.assert_array_equal(a, b)
+        for action in random_actions(5, seed=4):
+            np.testing.assert_array_equal(env.step(action)[0], again.step(action)[0])
+    assert gym.make(stacks[1].spec).value == 0.3
+
+
+def _layers(env):
+    out = [env]
+    while hasattr(out[-1], "env"):
+        out.append(out[-1].env)
+    return out
