@@ -59,9 +59,16 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def add_fields(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
-    """One flag per field of dataclass ``cls`` (except ``skip``), typed by its default, documented by its docstring."""
-    docs = field_docs(cls)
+def add_fields(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (), choices: dict | None = None,
+               groups: dict[str, tuple[str, ...]] | None = None) -> None:
+    """One flag per field of dataclass ``cls`` (except ``skip``), typed by its default, documented by its docstring;
+    ``choices``: {field: the values it takes}, shown in ``--help``; ``groups``: {title: fields} listed under a heading
+    of their own in ``--help``."""
+    docs, choices = field_docs(cls), choices or {}
+    home = {}
+    for title, names in (groups or {}).items():
+        group = parser.add_argument_group(title)
+        home.update(dict.fromkeys(names, group))
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
@@ -75,7 +82,9 @@ def add_fields(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...]
             kw.update(type=int if "int" in str(f.type) else str)
         else:
             kw.update(type=type(default))
-        parser.add_argument(flag(f.name), **kw)
+        if f.name in choices:
+            kw["choices"] = choices[f.name]
+        home.get(f.name, parser).add_argument(flag(f.name), **kw)
 
 
 def build(cls: type, ns: argparse.Namespace, **overrides):

@@ -392,7 +392,10 @@ def main(argv: list[str] | None = None) -> None:
     tr = sub.add_parser("train", help="train one run (or, with --seeds, several in one process)",
                         description="Train one run. Flags typed here override the preset's values; with --resume the "
                         "settings come from the run's manifest.json.")
-    cli.add_fields(tr, pl.Args)
+    cli.add_fields(tr, pl.Args, choices={"preset": tuple(pl.PRESETS), "algo": pl.ALGOS},
+                   groups={"the algorithm and its track (pasac_lag.Args; --preset picks the track's defaults)":
+                           tuple(f.name for f in fields(pl.Args) if f.name not in FREE_ON_RESUME),
+                           "the run (how it computes and keeps its files, free to change on --resume)": FREE_ON_RESUME})
     tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir exactly from its state.pt")
     tr.add_argument("--allow-change", nargs="+", default=(), metavar="NAME",
                     help="with --resume: settings that may differ from the run's manifest (e.g. total_episodes)")
