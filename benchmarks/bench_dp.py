@@ -222,10 +222,10 @@ def compare(ctg: dp.CostToGo, ref: dp.CostToGo) -> float:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cycle", default="whvc")
-    parser.add_argument("--n-soc", type=int, default=400)
-    parser.add_argument("--te-step", type=float, default=5.0)
-    parser.add_argument("--repeats", type=int, default=3, help="timed runs of each (median reported)")
+    parser.add_argument("--cycle", default="whvc", help="a cycle name or a time_s,speed_kmh CSV (default: whvc)")
+    parser.add_argument("--n-soc", type=int, default=400, help="SOC grid points of both solvers (default: 400)")
+    parser.add_argument("--te-step", type=float, default=5.0, help="engine torque grid step [Nm] (default: 5.0)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs of each (median reported; default: 3)")
     parser.add_argument("--json", action="store_true", help="print only the JSON result")
     parser.add_argument("--scaling", action="store_true", help="with --json: add the scaling table")
     ns = parser.parse_args(argv)
