@@ -66,6 +66,10 @@ class EvalConfig:
     r2_min: float = 0.8
     """Our choice: a fit with R^2 below this explains too little of the fuel's spread for its slope k_eq to be
     trusted; the row is marked invalid (the shipped policies' fits have R^2 >= 0.87)."""
+    below_dp: float = 0.005
+    """Our choice: a gap below -below_dp (0.5 % under DP's optimum) is marked invalid: more than the DP grid can owe
+    a continuous policy (ECMS, the closest, lands 0.1-0.6 % above DP on the five cycles), so the DP reference is not
+    this problem's optimum or the SOC correction extrapolates."""
 
 
 # --- Rollout ------------------------------------------------------------------------------------------------
@@ -261,7 +265,8 @@ def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=No
     dp_result: anything with ``fuel_kg`` [kg] and ``soc_final`` [-] (``dp.DPResult``): the reference.
     Returns a dict with cycle, algo, seed, soc_o, fuel_o_kg, soc_e, fuel_e_kg, gap, violations {tm, omega,
     soc} and psi of the nominal run, exec_ms_per_step (NaN unless ``time_policy``), k_eq_kg_per_soc, r2, the fit
-    points (fit_soc0, fit_dsoc, fit_fuel_kg), and valid / reason (``correction_validity``); with
+    points (fit_soc0, fit_dsoc, fit_fuel_kg), and valid / reason (``correction_validity``, or a gap below DP's
+    optimum by more than ``EvalConfig.below_dp``); with
     ``return_trajectory`` also the 7-run Trajectory. A DP reference solved on other physics
     (``loss_on_regen``) than ``params`` is a ValueError: the gap would compare two different trucks."""
     params = params or hm.HEVParams()
@@ -277,8 +282,13 @@ def evaluate(policy: Policy, cycle_name: str, dp_result, algo: str = "", seed=No
     corr = soc_correction(traj.soc0, traj.soc_final, traj.fuel_kg, float(dp_result.soc_final), nominal=0,
                           fit_nominal=config.fit_nominal)
     valid, reason = correction_validity(corr, traj.soc0, traj.soc_final, params, config.r2_min)
+    gap = corr.fuel_e / float(dp_result.fuel_kg) - 1.0
+    if valid and gap < -config.below_dp:
+        valid, reason = False, (f"Fuel_e {corr.fuel_e:.4f} kg is {-gap:.2%} below DP's optimum "
+                                f"{float(dp_result.fuel_kg):.4f} kg, beyond the grid's {config.below_dp:.1%}: not "
+                                "the optimum of this run's problem, or the SOC correction extrapolates")
     row = {"cycle": cycle_name, "algo": algo, "seed": seed, "soc_o": corr.soc_o, "fuel_o_kg": corr.fuel_o,
-           "soc_e": corr.soc_e, "fuel_e_kg": corr.fuel_e, "gap": corr.fuel_e / float(dp_result.fuel_kg) - 1.0,
+           "soc_e": corr.soc_e, "fuel_e_kg": corr.fuel_e, "gap": gap,
            "violations": {"tm": int(traj.psi_tm[0]), "omega": int(traj.psi_omega[0]), "soc": int(traj.psi_soc[0])},
            "psi": int(traj.psi[0]), "exec_ms_per_step": traj.exec_ms_per_step, "k_eq_kg_per_soc": corr.k_eq,
            "r2": corr.r2, "fit_soc0": traj.soc0.tolist(), "fit_dsoc": (traj.soc_final - traj.soc0).tolist(),

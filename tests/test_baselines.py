@@ -107,7 +107,7 @@ def test_rule_based_reads_only_obs_gear_soc_and_the_current_interval():
 
 
 def test_calibration_picks_the_least_gap_among_admissible_points():
-    dp_result = SimpleNamespace(fuel_kg=0.05, soc_final=0.59)
+    dp_result = SimpleNamespace(fuel_kg=0.025, soc_final=0.59)
     grid = baselines.CalibrationGrid(s0=(1.8, 2.0), k_p=(10.0, 20.0), cycle="tiny", cs_tol=0.2)
     best, rows = baselines.calibrate_ecms(dp_result, grid)
     assert len(rows) == 4

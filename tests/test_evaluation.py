@@ -154,7 +154,7 @@ def test_soc_correction_rejects_bad_input():
 # ---------------------------------------------------------------------------------------------------------
 
 def test_evaluate_row_is_consistent():
-    dp_result = SimpleNamespace(fuel_kg=0.05, soc_final=0.59)
+    dp_result = SimpleNamespace(fuel_kg=0.025, soc_final=0.59)
     row, traj = ev.evaluate(baselines.RuleBased(), "tiny", dp_result, algo="rule", seed=None,
                             return_trajectory=True)
     assert {"cycle", "algo", "seed", "soc_o", "fuel_o_kg", "soc_e", "fuel_e_kg", "gap", "violations",
@@ -163,7 +163,7 @@ def test_evaluate_row_is_consistent():
     assert row["soc_o"] == traj.soc_final[0] and row["fuel_o_kg"] == traj.fuel_kg[0]
     assert row["soc_e"] == 0.59
     assert row["fuel_e_kg"] == pytest.approx(row["fuel_o_kg"] + row["k_eq_kg_per_soc"] * (0.59 - row["soc_o"]))
-    assert row["gap"] == pytest.approx(row["fuel_e_kg"] / 0.05 - 1.0)
+    assert row["gap"] == pytest.approx(row["fuel_e_kg"] / 0.025 - 1.0)
     np.testing.assert_allclose(row["fit_soc0"], ev.correction_soc0s(P))
     assert row["exec_ms_per_step"] > 0
     json.dumps(row)  # the CLI prints it: plain types only
@@ -197,7 +197,7 @@ def test_validity_marks_each_kind_of_broken_correction():
 
 def test_evaluate_marks_an_invalid_row_and_stays_strict_json():
     """A policy that holds every run at one fuel (engine idle, battery untouched) gets valid False and a reason."""
-    dp_result = SimpleNamespace(fuel_kg=0.05, soc_final=0.59)
+    dp_result = SimpleNamespace(fuel_kg=0.025, soc_final=0.59)
     row = ev.evaluate(downshift_policy, "tiny", dp_result, time_policy=False)
     assert row["valid"] is False and row["reason"]
     assert "warning: invalid SOC correction" in ev.format_row(row)
@@ -207,8 +207,20 @@ def test_evaluate_marks_an_invalid_row_and_stays_strict_json():
     assert good["valid"] is True and good["reason"] is None
 
 
+def test_a_gap_below_the_dp_optimum_beyond_its_grid_is_invalid():
+    """The same row against a DP fuel 0.4 % and 0.6 % above the policy's corrected fuel: the first is within the DP
+    grid's tolerance (0.5 %, ``EvalConfig.below_dp``) and stays valid, the second is refused with its reason."""
+    good = ev.evaluate(baselines.RuleBased(), "tiny", SimpleNamespace(fuel_kg=0.025, soc_final=0.59), time_policy=False)
+    assert good["valid"]
+    for excess, valid in ((1.004, True), (1.006, False)):
+        row = ev.evaluate(baselines.RuleBased(), "tiny", SimpleNamespace(fuel_kg=good["fuel_e_kg"] * excess,
+                                                                          soc_final=0.59), time_policy=False)
+        assert row["valid"] is valid and row["gap"] == pytest.approx(1 / excess - 1)
+        assert valid or "below DP's optimum" in row["reason"]
+
+
 def test_evaluate_refuses_a_dp_reference_on_other_physics():
-    dp_result = SimpleNamespace(fuel_kg=0.05, soc_final=0.59, loss_on_regen=False)
+    dp_result = SimpleNamespace(fuel_kg=0.025, soc_final=0.59, loss_on_regen=False)
     with pytest.raises(ValueError, match="loss_on_regen"):
         ev.evaluate(baselines.RuleBased(), "tiny", dp_result, time_policy=False)
     row = ev.evaluate(baselines.RuleBased(), "tiny", dp_result, time_policy=False,
