@@ -18,11 +18,15 @@ says ``shield: true``, ``infeasible_steps`` (the nominal run's steps where no ad
 """
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import json
+import os
 import sys
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 import baselines
@@ -31,6 +35,7 @@ import cycles as cycles_mod
 import dp
 import evaluation as ev
 import files
+import hev_gym as hg
 import hev_model as hm
 import pasac_lag
 import shield
@@ -90,6 +95,59 @@ def load(spec: str | Path) -> Loaded:
     return Loaded(ev.rl_policy(actor), str(meta.get("algo", "")), meta.get("seed"), track, params, meta)
 
 
+def dp_reference(cycle: str, params: hm.HEVParams | None = None, results_dir: str | Path | None = None):
+    """DP's optimum of ``cycle`` (a name or a CSV path) on the physics ``params``: ``dp_<cycle>.npz`` of
+    ``results_dir`` (default: the track's folder, ``dp.results_dir``) where it exists, else solved now in memory."""
+    params = params or hm.HEVParams()
+    results = results_dir or dp.results_dir("project" if params.loss_on_regen else "paper")
+    if dp.dp_path(cycle, results).is_file():
+        return dp.load_dp(cycle, results)
+    return dp.solve(dp.DPArgs(cycle=cycle), params)
+
+
+def score(policy, cycle: str = "whvc", observations: str = "raw", params: hm.HEVParams | None = None,
+          results_dir: str | Path | None = None, algo: str = "", seed=None) -> dict:
+    """The Sec. 5.3 row (Table 3/4: SOC correction, gap to DP, violations per constraint, ``valid`` / ``reason``)
+    of any ``policy(obs (N, 6)) -> action (N, 7)`` on ``cycle``, against DP solved or loaded for that cycle.
+    ``observations``: what the policy reads, 'raw' (Eq. 34 in SI units, float64) or 'scaled'
+    (``hev_gym.ScaleObservation``'s float32, as a policy trained behind that wrapper sees them); actions are the
+    composite action of Eq. (35) in [-1, 1]^7. The evaluation runs on ``params`` (default physics) against DP on the same."""
+    if observations not in ("raw", "scaled"):
+        raise ValueError(f"observations: expected 'raw' or 'scaled', got {observations!r}")
+    scale = hg.scale_observation if observations == "scaled" else (lambda obs: obs)
+    params = params or hm.HEVParams()
+    actor = ev.rl_policy(lambda obs: np.asarray(policy(scale(obs)), dtype=np.float64))
+    return ev.evaluate(actor, cycle, dp_reference(cycle, params, results_dir), algo=algo, seed=seed, params=params)
+
+
+def importable(spec: str):
+    """``module:function`` -> the function (the module found on sys.path, the current folder first)."""
+    module, _, name = spec.partition(":")
+    if not module or not name:
+        raise ValueError(f"--callable: expected module:function, got {spec!r}")
+    sys.path.insert(0, os.getcwd())
+    try:
+        fn = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"--callable {spec}: {type(exc).__name__}: {exc}") from None
+    if not callable(fn):
+        raise ValueError(f"--callable {spec}: {type(fn).__name__} is not callable")
+    return fn
+
+
+def sb3_policy(path: str, algo: str):
+    """A Stable-Baselines3 model file -> its deterministic policy on the observations it was trained on."""
+    if importlib.util.find_spec("stable_baselines3") is None:
+        raise ValueError("--sb3: Stable-Baselines3 is not installed: pip install -r requirements-sb3.txt")
+    import stable_baselines3
+
+    cls = getattr(stable_baselines3, algo, None)
+    if cls is None:
+        raise ValueError(f"--sb3-algo: {algo!r} is not a Stable-Baselines3 algorithm")
+    model = cls.load(path, device="cpu")
+    return lambda obs: model.predict(obs, deterministic=True)[0]
+
+
 @cli.guard
 def main(argv: list[str] | None = None) -> None:
     parser = cli.Parser(description="Sec. 5.3 evaluation of one policy on one cycle: SOC correction, gap to DP.")
@@ -97,7 +155,17 @@ def main(argv: list[str] | None = None) -> None:
     source.add_argument("--checkpoint", help="policy checkpoint of pasac_lag.py (its track and physics are read "
                                              "from its metadata and args)")
     source.add_argument("--baseline", choices=baselines.NAMES, help="a real-time baseline of baselines.py instead")
-    parser.add_argument("--cycle", default="whvc", help=f"cycle name, one of {', '.join(cycles_mod.PAPER_CYCLES)}")
+    source.add_argument("--callable", metavar="MODULE:FUNCTION", help="your own policy: a function of observations "
+                        "(N, 6) -> composite actions (N, 7), importable from the current folder or sys.path")
+    source.add_argument("--sb3", metavar="MODEL.zip", help="a Stable-Baselines3 model file (optional dependency)")
+    parser.add_argument("--sb3-algo", default="SAC", help="its Stable-Baselines3 class (default: SAC)")
+    parser.add_argument("--observations", choices=("raw", "scaled"), default=None, help="what --callable or --sb3 "
+                        "reads: raw Eq. 34 observations or hev_gym.ScaleObservation's (default: raw for --callable, "
+                        "scaled for --sb3, as examples/sb3_sac.py trains)")
+    parser.add_argument("--allow-invalid", action="store_true", help="exit 0 also when the row is invalid "
+                        "(default: exit 1 after printing it)")
+    parser.add_argument("--cycle", default="whvc", help="a cycle name (the paper's: "
+                        f"{', '.join(cycles_mod.PAPER_CYCLES)}; or any shipped) or a time_s,speed_kmh CSV path")
     parser.add_argument("--results-dir", default=None, help="folder holding dp_<cycle>.npz (default: results/ "
                         "for the default physics, results/paper/ for Eq. 29 as printed)")
     parser.add_argument("--json", action="store_true", help="print the result dict as JSON (NaN as null)")
@@ -108,8 +176,15 @@ def main(argv: list[str] | None = None) -> None:
         cycles_mod.load(args.cycle)
     except cycles_mod.CycleError as exc:
         parser.error(f"--cycle: {exc}")
-    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        parser.error(f"--checkpoint {args.checkpoint}: file not found")
+    for name in ("checkpoint", "sb3"):
+        if getattr(args, name) is not None and not Path(getattr(args, name)).is_file():
+            parser.error(f"--{name} {getattr(args, name)}: file not found")
+    if args.callable or args.sb3:
+        fn = importable(args.callable) if args.callable else sb3_policy(args.sb3, args.sb3_algo)
+        row = score(fn, args.cycle, args.observations or ("raw" if args.callable else "scaled"),
+                    results_dir=args.results_dir, algo=args.callable or args.sb3_algo)
+        row.update(track="project", shield=False)
+        return _report(row, args)
     try:
         loaded = load(args.checkpoint or args.baseline)
     except files.CheckpointError as exc:
@@ -122,10 +197,16 @@ def main(argv: list[str] | None = None) -> None:
     infeasible, changed = ((int(next(iter(counts.values()))[0]) for counts in (policy.infeasible, policy.changed))
                            if args.shield else (None, None))
     row.update(track=loaded.track, shield=args.shield, infeasible_steps=infeasible, shield_changed_steps=changed)
-    line = ev.format_row(row).splitlines()[0] + (f" shield=true infeasible={infeasible}" if args.shield else "")
-    print(json.dumps(ev.jsonable(row), indent=2) if args.json else line)
+    _report(row, args, f" shield=true infeasible={infeasible}" if args.shield else "")
+
+
+def _report(row: dict, args, note: str = "") -> None:
+    """Print the row (JSON or one line); an invalid one also gets its warning, and exit 1 unless --allow-invalid."""
+    print(json.dumps(ev.jsonable(row), indent=2) if args.json else ev.format_row(row).splitlines()[0] + note)
     if not row["valid"]:
         print(ev.invalid_warning(row), file=sys.stderr)
+        if not args.allow_invalid:
+            sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 """Tests of policies.py: a policy by name or checkpoint, with the physics its args say, and the one-row CLI."""
 import json
+import sys
 
+import numpy as np
 import pytest
 
 import dp
@@ -14,7 +16,7 @@ import runner
 def checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("ckpt")
     out = runner.train(pasac_lag.Args(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
-                                         run_dir=str(root / "run"), progress=False))
+                                      run_dir=str(root / "run"), progress=False))
     return out["policy"]
 
 
@@ -47,16 +49,19 @@ def test_checkpoint_track_and_physics_come_from_its_file(checkpoint, tmp_path):
 
 def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):
     dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
-    policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json"])
+    policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json",
+                   "--allow-invalid"])  # tiny is too short for a trustworthy SOC correction: ECMS lands below DP
     row = json.loads(capsys.readouterr().out)
     assert row["algo"] == "ecms" and row["cycle"] == "tiny" and row["track"] == "project"
     assert row["fuel_e_kg"] > 0 and row["violations"] == {"tm": 0, "omega": 0, "soc": 0} and "valid" in row
-    policies.main(["--checkpoint", str(checkpoint), "--cycle", "tiny", "--results-dir", str(tmp_path), "--json"])
+    policies.main(["--checkpoint", str(checkpoint), "--cycle", "tiny", "--results-dir", str(tmp_path), "--json",
+                   "--allow-invalid"])
     out, err = capsys.readouterr()
     row = json.loads(out)
     assert row["algo"] == "pasac-lag" and row["seed"] == 0
     assert ("warning: invalid SOC correction" in err) == (not row["valid"])
-    policies.main(["--checkpoint", str(checkpoint), "--cycle", "tiny", "--results-dir", str(tmp_path)])
+    policies.main(["--checkpoint", str(checkpoint), "--cycle", "tiny", "--results-dir", str(tmp_path),
+                   "--allow-invalid"])
     assert capsys.readouterr().out.startswith("tiny     pasac-lag")
     assert row["shield"] is False and row["infeasible_steps"] is None is row["shield_changed_steps"]
 
@@ -64,17 +69,20 @@ def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):
 def test_cli_shield_wraps_any_policy_and_counts_steps_without_an_admissible_action(tmp_path, capsys, checkpoint):
     dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
     for source in (["--checkpoint", str(checkpoint)], ["--baseline", "rule"]):
-        policies.main([*source, "--cycle", "tiny", "--results-dir", str(tmp_path), "--json", "--shield"])
+        policies.main([*source, "--cycle", "tiny", "--results-dir", str(tmp_path), "--json", "--shield",
+                       "--allow-invalid"])
         row = json.loads(capsys.readouterr().out)
         assert row["shield"] is True and row["infeasible_steps"] >= 0 and row["shield_changed_steps"] >= 0
         # with the shield, a step violates only where no admissible action existed
         assert row["psi"] >= row["infeasible_steps"] and (row["psi"] == 0) == (row["infeasible_steps"] == 0)
     rows = []
     for flags in ([], ["--shield"]):  # ECMS never violates: the shield keeps every one of its actions
-        policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json", *flags])
+        policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json", *flags,
+                       "--allow-invalid"])
         rows.append(json.loads(capsys.readouterr().out))
     assert rows[0]["psi"] == 0 and rows[0]["fit_fuel_kg"] == rows[1]["fit_fuel_kg"]
-    policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--shield"])
+    policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--shield",
+                   "--allow-invalid"])
     assert capsys.readouterr().out.rstrip().endswith("shield=true infeasible=0")
 
 
@@ -97,3 +105,43 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
     (tmp_path / "junk.pt").write_bytes(b"junk")
     assert "not a readable torch checkpoint" in error(["--checkpoint", str(tmp_path / "junk.pt"), "--cycle", "tiny"])
     assert "invalid choice" in error(["--baseline", "mpc"])
+
+
+def test_score_any_policy_on_raw_or_scaled_observations(tmp_path):
+    """One call scores a user's policy against DP solved for the cycle; 'scaled' hands it ScaleObservation's
+    float32 observations, 'raw' Eq. (34)'s: the same actions give the same row either way."""
+    seen = {}
+
+    def keep_in_fourth(obs):  # shift 'none', clutch engaged, a little torque: legal on the tiny cycle
+        seen.setdefault(obs.dtype.name, obs[0].copy())
+        return np.tile([-1, -1, -1, 1, -1, -1, -0.5], (len(obs), 1))
+
+    raw = policies.score(keep_in_fourth, "tiny", results_dir=tmp_path)
+    scaled = policies.score(keep_in_fourth, "tiny", observations="scaled", results_dir=tmp_path)
+    assert raw["fit_fuel_kg"] == scaled["fit_fuel_kg"] and raw["gap"] == scaled["gap"]
+    np.testing.assert_allclose(seen["float32"], (seen["float64"] - [0, 0, 0, 0.6, 2, 0.5]) / [15, 1, 2000, 0.2, 3, 1],
+                               rtol=1e-6)
+    assert raw["fuel_dp_kg"] == pytest.approx(dp.solve(dp.DPArgs(cycle="tiny")).fuel_kg)  # solved: no file there
+    with pytest.raises(ValueError, match="observations: expected 'raw' or 'scaled'"):
+        policies.score(keep_in_fourth, "tiny", observations="normalized")
+
+
+def test_cli_scores_an_importable_callable_and_exits_1_on_an_invalid_row(tmp_path, capsys, monkeypatch):
+    (tmp_path / "mine.py").write_text("import numpy as np\n\ndef coast(obs):\n    return np.zeros((len(obs), 7))\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    argv = ["--callable", "mine:coast", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json"]
+    with pytest.raises(SystemExit) as exc:
+        policies.main(argv)
+    out, err = capsys.readouterr()
+    row = json.loads(out)
+    assert exc.value.code == 1 and row["algo"] == "mine:coast" and not row["valid"] and "warning" in err
+    policies.main(argv + ["--allow-invalid"])  # asked: exit 0
+    assert json.loads(capsys.readouterr().out)["fit_fuel_kg"] == row["fit_fuel_kg"]
+    for bad, says in ((["--callable", "mine"], "expected module:function"),
+                      (["--callable", "mine:nothing"], "AttributeError"),
+                      (["--callable", "nowhere:coast"], "ModuleNotFoundError")):
+        with pytest.raises(SystemExit) as exc:
+            policies.main(bad + ["--cycle", "tiny"])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and says in err and len(err.strip().splitlines()) == 1
