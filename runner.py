@@ -277,7 +277,8 @@ def train_many(runs_args: list[pl.Args], resume: bool = False, max_rounds: int |
     """``train`` for K runs of one setting that differ only in ``seed`` and ``run_dir``, in one process: their
     environments step in lockstep and their gradient steps run as one vmapped ``pasac_lag.update``. Each run keeps
     its own state, buffer, generators, folder, log, checkpoint and exported policies, and ends as trained alone
-    (eager: bit for bit, tests/test_ensemble.py; compiled: to float rounding). Returns ``train``'s result per run."""
+    (to float rounding: vmap's batched kernels; bit for bit where they round as one run's do, tests/test_ensemble.py).
+    Returns ``train``'s result per run."""
     for args in runs_args:
         check_args(args)
     dirs = check_ensemble(runs_args, resume)
