@@ -45,6 +45,8 @@ class Args:
     """Seed of SAC, of the environment and of its resets."""
     threads: int = 1
     """torch CPU threads (our choice: 1; SAC's small networks gain nothing from more on a shared CPU)."""
+    save: str = ""
+    """Write the trained model to this .zip ('' = do not); ``python policies.py --sb3 FILE`` scores it again."""
 
 
 def make_env(cycle: str) -> gym.Env:
@@ -77,6 +79,8 @@ def run(args: Args) -> dict:
     env.reset(seed=args.seed)
     model = SAC("MlpPolicy", env, learning_starts=args.learning_starts, seed=args.seed, verbose=0)
     model.learn(total_timesteps=args.total_timesteps)
+    if args.save:
+        model.save(args.save)
 
     def policy(obs, vec_env):  # evaluation hands raw Eq. (34) observations (N, 6)
         return model.predict(hg.scale_observation(obs), deterministic=True)[0]

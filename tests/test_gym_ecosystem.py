@@ -4,6 +4,7 @@ Oracles: Gymnasium's own env checker and its ``SyncVectorEnv`` (the reference se
 batched infos), the SOC price worked by hand, and sums over an episode recomputed from the step infos.
 Stable-Baselines3 is optional (requirements-sb3.txt): its tests skip with the reason when it is absent.
 """
+import json
 import pickle
 import subprocess
 import sys
@@ -226,6 +227,30 @@ def test_sb3_sac_example_runs_and_is_evaluated():
     assert len(out.stderr.strip().splitlines()) == 1
 
 
+def test_an_sb3_model_file_is_scored_through_the_cli(tmp_path):
+    """A SAC trained behind the example's wrappers, saved, and scored by ``policies.py --sb3`` (scaled observations
+    by default): the row equals ``policies.score`` of the same model in this process."""
+    _sb3()
+    from stable_baselines3 import SAC
+
+    sys.path.insert(0, str(REPO / "examples"))
+    import sb3_sac
+
+    model = SAC("MlpPolicy", sb3_sac.make_env("tiny"), learning_starts=100, seed=0, verbose=0)
+    model.learn(total_timesteps=200)
+    model.save(tmp_path / "sac.zip")
+    out = subprocess.run([sys.executable, str(REPO / "policies.py"), "--sb3", str(tmp_path / "sac.zip"), "--cycle",
+                          "tiny", "--results-dir", str(tmp_path), "--json", "--allow-invalid"], capture_output=True,
+                         text=True, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    row = json.loads(out.stdout)
+    import policies
+
+    here = policies.score(policies.sb3_policy(str(tmp_path / "sac.zip"), "SAC"), "tiny", "scaled",
+                          results_dir=tmp_path)
+    assert row["algo"] == "SAC" and row["fit_fuel_kg"] == pytest.approx(here["fit_fuel_kg"], rel=1e-9)
+
+
 def test_render_mode_none_is_accepted_and_any_other_refused():
     env = gym.make("HEVTruck-v0", cycle="tiny", render_mode=None)
     assert env.reset(seed=0)[0].shape == (6,)
@@ -237,8 +262,6 @@ def test_render_mode_none_is_accepted_and_any_other_refused():
 def test_wrapped_envs_pass_the_env_checker_and_remake_from_their_spec():
     """The wrappers record their constructor arguments: Gymnasium's checker passes on each wrapped env, and
     ``gymnasium.make(env.spec)`` rebuilds the same stack, which then steps the same episode."""
-    from gymnasium.utils.env_checker import check_env
-
     stacks = [hg.ScaleObservation(gym.make("HEVTruck-v0", cycle="tiny")),
               hg.SOCPriceReward(gym.make("HEVTruck-v0", cycle="tiny"), value=0.3, slope=0.5),
               hg.ScaleObservation(hg.EpisodeCost(gym.make("HEVTruck-v0", cycle="tiny")))]
