@@ -35,7 +35,7 @@ paper:   Alg. 1 as printed: r_i = Eq. (36) (PASAC: Eq. 40), l.14 on the buffer's
          (``loss_on_regen=False``).
 project: our defaults, each departure named in its field's docstring and docs/decisions.md: a SOC price in
          r_i (``soc_value``), l.14 on the current policy's a~_i (``lam_on_policy``), gamma 0.5, 2048 episodes,
-         the round with the best score on validation episodes (``validate``, ``select_best``), 1/8 gradient
+         the round with the best score on validation episodes (``evaluation.validate``, ``select_best``), 1/8 gradient
          step per transition (``updates_per_transition``, chosen for compute before the step was compiled).
 Where the paper is silent, both: gamma (paper 0.99, the SAC convention), the projection max(0, .) of lam, the
 log-std clamp [-5, 2], a FIFO D of 10^6 transitions (the SAC convention; a paper run stores 2.7 M), alpha tuned
@@ -49,7 +49,7 @@ alpha -> ``alpha`` (entropy temperature, tuned: our choice); lam -> ``lam``; eps
 eta -> ``lam_lr``; beta = zeta = lr -> ``lr``; tau -> ``tau``; gamma -> ``gamma``; B -> ``batch_size``.
 
 Implementation choices for speed (this runs on a 2-core CPU): experience from ``num_envs`` environments in
-lockstep (``hev_gym.HEVVectorEnv``), the two or three critics evaluated as one batched (ensemble) network, one
+lockstep (``hev_env.HEVVecEnv``), the two or three critics evaluated as one batched (ensemble) network, one
 Adam over all critics (Adam is elementwise, so this equals separate optimizers), a preallocated replay buffer,
 and one torch thread per process. ``update`` is one pure function of one run's state, compiled as one graph
 (``Args.compile``, about 3x eager here); ``step_function(agent, runs=K)`` is the same function vmapped over K
