@@ -324,7 +324,7 @@ class Agent:
         """The actor's state dict (weights theta and observation scale) as ``Actor.load_state_dict`` takes it."""
         return {**self.actor.state_dict(), **self.state["actor"]}
 
-    def update(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
+    def gradient_step(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
         """One gradient step (Alg. 1, l.9-14) on a minibatch (s_i, a_i, r_i, c_i, s_{i+1}), the noise of a_{i+1} and
         a~_i drawn from ``gen`` in that order; returns the log scalars."""
         delta_next, delta = (noise((len(rew), hm.ACTION_DIM), gen, self.device) for _ in range(2))
@@ -621,7 +621,7 @@ def select_action(run: Training) -> tuple[np.ndarray, np.ndarray]:
 
 def minibatch(run: Training) -> tuple[torch.Tensor, ...]:
     """Alg. 1, l.8: B transitions (s_i, a_i, r_i, c_i, s_{i+1}) from D, then the noise of a_{i+1} and a~_i, all drawn
-    from the run's generator (``Agent.update``'s order)."""
+    from the run's generator (``Agent.gradient_step``'s order)."""
     batch = run.buffer.sample(run.args.batch_size, run.gen)
     return (*batch, *(noise((run.args.batch_size, hm.ACTION_DIM), run.gen, run.agent.device) for _ in range(2)))
 

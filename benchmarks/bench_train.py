@@ -1,7 +1,7 @@
 """Gradient steps per second of ``pasac_lag.update``: eager against compiled for one run, and K runs vmapped.
 
 Every rate is the same work: the paper preset's PASAC-Lag (64 hidden units, three critics) at batch 256 on one
-torch thread, on a filled replay buffer, through ``Agent.update`` (one run) or the vmapped step of
+torch thread, on a filled replay buffer, through ``Agent.gradient_step`` (one run) or the vmapped step of
 ``runner.train_many`` (K runs, each on its own minibatch and noise). The first call of a compiled step
 compiles it; its time in the first repeat is reported apart (later repeats find the compiled graph cached) and the
 rates are timed after it. Repeated in this one process; medians.
@@ -45,7 +45,7 @@ def rate(args: pl.Args, k: int, compiled: bool, steps: int) -> tuple[float, floa
         runs.append((filled(args, 4096, seed), torch.Generator().manual_seed(seed)))
     if k == 1:
         agent, (buf, gen) = agents[0], runs[0]
-        step = lambda: agent.update(*buf.sample(args.batch_size, gen), gen)  # noqa: E731
+        step = lambda: agent.gradient_step(*buf.sample(args.batch_size, gen), gen)  # noqa: E731
     else:
         stacked = [pl.stack([a.state for a in agents])]
         vstep = pl.step_function(agents[0], runs=k, compiled=compiled)
@@ -54,7 +54,7 @@ def rate(args: pl.Args, k: int, compiled: bool, steps: int) -> tuple[float, floa
             draws = [(*buf.sample(args.batch_size, gen), *(pl.noise((args.batch_size, 7), gen, args.device)
                                                            for _ in range(2))) for buf, gen in runs]
             stacked[0], logs = vstep(stacked[0], *map(torch.stack, zip(*draws)))
-            return {key: v.tolist() for key, v in logs.items()}  # read back, as Agent.update does
+            return {key: v.tolist() for key, v in logs.items()}  # read back, as Agent.gradient_step does
     t0 = time.perf_counter()
     step()
     first = time.perf_counter() - t0

@@ -67,11 +67,11 @@ def test_vmapped_steps_equal_single_agents(kw):
     stacked, step = pl.stack([a.state for a in agents]), pl.step_function(agents[0], runs=3, compiled=False)
     for _ in range(20):
         draws = []
-        for buffer, gen in zip(buffers, gens):  # what pasac_lag.minibatch draws, in Agent.update's order
+        for buffer, gen in zip(buffers, gens):  # what pasac_lag.minibatch draws, in Agent.gradient_step's order
             draws.append((*buffer.sample(32, gen), *(torch.randn(32, 7, generator=gen) for _ in range(2))))
         stacked, _ = step(stacked, *map(torch.stack, zip(*draws)))
         for agent, buffer, gen in zip(agents, buffers, gens_alone):
-            agent.update(*buffer.sample(32, gen), gen)
+            agent.gradient_step(*buffer.sample(32, gen), gen)
     for i, agent in enumerate(agents):
         vmapped = pl.unstack(stacked, i)
         for group in ("actor", "critics", "critics_target"):

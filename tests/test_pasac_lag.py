@@ -88,13 +88,13 @@ def test_lambda_rises_with_cost_and_never_goes_negative():
     agent = pl.Agent(pl.Args(lam_lr=0.01, batch_size=64))
     buf = filled_buffer(cost=1.0)
     for _ in range(30):  # cost critic learns Q_phi > 0 = eps, so lam must rise (Eq. 26)
-        agent.update(*buf.sample(64, gen), gen)
+        agent.gradient_step(*buf.sample(64, gen), gen)
     lam_before = agent.lam
-    out = agent.update(*buf.sample(64, gen), gen)
+    out = agent.gradient_step(*buf.sample(64, gen), gen)
     assert out["qc_policy"] > 0 and agent.lam > lam_before > 0
     # with a cost limit far above Q_phi, Eq. (26) lowers lam, and the projection stops it at 0
     agent.args.cost_limit = 1e6
-    agent.update(*buf.sample(64, gen), gen)
+    agent.gradient_step(*buf.sample(64, gen), gen)
     assert agent.lam == 0.0
 
 
@@ -131,7 +131,7 @@ def test_pasac_has_no_cost_critic_and_no_multiplier():
     assert agent.state["critics"]["weights.0"].shape[0] == 2
     gen = torch.Generator().manual_seed(0)
     buf = filled_buffer(cost=1.0)
-    agent.update(*buf.sample(64, gen), gen)
+    agent.gradient_step(*buf.sample(64, gen), gen)
     assert agent.lam == 0.0
 
 
@@ -142,7 +142,7 @@ def test_soft_target_update():
     old_target = dict(agent.state["critics_target"])
     gen = torch.Generator().manual_seed(0)
     buf = filled_buffer()
-    agent.update(*buf.sample(64, gen), gen)
+    agent.gradient_step(*buf.sample(64, gen), gen)
     for k, w in agent.state["critics"].items():
         torch.testing.assert_close(agent.state["critics_target"][k], 0.1 * w + 0.9 * old_target[k])  # Alg. 1, l.13
 
@@ -159,7 +159,7 @@ def test_compiled_step_agrees_with_eager_over_300_steps():
     gens = [torch.Generator().manual_seed(3) for _ in range(2)]
     for _ in range(300):
         for agent, gen in zip((eager, compiled), gens):
-            agent.update(*buf.sample(64, gen), gen)
+            agent.gradient_step(*buf.sample(64, gen), gen)
     assert compiled.step.compiled  # not the eager fallback
     # Adam steps near-zero gradient entries by about lr whatever their size, so rounding differences grow into single
     # entries; what must hold is that both took the same path: apart by under 1 % of the distance each travelled
@@ -373,7 +373,7 @@ def test_export_written_meanwhile_by_another_run_is_kept(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("algo,lam_on_policy", [("pasac-lag", False), ("pasac-lag", True), ("pasac", False)])
 def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
-    """Agent.update against Alg. 1, l.9-14 written out line by line with nn.Module copies of the networks,
+    """Agent.gradient_step against Alg. 1, l.9-14 written out line by line with nn.Module copies of the networks,
     autograd and torch.optim.Adam (the oracle of the pure update and its hand-written Adam)."""
     torch.manual_seed(0)
     args = pl.Args(algo=algo, batch_size=32, gamma=0.9, tau=0.1, lam_lr=0.05, cost_limit=0.1,
@@ -384,7 +384,7 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
     agent.state["critics_target"] = {k: w + 0.1 * torch.randn_like(w) for k, w in agent.state["critics"].items()}
     before = pl.tree_map(torch.clone, agent.state)
     obs, act, rew, cost, obs_next = filled_buffer(cost=0.5).sample(32, torch.Generator().manual_seed(3))
-    agent.update(obs, act, rew, cost, obs_next, torch.Generator().manual_seed(4))
+    agent.gradient_step(obs, act, rew, cost, obs_next, torch.Generator().manual_seed(4))
 
     gen, lam, members = torch.Generator().manual_seed(4), float(before["lam"]), 3 if lag else 2
     actor = pl.Actor(6, 7, 64 if lag else 128, args.obs_offset, args.obs_scale)
@@ -576,7 +576,7 @@ def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch, capsy
     buf, gens = filled_buffer(256), [torch.Generator().manual_seed(1) for _ in range(2)]
     for _ in range(3):
         for a, gen in zip((agent, eager), gens):
-            a.update(*buf.sample(32, gen), gen)
+            a.gradient_step(*buf.sample(32, gen), gen)
     assert agent.step.compiled is False
     assert capsys.readouterr().err.count("torch.compile unavailable (RuntimeError: no C compiler found)") == 1
     assert all(torch.equal(agent.state["actor"][k], v) for k, v in eager.state["actor"].items())
