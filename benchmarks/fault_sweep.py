@@ -129,6 +129,24 @@ CASES = [
 ]
 
 
+ENV = "import numpy as np, hev_env as he, hev_model as hm; "
+CASES += [  # the raw cases: each now a one-line error naming the argument (library calls: a ValueError)
+    ("settings", "--seed -1", TINY_TRAIN + ["--seed", "-1", "--run-dir", "r1"], "clear", None),
+    ("settings", "--seed 2**70", TINY_TRAIN + ["--seed", str(2**70), "--run-dir", "r1"], "clear", None),
+    ("cycles", "--cycle ''", TINY_TRAIN + ["--cycle", "", "--run-dir", "r1"], "clear", None),
+    ("environment", "HEVVecEnv(2.5)", PY + [ENV + "he.HEVVecEnv(2.5)"], "clear", None),
+    ("environment", "HEVVecEnv('2')", PY + [ENV + "he.HEVVecEnv('2')"], "clear", None),
+    ("environment", "reset(seed='abc')", PY + [ENV + "he.HEVEnv().reset(seed='abc')"], "clear", None),
+    ("environment", "reset(seed=-1)", PY + [ENV + "he.HEVEnv().reset(seed=-1)"], "clear", None),
+    ("environment", "a wrong-length soc0", PY + [ENV + "he.HEVVecEnv(3).reset(options={'soc0': [0.5, 0.6]})"],
+     "clear", None),
+    ("environment", "start=NaN", PY + [ENV + "he.HEVEnv().reset(options={'start': float('nan')})"], "clear", None),
+    ("environment", "options='soc0'", PY + [ENV + "he.HEVEnv().reset(options='soc0')"], "clear", None),
+    ("environment", "an inverted SOC window", PY + [ENV + "hm.HEVParams(soc_min=0.8, soc_max=0.4)"], "clear", None),
+    ("environment", "mass=nan", PY + [ENV + "hm.HEVParams(mass=float('nan'))"], "clear", None),
+    ("evaluation", "--callable that is not module:function", ["policies.py", "--callable", "nope", "--cycle", "tiny"],
+     "clear", None),
+]
 CASES.append(("benchmarks", "bench_env.py --repeats 0", ["benchmarks/bench_env.py", "--repeats", "0"], "clear", None))
 if importlib.util.find_spec("stable_baselines3") is None:  # the install hint; with SB3 installed the run would train
     CASES.append(("examples", "sb3_sac.py without Stable-Baselines3", ["examples/sb3_sac.py", "--cycle", "tiny"],
