@@ -161,6 +161,8 @@ def load(name: str | Path) -> Cycle:
     appended when the stem would be a shipped name (so a user's file never passes for a shipped cycle, e.g. when
     ``results/dp_<name>.npz`` is looked up)."""
     key = str(name).lower().replace("-", "_")
+    if not key.strip():
+        raise CycleError(f"cycle: expected a cycle name or a path to a time_s,speed_kmh CSV, got {name!r}")
     if key == SYNTHETIC:
         return synthetic()
     if key not in CYCLES:

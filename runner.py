@@ -53,6 +53,7 @@ def check_args(args: pl.Args) -> None:
     # setting that trains (a larger one diverges to NaN or exhausts memory before it says so)
     ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # [B]
     ranges = {
+        "seed": (0, 2**32 - 1, "[]"),  # what numpy's and torch's generators both take (env i: seed * 1000 + i)
         "total_episodes": (1, 10**7, "[]"), "num_envs": (1, 4096, "[]"), "batch_size": (1, 65536, "[]"),
         "buffer_size": (args.batch_size, ram // 2 // (4 * pl.REPLAY_FLOATS), "[]"), "checkpoint_every": (1, inf, "[)"),
         "threads": (1, 256, "[]"), "hidden": (0, 4096, "[]"), "learning_starts": (0, inf, "[)"),
