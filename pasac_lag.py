@@ -119,7 +119,8 @@ class Args:
     """Gradient steps per environment transition (Alg. 1: 1; our choice 1/8 for compute, decision 21,
     docs/decisions.md)."""
     batch_size: int = 256
-    """Minibatch size B (our choice: SAC default)."""
+    """Minibatch size B (our choice: SAC default), drawn uniformly with replacement from D, also while D holds fewer
+    than B transitions (Alg. 1 samples from its first step; ``learning_starts`` waits instead)."""
     hidden: int = 0
     """Hidden units of both layers; 0 = the paper's size (Sec. 5.1: 64 for PASAC-Lag, 128 for PASAC)."""
     lr: float = 3e-4
