@@ -66,8 +66,8 @@ def _option(options: dict, key: str, n: int, kind: type) -> np.ndarray:
 class HEVVecEnv:
     """N independent episodes in lockstep on numpy arrays (same physics calls as the scalar env).
     ``step`` returns ``(obs, reward, cost, terminated, truncated, info)`` with leading dimension N. All episodes
-    have the cycle's length, so all end together; the next ``step`` after the end needs a ``reset``
-    (``HEVVectorEnv`` resets by itself)."""
+    have the cycle's length, so all end together; the next ``step`` after the end needs a ``reset`` (the trainer
+    resets at the cycle's end; ``hev_gym.HEVVectorEnv`` resets by itself)."""
 
     def __init__(self, num_envs: int, config: EnvConfig | None = None, params: HEVParams | None = None):
         if not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool) and

@@ -129,7 +129,7 @@ class Args:
     """Driveline losses in the direction of power flow (decision 3, docs/decisions.md); False = Eq. (29) as printed."""
     select_best: bool = True
     """Our choice: the exported policy is the actor of the round with the best score on validation episodes
-    (``validate``: violations first, then SOC-corrected fuel); False = the last round's actor."""
+    (``evaluation.validate``: violations first, then SOC-corrected fuel); False = the last round's actor."""
     gamma: float = 0.5
     """Discount factor (the paper gives none; our choice, decision 17, docs/decisions.md): with the SOC price in the
     reward the step reward already carries the battery's future value, and what remains (gear, clutch) spans a few
@@ -504,7 +504,7 @@ class Replay:
             self.data[k][:self.size] = sd[k]
 
 
-# --- Training loop (Alg. 1, l.1-8 and 15) ---------------------------------------------------------------------
+# --- Training loop (Alg. 1, l.1-8) ----------------------------------------------------------------------------
 
 def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParams, p_ref: float,
                     dt: float) -> np.ndarray:
@@ -520,6 +520,10 @@ def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParam
 
 class DivergenceError(ValueError):
     """Training produced a non-finite weight, moment, temperature, multiplier or action."""
+
+
+class NonFiniteActions(DivergenceError):
+    """The policy's actions went non-finite mid-round (the run machinery then names the state entries at fault)."""
 
 
 @dataclass
@@ -571,7 +575,7 @@ def train(args: Args, run: Training | None = None, on_round=None, until: int | N
     p_ref, end = hm.reference_penalty(run.params), rounds_of(args) if until is None else min(until, rounds_of(args))
     while run.round < end:  # l.3: t = 1..T, num_envs episodes a round
         episodes = {k: np.zeros(args.num_envs) for k in EPISODE_SUMS}
-        qc_sum, updates = torch.zeros(2), run.updates
+        qc_sum, updates = torch.zeros(2, device=run.agent.device), run.updates
         for _ in range(run.env.cursor.n_steps):
             collect(run, episodes, p_ref)  # l.4-7
             for _ in range(updates_due(run)):  # l.8-14: sample B transitions, one gradient step
@@ -613,7 +617,7 @@ def select_action(run: Training) -> tuple[np.ndarray, np.ndarray]:
                                    run.gen)[0]
         act = act.cpu().numpy().astype(np.float64)
         if not np.isfinite(act).all():
-            raise DivergenceError(f"diverged in round {run.round + 1}: the policy's actions are not finite")
+            raise NonFiniteActions(f"diverged in round {run.round + 1}: the policy's actions are not finite")
     if run.shield is None:
         return act, np.zeros(run.args.num_envs)
     act, info = run.shield(run.obs, act)

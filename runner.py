@@ -53,7 +53,7 @@ def check_args(args: pl.Args) -> None:
     # setting that trains (a larger one diverges to NaN or exhausts memory before it says so)
     ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # [B]
     ranges = {
-        "seed": (0, 2**32 - 1, "[]"),  # what numpy's and torch's generators both take (env i: seed * 1000 + i)
+        "seed": (0, 2**32 - 1, "[]"),  # torch.manual_seed and numpy both take it (the envs draw from seed * 1000 + i)
         "total_episodes": (1, 10**7, "[]"), "num_envs": (1, 4096, "[]"), "batch_size": (1, 65536, "[]"),
         "buffer_size": (args.batch_size, ram // 2 // (4 * pl.REPLAY_FLOATS), "[]"), "checkpoint_every": (1, inf, "[)"),
         "threads": (1, 256, "[]"), "hidden": (0, 4096, "[]"), "learning_starts": (0, inf, "[)"),
@@ -304,7 +304,7 @@ def train_many(runs_args: list[pl.Args], resume: bool = False, max_rounds: int |
                 step = runs[0].tr.agent.step
             else:
                 step = _lockstep(runs, torch_rngs, until)
-        except pl.DivergenceError:  # non-finite actions: name the state entries (and keep the last good state.pt)
+        except pl.NonFiniteActions:  # mid-round: name the state entries at fault (the last good state.pt stays)
             for run in runs:
                 check_finite(run, run.tr.round + 1)
             raise
@@ -325,7 +325,7 @@ def _lockstep(runs: list[Run], torch_rngs: list, until: int | None):
     p_ref, args = hm.reference_penalty(trs[0].params), trs[0].args
     while trs[0].round < (pl.rounds_of(args) if until is None else min(until, pl.rounds_of(args))):
         episodes = [{k: np.zeros(args.num_envs) for k in pl.EPISODE_SUMS} for _ in trs]
-        qc_sum, updates = torch.zeros(len(trs), 2), trs[0].updates
+        qc_sum, updates = torch.zeros(len(trs), 2, device=trs[0].agent.device), trs[0].updates
         for _ in range(trs[0].env.cursor.n_steps):
             for tr, episode in zip(trs, episodes):
                 pl.collect(tr, episode, p_ref)
@@ -375,9 +375,9 @@ def export_policy(tr: pl.Training, path: Path, meta: dict) -> dict:
 
 def export_selected(ckpt: dict, log_text: str, export: Path, command: str, force: bool = False) -> None:
     """Ship a policy checkpoint: ``export`` (stamped with the ``command`` that trains it and the digest of its log),
-    then its training log ``<export stem>_log.csv`` beside it, each written atomically. Without ``force`` the checkpoint is created only if
-    none exists when it is written (FileExistsError: a finished export is never replaced, and nothing is written);
-    the log then replaces any orphan of an export interrupted before."""
+    then its training log ``<export stem>_log.csv`` beside it, each written atomically. Without ``force`` the
+    checkpoint is created only if none exists when it is written (FileExistsError: a finished export is never
+    replaced, and nothing is written); the log then replaces any orphan of an export interrupted before."""
     ckpt["meta"].update(command=command, log_digest=files.digest(log_text.encode()))  # the log says whose it is
     export.parent.mkdir(parents=True, exist_ok=True)
     files.save(ckpt, export, exclusive=not force)

@@ -550,6 +550,23 @@ def test_divergence_stops_the_run_with_its_round_and_keeps_the_last_good_state(t
         policies.load_policy(tmp_path / "nan.pt")
 
 
+@pytest.mark.parametrize("seeds", [1, 2])
+def test_divergence_found_at_a_round_end_names_that_round(tmp_path, monkeypatch, seeds):
+    """A state that goes non-finite by the end of round 2 (actions still finite) is named as round 2, alone and in
+    a lockstep of two seeds; its state.pt stays round 1's."""
+    real = runner.end_round
+
+    def poisoned(run, episodes, qc):
+        if run.tr.round == 2:
+            run.tr.agent.state["lam"] = torch.tensor(float("nan"))
+        real(run, episodes, qc)
+    monkeypatch.setattr(runner, "end_round", poisoned)
+    runs = [tiny_args(tmp_path / f"s{s}", seed=s, total_episodes=24) for s in range(seeds)]
+    with pytest.raises(pl.DivergenceError, match=r"s0/run: diverged in round 2: lam not finite \(lr"):
+        runner.train_many(runs)
+    assert torch.load(tmp_path / "s0" / "run" / "state.pt", weights_only=True)["round"] == 1
+
+
 def test_cli_fills_a_seed_template_from_seed_and_refuses_partial_rounds(tmp_path, capsys):
     common = ["train", "--cycle", "tiny", "--num-envs", "8", "--batch-size", "32", "--progress", "false"]
     runner.main(common + ["--total-episodes", "8", "--seed", "3", "--run-dir", str(tmp_path / "r{seed}"),
