@@ -4,9 +4,9 @@ Not the paper's algorithm: plain SAC (no Lagrangian, the composite action's six 
 environment) as an outside library would run it, on the same objective and observations the shipped agents use:
 ``gymnasium.make("HEVTruck-v0", reward="soc_price")`` (Eq. 36 less the SOC price), ``EpisodeCost`` (the episode's
 cost and violations per constraint, logged by SB3's ``Monitor``) and ``ScaleObservation`` (the trainer's fixed
-physical scales, so evaluation applies ``hev_model.scale_observation`` and carries no running statistics).
-``evaluation.evaluate`` then runs the seven SOC-correction runs against DP: ``results/dp_<cycle>.npz`` where it
-exists, else DP solved in memory (seconds for ``tiny``, minutes for a long cycle).
+physical scales, so the evaluation applies ``hev_gym.scale_observation`` and carries no running statistics).
+``policies.score`` then runs the seven SOC-correction runs against DP: ``results/dp_<cycle>.npz`` where it exists,
+else DP solved in memory (seconds for ``tiny``, minutes for a long cycle).
 
 Optional dependency: ``pip install -r requirements-sb3.txt``.
 CLI: ``python examples/sb3_sac.py --cycle tiny --total-timesteps 300`` prints the evaluation row as JSON.
@@ -26,9 +26,8 @@ import gymnasium as gym  # noqa: E402
 
 import cli  # noqa: E402
 import cycles  # noqa: E402
-import dp  # noqa: E402
-import evaluation  # noqa: E402
 import hev_gym as hg  # noqa: E402
+import policies  # noqa: E402
 
 
 @dataclass
@@ -58,14 +57,6 @@ def make_env(cycle: str) -> gym.Env:
                                                            "episode_psi_soc", "episode_fuel_kg")))
 
 
-def dp_reference(cycle: str):
-    """DP's result for the cycle: the shipped ``results/dp_<name>.npz``, else solved in memory."""
-    name = cycles.load(cycle).name
-    if dp.dp_path(name).is_file():
-        return dp.load_dp(name)
-    return dp.solve(dp.DPArgs(cycle=cycle))
-
-
 def run(args: Args) -> dict:
     """Train SAC for ``args.total_timesteps`` steps and return the Sec. 5.3 evaluation row (finite JSON values)."""
     import torch
@@ -82,10 +73,10 @@ def run(args: Args) -> dict:
     if args.save:
         model.save(args.save)
 
-    def policy(obs, vec_env):  # evaluation hands raw Eq. (34) observations (N, 6)
-        return model.predict(hg.scale_observation(obs), deterministic=True)[0]
+    def policy(obs):  # ScaleObservation's observations (N, 6), as the model was trained on
+        return model.predict(obs, deterministic=True)[0]
 
-    row = evaluation.evaluate(policy, args.cycle, dp_reference(args.cycle), algo="sb3-sac", seed=args.seed)
+    row = policies.score(policy, args.cycle, observations="scaled", algo="sb3-sac", seed=args.seed)
     row["cycle"] = cycles.load(args.cycle).name
     return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()}
 
