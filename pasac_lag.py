@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -656,7 +657,5 @@ def args_from_dict(d: dict) -> Args:
     return Args(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known})
 
 
-if __name__ == "__main__":  # the training CLI lives with the run machinery, which calls this module
-    import runner
-
-    runner.main()
+if __name__ == "__main__":  # the training CLI lives with the run machinery above: hand the process over, no import
+    os.execv(sys.executable, [sys.executable, str(Path(__file__).with_name("runner.py")), *sys.argv[1:]])

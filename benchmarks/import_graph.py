@@ -2,7 +2,7 @@
 they form a cycle, three layering rules, and the training closure (the project's modules that
 ``import pasac_lag`` loads, measured in a fresh interpreter): ``python benchmarks/import_graph.py``; exit 1 on a
 cycle or a broken rule. Imports inside ``if __name__ == "__main__":`` are a script's entry point, not an edge
-(``pasac_lag.py``'s hands its CLI to ``runner``)."""
+(``pasac_lag.py`` hands its CLI to ``runner`` by exec, without an import)."""
 import argparse
 import ast
 import subprocess
