@@ -78,7 +78,8 @@ class GymHEVEnv(gym.Env):
 
 class SafeGymHEVEnv(GymHEVEnv):
     """``HEVTruckSafe-v0``: ``GymHEVEnv`` with Safety-Gymnasium's step (obs, reward, cost, terminated, truncated,
-    info), for safe-RL libraries that read the cost from the step; the cost is not repeated in ``info``. Gymnasium's
+    info), for safe-RL libraries that read the cost from the step; ``info`` names it ``cost_sum``, as Safety-Gymnasium
+does, not ``cost`` (which its converter would warn about). Gymnasium's
     wrappers expect 5-tuples: wrap ``HEVTruck-v0`` and put ``SafeStep`` outermost instead."""
 
     def step(self, action):
@@ -86,8 +87,10 @@ class SafeGymHEVEnv(GymHEVEnv):
 
 
 def _safe_step(obs, reward, terminated, truncated, info):
-    """A 5-tuple step whose info holds the Eq. (37) cost -> Safety-Gymnasium's 6-tuple, the cost out of info."""
-    return obs, reward, info["cost"], terminated, truncated, {k: v for k, v in info.items() if k != "cost"}
+    """A 5-tuple step whose info holds the Eq. (37) cost -> Safety-Gymnasium's 6-tuple, its info named as
+    Safety-Gymnasium's: the constraints' costs ``cost_tm``, ``cost_omega``, ``cost_soc`` and their sum ``cost_sum``."""
+    info = {**{k: v for k, v in info.items() if k != "cost"}, "cost_sum": info["cost"]}
+    return obs, reward, info["cost_sum"], terminated, truncated, info
 
 
 class HEVVectorEnv(gym.vector.VectorEnv):

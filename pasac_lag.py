@@ -48,16 +48,12 @@ of ``Critics`` (one batched network) with weights w = ``state["critics"]``, targ
 alpha -> ``alpha`` (entropy temperature, tuned: our choice); lam -> ``lam``; eps -> ``cost_limit``;
 eta -> ``lam_lr``; beta = zeta = lr -> ``lr``; tau -> ``tau``; gamma -> ``gamma``; B -> ``batch_size``.
 
-Implementation choices for speed (this runs on a 2-core CPU): experience from ``num_envs`` environments in
-lockstep (``hev_env.HEVVecEnv``), the two or three critics evaluated as one batched (ensemble) network, one
-Adam over all critics (Adam is elementwise, so this equals separate optimizers), a preallocated replay buffer,
-and one torch thread per process. ``update`` is one pure function of one run's state, compiled as one graph
-(``Args.compile``, about 3x eager here); ``step_function(agent, runs=K)`` is the same function vmapped over K
-stacked states.
-
-The run machinery lives in ``runner.py``: run folders, exact resume, the validation score and selection, logs,
-exports, several seeds in one process (``runner.train_many``) and the CLI, ``python pasac_lag.py train [--preset
-paper] --algo pasac-lag --seed 0`` (the same as ``python runner.py train ...``)."""
+For speed on a 2-core CPU: ``num_envs`` environments in lockstep (``hev_env.HEVVecEnv``), the critics as one
+batched network under one Adam (elementwise, so equal to separate optimizers), a preallocated D, one torch thread.
+``update`` is one pure function of one run's state, compiled whole (``Args.compile``, about 3x eager here), and
+``step_function(agent, runs=K)`` vmaps it over K stacked states. Run folders, exact resume, validation and selection,
+logs, exports, several seeds in one process and the CLI live in ``runner.py``: ``python pasac_lag.py train ...`` is
+``python runner.py train ...``."""
 from __future__ import annotations
 
 import functools
@@ -72,7 +68,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import cycles as cycles_mod
 import hev_env as he
 import hev_model as hm
 import shield as shield_mod
@@ -194,10 +189,6 @@ class Args:
 
     def resolved_hidden(self) -> int:
         return self.hidden or (64 if self.algo == "pasac-lag" else 128)
-
-    def resolved_run_dir(self) -> Path:
-        track = "paper/" if self.preset == "paper" else ""
-        return Path(self.run_dir or f"runs/{track}{self.algo}_{cycles_mod.load(self.cycle).name}_seed{self.seed}")
 
 
 # --- Networks -----------------------------------------------------------------------------------------------
@@ -338,11 +329,6 @@ def _weights(net: nn.Module) -> dict:
     return {k: v.detach().clone() for k, v in net.named_parameters()}
 
 
-def tree_map(fn, tree):
-    """``fn`` on every tensor of nested dicts, the same nesting back."""
-    return {k: tree_map(fn, v) for k, v in tree.items()} if isinstance(tree, dict) else fn(tree)
-
-
 def policy(agent: Agent, theta: dict, obs: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """a~ = tanh(mu_theta(s) + sigma_theta(s) delta) for pre-drawn noise delta, and log pi(a~|s) (Eq. 17)."""
     return squash(*torch.func.functional_call(agent.actor, theta, (obs,)), delta)
@@ -436,7 +422,7 @@ def update(agent: Agent, state: dict, obs, act, rew, cost, obs_next, delta_next,
 
 def step_function(agent: Agent, runs: int = 0, compiled: bool = True):
     """``update`` bound to ``agent``'s templates and settings; ``runs`` > 0: vmapped over that many stacked states
-    (``stack``); ``compiled``: one torch.compile graph, or eager where compilation fails (a one-line warning)."""
+    (``runner.stack``); ``compiled``: one torch.compile graph, or eager where compilation fails (a one-line warning)."""
     fn = functools.partial(update, agent)
     fn = torch.func.vmap(fn) if runs else fn
     return _CompiledOrEager(fn) if compiled else fn
@@ -459,17 +445,6 @@ class _CompiledOrEager:
                       "the gradient step runs eager", file=sys.stderr)
                 self.fn, self.compiled = self.eager, False
         return self.fn(*inputs)
-
-
-def stack(states: list[dict]) -> dict:
-    """K runs' states as one, each tensor with a leading run axis (``step_function(agent, runs=K)`` steps it)."""
-    return {k: stack([s[k] for s in states]) for k in states[0]} if isinstance(states[0], dict) else \
-        torch.stack(states)
-
-
-def unstack(state: dict, i: int) -> dict:
-    """Run ``i``'s state out of a stacked one (views)."""
-    return tree_map(lambda t: t[i], state)
 
 
 class Replay:

@@ -75,6 +75,28 @@ def check_args(args: pl.Args) -> None:
             raise ValueError(f"{name}: expected {hm.OBS_DIM} finite numbers (scales > 0), got {getattr(args, name)}")
 
 
+def run_dir_of(args: pl.Args) -> Path:
+    """The run folder: ``args.run_dir``, or runs/[paper/]<algo>_<cycle>_seed<seed>."""
+    track = "paper/" if args.preset == "paper" else ""
+    return Path(args.run_dir or f"runs/{track}{args.algo}_{cycles_mod.load(args.cycle).name}_seed{args.seed}")
+
+
+def tree_map(fn, tree):
+    """``fn`` on every tensor of nested dicts (an agent's state), the same nesting back."""
+    return {k: tree_map(fn, v) for k, v in tree.items()} if isinstance(tree, dict) else fn(tree)
+
+
+def stack(states: list[dict]) -> dict:
+    """K runs' states as one, each tensor with a leading run axis (``step_function(agent, runs=K)`` steps it)."""
+    return {k: stack([s[k] for s in states]) for k in states[0]} if isinstance(states[0], dict) else \
+        torch.stack(states)
+
+
+def unstack(state: dict, i: int) -> dict:
+    """Run ``i``'s state out of a stacked one (views)."""
+    return tree_map(lambda t: t[i], state)
+
+
 @dataclass
 class Run:
     """A training run in its folder: ``pasac_lag``'s run and what the machinery keeps beside it."""
@@ -94,7 +116,7 @@ def save_state(run: Run) -> dict:
     tr = run.tr
     env = tr.env.snapshot()
     return {"args": asdict(tr.args), "cycle_digest": cycles_mod.load(tr.args.cycle).digest,
-            "agent": pl.tree_map(torch.clone, tr.agent.state), "buffer": tr.buffer.state_dict(),
+            "agent": tree_map(torch.clone, tr.agent.state), "buffer": tr.buffer.state_dict(),
             "torch_gen": tr.gen.get_state(), "torch_rng": torch.get_rng_state(),
             "np_rng": json.dumps(tr.rng.bit_generator.state), "env_rngs": json.dumps(env.pop("rngs")),
             "env_state": {k: torch.as_tensor(v) for k, v in env.items()}, "actor": tr.agent.actor_weights(),
@@ -105,10 +127,10 @@ def save_state(run: Run) -> dict:
 def restore_state(run: Run, ckpt: dict) -> None:
     """Continue ``run`` exactly from ``save_state``'s dict."""
     tr, agent = run.tr, run.tr.agent
-    if pl.tree_map(lambda t: t.shape, ckpt["agent"]) != pl.tree_map(lambda t: t.shape, agent.state):
+    if tree_map(lambda t: t.shape, ckpt["agent"]) != tree_map(lambda t: t.shape, agent.state):
         raise CheckpointError("agent state: its tensors do not match this run's networks (an older version's "
                               "state.pt, or other settings); start anew")
-    agent.state = pl.tree_map(lambda t: t.to(agent.device, copy=True), ckpt["agent"])
+    agent.state = tree_map(lambda t: t.to(agent.device, copy=True), ckpt["agent"])
     tr.buffer.load_state_dict(ckpt["buffer"])
     tr.gen.set_state(ckpt["torch_gen"])
     torch.set_rng_state(ckpt["torch_rng"])
@@ -124,7 +146,7 @@ def restore_state(run: Run, ckpt: dict) -> None:
 
 def open_run(args: pl.Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
     """A fresh run (Alg. 1, l.1-2: ``pasac_lag.start``), or the one in ``run_dir`` continued exactly from state.pt."""
-    run_dir = args.resolved_run_dir()
+    run_dir = run_dir_of(args)
     state_path = run_dir / "state.pt"
     run = Run(run_dir, pl.start(args))
     if not resume:
@@ -320,7 +342,7 @@ def _lockstep(runs: list[Run], torch_rngs: list, until: int | None):
     """``pasac_lag.train``'s rounds for K runs at once: each run collects its transitions (l.4-7), then one vmapped
     step updates all K (l.8-14). Returns the vmapped step."""
     trs = [run.tr for run in runs]
-    stacked = pl.stack([tr.agent.state for tr in trs])
+    stacked = stack([tr.agent.state for tr in trs])
     step = pl.step_function(trs[0].agent, len(trs), hasattr(trs[0].agent.step, "compiled"))
     p_ref, args = hm.reference_penalty(trs[0].params), trs[0].args
     while trs[0].round < (pl.rounds_of(args) if until is None else min(until, pl.rounds_of(args))):
@@ -334,7 +356,7 @@ def _lockstep(runs: list[Run], torch_rngs: list, until: int | None):
                 stacked, logs = step(stacked, *map(torch.stack, zip(*map(pl.minibatch, trs))))
                 qc_sum += torch.stack([logs["qc_buffer"], logs["qc_policy"]], -1)
             for i, tr in enumerate(trs if due else ()):  # the runs act with their updated actors
-                tr.agent.state = pl.unstack(stacked, i)
+                tr.agent.state = unstack(stacked, i)
         n = trs[0].updates - updates
         for run, episode, rng, qc in zip(runs, episodes, torch_rngs, qc_sum / max(n, 1)):
             run.tr.round += 1
@@ -352,7 +374,7 @@ def check_ensemble(runs_args: list[pl.Args], resume: bool) -> list[Path]:
             k = differ[0]
             raise ValueError(f"{k}: the runs of one ensemble differ only in seed and run_dir, got "
                              f"{getattr(runs_args[0], k)!r} and {getattr(other, k)!r}")
-    dirs = [args.resolved_run_dir() for args in runs_args]
+    dirs = [run_dir_of(args) for args in runs_args]
     if len({d.resolve() for d in dirs}) < len(dirs):
         raise ValueError(f"run_dir: the runs of one ensemble need a folder each, got {[str(d) for d in dirs]}")
     held = [d for d in dirs if not resume and any((d / f).exists() for f in RUN_FILES)]
@@ -433,7 +455,7 @@ def main(argv: list[str] | None = None) -> None:
                 raise FileExistsError(f"--export: {path} exists; pass --force to overwrite it")
             if path.is_dir():
                 raise IsADirectoryError(f"--export: {path} is a folder")
-            run_dirs = [a.resolved_run_dir().resolve() for a, _ in runs]
+            run_dirs = [run_dir_of(a).resolve() for a, _ in runs]
             if any(d == path.resolve().parent or d in path.resolve().parents for d in run_dirs):
                 raise ValueError(f"--export: {path} lies inside a run folder ({run_dirs[0]}...), whose files the run "
                                  "owns; export elsewhere (e.g. checkpoints/)")
@@ -441,7 +463,7 @@ def main(argv: list[str] | None = None) -> None:
     for (args, export), result in zip(runs, results):
         if export is not None:
             export_selected(files.load_checkpoint(result["selected"]),
-                            (args.resolved_run_dir() / "log.csv").read_text(), export,
+                            (run_dir_of(args) / "log.csv").read_text(), export,
                             "python pasac_lag.py " + " ".join(argv), ns.force)
         print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
 
@@ -449,7 +471,7 @@ def main(argv: list[str] | None = None) -> None:
 def _cli_args(chosen: dict, resume: bool) -> pl.Args:
     """A run's settings from the flags typed (``chosen``): the preset's, or with ``resume`` the run's manifest's."""
     if resume:  # the run's own settings, changed only where a flag says so (checked by train)
-        run_dir = Path(chosen.get("run_dir") or pl.args_for(**chosen).resolved_run_dir())
+        run_dir = Path(chosen.get("run_dir") or run_dir_of(pl.args_for(**chosen)))
         if not (run_dir / "manifest.json").is_file():
             raise CheckpointError(f"--resume: {run_dir} holds no run to resume (no manifest.json)")
         saved = files.read_json(run_dir / "manifest.json").get("args")

@@ -44,6 +44,7 @@ import tables
 
 RUNS = tables.ROOT / "runs"
 PER_RUN = ("preset", "algo", "seed", "run_dir", "progress")  # set by the sweep for each run, not by a flag
+PROGRESS_EVERY = 60.0  # seconds between the driver's progress lines while Ray tasks train
 RAY_HINT = "Ray is not installed: pip install -r requirements-ray.txt, or pass --local to run the tasks here in turn"
 CLUSTER_EXCLUDES = ["runs/", "checkpoints/", "figures/", "notebooks/", ".git/"]  # not shipped to a cluster's nodes
 
@@ -124,7 +125,8 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
     todo, skipped = [], []
     # seed-major; a seed or algorithm named twice is one run
     for seed, algo in itertools.product(dict.fromkeys(config.seeds), dict.fromkeys(config.algos)):
-        args = pasac_lag.args_for(config.preset, **{"threads": 1, **overrides}, algo=algo, seed=seed, progress=False)
+        args = pasac_lag.args_for(config.preset, **{"threads": 1, **overrides}, algo=algo, seed=seed,
+                                  progress=config.local)  # a run prints its rounds here; on Ray, ``progress_line``
         folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
         args = dataclasses.replace(args, run_dir=str(runs / folder))
         runner.check_args(args)
@@ -202,9 +204,11 @@ def evaluate_run(name: str, policy: bytes, algo: str, seed: int, cycle: str, dp_
     return rows, [p.replace(str(path), name) for p in problems]
 
 
-def run_tasks(fn: Callable, calls: list[tuple], config: SweepConfig, done: Callable[[int, object], None]) -> None:
+def run_tasks(fn: Callable, calls: list[tuple], config: SweepConfig, done: Callable[[int, object], None],
+              tick: Callable[[], None] | None = None) -> None:
     """``fn(*call)`` for every call, as Ray tasks of one CPU each (``config.local``: here, in turn); ``done(i,
-    result)`` as each ends, in the driver, with the exception in place of the result of one that raised."""
+    result)`` as each ends, in the driver, with the exception in place of the result of one that raised; ``tick()``
+    every ``PROGRESS_EVERY`` seconds while Ray tasks run."""
     if config.local:
         for i, call in enumerate(calls):
             try:
@@ -217,7 +221,11 @@ def run_tasks(fn: Callable, calls: list[tuple], config: SweepConfig, done: Calla
     task = ray.remote(num_cpus=1)(fn)
     pending = {task.remote(*call): i for i, call in enumerate(calls)}
     while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
+        ready, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY)
+        if not ready:
+            if tick is not None:
+                tick()
+            continue
         try:
             result = ray.get(ready[0])
         except ray.exceptions.RayError as exc:  # the task raised (its cause), or its worker died
@@ -274,8 +282,26 @@ def train_all(jobs: list[Job], config: SweepConfig, say: Callable[[str], None] =
     for job in jobs:
         if job.export.exists():
             say(f"overwriting (tracked; `git checkout` restores it): {tables.show_path(job.export)}")
-    run_tasks(train_run, groups, config, done)
+    run_tasks(train_run, groups, config, done, lambda: say(progress_line(jobs, status)))
     return status
+
+
+def progress_line(jobs: list[Job], status: dict) -> str:
+    """The sweep's progress from its run folders: runs done, each running run's rounds (its log.csv) and the time
+    left of the slowest, at its own pace so far."""
+    wall = files.LOG_FIELDS.index("wall_s")
+    running, left = [], 0.0
+    for job in jobs:
+        if job.name in status:
+            continue
+        log = Path(job.args.run_dir) / "log.csv"
+        rows = log.read_text().splitlines()[1:] if log.is_file() else []
+        rounds, total = len(rows) // job.args.num_envs, pasac_lag.rounds_of(job.args)
+        if rounds:
+            left = max(left, float(rows[-1].split(",")[wall]) / rounds * (total - rounds))
+        running.append(f"{job.name} {rounds}/{total}")
+    return (f"sweep: {len(status)} of {len(jobs)} runs done; rounds: {', '.join(running) or '-'}; "
+            f"about {left / 60:.0f} min left")
 
 
 def evaluate_all(jobs: list[Job], config: SweepConfig) -> dict:

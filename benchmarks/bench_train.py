@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import pasac_lag as pl  # noqa: E402
+import runner  # noqa: E402
 
 
 def filled(args: pl.Args, n: int, seed: int) -> pl.Replay:
@@ -47,7 +48,7 @@ def rate(args: pl.Args, k: int, compiled: bool, steps: int) -> tuple[float, floa
         agent, (buf, gen) = agents[0], runs[0]
         step = lambda: agent.gradient_step(*buf.sample(args.batch_size, gen), gen)  # noqa: E731
     else:
-        stacked = [pl.stack([a.state for a in agents])]
+        stacked = [runner.stack([a.state for a in agents])]
         vstep = pl.step_function(agents[0], runs=k, compiled=compiled)
 
         def step():

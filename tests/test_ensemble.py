@@ -42,8 +42,8 @@ def looped(monkeypatch):
             return single
 
         def step(state, *batch):
-            out = [single(pl.unstack(state, i), *(b[i] for b in batch)) for i in range(runs)]
-            return pl.stack([s for s, _ in out]), {k: torch.stack([logs[k] for _, logs in out]) for k in out[0][1]}
+            out = [single(runner.unstack(state, i), *(b[i] for b in batch)) for i in range(runs)]
+            return runner.stack([s for s, _ in out]), {k: torch.stack([logs[k] for _, logs in out]) for k in out[0][1]}
         return step
     monkeypatch.setattr(pl, "step_function", step_function)
 
@@ -61,10 +61,10 @@ def test_vmapped_steps_equal_single_agents(kw):
         torch.manual_seed(seed)
         agents.append(pl.Agent(args))
         agents[-1].state["lam"] = torch.tensor(0.3 * seed if agents[-1].lagrangian else 0.0)
-    before = [pl.tree_map(torch.clone, a.state) for a in agents]
+    before = [runner.tree_map(torch.clone, a.state) for a in agents]
     buffers = [filled_buffer(256, cost=0.5, seed=s) for s in range(3)]
     gens, gens_alone = ([torch.Generator().manual_seed(10 + s) for s in range(3)] for _ in range(2))
-    stacked, step = pl.stack([a.state for a in agents]), pl.step_function(agents[0], runs=3, compiled=False)
+    stacked, step = runner.stack([a.state for a in agents]), pl.step_function(agents[0], runs=3, compiled=False)
     for _ in range(20):
         draws = []
         for buffer, gen in zip(buffers, gens):  # what pasac_lag.minibatch draws, in Agent.gradient_step's order
@@ -73,7 +73,7 @@ def test_vmapped_steps_equal_single_agents(kw):
         for agent, buffer, gen in zip(agents, buffers, gens_alone):
             agent.gradient_step(*buffer.sample(32, gen), gen)
     for i, agent in enumerate(agents):
-        vmapped = pl.unstack(stacked, i)
+        vmapped = runner.unstack(stacked, i)
         for group in ("actor", "critics", "critics_target"):
             for k, v in agent.state[group].items():
                 travelled = (v - before[i][group][k]).norm()

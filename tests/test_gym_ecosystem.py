@@ -67,7 +67,7 @@ def test_make_kwargs_cycle_path_and_bad_values(tmp_path):
 
 
 def test_safety_gymnasium_style_id_steps_six_tuple():
-    """HEVTruckSafe-v0 steps Safety-Gymnasium's 6-tuple, the cost not repeated in info; the same from wrapped
+    """HEVTruckSafe-v0 steps Safety-Gymnasium's 6-tuple, the cost in info as its cost_sum; the same from wrapped
     HEVTruck-v0 envs with SafeStep outermost (Gymnasium's wrappers inside see 5-tuples)."""
     env = gym.make("HEVTruckSafe-v0", cycle="tiny")
     wrapped = hg.SafeStep(gym.wrappers.RecordEpisodeStatistics(hg.EpisodeCost(gym.make("HEVTruck-v0", cycle="tiny"))))
@@ -75,10 +75,11 @@ def test_safety_gymnasium_style_id_steps_six_tuple():
     wrapped.reset(seed=0)
     for a in random_actions(41, seed=2):
         obs, reward, cost, terminated, truncated, info = env.step(a)
-        assert "cost" not in info and cost == info["cost_omega"] + info["cost_tm"] + info["cost_soc"]
+        assert "cost" not in info and cost == info["cost_sum"]  # Safety-Gymnasium's names
+        assert cost == info["cost_omega"] + info["cost_tm"] + info["cost_soc"]
         w_obs, w_reward, w_cost, *_, w_info = wrapped.step(a)
         np.testing.assert_array_equal(w_obs, obs)
-        assert (w_reward, w_cost) == (reward, cost) and "cost" not in w_info
+        assert (w_reward, w_cost, w_info["cost_sum"]) == (reward, cost, cost) and "cost" not in w_info
     assert truncated and w_info["episode_cost"] > 0 and "episode" in w_info  # both wrappers' episode statistics
 
 

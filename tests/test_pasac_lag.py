@@ -10,6 +10,7 @@ import torch
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
+import cycles
 import evaluation
 import files
 import hev_env as he
@@ -153,8 +154,8 @@ def test_compiled_step_agrees_with_eager_over_300_steps():
     torch.manual_seed(0)
     eager = pl.Agent(args)
     compiled = pl.Agent(args, compiled=True)
-    compiled.state = pl.tree_map(torch.clone, eager.state)
-    before = pl.tree_map(torch.clone, eager.state)
+    compiled.state = runner.tree_map(torch.clone, eager.state)
+    before = runner.tree_map(torch.clone, eager.state)
     buf = filled_buffer(1024, cost=0.5)
     gens = [torch.Generator().manual_seed(3) for _ in range(2)]
     for _ in range(300):
@@ -171,7 +172,7 @@ def test_compiled_step_agrees_with_eager_over_300_steps():
     assert compiled.alpha == pytest.approx(eager.alpha, rel=1e-4)
     # the compiled vmapped step of train_many: two runs stacked, the first of them the run above
     other = pl.Agent(args)
-    stacked = pl.stack([pl.Agent(args).state if i else pl.tree_map(lambda t: t.clone(), before) for i in range(2)])
+    stacked = runner.stack([pl.Agent(args).state if i else runner.tree_map(lambda t: t.clone(), before) for i in range(2)])
     step, gens = pl.step_function(other, runs=2, compiled=True), [torch.Generator().manual_seed(s) for s in (3, 9)]
     for _ in range(300):
         draws = [(*buf.sample(64, gen), *(torch.randn(64, 7, generator=gen) for _ in range(2))) for gen in gens]
@@ -325,7 +326,7 @@ def test_resume_rebuilds_a_cut_log_from_the_checkpoint(tmp_path):
 
 def test_one_run_at_a_time_in_a_run_dir(tmp_path):
     args = tiny_args(tmp_path, total_episodes=8)
-    with runner.claimed(args.resolved_run_dir()):
+    with runner.claimed(runner.run_dir_of(args)):
         with pytest.raises(files.CheckpointError, match="another process"):
             runner.train(args)
     runner.train(args)  # the lock is released with the first holder
@@ -382,7 +383,7 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
     lag = algo == "pasac-lag"
     agent.state["lam"] = torch.tensor(0.7 if lag else 0.0)
     agent.state["critics_target"] = {k: w + 0.1 * torch.randn_like(w) for k, w in agent.state["critics"].items()}
-    before = pl.tree_map(torch.clone, agent.state)
+    before = runner.tree_map(torch.clone, agent.state)
     obs, act, rew, cost, obs_next = filled_buffer(cost=0.5).sample(32, torch.Generator().manual_seed(3))
     agent.gradient_step(obs, act, rew, cost, obs_next, torch.Generator().manual_seed(4))
 
@@ -483,7 +484,7 @@ def test_paper_preset_is_algorithm_1_as_printed():
     assert paper.gamma == 0.99 and project.gamma == 0.5  # silent in the paper: the SAC convention; ours
     assert (project.soc_value, project.lam_on_policy, project.select_best, project.loss_on_regen) == (
         hm.K_EQ, True, True, True)
-    assert paper.resolved_run_dir() == Path("runs/paper/pasac-lag_whvc_seed2")
+    assert runner.run_dir_of(paper) == Path("runs/paper/pasac-lag_whvc_seed2")
     with pytest.raises(ValueError, match="preset"):
         pl.args_for("papr")
 
@@ -519,7 +520,7 @@ def test_resume_refuses_a_cycle_edited_since_the_run_started(tmp_path):
     args = tiny_args(tmp_path, cycle=str(trace), total_episodes=16)
     runner.train(args, max_rounds=1)
     assert torch.load(tmp_path / "run" / "state.pt", weights_only=True)["cycle_digest"] == \
-        pl.cycles_mod.load(str(trace)).digest
+        cycles.load(str(trace)).digest
     trace.write_text("time_s,speed_kmh\n" + speeds(2.5))  # edited in place
     log = (tmp_path / "run" / "log.csv").read_text()
     with pytest.raises(files.CheckpointError, match="its file changed since the run started"):
@@ -589,7 +590,7 @@ def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch, capsy
     monkeypatch.setattr(torch, "compile", no_compiler)
     torch.manual_seed(0)
     agent, eager = pl.Agent(pl.Args(batch_size=32), compiled=True), pl.Agent(pl.Args(batch_size=32))
-    eager.state = pl.tree_map(torch.clone, agent.state)
+    eager.state = runner.tree_map(torch.clone, agent.state)
     buf, gens = filled_buffer(256), [torch.Generator().manual_seed(1) for _ in range(2)]
     for _ in range(3):
         for a, gen in zip((agent, eager), gens):

@@ -160,3 +160,15 @@ def test_bad_settings_are_refused_before_training(tmp_path, capsys):
         err = capsys.readouterr().err
         assert exc.value.code == 2 and len(err.strip().splitlines()) == 1 and named in err
     assert not (tmp_path / "runs").exists()
+
+
+def test_the_progress_line_reads_each_running_runs_log(tmp_path):
+    jobs, _ = sweep.plan(config(tmp_path, algos=("pasac",)), TINY)  # 2 rounds of 8 episodes a run
+    log = tmp_path / "runs" / "pasac_tiny_seed1" / "log.csv"
+    log.parent.mkdir(parents=True)
+    row = dict.fromkeys(files.LOG_FIELDS, 0) | {"wall_s": 90.0}
+    log.write_text(",".join(files.LOG_FIELDS) + "\n" + "\n".join(",".join(map(str, row.values())) for _ in range(8)))
+    line = sweep.progress_line(jobs, {"pasac_seed0": "trained"})
+    assert line == "sweep: 1 of 2 runs done; rounds: pasac_seed1 1/2; about 2 min left"  # 90 s a round, 1 to go
+    assert sweep.progress_line(jobs, {}).startswith("sweep: 0 of 2 runs done; rounds: pasac_seed0 0/2, pasac_seed1")
+    assert all(job.args.progress for job in jobs)  # --local: each run prints its own rounds
