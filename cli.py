@@ -77,7 +77,7 @@ def add_fields(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...]
         if isinstance(default, bool):
             kw.update(type=strict_bool, metavar="BOOL")
         elif isinstance(default, tuple):
-            kw.update(type=type(default[0]) if default else float, nargs="+")
+            kw.update(type=type(default[0]) if default else str if "str" in str(f.type) else float, nargs="+")
         elif default is None:
             kw.update(type=int if "int" in str(f.type) else str)
         else:

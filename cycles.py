@@ -155,6 +155,53 @@ def synthetic(n_repeat: int = 1) -> Cycle:
     return _from_speed(SYNTHETIC, np.arange(len(speed), dtype=float), speed)
 
 
+#: Our choice, the project track's validation (issue-free of every reported cycle): ``load("micro<k>")`` is the
+#: 900 s micro-trip cycle of ``micro_trips(k)``; speeds and accelerations over the truck's operating range, never
+#: a Table 3/4 trace nor ``whvc_full`` / ``hhddt_transient``.
+MICRO = "micro"
+V_TOP_KMH = 100.0  # our choice: the fastest micro-trip target, a heavy truck's highway speed (EU limiter 90 km/h)
+
+
+def micro_trips(seed: int, n_samples: int = 901) -> Cycle:
+    """A synthetic truck cycle from a seeded micro-trip model (our choice, for validation): trips from standstill
+    to standstill, each an idle of 5-40 s, then one to four target speeds drawn uniformly in [10, V_TOP_KMH] km/h,
+    each reached at a rate drawn in [0.3, 1.6] m/s^2 (falling linearly to 30 % of it at V_TOP_KMH, as a truck's
+    power allows) or [0.3, 2.0] m/s^2 down, and held 10-120 s with a mean-reverting speed walk (sigma 0.25 m/s per
+    s, its rises within that power law too); then a stop at a rate drawn in [0.4, 2.0] m/s^2. A trip that does not fit the samples left is drawn anew
+    (at most 50 times), then idle fills the end, so the trace starts and ends at standstill."""
+    rng = np.random.default_rng([20_261_220, seed])
+    v_top = V_TOP_KMH * KMH
+
+    def ramp(v: float, target: float, rate: float) -> list[float]:
+        out = []
+        while abs(target - v) > 1e-9:
+            limit = rate * (1.0 - 0.7 * v / v_top) if target > v else rate
+            v = min(v + limit, target) if target > v else max(v - limit, target)
+            out.append(v)
+        return out
+
+    def trip() -> list[float]:
+        out = [0.0] * int(rng.integers(5, 41))
+        v = 0.0
+        for _ in range(int(rng.integers(1, 5))):
+            target = rng.uniform(10.0 * KMH, v_top)
+            out += ramp(v, target, rng.uniform(0.3, 1.6) if target > v else rng.uniform(0.3, 2.0))
+            v = target
+            for _ in range(int(rng.integers(10, 121))):
+                step = min(0.25 * rng.standard_normal() - 0.05 * (v - target), 1.6 * (1.0 - 0.7 * v / v_top))
+                v = float(np.clip(v + step, 1.0, v_top))
+                out.append(v)
+        return out + ramp(v, 0.0, rng.uniform(0.4, 2.0))
+
+    speed = [0.0]
+    for _ in range(50):
+        new = trip()
+        if len(speed) + len(new) <= n_samples - 1:
+            speed += new
+    speed += [0.0] * (n_samples - len(speed))
+    return _from_speed(f"{MICRO}{seed}", np.arange(n_samples, dtype=float), np.asarray(speed))
+
+
 def load(name: str | Path) -> Cycle:
     """Load a cycle: a name of ``CYCLES`` or ``'tiny'`` (synthetic, for tests), any case, or a path to a CSV.
     ``.name`` is the canonical name: the lower-case key of a shipped cycle; a CSV's file stem, with ``_csv``
@@ -165,6 +212,8 @@ def load(name: str | Path) -> Cycle:
         raise CycleError(f"cycle: expected a cycle name or a path to a time_s,speed_kmh CSV, got {name!r}")
     if key == SYNTHETIC:
         return synthetic()
+    if key.startswith(MICRO) and key[len(MICRO):].isdigit():
+        return micro_trips(int(key[len(MICRO):]))
     if key not in CYCLES:
         path = Path(name)
         if path.suffix.lower() == ".csv" or path.exists():

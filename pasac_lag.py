@@ -166,6 +166,11 @@ class Args:
     """Observation scale for the networks: v [m/s], a [m/s^2], T_w [Nm], SOC, i_g, clutch (our choice)."""
     obs_offset: tuple = hm.OBS_OFFSET
     """Observation offset, subtracted before scaling (our choice)."""
+    validation: tuple[str, ...] = ()
+    """Cycles of the validation episodes that score every round (``evaluation.validate``: N_VALIDATION episodes
+    each) and, with ``select_best``, select the policy; () = the training cycle's (as every shipped run); our choice
+    for the project track's retraining: whvc and micro0 .. micro7 (``cycles.micro_trips``: the truck's speeds up to
+    100 km/h, never a reported cycle)."""
     shield: bool = False
     """Beyond the paper (our variant): every action, in training and validation, passes the one-step model-based
     safety layer of ``shield.py`` before the truck; D stores the action the truck executed."""

@@ -34,7 +34,7 @@ from files import CheckpointError
 FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir", "device", "compile")  # how, not what
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
 IDENTITY_FIELDS = ("seed", "cycle", "preset")  # they say which run it is: never change, even when asked
-BEFORE_SETTING = {"shield": False}  # settings added later, as a run saved before they existed trained: no shield
+BEFORE_SETTING = {"shield": False, "validation": ()}  # settings added later, as runs saved before them trained
 RUN_FILES = ("manifest.json", "state.pt", "log.csv")
 
 
@@ -45,6 +45,11 @@ def check_args(args: pl.Args) -> None:
     if args.preset not in pl.PRESETS:
         raise ValueError(f"preset: expected one of {tuple(pl.PRESETS)}, got {args.preset!r}")
     cycles_mod.load(args.cycle)  # CycleError (a ValueError) naming the valid cycles
+    for name in args.validation:
+        key = cycles_mod.load(name).name
+        if key in cycles_mod.CYCLES and key != cycles_mod.load(args.cycle).name:  # a reported cycle: never
+            raise ValueError(f"validation: {name!r} is a reported cycle (Tables 3-4, whvc_full, hhddt_transient); "
+                             f"validation uses the training cycle and generated ones ({cycles_mod.MICRO}<k>)")
     if args.device != "cpu" and not (args.device.split(":")[0] == "cuda" and torch.cuda.is_available()):
         raise ValueError(f"device: expected 'cpu' or a CUDA device torch can see, got {args.device!r} "
                          f"(CUDA available: {torch.cuda.is_available()})")
@@ -243,7 +248,7 @@ def end_round(run: Run, episodes: dict, qc: list[float]) -> None:
     run.wall_s = time.perf_counter() - run.t0
     check_finite(run, tr.round)  # before this round's checkpoint: state.pt stays the last good one
     actor = agent.act if tr.shield is None else lambda obs: tr.shield(obs, agent.act(obs))[0]
-    val = ev.validate(actor, args.cycle, tr.params)
+    val = ev.validate(actor, args.validation or args.cycle, tr.params)
     if args.select_best and val["score"] < run.best_score:  # our choice: the best round on validation episodes
         run.best_score, run.best_round = val["score"], tr.round
         run.best = export_policy(tr, run.dir / "policy_best.pt", {"round": tr.round, "val_score": val["score"]})

@@ -299,3 +299,21 @@ def test_shipped_traces_are_within_the_plausibility_limits():
 def test_statistics_are_finite():
     for name in list(cycles.CYCLES) + ["tiny"]:
         assert all(math.isfinite(v) for v in stats(name).values()), name
+
+
+def test_micro_trip_cycles_are_seeded_plausible_truck_traces_over_the_whole_speed_range(tmp_path):
+    traces = [cycles.load(f"micro{k}") for k in range(8)]
+    assert all(np.array_equal(c.speed, cycles.micro_trips(k).speed) for k, c in enumerate(traces))  # seeded
+    assert not np.array_equal(traces[0].speed, traces[1].speed) and traces[3].name == "micro3"
+    for c in traces:
+        assert len(c) == 901 and c.speed[0] == c.speed[-1] == 0.0  # the training cycle's length, stop to stop
+        kmh = c.speed / cycles.KMH
+        assert kmh.max() <= cycles.V_TOP_KMH and np.abs(c.accel).max() <= 2.0
+        up = c.accel > 0.05
+        assert np.all(c.accel[up] <= 1.6 * (1 - 0.7 * c.speed[up] / (cycles.V_TOP_KMH * cycles.KMH)) + 1e-9)
+        path = tmp_path / f"{c.name}.csv"  # the file checks of a user's trace pass too
+        path.write_text("time_s,speed_kmh\n" + "\n".join(f"{t:g},{float(v)!r}" for t, v in zip(c.time, kmh)))
+        np.testing.assert_allclose(cycles.load(path).speed, c.speed, atol=1e-12)
+    kmh = np.concatenate([c.speed for c in traces]) / cycles.KMH
+    assert kmh.max() > 97.0 and np.mean(kmh > 66.2) > 0.2  # beyond WHVC urban's 66 km/h, most of the way to 100
+    assert cycles.load("whvc").speed.max() / cycles.KMH < 66.3

@@ -447,6 +447,39 @@ def test_validation_episodes_are_not_the_reported_runs():
     assert evaluation.validate(actor, "tiny", params) == val  # the same episodes every round
 
 
+def test_validation_over_several_cycles_is_the_mean_over_all_their_episodes():
+    params = hm.HEVParams()
+    actor = lambda obs: hm.encode_action(params, np.zeros(len(obs), int), np.ones(len(obs), int), np.full(len(obs), 0.3))
+    one, two = (evaluation.validate(actor, c, params, n=3) for c in ("tiny", "micro0"))
+    both = evaluation.validate(actor, ("tiny", "micro0"), params, n=3)
+    assert evaluation.validate(actor, ("tiny",), params, n=3) == one
+    assert both["start"] == one["start"] + two["start"] and both["soc_start"] == one["soc_start"] + two["soc_start"]
+    for k in ("fuel_kg", "cost", "score"):
+        assert both[k] == pytest.approx((one[k] + two[k]) / 2, rel=1e-12)
+    assert two["cost"] > one["cost"] >= 0  # 0.3 engine torque in first gear over-speeds at micro0's 90 km/h
+
+
+def test_validation_cycles_are_the_training_cycle_or_generated_never_a_reported_one(tmp_path):
+    runner.check_args(tiny_args(tmp_path, validation=("tiny", "micro0", "micro7")))
+    runner.check_args(tiny_args(tmp_path, cycle="whvc", validation=("whvc", "micro1")))
+    for name in ("hd_udds", "whvc_full", "HHDDT-transient", "whvc"):
+        with pytest.raises(ValueError, match=r"validation: .* is a reported cycle"):
+            runner.check_args(tiny_args(tmp_path, validation=(name,)))
+    with pytest.raises(ValueError, match="unknown cycle 'nope'"):
+        runner.check_args(tiny_args(tmp_path, validation=("nope",)))
+
+
+def test_a_run_scores_each_round_on_its_validation_cycles(tmp_path):
+    args = tiny_args(tmp_path, validation=("tiny", "micro0"), total_episodes=8)
+    runner.train(args)
+    with open(tmp_path / "run" / "log.csv") as f:
+        row = next(csv.DictReader(f))
+    act, meta = policies.load_policy(tmp_path / "run" / "policy.pt")  # the last (here: the only) round's actor
+    val = evaluation.validate(act, ("tiny", "micro0"), hm.HEVParams(loss_on_regen=meta["loss_on_regen"]))
+    assert float(row["val_score"]) == pytest.approx(val["score"], rel=1e-6)
+    assert float(row["val_score"]) != pytest.approx(evaluation.validate(act, "tiny", hm.HEVParams())["score"])
+
+
 def test_validation_episodes_are_no_training_runs_episodes():
     """Training run ``seed`` resets its num_envs environments with seeds seed * 1000 + i; validation draws from its
     own seed, so no validation episode (start, SOC) is a first episode of seeds 0-9."""

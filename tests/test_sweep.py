@@ -43,10 +43,12 @@ def test_ray_sweep_of_two_workers_on_the_tiny_cycle(tmp_path):
     assert {(r["algo"], r["seed"], r["cycle"]) for r in report["rows"]} == {(a, s, "whvc") for a in tb.ALGOS
                                                                           for s in (0, 1)}
     assert report["means"]["table3"]["pasac"]["n_seeds"] == 2 and report["problems"] == []
-    # a Ray task trains exactly what the same job trains here, in this process
-    job = next(j for j in sweep.plan(config(tmp_path / "here"), TINY)[0] if j.name == "pasac_seed1")
-    sweep.write_export(job, sweep.train_run(job)[0], force=False)
-    assert same_weights(job.export, tmp_path / "ckpt" / "pasac_seed1.pt")
+    # a Ray task trains exactly what the same task trains here, in this process: the two PASAC seeds as one
+    # vmapped ensemble (equal to runs trained alone to float rounding only, tests/test_ensemble.py)
+    jobs = [j for j in sweep.plan(config(tmp_path / "here"), TINY)[0] if j.args.algo == "pasac"]
+    for job, result in zip(jobs, sweep.train_run(*jobs)):
+        sweep.write_export(job, result, force=False)
+        assert same_weights(job.export, tmp_path / "ckpt" / f"{job.name}.pt"), job.name
     text = sweep.format_report(report)
     assert "4 runs (4 trained)" in text and "over 2 seed(s): Gap 95 % CI" in text
 
