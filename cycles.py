@@ -167,8 +167,9 @@ def micro_trips(seed: int, n_samples: int = 901) -> Cycle:
     to standstill, each an idle of 5-40 s, then one to four target speeds drawn uniformly in [10, V_TOP_KMH] km/h,
     each reached at a rate drawn in [0.3, 1.6] m/s^2 (falling linearly to 30 % of it at V_TOP_KMH, as a truck's
     power allows) or [0.3, 2.0] m/s^2 down, and held 10-120 s with a mean-reverting speed walk (sigma 0.25 m/s per
-    s, its rises within that power law too); then a stop at a rate drawn in [0.4, 2.0] m/s^2. A trip that does not fit the samples left is drawn anew
-    (at most 50 times), then idle fills the end, so the trace starts and ends at standstill."""
+    s, its rises within that power law too); then a stop at a rate drawn in [0.4, 2.0] m/s^2. A trip that does not
+    fit the samples left is drawn anew (at most 50 times), then idle fills the end, so the trace starts and ends at
+    standstill."""
     rng = np.random.default_rng([20_261_220, seed])
     v_top = V_TOP_KMH * KMH
 

@@ -34,6 +34,9 @@ class EnvConfig:
     """Our choice: reward = -m_f dot * reward_scale, i.e. grams of fuel per 1 s step (Eq. 36 is in kg/s)."""
     random_reset: bool = True
     """Sec. 5.1: initial SOC ~ U[SOC_min, SOC_max] and start time ~ U over the cycle at each reset."""
+    mix: tuple = ()
+    """Beyond the paper (our choice, for training off one trace): further cycles of ``cycle``'s length; with
+    ``random_reset`` each episode drives one of ``cycle`` and these, drawn uniformly at its reset."""
 
     def __post_init__(self):
         if not isinstance(self.cycle, (str, Path)) or not str(self.cycle):
@@ -43,7 +46,11 @@ class EnvConfig:
             raise ValueError(f"reward_scale must be a finite number > 0, got {self.reward_scale!r}")
         if not isinstance(self.random_reset, (bool, np.bool_)):
             raise ValueError(f"random_reset must be True or False, got {self.random_reset!r}")
-        cycles_mod.load(self.cycle)  # a CycleError (ValueError) names the cycle, file and row
+        n_steps = cycles_mod.load(self.cycle).n_steps  # a CycleError (ValueError) names the cycle, file and row
+        for name in self.mix:
+            if cycles_mod.load(name).n_steps != n_steps:
+                raise ValueError(f"mix: {name!r} has {cycles_mod.load(name).n_steps} intervals, the cycle "
+                                 f"{self.cycle!r} {n_steps}: the episodes of one batch end together")
 
 
 RESET_OPTIONS = ("soc0", "start")
@@ -76,14 +83,19 @@ class HEVVecEnv:
         self.num_envs, self.config, self.params = num_envs, config or EnvConfig(), params or HEVParams()
         self.cycle = cycles_mod.load(self.config.cycle)
         self.cursor = Cursor(self.cycle)
+        # the traces an episode may drive (``mix``), stacked: (K, n_steps); env i drives trace ``self.trace[i]``
+        traces = [self.cursor, *(Cursor(cycles_mod.load(name)) for name in self.config.mix)]
+        self._v0, self._a, self._v = (np.stack([getattr(t, k) for t in traces]) for k in ("v0", "a", "v"))
+        self.trace = np.zeros(num_envs, dtype=np.intp)
         self._rngs = [np.random.default_rng() for _ in range(num_envs)]
         self._needs_reset = True
 
     # --- state -------------------------------------------------------------------------------------------
     def _obs(self) -> np.ndarray:
         """Eq. (34): s = [v, a, T_w, SOC, i_g, clutch] with v, a, T_w of the interval about to be driven."""
-        c, p, j = self.cursor, self.params, self.idx
-        return np.stack([c.v0[j], c.a[j], wheel_torque(p, c.v[j], c.a[j]), self.soc, p.gear_ratios[self.gear],
+        p, k, j = self.params, self.trace, self.idx
+        v, a = self._v[k, j], self._a[k, j]
+        return np.stack([self._v0[k, j], a, wheel_torque(p, v, a), self.soc, p.gear_ratios[self.gear],
                          self.clutch.astype(float)], axis=-1)
 
     def reset(self, seed: int | list | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -106,9 +118,11 @@ class HEVVecEnv:
                 raise ValueError(f"seed: expected a non-negative integer or a list of {n}, got {seed!r}")
             self._rngs = [np.random.default_rng(s) for s in seeds]
         p, c = self.params, self.cursor
-        soc0, start = np.full(n, p.soc0), np.zeros(n, dtype=np.intp)
+        soc0, start, trace = np.full(n, p.soc0), np.zeros(n, dtype=np.intp), np.zeros(n, dtype=np.intp)
         for i, rng in enumerate(self._rngs if self.config.random_reset else ()):  # the draws of N scalar envs
             soc0[i], start[i] = rng.uniform(p.soc_min, p.soc_max), rng.integers(0, c.n_steps)
+            if self.config.mix:
+                trace[i] = rng.integers(0, len(self._v))
         if "soc0" in options:
             soc0[:] = _option(options, "soc0", n, float)
             if not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
@@ -117,16 +131,17 @@ class HEVVecEnv:
             start[:] = _option(options, "start", n, int)
             if not np.all((start >= 0) & (start < c.n_steps)):
                 raise ValueError(f"options['start'] must lie in [0, {c.n_steps}), got {options['start']}")
-        self.start, self.t, self.idx, self.soc = start, 0, start.copy(), soc0
-        self.gear, self.clutch = initial_gear(p, c.v[start]), np.zeros(n, dtype=np.intp)
+        self.start, self.t, self.idx, self.soc, self.trace = start, 0, start.copy(), soc0, trace
+        self.gear, self.clutch = initial_gear(p, self._v[trace, start]), np.zeros(n, dtype=np.intp)
         self._needs_reset = False
-        return self._obs(), {"soc": self.soc.copy(), "start": start.copy()}
+        info = {"soc": self.soc.copy(), "start": start.copy()}
+        return self._obs(), {**info, "trace": trace.copy()} if self.config.mix else info
 
     def snapshot(self) -> dict:
         """The episodes' state (for resumable training): start index, step, SOC, gear, clutch as arrays, and
         ``rngs``, the state of each environment's generator (the next resets' draws)."""
         return {"start": self.start.copy(), "t": np.array(self.t), "soc": self.soc.copy(),
-                "gear": self.gear.copy(), "clutch": self.clutch.copy(),
+                "gear": self.gear.copy(), "clutch": self.clutch.copy(), "trace": self.trace.copy(),
                 "rngs": [r.bit_generator.state for r in self._rngs]}
 
     def restore(self, state: dict) -> np.ndarray:
@@ -142,6 +157,11 @@ class HEVVecEnv:
             raise ValueError(f"restore: state['t'] must lie in [0, {c.n_steps}), got {state['t']!r}")
         self.start, self.gear, self.clutch = (np.asarray(state[k], dtype=np.intp) for k in ("start", "gear", "clutch"))
         self.t, self.soc = int(state["t"]), np.asarray(state["soc"], dtype=float)
+        trace = np.asarray(state.get("trace", np.zeros(n)))  # absent: a snapshot taken before ``mix`` existed
+        if trace.shape != (n,) or np.any(trace < 0) or np.any(trace >= len(self._v)):
+            raise ValueError(f"restore: state['trace'] must be {n} trace indices in [0, {len(self._v)}), got "
+                             f"{state['trace']!r}")
+        self.trace = trace.astype(np.intp)
         self.idx = (self.start + self.t) % self.cursor.n_steps
         if "rngs" in state:
             if len(state["rngs"]) != n:
@@ -159,7 +179,7 @@ class HEVVecEnv:
         if not _checked:
             action = check_action(action, (self.num_envs,))
         p, c = self.params, self.cursor
-        v, a = c.v[self.idx], c.a[self.idx]
+        v, a = self._v[self.trace, self.idx], self._a[self.trace, self.idx]
         gear, clutch, shift, t_e = decode_action(p, action, self.gear, v)
         res = step_physics(p, v, a, gear, clutch, t_e, self.soc, c.dt)
         d = res.drive

@@ -166,6 +166,10 @@ class Args:
     """Observation scale for the networks: v [m/s], a [m/s^2], T_w [Nm], SOC, i_g, clutch (our choice)."""
     obs_offset: tuple = hm.OBS_OFFSET
     """Observation offset, subtracted before scaling (our choice)."""
+    mix: tuple[str, ...] = ()
+    """Beyond the paper (our variant): further training cycles of the training cycle's length; each episode drives
+    ``cycle`` or one of these, drawn uniformly at its reset (``hev_env.EnvConfig.mix``), e.g. micro1000 ..
+    micro1063 (``cycles.micro_trips``; never a validation or a reported cycle)."""
     validation: tuple[str, ...] = ()
     """Cycles of the validation episodes that score every round (``evaluation.validate``: N_VALIDATION episodes
     each) and, with ``select_best``, select the policy; () = the training cycle's (as every shipped run); our choice
@@ -530,7 +534,8 @@ def start(args: Args) -> Training:
     """Alg. 1, l.1-2 (in ``Agent``): the networks and targets, an empty D, the environments reset from ``args.seed``."""
     torch.manual_seed(args.seed)
     params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
-    env = he.HEVVecEnv(args.num_envs, he.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale), params)
+    env = he.HEVVecEnv(args.num_envs, he.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale, mix=args.mix),
+                       params)
     planned = args.total_episodes * env.cursor.n_steps * args.updates_per_transition  # gradient steps
     agent = Agent(args, compiled=args.compile and planned >= COMPILE_PAYS)
     buffer = Replay(args.buffer_size, args.device)

@@ -27,6 +27,7 @@ import cli
 import cycles as cycles_mod
 import evaluation as ev
 import files
+import hev_env as he
 import hev_model as hm
 import pasac_lag as pl
 from files import CheckpointError
@@ -34,7 +35,7 @@ from files import CheckpointError
 FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir", "device", "compile")  # how, not what
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
 IDENTITY_FIELDS = ("seed", "cycle", "preset")  # they say which run it is: never change, even when asked
-BEFORE_SETTING = {"shield": False, "validation": ()}  # settings added later, as runs saved before them trained
+BEFORE_SETTING = {"shield": False, "validation": (), "mix": ()}  # added later: how runs saved before them trained
 RUN_FILES = ("manifest.json", "state.pt", "log.csv")
 
 
@@ -45,11 +46,18 @@ def check_args(args: pl.Args) -> None:
     if args.preset not in pl.PRESETS:
         raise ValueError(f"preset: expected one of {tuple(pl.PRESETS)}, got {args.preset!r}")
     cycles_mod.load(args.cycle)  # CycleError (a ValueError) naming the valid cycles
-    for name in args.validation:
-        key = cycles_mod.load(name).name
-        if key in cycles_mod.CYCLES and key != cycles_mod.load(args.cycle).name:  # a reported cycle: never
-            raise ValueError(f"validation: {name!r} is a reported cycle (Tables 3-4, whvc_full, hhddt_transient); "
-                             f"validation uses the training cycle and generated ones ({cycles_mod.MICRO}<k>)")
+    train = cycles_mod.load(args.cycle).name
+    for setting in ("validation", "mix"):
+        for name in getattr(args, setting):
+            key = cycles_mod.load(name).name
+            if key in cycles_mod.CYCLES and key != train:  # a reported cycle: never trained or selected on
+                raise ValueError(f"{setting}: {name!r} is a reported cycle (Tables 3-4, whvc_full, hhddt_transient); "
+                                 f"use the training cycle and generated ones ({cycles_mod.MICRO}<k>)")
+    both = {cycles_mod.load(n).name for n in args.mix} & {cycles_mod.load(n).name for n in args.validation}
+    if both or train in {cycles_mod.load(n).name for n in args.mix}:
+        raise ValueError(f"mix: {sorted(both) or [train]} is a validation cycle or the training cycle itself: the "
+                         "mixed cycles are further training traces, none validated on")
+    he.EnvConfig(cycle=args.cycle, mix=args.mix)  # every mixed trace of the cycle's length
     if args.device != "cpu" and not (args.device.split(":")[0] == "cuda" and torch.cuda.is_available()):
         raise ValueError(f"device: expected 'cpu' or a CUDA device torch can see, got {args.device!r} "
                          f"(CUDA available: {torch.cuda.is_available()})")

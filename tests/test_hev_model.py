@@ -724,3 +724,28 @@ def test_restore_refuses_a_state_no_episode_can_be_in():
     for key, value in (("gear", np.array([9, 0, 0])), ("soc", np.array([0.5, 2.0, 0.5])), ("start", np.zeros(2))):
         with pytest.raises(ValueError, match=re.escape(f"restore: state[{key!r}]")):
             env.restore({**state, key: value})
+
+
+def test_a_mix_of_traces_drives_each_episode_on_the_trace_drawn_for_it():
+    names = ("whvc", "micro1000", "micro1001")
+    env = he.HEVVecEnv(8, he.EnvConfig(cycle="whvc", mix=names[1:]))
+    obs, info = env.reset(seed=3)
+    assert len(set(info["trace"].tolist())) == 3  # all three traces drawn among 8 episodes
+    refs = [he.HEVVecEnv(1, he.EnvConfig(cycle=names[k], random_reset=False)) for k in info["trace"]]
+    ref_obs = [r.reset(options={"soc0": s, "start": t})[0][0] for r, s, t in zip(refs, info["soc"], info["start"])]
+    np.testing.assert_array_equal(obs, np.stack(ref_obs))
+    rng = np.random.default_rng(0)
+    for k in range(60):
+        act = rng.uniform(-1, 1, (8, hm.ACTION_DIM))
+        if k == 30:  # mid-episode: a snapshot restored into a fresh env goes on the same traces
+            state, env = env.snapshot(), he.HEVVecEnv(8, he.EnvConfig(cycle="whvc", mix=names[1:]))
+            env.restore(state)
+        out = env.step(act)
+        ref = [r.step(a[None]) for r, a in zip(refs, act)]
+        for j in (0, 1, 2):  # obs, reward, cost
+            np.testing.assert_array_equal(out[j], np.concatenate([r[j] for r in ref]))
+    same = he.HEVVecEnv(8, he.EnvConfig(cycle="whvc"))  # no mix: the draws and episodes of before, no trace key
+    o, i = same.reset(seed=3)
+    assert "trace" not in i and (i["start"] == info["start"]).all() and (i["soc"] == info["soc"]).all()
+    with pytest.raises(ValueError, match=r"mix: 'tiny' has 41 intervals, the cycle 'whvc' 900"):
+        he.EnvConfig(cycle="whvc", mix=("tiny",))

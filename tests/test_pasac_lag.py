@@ -221,6 +221,23 @@ def test_resume_continues_exactly_and_never_overwrites(tmp_path):
     assert _rows(tmp_path / "part" / "run" / "log.csv") == _rows(tmp_path / "full" / "run" / "log.csv")
 
 
+def test_a_run_on_a_mix_of_traces_resumes_exactly_and_trains_on_them(tmp_path):
+    trace = tmp_path / "mine.csv"  # the tiny cycle's length, another speed profile
+    trace.write_text("time_s,speed_kmh\n" + "".join(f"{t},{min(t, 41 - t) * 1.5}\n" for t in range(42)))
+    full = tiny_args(tmp_path / "full", total_episodes=32, mix=(str(trace),))
+    runner.train(full)
+    part = tiny_args(tmp_path / "part", total_episodes=32, mix=(str(trace),))
+    runner.train(part, max_rounds=1)
+    runner.train(part, resume=True)
+    assert _rows(tmp_path / "part" / "run" / "log.csv") == _rows(tmp_path / "full" / "run" / "log.csv")
+    runner.train(tiny_args(tmp_path / "alone", total_episodes=32))
+    assert _rows(tmp_path / "alone" / "run" / "log.csv") != _rows(tmp_path / "full" / "run" / "log.csv")
+    for mix, words in (((str(trace), "micro3"), "a validation cycle"), (("tiny",), "the training cycle itself"),
+                       (("je05",), "is a reported cycle"), (("micro1000",), "has 900 intervals")):
+        with pytest.raises(ValueError, match=words):
+            runner.check_args(tiny_args(tmp_path, mix=mix, validation=("tiny", "micro3")))
+
+
 def test_bad_checkpoint_is_a_clear_error_and_keeps_results(tmp_path):
     args = tiny_args(tmp_path, total_episodes=8)
     runner.train(args)
@@ -449,7 +466,8 @@ def test_validation_episodes_are_not_the_reported_runs():
 
 def test_validation_over_several_cycles_is_the_mean_over_all_their_episodes():
     params = hm.HEVParams()
-    actor = lambda obs: hm.encode_action(params, np.zeros(len(obs), int), np.ones(len(obs), int), np.full(len(obs), 0.3))
+    actor = lambda obs: hm.encode_action(params, np.zeros(len(obs), int), np.ones(len(obs), int),  # noqa: E731
+                                         np.full(len(obs), 0.3))
     one, two = (evaluation.validate(actor, c, params, n=3) for c in ("tiny", "micro0"))
     both = evaluation.validate(actor, ("tiny", "micro0"), params, n=3)
     assert evaluation.validate(actor, ("tiny",), params, n=3) == one

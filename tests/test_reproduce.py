@@ -2,6 +2,7 @@
 trained checkpoint and a coarse DP in tmp_path (never the shipped checkpoints), missing and corrupt inputs."""
 import csv
 import dataclasses
+import importlib.util
 import json
 import shutil
 from types import SimpleNamespace
@@ -272,7 +273,8 @@ def test_retrain_retrains_everything_only_with_force_and_missing_only_otherwise(
     assert job.command.startswith("python pasac_lag.py train --preset paper --algo pasac-lag --seed 0")
     assert job.export == ckpt / "paper" / "pasac-lag_seed0.pt" and job.args.run_dir == str(runs / "paper" /
                                                                                           "pasac-lag_seed0")
-    assert job.args.total_episodes == 3000 and job.args.threads == 1 and not job.args.progress
+    in_process = importlib.util.find_spec("ray") is None  # without Ray each run trains here and prints its rounds
+    assert job.args.total_episodes == 3000 and job.args.threads == 1 and job.args.progress == in_process
     assert rp.retrain_plan("project", checkpoints=ckpt, runs=runs, force=True)[0].args.run_dir == str(
         runs / "pasac-lag_whvc_seed0")
     with pytest.raises(ValueError, match="--parallel"):
