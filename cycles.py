@@ -160,14 +160,15 @@ def synthetic(n_repeat: int = 1) -> Cycle:
 #: a Table 3/4 trace nor ``whvc_full`` / ``hhddt_transient``.
 MICRO = "micro"
 V_TOP_KMH = 100.0  # our choice: the fastest micro-trip target, a heavy truck's highway speed (EU limiter 90 km/h)
+A_UP, A_DOWN = 2.0, 2.5  # our choice [m/s^2]: the hardest launch of this 5 t truck at standstill, and firm braking
 
 
 def micro_trips(seed: int, n_samples: int = 901) -> Cycle:
     """A synthetic truck cycle from a seeded micro-trip model (our choice, for validation): trips from standstill
     to standstill, each an idle of 5-40 s, then one to four target speeds drawn uniformly in [10, V_TOP_KMH] km/h,
-    each reached at a rate drawn in [0.3, 1.6] m/s^2 (falling linearly to 30 % of it at V_TOP_KMH, as a truck's
-    power allows) or [0.3, 2.0] m/s^2 down, and held 10-120 s with a mean-reverting speed walk (sigma 0.25 m/s per
-    s, its rises within that power law too); then a stop at a rate drawn in [0.4, 2.0] m/s^2. A trip that does not
+    each reached at a rate drawn in [0.3, A_UP] m/s^2 (falling linearly to 30 % of it at V_TOP_KMH, as a truck's
+    power allows) or [0.3, A_DOWN] m/s^2 down, and held 10-120 s with a mean-reverting speed walk (sigma 0.25 m/s
+    per s, its rises within that power law too); then a stop at a rate drawn in [0.4, A_DOWN] m/s^2. A trip that does not
     fit the samples left is drawn anew (at most 50 times), then idle fills the end, so the trace starts and ends at
     standstill."""
     rng = np.random.default_rng([20_261_220, seed])
@@ -186,13 +187,13 @@ def micro_trips(seed: int, n_samples: int = 901) -> Cycle:
         v = 0.0
         for _ in range(int(rng.integers(1, 5))):
             target = rng.uniform(10.0 * KMH, v_top)
-            out += ramp(v, target, rng.uniform(0.3, 1.6) if target > v else rng.uniform(0.3, 2.0))
+            out += ramp(v, target, rng.uniform(0.3, A_UP) if target > v else rng.uniform(0.3, A_DOWN))
             v = target
             for _ in range(int(rng.integers(10, 121))):
-                step = min(0.25 * rng.standard_normal() - 0.05 * (v - target), 1.6 * (1.0 - 0.7 * v / v_top))
+                step = min(0.25 * rng.standard_normal() - 0.05 * (v - target), A_UP * (1.0 - 0.7 * v / v_top))
                 v = float(np.clip(v + step, 1.0, v_top))
                 out.append(v)
-        return out + ramp(v, 0.0, rng.uniform(0.4, 2.0))
+        return out + ramp(v, 0.0, rng.uniform(0.4, A_DOWN))
 
     speed = [0.0]
     for _ in range(50):

@@ -308,9 +308,9 @@ def test_micro_trip_cycles_are_seeded_plausible_truck_traces_over_the_whole_spee
     for c in traces:
         assert len(c) == 901 and c.speed[0] == c.speed[-1] == 0.0  # the training cycle's length, stop to stop
         kmh = c.speed / cycles.KMH
-        assert kmh.max() <= cycles.V_TOP_KMH and np.abs(c.accel).max() <= 2.0
+        assert kmh.max() <= cycles.V_TOP_KMH and -cycles.A_DOWN <= c.accel.min() and c.accel.max() <= cycles.A_UP
         up = c.accel > 0.05
-        assert np.all(c.accel[up] <= 1.6 * (1 - 0.7 * c.speed[up] / (cycles.V_TOP_KMH * cycles.KMH)) + 1e-9)
+        assert np.all(c.accel[up] <= cycles.A_UP * (1 - 0.7 * c.speed[up] / (cycles.V_TOP_KMH * cycles.KMH)) + 1e-9)
         path = tmp_path / f"{c.name}.csv"  # the file checks of a user's trace pass too
         path.write_text("time_s,speed_kmh\n" + "\n".join(f"{t:g},{float(v)!r}" for t, v in zip(c.time, kmh)))
         np.testing.assert_allclose(cycles.load(path).speed, c.speed, atol=1e-12)
