@@ -231,3 +231,7 @@ def write_figures(out_dir: Path, logs: dict, rows: list[dict], trajs: dict, dps:
     else:
         skipped.append("fig8, fig9: no policy evaluated on whvc")
     return written, seeds, skipped
+
+
+if __name__ == "__main__":  # a library module: no command of its own
+    print(__doc__.split("\n\n")[0] + "\nA library module, no command: docs/commands.md lists the commands.")

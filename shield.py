@@ -189,3 +189,7 @@ def shielded(policy: Callable, params: hm.HEVParams | None = None, config: Shiel
     """``policy(obs, env) -> action`` wrapped by the shield (``Shielded``), counting steps without an admissible
     action."""
     return Shielded(policy, params, config)
+
+
+if __name__ == "__main__":  # a library module: no command of its own
+    print(__doc__.split("\n\n")[0] + "\nA library module, no command: docs/commands.md lists the commands.")

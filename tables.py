@@ -585,3 +585,7 @@ def show_path(path: Path) -> str:
 
 def seeds_text(seeds) -> str:
     return ",".join(str(s) for s in seeds)
+
+
+if __name__ == "__main__":  # a library module: no command of its own
+    print(__doc__.split("\n\n")[0] + "\nA library module, no command: docs/commands.md lists the commands.")
