@@ -221,7 +221,7 @@ def load(name: str | Path) -> Cycle:
         if path.suffix.lower() == ".csv" or path.exists():
             shipped = path.stem.lower().replace("-", "_") in (*CYCLES, SYNTHETIC)
             return read_csv(path, name=path.stem + "_csv" if shipped else path.stem)
-        valid = ", ".join(list(CYCLES) + [SYNTHETIC])
+        valid = ", ".join(list(CYCLES) + [SYNTHETIC, f"{MICRO}<k> (generated, micro_trips)"])
         raise CycleError(f"unknown cycle {name!r}; valid names: {valid}, or a path to a time_s,speed_kmh CSV")
     file, n_keep = CYCLES[key]
     cycle = read_csv(DATA_DIR / file, name=key)  # n_keep: the WHVC urban part, samples t = 0..900

@@ -197,7 +197,7 @@ def test_unknown_name_lists_valid_names():
         cycles.load("nedc")
     msg = str(err.value)
     assert "'nedc'" in msg
-    for name in list(cycles.CYCLES) + ["tiny"]:
+    for name in list(cycles.CYCLES) + ["tiny", "micro<k>"]:
         assert name in msg
     assert isinstance(err.value, ValueError)
 
