@@ -167,7 +167,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--cycle", default="whvc", help="a cycle name (the paper's: "
                         f"{', '.join(cycles_mod.PAPER_CYCLES)}; or any shipped) or a time_s,speed_kmh CSV path")
     parser.add_argument("--results-dir", default=None, help="folder holding dp_<cycle>.npz (default: results/ "
-                        "for the default physics, results/paper/ for Eq. 29 as printed)")
+                        "for the default physics, results/paper/ for Eq. 29 as printed, where a cycle without one is "
+                        "solved in memory; a folder named here must hold it)")
     parser.add_argument("--json", action="store_true", help="print the result dict as JSON (NaN as null)")
     parser.add_argument("--shield", action="store_true", help="apply the safety layer of shield.py to every action "
                         "(the nearest admissible one; the row counts the steps where none existed)")
@@ -189,8 +190,9 @@ def main(argv: list[str] | None = None) -> None:
         loaded = load(args.checkpoint or args.baseline)
     except files.CheckpointError as exc:
         parser.error(f"--checkpoint {args.checkpoint}: {exc}")
-    results = args.results_dir or dp.results_dir("project" if loaded.params.loss_on_regen else "paper")
-    dp_result = dp.load_dp(args.cycle, results)  # FileNotFoundError / ValueError: one line (cli.guard)
+    # a folder named by --results-dir must hold the cycle's DP (else one line, cli.guard); the default: solved if absent
+    dp_result = dp.load_dp(args.cycle, args.results_dir) if args.results_dir else dp_reference(args.cycle,
+                                                                                               loaded.params)
     policy = shield.shielded(loaded.policy, loaded.params) if args.shield else loaded.policy
     row = ev.evaluate(policy, args.cycle, dp_result, algo=loaded.algo, seed=loaded.seed, params=loaded.params)
     # the first env is the 7-run batch (the timing copy repeats its nominal run 0): its run 0's counts
