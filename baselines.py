@@ -145,7 +145,7 @@ class ECMS:
 
     def __call__(self, obs: np.ndarray, env: he.HEVVecEnv) -> np.ndarray:
         gear, shift, clutch, t_e = self.choose(obs, env)
-        v = env.cursor.v[env.idx]  # [m/s] interval-mean speed of the interval about to be driven
+        v = env.interval()[0]  # [m/s] interval-mean speed of the interval about to be driven
         t_max = hm.max_driving_torque(env.params, hm.engine_speed(env.params, v, gear, clutch))
         return hm.encode_action(env.params, shift, clutch, np.where(clutch > 0, t_e / t_max, 0.0))
 
@@ -183,7 +183,7 @@ class RuleParams:
 
 class RuleBased:
     """Rule-based electric-assist policy: acts on the observation, the env's gear and SOC, and the interval about to
-    be driven (``env.cursor.v[env.idx]``).
+    be driven (``env.interval()``).
 
     Rules, in order: (1) shift schedule by shaft speed with hysteresis, one gear per step;
     (2) braking or standstill: clutch open, regeneration first (``hev_model.drivetrain`` splits the brake);
@@ -200,7 +200,7 @@ class RuleBased:
         q, p = self.params, env.params
         obs = np.asarray(obs, dtype=float)
         a, t_w, soc = obs[:, 1], obs[:, 2], obs[:, 3]
-        v = env.cursor.v[env.idx]  # [m/s] interval-mean speed of the interval about to be driven
+        v = env.interval()[0]  # [m/s] interval-mean speed of the interval about to be driven
         gear, n = env.gear, len(v)
         rows = np.arange(n)
         # the controller's model of the driveline: the motor-alone operating point in every gear

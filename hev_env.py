@@ -91,12 +91,16 @@ class HEVVecEnv:
         self._needs_reset = True
 
     # --- state -------------------------------------------------------------------------------------------
+    def interval(self) -> tuple[np.ndarray, np.ndarray]:
+        """(interval-mean speed [m/s], acceleration [m/s^2]) of the interval each episode is about to drive, on its
+        own trace: what ``step`` drives and what a model-based controller may read."""
+        return self._v[self.trace, self.idx], self._a[self.trace, self.idx]
+
     def _obs(self) -> np.ndarray:
         """Eq. (34): s = [v, a, T_w, SOC, i_g, clutch] with v, a, T_w of the interval about to be driven."""
-        p, k, j = self.params, self.trace, self.idx
-        v, a = self._v[k, j], self._a[k, j]
-        return np.stack([self._v0[k, j], a, wheel_torque(p, v, a), self.soc, p.gear_ratios[self.gear],
-                         self.clutch.astype(float)], axis=-1)
+        p, (v, a) = self.params, self.interval()
+        return np.stack([self._v0[self.trace, self.idx], a, wheel_torque(p, v, a), self.soc,
+                         p.gear_ratios[self.gear], self.clutch.astype(float)], axis=-1)
 
     def reset(self, seed: int | list | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         """Start N episodes. ``seed``: int (env i gets seed + i) or a list of N seeds.
@@ -179,7 +183,7 @@ class HEVVecEnv:
         if not _checked:
             action = check_action(action, (self.num_envs,))
         p, c = self.params, self.cursor
-        v, a = self._v[self.trace, self.idx], self._a[self.trace, self.idx]
+        v, a = self.interval()
         gear, clutch, shift, t_e = decode_action(p, action, self.gear, v)
         res = step_physics(p, v, a, gear, clutch, t_e, self.soc, c.dt)
         d = res.drive

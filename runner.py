@@ -47,16 +47,16 @@ def check_args(args: pl.Args) -> None:
         raise ValueError(f"preset: expected one of {tuple(pl.PRESETS)}, got {args.preset!r}")
     cycles_mod.load(args.cycle)  # CycleError (a ValueError) naming the valid cycles
     train = cycles_mod.load(args.cycle).name
-    for setting in ("validation", "mix"):
-        for name in getattr(args, setting):
-            key = cycles_mod.load(name).name
+    keys = {setting: {cycles_mod.load(n).name: n for n in getattr(args, setting)} for setting in ("validation", "mix")}
+    for setting, named in keys.items():
+        for key, name in named.items():
             if key in cycles_mod.CYCLES and key != train:  # a reported cycle: never trained or selected on
                 raise ValueError(f"{setting}: {name!r} is a reported cycle (Tables 3-4, whvc_full, hhddt_transient); "
                                  f"use the training cycle and generated ones ({cycles_mod.MICRO}<k>)")
-    both = {cycles_mod.load(n).name for n in args.mix} & {cycles_mod.load(n).name for n in args.validation}
-    if both or train in {cycles_mod.load(n).name for n in args.mix}:
-        raise ValueError(f"mix: {sorted(both) or [train]} is a validation cycle or the training cycle itself: the "
-                         "mixed cycles are further training traces, none validated on")
+    both = sorted(keys["mix"].keys() & (keys["validation"].keys() | {train}))
+    if both:
+        raise ValueError(f"mix: {both} is a validation cycle or the training cycle itself: the mixed cycles are "
+                         "further training traces, none validated on")
     he.EnvConfig(cycle=args.cycle, mix=args.mix)  # every mixed trace of the cycle's length
     if args.device != "cpu" and not (args.device.split(":")[0] == "cuda" and torch.cuda.is_available()):
         raise ValueError(f"device: expected 'cpu' or a CUDA device torch can see, got {args.device!r} "

@@ -53,7 +53,7 @@ def test_ecms_without_feedback_matches_brute_force_hamiltonian():
                 assert t_e[i] == pytest.approx(te_ref, abs=1e-9)
                 assert np.min(np.where(admissible[i], h[i], np.inf)) == pytest.approx(h_ref, rel=1e-9)
                 # the encoded action decodes to the same decision in the environment
-                g_dec, c_dec, _, te_dec = hm.decode_action(P, ecms(obs, env)[i], env.gear[i], env.cursor.v[env.idx[i]])
+                g_dec, c_dec, _, te_dec = hm.decode_action(P, ecms(obs, env)[i], env.gear[i], env.interval()[0][i])
                 assert (g_dec, c_dec) == (g_ref, c_ref) and te_dec == pytest.approx(te_ref, abs=1e-9)
                 checked += 1
                 engine_on += int(c_ref == 1 and te_ref > 0)
@@ -101,8 +101,8 @@ def test_rule_based_reads_only_obs_gear_soc_and_the_current_interval():
     env = he.HEVVecEnv(4, he.EnvConfig(cycle="whvc", random_reset=True), P)
     obs, _ = env.reset(seed=3)
     rule = baselines.RuleBased()
-    bare = SimpleNamespace(gear=env.gear.copy(), soc=env.soc.copy(), params=P, idx=env.idx.copy(),
-                           cursor=SimpleNamespace(v=env.cursor.v))
+    v, a = env.interval()
+    bare = SimpleNamespace(gear=env.gear.copy(), soc=env.soc.copy(), params=P, interval=lambda: (v.copy(), a.copy()))
     np.testing.assert_array_equal(rule(obs, env), rule(obs, bare))
 
 
