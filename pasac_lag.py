@@ -2,12 +2,12 @@
 
 Paper map
 ---------
-Sec. 3.2.1, Eqs. (13)-(15)  twin soft Q critics, min-target             -> ``update`` (l.9), ``critic_loss``
+Sec. 3.2.1, Eqs. (13)-(15)  twin soft Q critics, min-target             -> ``update`` (l.9-10), ``critic_loss``
 Sec. 3.2.2, Eqs. (16)-(17)  entropy-regularized actor, reparameterized  -> ``actor_loss``, ``squash``
 Sec. 3.2.3, Eqs. (18)-(20)  composite action: 6 joint scores + torque   -> ``Actor``, ``hev_model.decode_action``
 Sec. 3.3,  Eqs. (21)-(26)   Lagrangian: cost critic, rescaled actor
                             step, multiplier step                       -> ``update`` (l.11, l.14), ``actor_loss``
-Sec. 5.1,  Eqs. (40)-(43)   PASAC baseline: penalty reward              -> ``hev_model.penalty``
+Sec. 5.1,  Eqs. (40)-(43)   PASAC baseline: penalty reward              -> ``training_reward``, ``hev_model.penalty``
 
 Algorithm 1 (PASAC-Lag), as implemented in ``train`` (l.1-8) / ``update`` (l.9-14)
 ---------------------------------------------------------------------------------
@@ -28,32 +28,22 @@ Algorithm 1 (PASAC-Lag), as implemented in ``train`` (l.1-8) / ``update`` (l.9-1
 14      lam <- max(0, lam - eta * mean(eps - Q_phi(s_i, a_i)))                              Eq. (26)
 PASAC is the same loop without lines 11 and 14 (no cost critic, lam = 0) on the penalty reward of Eq. (40).
 
-Two tracks (``PRESETS``, ``args_for``, ``--preset``)
---------------------------------------------------
-paper:   Alg. 1 as printed: r_i = Eq. (36) (PASAC: Eq. 40), l.14 on the buffer's a_i, a_t ~ pi_theta from the
-         first step, one gradient step per transition, 3000 episodes, the last policy, Eq. (29) as printed
-         (``loss_on_regen=False``).
-project: our defaults, each departure named in its field's docstring and docs/decisions.md: a SOC price in
-         r_i (``soc_value``), l.14 on the current policy's a~_i (``lam_on_policy``), gamma 0.5, 2048 episodes,
-         the round with the best score on validation episodes (``evaluation.validate``, ``select_best``), 1/8 gradient
-         step per transition (``updates_per_transition``, chosen for compute before the step was compiled).
-Where the paper is silent, both: gamma (paper 0.99, the SAC convention), the projection max(0, .) of lam, the
-log-std clamp [-5, 2], a FIFO D of 10^6 transitions (the SAC convention; a paper run stores 2.7 M), alpha tuned
-towards a target entropy of -7 with the critics' learning rate.
+Two tracks (``PRESETS``, ``args_for``): paper = Alg. 1 as printed; project = our defaults, each departure named
+in its field's docstring and in docs/decisions.md. Where the paper is silent, both: gamma (paper 0.99), the
+projection max(0, .) of lam, the log-std clamp [-5, 2], a FIFO D of 10^6 transitions (a paper run stores 2.7 M),
+alpha tuned towards a target entropy of -7 at the critics' learning rate (README, "The two tracks").
 
 Symbols (paper -> code)
 -----------------------
 pi_theta -> ``Actor`` with weights theta = ``state["actor"]``; Q_w1, Q_w2, Q_phi -> ``q1, q2, qc``: members 0, 1, 2
 of ``Critics`` (one batched network) with weights w = ``state["critics"]``, targets ``state["critics_target"]``;
-alpha -> ``alpha`` (entropy temperature, tuned: our choice); lam -> ``lam``; eps -> ``cost_limit``;
-eta -> ``lam_lr``; beta = zeta = lr -> ``lr``; tau -> ``tau``; gamma -> ``gamma``; B -> ``batch_size``.
+alpha -> ``alpha``; lam -> ``lam``; eps -> ``cost_limit``; eta -> ``lam_lr``; beta = zeta = lr -> ``lr``;
+tau -> ``tau``; gamma -> ``gamma``; B -> ``batch_size``; D -> ``Replay``.
 
-For speed on a 2-core CPU: ``num_envs`` environments in lockstep (``hev_env.HEVVecEnv``), the critics as one
-batched network under one Adam (elementwise, so equal to separate optimizers), a preallocated D, one torch thread.
-``update`` is one pure function of one run's state, compiled whole (``Args.compile``, about 3x eager here), and
-``step_function(agent, runs=K)`` vmaps it over K stacked states. Run folders, exact resume, validation and selection,
-logs, exports, several seeds in one process and the CLI live in ``runner.py``: ``python pasac_lag.py train ...`` is
-``python runner.py train ...``."""
+For speed: ``num_envs`` environments in lockstep, the critics as one batched network under one Adam, one torch
+thread, and ``update`` as one pure function of one run's state, compiled whole (``start``'s ``compile``), vmapped over
+K stacked states by ``step_function(agent, runs=K)``. Run folders, exact resume, validation, logs, exports, several
+seeds in one process and the CLI live in ``runner.py`` (``python pasac_lag.py train ...`` runs it)."""
 from __future__ import annotations
 
 import functools
@@ -73,15 +63,14 @@ import hev_model as hm
 import shield as shield_mod
 
 ALGOS = ("pasac", "pasac-lag")
-#: The paper track: Alg. 1, Eq. 36 / Eq. 40 and Eq. 29 as printed. Where the paper is silent the value is the SAC
-#: convention, one line each (README, "The two tracks").
+#: The paper track: Alg. 1, Eq. 36 / Eq. 40 and Eq. 29 as printed; where the paper is silent, the SAC convention.
 PRESETS = {
     "project": {},
     "paper": {
-        "soc_value": 0.0,  # Eq. (36) (PASAC: Eq. 40 with decision 16's indicators, docs/decisions.md): no SOC price
+        "soc_value": 0.0,  # Eq. (36) (PASAC: Eq. 40 with decision 16's indicators): no SOC price
         "lam_on_policy": False,  # Alg. 1, l.14: Q_phi at the buffer's actions a_i
-        "learning_starts": 0,  # Alg. 1, l.4: a_t ~ pi_theta from the first step, no uniform warm-up
-        "total_episodes": 3000,  # Sec. 5.1: 3000 episodes
+        "learning_starts": 0,  # Alg. 1, l.4: a_t ~ pi_theta from the first step
+        "total_episodes": 3000,  # Sec. 5.1
         "num_envs": 20,  # our choice: 20 divides 3000 (150 rounds)
         "select_best": False,  # the last policy, no selection
         "loss_on_regen": False,  # Eq. (29) as printed
@@ -96,105 +85,73 @@ COMPILE_PAYS = 20_000  # gradient steps: compiling costs 15-30 s here, the time 
 
 @dataclass
 class Args:
-    """Settings of one training run (defaults: Sec. 5.1 where the paper gives them, else our choice)."""
+    """What a run learns: Sec. 5.1 where the paper gives it, else our choice (decision k: the k-th of
+    docs/decisions.md). How a run computes and keeps its files is ``runner.RunArgs``, which extends this."""
 
     preset: str = "project"
-    """Which track: 'project' (our defaults, every departure named) or 'paper' (Alg. 1 as printed, ``PRESETS``)."""
+    """Which track: 'project' (our defaults) or 'paper' (Alg. 1 as printed, ``PRESETS``)."""
     algo: str = "pasac-lag"
-    """'pasac-lag' (Alg. 1) or 'pasac' (penalty baseline, Eqs. 40-43)."""
+    """'pasac-lag' (Alg. 1) or 'pasac' (the penalty baseline, Eqs. 40-43)."""
     cycle: str = "whvc"
     """Training cycle (Sec. 5.1: WHVC urban)."""
     seed: int = 0
     """Seed of torch, the replay sampler and the environments (Sec. 5.2: seeds 0, 1, 2)."""
     total_episodes: int = 2048
-    """Training episodes of one cycle length each (Sec. 5.1: 3000; our choice 2048, chosen on validation episodes
-    among 512, 1024 and 2048 and short of 3000 for compute, decision 22, docs/decisions.md)."""
+    """Training episodes of one cycle each (Sec. 5.1: 3000; ours 2048, decision 22)."""
     num_envs: int = 16
-    """Parallel environments in lockstep (our choice, by measurement: benchmarks/bench_train.py)."""
+    """Environments in lockstep (our choice, by measurement: benchmarks/bench_train.py)."""
     updates_per_transition: float = 0.125
-    """Gradient steps per environment transition (Alg. 1: 1; our choice 1/8 for compute, decision 21,
-    docs/decisions.md)."""
+    """Gradient steps per transition (Alg. 1: 1; ours 1/8, chosen for compute, decision 21)."""
     batch_size: int = 256
-    """Minibatch size B (our choice: SAC default), drawn uniformly with replacement from D, also while D holds fewer
-    than B transitions (Alg. 1 samples from its first step; ``learning_starts`` waits instead)."""
+    """Minibatch size B (SAC's), drawn uniformly with replacement from D, also while D holds fewer than B."""
     hidden: int = 0
     """Hidden units of both layers; 0 = the paper's size (Sec. 5.1: 64 for PASAC-Lag, 128 for PASAC)."""
     lr: float = 3e-4
     """Adam learning rate of actor and critics (Sec. 5.1)."""
     loss_on_regen: bool = True
-    """Driveline losses in the direction of power flow (decision 3, docs/decisions.md); False = Eq. (29) as printed."""
+    """Driveline losses in the direction of power flow (decision 3); False = Eq. (29) as printed."""
     select_best: bool = True
-    """Our choice: the exported policy is the actor of the round with the best score on validation episodes
-    (``evaluation.validate``: violations first, then SOC-corrected fuel); False = the last round's actor."""
+    """Export the actor of the round with the best validation score (ours, decision 23); False = the last round's."""
     gamma: float = 0.5
-    """Discount factor (the paper gives none; our choice, decision 17, docs/decisions.md): with the SOC price in the
-    reward the step reward already carries the battery's future value, and what remains (gear, clutch) spans a few
-    steps."""
+    """Discount factor (the paper gives none; ours, decision 17: the SOC price already carries the future)."""
     tau: float = 0.005
-    """Soft target update rate (our choice: SAC default)."""
+    """Soft target update rate (SAC's)."""
     alpha_init: float = 0.1
-    """Initial entropy temperature (our choice)."""
+    """Initial entropy temperature (decision 18)."""
     autotune_alpha: bool = True
-    """Tune alpha to a target entropy (our choice; the paper leaves the temperature open)."""
+    """Tune alpha towards ``target_entropy`` (decision 18; the paper leaves the temperature open)."""
     target_entropy: float = -7.0
-    """Target entropy of the 7-dim composite action (our choice: -dim(A), the SAC convention)."""
+    """Target entropy of the 7-dim composite action (-dim(A), the SAC convention)."""
     cost_limit: float = 0.0
-    """Cost limit eps (Eq. 39: zero). With eps = 0 and costs >= 0 (so a learned Q_phi >= 0), Eq. (26) can only
-    raise lam; only approximation error (Q_phi < 0) lowers it."""
+    """Cost limit eps (Eq. 39: zero; then Eq. 26 lowers lam only where Q_phi < 0, decision 19)."""
     lam_init: float = 0.0
-    """Initial Lagrange multiplier (Alg. 1 input; our choice: 0)."""
+    """Initial Lagrange multiplier (decision 19)."""
     lam_lr: float = 1e-4
-    """Multiplier step size eta of Eq. (26) (our choice)."""
+    """Multiplier step size eta of Eq. (26) (decision 19)."""
     lam_on_policy: bool = True
-    """Our choice: the multiplier step (Alg. 1, l.14) evaluates Q_phi at the current policy's actions; False =
-    at the replay buffer's actions a_i, as Alg. 1 prints it."""
+    """Ours (decision 19): l.14 evaluates Q_phi at the policy's a~_i; False = at the buffer's a_i, as printed."""
     reward_scale: float = 1000.0
-    """Reward = -(fuel rate [kg/s]) * reward_scale, i.e. grams per 1 s step (our choice)."""
+    """Reward = -(fuel rate [kg/s]) * reward_scale: grams per 1 s step (decision 15)."""
     soc_value: float = hm.K_EQ
-    """Our choice, a departure from Eq. (36) (decision 15, docs/decisions.md): the training reward also charges the
-    SOC drawn at a price in kg fuel per unit SOC, -(m_f dot + (Phi(SOC_t) - Phi(SOC_{t+1})) / dt) * reward_scale with
-    Phi' = soc_value * (1 - soc_slope * (SOC - 0.6) / 0.2) (``soc_potential``); 0 = Eq. (36) as printed."""
+    """Ours, a departure from Eq. (36) (decision 15): the price of SOC drawn [kg/unit] in the reward
+    (``training_reward``); 0 = Eq. (36) as printed."""
     soc_slope: float = 1.0
-    """How the SOC price grows as SOC falls (A-ECMS-like feedback): the price is soc_value * (1 + soc_slope) at
-    SOC_min = 0.4 and soc_value * (1 - soc_slope) at SOC_max = 0.8 (our choice)."""
+    """The SOC price is soc_value * (1 + soc_slope) at SOC 0.4 and * (1 - soc_slope) at 0.8 (A-ECMS-like, ours)."""
     buffer_size: int = 1_000_000
-    """Replay buffer capacity in transitions (our choice)."""
+    """Replay capacity in transitions, a FIFO (SAC's)."""
     learning_starts: int = 0
-    """Transitions of uniformly random actions before learning; 0 = a_t ~ pi_theta from the first step (Alg. 1, l.4;
-    chosen on validation episodes against 10 000 and 40 000, decision 22, docs/decisions.md)."""
+    """Uniformly random transitions before a_t ~ pi_theta (Alg. 1, l.4: 0; decision 22)."""
     obs_scale: tuple = hm.OBS_SCALE
-    """Observation scale for the networks: v [m/s], a [m/s^2], T_w [Nm], SOC, i_g, clutch (our choice)."""
+    """Observation scale of v [m/s], a [m/s^2], T_w [Nm], SOC, i_g, clutch for the networks (ours)."""
     obs_offset: tuple = hm.OBS_OFFSET
-    """Observation offset, subtracted before scaling (our choice)."""
+    """Observation offset, subtracted before scaling (ours)."""
     mix: tuple[str, ...] = ()
-    """Beyond the paper (our variant): further training cycles of the training cycle's length; each episode drives
-    ``cycle`` or one of these, drawn uniformly at its reset (``hev_env.EnvConfig.mix``), e.g. micro1000 ..
-    micro1063 (``cycles.micro_trips``; never a validation or a reported cycle)."""
+    """Beyond the paper: further training traces of the cycle's length, one drawn per episode with ``cycle``
+    (``hev_env.EnvConfig.mix``; e.g. micro1000 .. micro1014, decision 23b)."""
     validation: tuple[str, ...] = ()
-    """Cycles of the validation episodes that score every round (``evaluation.validate``: N_VALIDATION episodes
-    each) and, with ``select_best``, select the policy; () = the training cycle's (as every shipped run); our choice
-    for the project track's retraining: whvc and micro0 .. micro7 (``cycles.micro_trips``: the truck's speeds up to
-    100 km/h, never a reported cycle)."""
+    """Cycles of the validation episodes (``evaluation.validate``); () = the training cycle's (decisions 23, 23a)."""
     shield: bool = False
-    """Beyond the paper (our variant): every action, in training and validation, passes the one-step model-based
-    safety layer of ``shield.py`` before the truck; D stores the action the truck executed."""
-    checkpoint_every: int = 5
-    """Save a resumable checkpoint every this many rounds of num_envs episodes."""
-    run_dir: str = ""
-    """Output folder (log CSV, checkpoints); '' = runs/<algo>_<cycle>_seed<seed>."""
-    compile: bool = True
-    """Compile the whole gradient step (``update``) as one graph with torch.compile where it pays: runs of at least
-    ``COMPILE_PAYS`` gradient steps (our choice, for speed: about 3x the updates/s of eager on this CPU,
-    benchmarks/bench_train.py); eager with a warning where compilation fails. Compiled and eager agree to float
-    rounding, not bit for bit (tests/test_pasac_lag.py)."""
-    threads: int = 1
-    """torch threads (small nets are fastest on one thread; two runs can share the two cores)."""
-    device: str = "cpu"
-    """Where networks, optimizers and the replay buffer live: 'cpu' or a CUDA device ('cuda', 'cuda:1'). The random
-    draws stay on the CPU generators, so a seed gives the same minibatches and noise on either; the float results
-    of a CUDA run differ from the CPU's in the last bits."""
-    progress: bool = True
-    """Print a progress line per round to stderr (the CLI); notebooks pass False."""
+    """Beyond the paper: every action passes the safety layer of ``shield.py``; D stores the executed action."""
 
     def resolved_hidden(self) -> int:
         return self.hidden or (64 if self.algo == "pasac-lag" else 128)
@@ -207,8 +164,7 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, obs_offset, obs_scale):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden),
-                                 nn.ReLU())
+        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
         self.mu = nn.Linear(hidden, act_dim)
         self.log_std = nn.Linear(hidden, act_dim)
         self.register_buffer("obs_offset", torch.tensor(obs_offset, dtype=torch.float32))
@@ -286,10 +242,10 @@ class Agent:
     pure function ``update`` maps to the next. ``step`` is ``update`` bound to this agent, eager or (``compiled``)
     compiled whole."""
 
-    def __init__(self, args: Args, compiled: bool = False):
+    def __init__(self, args: Args, compiled: bool = False, device: str = "cpu"):
         self.args = args
         self.lagrangian = args.algo == "pasac-lag"
-        self.device = torch.device(args.device)
+        self.device = torch.device(device)
         hidden = args.resolved_hidden()
         # Alg. 1, l.1: actor, twin Q critics and (PASAC-Lag) the cost critic Q_phi as member 2
         self.actor = Actor(hm.OBS_DIM, hm.ACTION_DIM, hidden, args.obs_offset, args.obs_scale).to(self.device)
@@ -438,8 +394,7 @@ def step_function(agent: Agent, runs: int = 0, compiled: bool = True):
 
 
 class _CompiledOrEager:
-    """``torch.compile(fn, fullgraph=True)``; if its first call fails (no C compiler, say), ``fn`` eager from then
-    on."""
+    """``torch.compile(fn, fullgraph=True)``, or ``fn`` eager once a first compiled call fails (no C compiler)."""
 
     def __init__(self, fn):
         self.eager, self.fn, self.compiled = fn, torch.compile(fn, fullgraph=True), None
@@ -480,14 +435,6 @@ class Replay:
         d = self.data
         return d["obs"][idx], d["act"][idx], d["rew"][idx], d["cost"][idx], d["obs_next"][idx]
 
-    def state_dict(self) -> dict:
-        return {"pos": self.pos, "size": self.size, **{k: v[:self.size].clone() for k, v in self.data.items()}}
-
-    def load_state_dict(self, sd: dict) -> None:
-        self.pos, self.size = int(sd["pos"]), int(sd["size"])
-        for k in self.data:
-            self.data[k][:self.size] = sd[k]
-
 
 # --- Training loop (Alg. 1, l.1-8) ----------------------------------------------------------------------------
 
@@ -508,7 +455,7 @@ class DivergenceError(ValueError):
 
 
 class NonFiniteActions(DivergenceError):
-    """The policy's actions went non-finite mid-round (the run machinery then names the state entries at fault)."""
+    """The policy's actions went non-finite mid-round (``runner`` names the state entries at fault)."""
 
 
 @dataclass
@@ -530,15 +477,16 @@ class Training:
     update_credit: float = 0.0  # the fraction of a gradient step owed (updates_per_transition < 1)
 
 
-def start(args: Args) -> Training:
-    """Alg. 1, l.1-2 (in ``Agent``): the networks and targets, an empty D, the environments reset from ``args.seed``."""
+def start(args: Args, device: str = "cpu", compile: bool = True) -> Training:
+    """Alg. 1, l.1-2 (in ``Agent``): the networks and targets, an empty D, the environments reset from ``args.seed``;
+    ``update`` compiled whole (``compile``) where it pays (``COMPILE_PAYS``), eager where compilation fails."""
     torch.manual_seed(args.seed)
     params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
     env = he.HEVVecEnv(args.num_envs, he.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale, mix=args.mix),
                        params)
     planned = args.total_episodes * env.cursor.n_steps * args.updates_per_transition  # gradient steps
-    agent = Agent(args, compiled=args.compile and planned >= COMPILE_PAYS)
-    buffer = Replay(args.buffer_size, args.device)
+    agent = Agent(args, compiled=compile and planned >= COMPILE_PAYS, device=device)
+    buffer = Replay(args.buffer_size, device)
     gen, rng = torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed)
     shield = shield_mod.Shield(params, env.cycle.dt) if args.shield else None
     obs = env.reset(seed=args.seed * 1000)[0].astype(np.float32)
@@ -636,10 +584,10 @@ def args_for(preset: str = "project", **overrides) -> Args:
     return Args(**{**PRESETS[preset], "preset": preset, **overrides})
 
 
-def args_from_dict(d: dict) -> Args:
-    """Saved settings (a manifest's or a checkpoint's ``args``) as ``Args``; names no longer known are ignored."""
-    known = {f.name for f in fields(Args)}
-    return Args(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known})
+def args_from_dict(d: dict, cls: type = Args) -> Args:
+    """Saved settings (a manifest's or a checkpoint's ``args``) as ``cls``; names it does not know are ignored."""
+    known = {f.name for f in fields(cls)}
+    return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known})
 
 
 if __name__ == "__main__":  # the training CLI lives with the run machinery above: hand the process over, no import

@@ -62,7 +62,7 @@ def load_policy(path: str | Path):
     args = pasac_lag.args_from_dict(ckpt["args"])
     # one torch thread (process-wide): a single-observation forward of these small nets is fastest on one thread,
     # and more threads on a busy 2-core machine inflate the per-step execution time of Table 2
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(1)
     actor = pasac_lag.Actor(hm.OBS_DIM, hm.ACTION_DIM, args.resolved_hidden(), args.obs_offset, args.obs_scale)
     try:
         actor.load_state_dict(ckpt["actor"])

@@ -32,15 +32,52 @@ import hev_model as hm
 import pasac_lag as pl
 from files import CheckpointError
 
-FREE_ON_RESUME = ("threads", "progress", "checkpoint_every", "run_dir", "device", "compile")  # how, not what
+
+
+@dataclass
+class RunArgs(pl.Args):
+    """``pasac_lag.Args`` (what a run learns) and how the run computes and keeps its files (free to change on
+    resume)."""
+
+    checkpoint_every: int = 5
+    """Rounds of num_envs episodes between resumable checkpoints (state.pt)."""
+    run_dir: str = ""
+    """Output folder; '' = runs/[paper/]<algo>_<cycle>_seed<seed> (``run_dir_of``)."""
+    compile: bool = True
+    """Compile the gradient step (``pasac_lag.update``) whole where it pays (``pasac_lag.COMPILE_PAYS``; about 3x
+    the updates/s of eager here, benchmarks/bench_train.py), eager with a warning where compilation fails. Compiled
+    and eager agree to float rounding, not bit for bit (tests/test_pasac_lag.py)."""
+    threads: int = 1
+    """torch threads (small nets are fastest on one thread; two runs can share the two cores)."""
+    device: str = "cpu"
+    """Where networks, optimizers and D live: 'cpu' or a CUDA device ('cuda', 'cuda:1'). The random draws stay on
+    the CPU generators, so a seed gives the same minibatches and noise on either; a CUDA run's floats differ from the
+    CPU's in the last bits."""
+    progress: bool = True
+    """Print a progress line per round to stderr (the CLI); notebooks pass False."""
+
+
+FREE_ON_RESUME = tuple(f.name for f in fields(RunArgs) if f.name not in {g.name for g in fields(pl.Args)})
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
 IDENTITY_FIELDS = ("seed", "cycle", "preset")  # they say which run it is: never change, even when asked
 BEFORE_SETTING = {"shield": False, "validation": (), "mix": ()}  # added later: how runs saved before them trained
 RUN_FILES = ("manifest.json", "state.pt", "log.csv")
 
 
+def args_for(preset: str = "project", **overrides) -> RunArgs:
+    """``pasac_lag.args_for`` with the run's settings too: ``args_for("paper", seed=1, run_dir="runs/s1")``."""
+    run = {k: overrides.pop(k) for k in FREE_ON_RESUME if k in overrides}
+    return RunArgs(**asdict(pl.args_for(preset, **overrides)), **run)
+
+
+def as_run_args(args: pl.Args) -> RunArgs:
+    """``args`` as ``RunArgs``: a plain ``pasac_lag.Args`` gets the run's defaults."""
+    return args if isinstance(args, RunArgs) else RunArgs(**asdict(args))
+
+
 def check_args(args: pl.Args) -> None:
     """Raise ValueError naming the first setting outside its range."""
+    args = as_run_args(args)
     if args.algo not in pl.ALGOS:
         raise ValueError(f"algo: expected one of {pl.ALGOS}, got {args.algo!r}")
     if args.preset not in pl.PRESETS:
@@ -91,7 +128,8 @@ def check_args(args: pl.Args) -> None:
 def run_dir_of(args: pl.Args) -> Path:
     """The run folder: ``args.run_dir``, or runs/[paper/]<algo>_<cycle>_seed<seed>."""
     track = "paper/" if args.preset == "paper" else ""
-    return Path(args.run_dir or f"runs/{track}{args.algo}_{cycles_mod.load(args.cycle).name}_seed{args.seed}")
+    name = f"{args.algo}_{cycles_mod.load(args.cycle).name}_seed{args.seed}"
+    return Path(as_run_args(args).run_dir or f"runs/{track}{name}")
 
 
 def tree_map(fn, tree):
@@ -126,10 +164,11 @@ class Run:
 
 def save_state(run: Run) -> dict:
     """Everything a resume needs, as ``state.pt`` holds it (loadable with weights_only)."""
-    tr = run.tr
+    tr, size = run.tr, run.tr.buffer.size
     env = tr.env.snapshot()
+    buffer = {"pos": tr.buffer.pos, "size": size, **{k: v[:size].clone() for k, v in tr.buffer.data.items()}}
     return {"args": asdict(tr.args), "cycle_digest": cycles_mod.load(tr.args.cycle).digest,
-            "agent": tree_map(torch.clone, tr.agent.state), "buffer": tr.buffer.state_dict(),
+            "agent": tree_map(torch.clone, tr.agent.state), "buffer": buffer,
             "torch_gen": tr.gen.get_state(), "torch_rng": torch.get_rng_state(),
             "np_rng": json.dumps(tr.rng.bit_generator.state), "env_rngs": json.dumps(env.pop("rngs")),
             "env_state": {k: torch.as_tensor(v) for k, v in env.items()}, "actor": tr.agent.actor_weights(),
@@ -144,7 +183,10 @@ def restore_state(run: Run, ckpt: dict) -> None:
         raise CheckpointError("agent state: its tensors do not match this run's networks (an older version's "
                               "state.pt, or other settings); start anew")
     agent.state = tree_map(lambda t: t.to(agent.device, copy=True), ckpt["agent"])
-    tr.buffer.load_state_dict(ckpt["buffer"])
+    buffer, saved = tr.buffer, ckpt["buffer"]
+    buffer.pos, buffer.size = int(saved["pos"]), int(saved["size"])
+    for k in buffer.data:
+        buffer.data[k][:buffer.size] = saved[k]
     tr.gen.set_state(ckpt["torch_gen"])
     torch.set_rng_state(ckpt["torch_rng"])
     tr.rng.bit_generator.state = json.loads(ckpt["np_rng"])
@@ -157,11 +199,11 @@ def restore_state(run: Run, ckpt: dict) -> None:
     run.best, run.rows = ckpt.get("best"), list(ckpt["rows"])
 
 
-def open_run(args: pl.Args, resume: bool, allow_changes: tuple[str, ...]) -> Run:
+def open_run(args: RunArgs, resume: bool, allow_changes: tuple[str, ...]) -> Run:
     """A fresh run (Alg. 1, l.1-2: ``pasac_lag.start``), or the one in ``run_dir`` continued exactly from state.pt."""
     run_dir = run_dir_of(args)
     state_path = run_dir / "state.pt"
-    run = Run(run_dir, pl.start(args))
+    run = Run(run_dir, pl.start(args, args.device, args.compile))
     if not resume:
         if any((run_dir / f).exists() for f in RUN_FILES):
             hint = ("pass --resume (resume=True)" if state_path.exists() else
@@ -206,7 +248,7 @@ def changed_settings(new: dict, saved: dict) -> dict:
 def check_resume(new: dict, saved: dict, allow: tuple[str, ...], run_dir: Path) -> dict:
     """The settings a resume changes, {name: [old, new]}; refuses any not in ``allow`` or FREE_ON_RESUME, an
     ``allow`` that names no setting, and a change of what fixes the run's shapes or identity."""
-    names = {f.name for f in fields(pl.Args)}
+    names = {f.name for f in fields(RunArgs)}
     for k in allow:
         if k not in names:
             raise CheckpointError(f"--allow-change {k}: not a setting (one of {', '.join(sorted(names))})")
@@ -315,6 +357,7 @@ def train_many(runs_args: list[pl.Args], resume: bool = False, max_rounds: int |
     its own state, buffer, generators, folder, log, checkpoint and exported policies, and ends as trained alone
     (to float rounding: vmap's batched kernels; bit for bit where they round as one run's do, tests/test_ensemble.py).
     Returns ``train``'s result per run."""
+    runs_args = [as_run_args(args) for args in runs_args]
     for args in runs_args:
         check_args(args)
     dirs = check_ensemble(runs_args, resume)
@@ -429,10 +472,11 @@ def main(argv: list[str] | None = None) -> None:
     tr = sub.add_parser("train", help="train one run (or, with --seeds, several in one process)",
                         description="Train one run. Flags typed here override the preset's values; with --resume the "
                         "settings come from the run's manifest.json.")
-    cli.add_fields(tr, pl.Args, choices={"preset": tuple(pl.PRESETS), "algo": pl.ALGOS},
+    cli.add_fields(tr, RunArgs, choices={"preset": tuple(pl.PRESETS), "algo": pl.ALGOS},
                    groups={"the algorithm and its track (pasac_lag.Args; --preset picks the track's defaults)":
-                           tuple(f.name for f in fields(pl.Args) if f.name not in FREE_ON_RESUME),
-                           "the run (how it computes and keeps its files, free to change on --resume)": FREE_ON_RESUME})
+                           tuple(f.name for f in fields(pl.Args)),
+                           "the run (runner.RunArgs: how it computes and keeps its files, free to change on --resume)":
+                           FREE_ON_RESUME})
     tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir exactly from its state.pt")
     tr.add_argument("--allow-change", nargs="+", default=(), metavar="NAME",
                     help="with --resume: settings that may differ from the run's manifest (e.g. total_episodes)")
@@ -445,7 +489,7 @@ def main(argv: list[str] | None = None) -> None:
     ns = parser.parse_args(argv)
     if ns.allow_change and not ns.resume:
         raise ValueError("--allow-change: only with --resume")
-    given = cli.explicit(argv, pl.Args)
+    given = cli.explicit(argv, RunArgs)
     if ns.seeds is not None and "seed" in given:
         raise ValueError("--seeds: give --seed or --seeds, not both")
     seeds = ns.seeds or [None]
@@ -455,7 +499,7 @@ def main(argv: list[str] | None = None) -> None:
             raise ValueError(f"{cli.flag(name)}: with several --seeds it must hold {{seed}}, got {template!r}")
     if len(set(seeds)) < len(seeds):
         raise ValueError(f"--seeds: each seed once, got {seeds}")
-    chosen = {k: v for k, v in vars(cli.build(pl.Args, ns)).items() if k in given}
+    chosen = {k: v for k, v in vars(cli.build(RunArgs, ns)).items() if k in given}
     runs = []
     for seed in seeds:
         s = str(chosen.get("seed", pl.Args.seed) if seed is None else seed)  # a {seed} template takes --seed too
@@ -481,18 +525,18 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps({"policy": result["policy"], "selected": result["selected"], "episodes": len(result["log"])}))
 
 
-def _cli_args(chosen: dict, resume: bool) -> pl.Args:
+def _cli_args(chosen: dict, resume: bool) -> RunArgs:
     """A run's settings from the flags typed (``chosen``): the preset's, or with ``resume`` the run's manifest's."""
     if resume:  # the run's own settings, changed only where a flag says so (checked by train)
-        run_dir = Path(chosen.get("run_dir") or run_dir_of(pl.args_for(**chosen)))
+        run_dir = Path(chosen.get("run_dir") or run_dir_of(args_for(**chosen)))
         if not (run_dir / "manifest.json").is_file():
             raise CheckpointError(f"--resume: {run_dir} holds no run to resume (no manifest.json)")
         saved = files.read_json(run_dir / "manifest.json").get("args")
         if not isinstance(saved, dict):
             raise CheckpointError(f"{run_dir / 'manifest.json'}: holds no settings ('args')")
-        args = pl.args_from_dict({**saved, **chosen})
+        args = pl.args_from_dict({**saved, **chosen}, RunArgs)
     else:
-        args = pl.args_for(**chosen)
+        args = args_for(**chosen)
     check_args(args)
     return args
 

@@ -7,7 +7,7 @@ Tables 3-4 with the mean over seeds, its bootstrap 95 % interval and the interqu
     python sweep.py --seeds 3 4 5 6 7 8 9 --ensemble 4           # up to 4 runs of an algorithm per task, batched
     python sweep.py --address auto --seeds ...                   # on a running Ray cluster (`ray start --head`)
     python sweep.py --local --seeds ...                          # no Ray: the same tasks one after another, here
-    python sweep.py --preset paper --checkpoints sweeps/ckpt --total-episodes 64 ...   # any pasac_lag.Args flag
+    python sweep.py --preset paper --checkpoints sweeps/ckpt --total-episodes 64 ...   # any runner.RunArgs flag
 
 One task per run (``train_run``; per ``--ensemble`` runs, trained as one batched ensemble), then one per (policy,
 cycle) (``evaluate_run``). A task returns bytes and never writes a shared file: the driver alone writes each export
@@ -51,7 +51,7 @@ CLUSTER_EXCLUDES = ["runs/", "checkpoints/", "figures/", "notebooks/", ".git/"] 
 
 @dataclass
 class SweepConfig:
-    """What a sweep trains and evaluates, and where; every other training setting is a ``pasac_lag.Args`` flag."""
+    """What a sweep trains and evaluates, and where; every other training setting is a ``runner.RunArgs`` flag."""
 
     preset: str = "project"
     """The track: 'project' (our defaults) or 'paper' (Alg. 1 and Eq. 29 as printed), ``pasac_lag.PRESETS``."""
@@ -85,7 +85,7 @@ class SweepConfig:
 class Job(NamedTuple):
     """One training run: its settings (run folder included), its export and the command that trains it alone."""
 
-    args: pasac_lag.Args
+    args: runner.RunArgs
     export: Path
     command: str
 
@@ -108,7 +108,7 @@ def track_dirs(config: SweepConfig) -> tuple[Path, Path, Path]:
 
 def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job], list[Job]]:
     """(jobs to train, jobs skipped because their export exists with the sweep's settings), seed-major;
-    ``overrides``: ``pasac_lag.Args`` fields on top of the preset (one torch thread unless they say otherwise).
+    ``overrides``: ``runner.RunArgs`` fields on top of the preset (one torch thread unless they say otherwise).
     Checked before any training: a bad setting, an export that is a folder, or one trained with other settings
     (without ``force``) is a ValueError / OSError naming it."""
     overrides = overrides or {}
@@ -125,8 +125,8 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
     todo, skipped = [], []
     # seed-major; a seed or algorithm named twice is one run
     for seed, algo in itertools.product(dict.fromkeys(config.seeds), dict.fromkeys(config.algos)):
-        args = pasac_lag.args_for(config.preset, **{"threads": 1, **overrides}, algo=algo, seed=seed,
-                                  progress=config.local)  # a run prints its rounds here; on Ray, ``progress_line``
+        args = runner.args_for(config.preset, **{"threads": 1, **overrides}, algo=algo, seed=seed,
+                               progress=config.local)  # a run prints its rounds here; on Ray, ``progress_line``
         folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
         args = dataclasses.replace(args, run_dir=str(runs / folder))
         runner.check_args(args)
@@ -358,8 +358,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.add_argument(cli.flag(name), action="store_true", help=cli.field_docs(SweepConfig)[name])
     parser.add_argument("--train-only", action="store_true", help="train and export; no evaluation, no tables")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
-    settings = parser.add_argument_group("training settings (pasac_lag.Args, on top of the preset)")
-    cli.add_fields(settings, pasac_lag.Args, skip=PER_RUN)
+    settings = parser.add_argument_group("training settings (runner.RunArgs, on top of the preset)")
+    cli.add_fields(settings, runner.RunArgs, skip=PER_RUN)
     ns = parser.parse_args(argv)
     config = cli.build(SweepConfig, ns, evaluate=not ns.train_only)
     if not config.local and importlib.util.find_spec("ray") is None:
@@ -371,8 +371,8 @@ def main(argv: list[str] | None = None) -> None:
     bad = [c for c in config.cycles if c not in tables.TABLE_CYCLES]
     if bad:
         parser.error(f"--cycles: {bad[0]!r} is not one of {tables.TABLE_CYCLES}")
-    given = cli.explicit(argv, pasac_lag.Args) - set(PER_RUN)
-    overrides = {k: v for k, v in vars(cli.build(pasac_lag.Args, ns)).items() if k in given}
+    given = cli.explicit(argv, runner.RunArgs) - set(PER_RUN)
+    overrides = {k: v for k, v in vars(cli.build(runner.RunArgs, ns)).items() if k in given}
     report = sweep(config, overrides, say=lambda line: print(line, file=sys.stderr, flush=True))
     print(json.dumps(ev.jsonable(report), indent=1) if ns.json else format_report(report))
     failed = [name for name, s in report["runs"].items() if s.startswith("failed")]

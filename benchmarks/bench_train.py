@@ -42,7 +42,7 @@ def rate(args: pl.Args, k: int, compiled: bool, steps: int) -> tuple[float, floa
     agents, runs = [], []
     for seed in range(k):
         torch.manual_seed(seed)
-        agents.append(pl.Agent(args, compiled=compiled and k == 1))
+        agents.append(pl.Agent(args, compiled=compiled and k == 1, device=args.device))
         runs.append((filled(args, 4096, seed), torch.Generator().manual_seed(seed)))
     if k == 1:
         agent, (buf, gen) = agents[0], runs[0]
@@ -80,7 +80,7 @@ def main() -> None:
         if getattr(ns, name) < low:
             parser.error(f"--{name}: must be at least {low}, got {getattr(ns, name)}")
     torch.set_num_threads(ns.threads)
-    args = pl.args_for("paper", algo="pasac-lag", batch_size=256, device=ns.device)
+    args = runner.args_for("paper", algo="pasac-lag", batch_size=256, device=ns.device)
     cases = {"eager": (1, False), "compiled": (1, True), f"vmapped_eager_K={ns.k}": (ns.k, False),
              f"vmapped_compiled_K={ns.k}": (ns.k, True)}
     rates, firsts = {c: [] for c in cases}, {c: [] for c in cases}

@@ -54,7 +54,7 @@ def test_vmapped_steps_equal_single_agents(kw):
     the same ``update``, eager. Where the batched kernels round as one run's do, bit for bit; on this machine's CPU
     they do not, so the weights and targets must lie within 1e-4 of the distance they travelled (measured here:
     4e-6), the multiplier, the temperature and the step count equal to float32 rounding."""
-    torch.set_num_threads(1)  # as training runs it (Args.threads)
+    torch.set_num_threads(1)  # as training runs it (runner.RunArgs.threads)
     args = pl.Args(batch_size=32, lam_lr=0.05, cost_limit=0.1, **kw)
     agents = []
     for seed in range(3):

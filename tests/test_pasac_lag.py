@@ -24,7 +24,7 @@ def tiny_args(tmp_path, **kw):
     base = dict(algo="pasac-lag", cycle="tiny", total_episodes=16, num_envs=8, learning_starts=200,
                 batch_size=64, checkpoint_every=1, run_dir=str(tmp_path / "run"), progress=False)
     base.update(kw)
-    return pl.Args(**base)
+    return runner.RunArgs(**base)
 
 
 def filled_buffer(n=512, cost=1.0, seed=0):
@@ -200,7 +200,7 @@ def test_same_seed_same_results(tmp_path):
 def test_device_without_cuda_is_a_clear_error():
     for device in ("cuda", "cuda:0", "tpu"):
         with pytest.raises(ValueError, match=r"^device: expected 'cpu' or a CUDA device"):
-            runner.check_args(pl.Args(device=device))
+            runner.check_args(runner.RunArgs(device=device))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the GPU path runs only where one is")
