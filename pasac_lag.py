@@ -501,7 +501,8 @@ def rounds_of(args: Args) -> int:
 def train(args: Args, run: Training | None = None, on_round=None, until: int | None = None) -> Training:
     """Train PASAC-Lag (Alg. 1) or PASAC (``args.algo``) in rounds of ``num_envs`` episodes; returns the run.
 
-    ``run``: a run to continue (as ``runner`` restores one) instead of a fresh ``start(args)``. ``on_round(run,
+    ``run``: a run to continue (as ``runner`` restores one) instead of a fresh ``start(args)`` (on the CPU; another
+    device: ``train(args, start(args, device))``). ``on_round(run,
     episodes, qc)``: called after every round with the round's per-episode sums (``collect``) and its mean Q_phi
     at the buffer's and the policy's actions; the run machinery logs, validates and checkpoints there. ``until``:
     stop after that round (default: all of ``total_episodes``)."""

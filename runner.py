@@ -33,7 +33,6 @@ import pasac_lag as pl
 from files import CheckpointError
 
 
-
 @dataclass
 class RunArgs(pl.Args):
     """``pasac_lag.Args`` (what a run learns) and how the run computes and keeps its files (free to change on

@@ -45,7 +45,6 @@ import dp  # noqa: E402
 import evaluation as ev  # noqa: E402
 import hev_gym as hg  # noqa: E402
 import hev_model as hm  # noqa: E402
-import pasac_lag  # noqa: E402
 import policies  # noqa: E402
 import runner  # noqa: E402
 import shield  # noqa: E402
@@ -87,14 +86,14 @@ def train(variant: str, seeds) -> None:
 
 def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
     """Stable-Baselines3 SAC with the project track's budget and the settings SAC shares with PASAC-Lag
-    (``overrides``: other ``pasac_lag.Args`` values, for a short check)."""
+    (``overrides``: other ``runner.RunArgs`` values, for a short check)."""
     import gymnasium as gym
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    a = pasac_lag.Args(seed=seed, **{**BUDGET, **overrides})
+    a = runner.args_for("project", seed=seed, **{**BUDGET, **overrides})
     torch.set_num_threads(a.threads)
     if run_dir.exists():  # an interrupted run: kept aside, never overwritten
         os.replace(run_dir, run_dir.with_name(f"{run_dir.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))

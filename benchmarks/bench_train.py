@@ -28,7 +28,7 @@ import pasac_lag as pl  # noqa: E402
 import runner  # noqa: E402
 
 
-def filled(args: pl.Args, n: int, seed: int) -> pl.Replay:
+def filled(args: runner.RunArgs, n: int, seed: int) -> pl.Replay:
     """A replay buffer of n random transitions (the rates do not depend on the values)."""
     rng, buf = np.random.default_rng(seed), pl.Replay(n, args.device)
     buf.add(obs=rng.normal(size=(n, 6)) + [10, 0, 0, 0.6, 2, 0.5], act=rng.uniform(-1, 1, (n, 7)),
@@ -37,7 +37,7 @@ def filled(args: pl.Args, n: int, seed: int) -> pl.Replay:
     return buf
 
 
-def rate(args: pl.Args, k: int, compiled: bool, steps: int) -> tuple[float, float]:
+def rate(args: runner.RunArgs, k: int, compiled: bool, steps: int) -> tuple[float, float]:
     """(aggregate gradient steps / s of K runs, seconds of the first call: compilation included)."""
     agents, runs = [], []
     for seed in range(k):

@@ -1,5 +1,6 @@
 """PASAC / PASAC-Lag: oracles for the pieces of Alg. 1 and real (tiny) training runs."""
 import csv
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -10,6 +11,7 @@ import torch
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
+import cli
 import cycles
 import evaluation
 import files
@@ -387,6 +389,18 @@ def test_export_written_meanwhile_by_another_run_is_kept(tmp_path, monkeypatch):
                  "--run-dir", str(tmp_path / "run"), "--progress", "false", "--export", str(export)])
     assert exit_info.value.code == 2
     assert export.read_bytes() == b"the other run's export" and not (tmp_path / "ship" / "x_log.csv").exists()
+
+
+def test_train_help_shows_every_setting_docstring(capsys):
+    """--help documents each setting of pasac_lag.Args and of runner.RunArgs, which extends it."""
+    with pytest.raises(SystemExit) as exit_info:
+        runner.main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert exit_info.value.code == 0
+    docs = cli.field_docs(runner.RunArgs)
+    assert set(docs) == {f.name for f in dataclasses.fields(runner.RunArgs)}
+    for name, doc in docs.items():
+        assert cli.flag(name) in text and doc[:40] in text, name
 
 
 @pytest.mark.parametrize("algo,lam_on_policy", [("pasac-lag", False), ("pasac-lag", True), ("pasac", False)])

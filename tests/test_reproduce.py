@@ -14,7 +14,6 @@ import dp
 import evaluation as ev
 import figures as fg
 import files
-import pasac_lag
 import policies
 import reproduce as rp
 import runner
@@ -260,7 +259,7 @@ def test_retrain_retrains_everything_only_with_force_and_missing_only_otherwise(
 
     ckpt, runs = tmp_path / "checkpoints", tmp_path / "runs"
     (ckpt / "paper").mkdir(parents=True)
-    torch.save({"args": dataclasses.asdict(pasac_lag.args_for("project", algo="pasac", seed=1)), "actor": {}},
+    torch.save({"args": dataclasses.asdict(runner.args_for("project", algo="pasac", seed=1)), "actor": {}},
                ckpt / "pasac_seed1.pt")  # a shipped checkpoint of the project's settings
     with pytest.raises(ValueError, match=r"overwrite 1 tracked checkpoint.*pasac_seed1.pt.*--force"):
         rp.retrain_plan("project", checkpoints=ckpt, runs=runs)
