@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cli  # noqa: E402
 import evaluation  # noqa: E402
+import files  # noqa: E402
 import hev_model as hm  # noqa: E402
 import policies  # noqa: E402
 
@@ -50,10 +51,13 @@ def best_round(log: Path, episodes: int = 0) -> dict:
 
 
 def rescore(log: Path, n: int) -> float:
-    """The validation score of the run's selected policy on ``n`` episodes drawn from ``RESCORE_SEED``."""
+    """The validation score of the run's selected policy on ``n`` episodes of each of its validation cycles (its
+    ``validation`` setting, else its training cycle) drawn from ``RESCORE_SEED``."""
     policy = log.with_name("policy_best.pt") if log.name == "log.csv" else log.with_name(log.name[:-8] + ".pt")
     act, meta = policies.load_policy(policy)
-    return evaluation.validate(act, meta["cycle"], hm.HEVParams(loss_on_regen=meta["loss_on_regen"]), n, RESCORE_SEED)["score"]
+    cycles = tuple(files.load_checkpoint(policy)["args"].get("validation") or ()) or meta["cycle"]
+    params = hm.HEVParams(loss_on_regen=meta["loss_on_regen"])
+    return evaluation.validate(act, cycles, params, n, RESCORE_SEED)["score"]
 
 
 @cli.guard
