@@ -416,11 +416,9 @@ class Replay:
 
     def __init__(self, capacity: int, device: torch.device | str = "cpu"):
         self.capacity, self.device = capacity, torch.device(device)
-        zeros = lambda *shape: torch.zeros(capacity, *shape, device=self.device)  # noqa: E731
-        self.data = {"obs": zeros(hm.OBS_DIM), "act": zeros(hm.ACTION_DIM), "rew": zeros(), "cost": zeros(),
-                     "obs_next": zeros(hm.OBS_DIM)}
-        self.pos = 0
-        self.size = 0
+        shapes = {"obs": (hm.OBS_DIM,), "act": (hm.ACTION_DIM,), "rew": (), "cost": (), "obs_next": (hm.OBS_DIM,)}
+        self.data = {k: torch.zeros(capacity, *shape, device=self.device) for k, shape in shapes.items()}
+        self.pos, self.size = 0, 0
 
     def add(self, **batch: np.ndarray) -> None:
         n = len(batch["rew"])
