@@ -270,7 +270,7 @@ def drivetrain(p: HEVParams, v: np.ndarray, a: np.ndarray, gear: np.ndarray, clu
         t_shaft = t_w / (ratio * eta)
         shaft_to_wheel = ratio * eta + 0.0 * t_w
     t_m_min, t_m_max = motor_limits(p, omega)
-    t_m = t_shaft - t_e
+    t_m = t_shaft - t_e  # braking too: a requested T_e,d is delivered and the motor absorbs it (decision 7)
     # Braking split (Sec. 4.3): regeneration first within the motor's limit, the rest by the mechanical brake
     # up to T_b,max; whatever the brake cannot take stays on the motor (and is a T_m violation).
     braking = t_w < 0.0

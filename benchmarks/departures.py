@@ -3,7 +3,8 @@
 Each run is the paper preset (Alg. 1, Eq. 36 and Eq. 29 as printed; seed 0, 512 episodes, 16 environments, one
 gradient step per 8 transitions) with ONE project setting switched on; ``paper`` has none. One seed, for compute.
 
-    python pasac_lag.py train --preset paper --seed 0 --num-envs 16 --total-episodes 512 --run-dir runs/dep/NAME FLAG
+    python pasac_lag.py train --preset paper --seed 0 --num-envs 16 --total-episodes 512 \
+        --updates-per-transition 0.125 --run-dir runs/dep/NAME FLAG
 
     paper   (no flag)                   select  --select-best true    (ships policy_best.pt, the best validation round)
     soc     --soc-value 0.45            lamon   --lam-on-policy true

@@ -150,6 +150,15 @@ def test_regen_within_motor_limit_by_hand():
     assert r.cost == 0.0
 
 
+def test_engine_torque_requested_while_braking_is_absorbed_by_the_motor():
+    """Decision 7: braking with the clutch engaged, a requested T_e,d is delivered and the motor takes it on top of
+    the regenerated torque of the case above (T_m = -287.5837254567006 Nm): T_m = -287.58 - 150 Nm, no brake."""
+    for t_e, t_m in ((0.0, -287.5837254567006), (150.0, -437.5837254567006)):
+        d = physics(9.0, -1.2, 2, 1, t_e, 0.55).drive
+        assert d.t_e == t_e and d.t_b == 0.0
+        close(d.t_m, t_m)
+
+
 def test_regen_beyond_motor_limit_mechanical_brake_by_hand():
     """v = 24 m/s, a = -1.5 m/s^2, 4th gear (i_g = 1.36), clutch open, SOC = 0.72: the brake takes the rest."""
     # Eq. (27): F_aero = 0.5 * 1.1985 * 0.65 * 6.73 * 576 = 1509.937416 N; F = 1509.937416 + 490.5 - 7500
