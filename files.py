@@ -3,6 +3,7 @@ raises. Every write is atomic (``cli.atomic_write``): an interrupted one leaves 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import json
 import math
@@ -23,6 +24,13 @@ LOG_DEFAULTS = {"infeasible": 0.0, "qc_buffer": math.nan, "qc_policy": math.nan}
 def digest(data: bytes) -> str:
     """The first 16 hex digits of the SHA-256 of ``data``: what a file records of another it belongs to."""
     return hashlib.sha256(data).hexdigest()[:16]
+
+
+def settings(d: dict, cls: type):
+    """Saved settings (a manifest's or a checkpoint's ``args``) as the dataclass ``cls``; JSON lists back to tuples,
+    names ``cls`` does not know ignored."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known})
 
 
 class CheckpointError(ValueError):

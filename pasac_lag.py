@@ -50,7 +50,7 @@ import functools
 import math
 import os
 import sys
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -581,12 +581,6 @@ def args_for(preset: str = "project", **overrides) -> Args:
     if preset not in PRESETS:
         raise ValueError(f"preset: expected one of {tuple(PRESETS)}, got {preset!r}")
     return Args(**{**PRESETS[preset], "preset": preset, **overrides})
-
-
-def args_from_dict(d: dict, cls: type = Args) -> Args:
-    """Saved settings (a manifest's or a checkpoint's ``args``) as ``cls``; names it does not know are ignored."""
-    known = {f.name for f in fields(cls)}
-    return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known})
 
 
 if __name__ == "__main__":  # the training CLI lives with the run machinery above: hand the process over, no import

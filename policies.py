@@ -59,7 +59,7 @@ def load_policy(path: str | Path):
 
     ``meta`` holds ``track`` ('project' or 'paper') and ``loss_on_regen`` (the Eq. 29 reading it was trained on)."""
     ckpt = files.load_checkpoint(path)
-    args = pasac_lag.args_from_dict(ckpt["args"])
+    args = files.settings(ckpt["args"], pasac_lag.Args)
     # one torch thread (process-wide): a single-observation forward of these small nets is fastest on one thread,
     # and more threads on a busy 2-core machine inflate the per-step execution time of Table 2
     torch.set_num_threads(1)

@@ -81,8 +81,7 @@ def check_args(args: pl.Args) -> None:
         raise ValueError(f"algo: expected one of {pl.ALGOS}, got {args.algo!r}")
     if args.preset not in pl.PRESETS:
         raise ValueError(f"preset: expected one of {tuple(pl.PRESETS)}, got {args.preset!r}")
-    cycles_mod.load(args.cycle)  # CycleError (a ValueError) naming the valid cycles
-    train = cycles_mod.load(args.cycle).name
+    train = cycles_mod.load(args.cycle).name  # CycleError (a ValueError) naming the valid cycles
     keys = {setting: {cycles_mod.load(n).name: n for n in getattr(args, setting)} for setting in ("validation", "mix")}
     for setting, named in keys.items():
         for key, name in named.items():
@@ -533,7 +532,7 @@ def _cli_args(chosen: dict, resume: bool) -> RunArgs:
         saved = files.read_json(run_dir / "manifest.json").get("args")
         if not isinstance(saved, dict):
             raise CheckpointError(f"{run_dir / 'manifest.json'}: holds no settings ('args')")
-        args = pl.args_from_dict({**saved, **chosen}, RunArgs)
+        args = files.settings({**saved, **chosen}, RunArgs)
     else:
         args = args_for(**chosen)
     check_args(args)
