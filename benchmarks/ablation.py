@@ -1,29 +1,37 @@
 """What each piece of the method buys, at equal training budget, selected on validation only (3 seeds).
 
-Every variant trains on the project track's settings and budget before its warm-up and length were re-chosen on
-validation episodes (``BUDGET``: WHVC urban, 1024 episodes = 921,600 transitions, 10 000 warm-up transitions; 1/8
-gradient step per transition, gamma 0.5, SOC price, 64 x 64 networks where the variant has no size of its own) and
-ships the round with the best score on ``evaluation.validate``'s episodes; Table 3's
-nominal run, its correction runs and the other cycles are only reported.
+The first four variants train on the project track's settings and budget before its warm-up and length were
+re-chosen on validation episodes (``BUDGET``: WHVC urban, 1024 episodes = 921,600 transitions, 10 000 warm-up
+transitions; 1/8 gradient step per transition, gamma 0.5, SOC price, 64 x 64 networks where the variant has no size
+of its own) and ship the round with the best score on ``evaluation.validate``'s episodes of WHVC urban. The last
+three take the project defaults of now (no warm-up) at the same 1024 episodes and are selected on the micro-trip
+validation set (``MICRO``: WHVC and micro0-7, decision 23a). Table 3's nominal run, its correction runs and the
+other cycles are only reported.
 
-    pasac-lag         Alg. 1 with the project's departures: checkpoints/ablation/pasac-lag_seed<k>.pt
-    pasac             the penalty (Eq. 40) instead of the Lagrangian (128 x 128, Sec. 5.1): .../pasac_seed<k>.pt
-    sac               plain SAC of Stable-Baselines3 on the same 7-dim box and reward: no cost critic, no multiplier,
-                      no penalty (the cost is never seen); its own implementation of everything else
-    pasac-lag+shield  PASAC-Lag trained behind ``shield.py`` (``--shield true``): the agent only ever executes
-                      admissible actions, and D stores what it executed
+    pasac-lag           Alg. 1 with the project's departures: checkpoints/ablation/pasac-lag_seed<k>.pt
+    pasac               the penalty (Eq. 40) instead of the Lagrangian (128 x 128, Sec. 5.1): .../pasac_seed<k>.pt
+    sac                 plain SAC of Stable-Baselines3 on the same 7-dim box and reward: no cost critic, no
+                        multiplier, no penalty (the cost is never seen); its own implementation of everything else
+    pasac-lag+shield    PASAC-Lag trained behind ``shield.py`` (``--shield true``): the agent only ever executes
+                        admissible actions, and D stores what it executed
+    pasac-lag+micro     PASAC-Lag selected on the micro-trip validation set, trained on WHVC alone
+    pasac-lag+mix       ... and trained on fifteen further micro-trip cycles too (``MIX``, decision 23b)
+    pasac-lag+mix+1to1  ... at Alg. 1's schedule, one gradient step per transition
 
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
-hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics.
+hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and every RL variant on the micro-trip
+validation set (its score, ``evaluation.validate``); the table gives each variant's budget (transitions and gradient
+steps) from its checkpoints.
 
     python benchmarks/ablation.py train --variant sac [--seeds 0 1 2]   # a finished run is skipped
-    python benchmarks/ablation.py train --variant pasac-lag+shield     # the seeds in one process; resumes
+    python benchmarks/ablation.py train --variant pasac-lag+mix        # the seeds in one process; resumes
     python benchmarks/ablation.py evaluate                          # every trained run -> runs/ablation/eval/
     python benchmarks/ablation.py table [--json results/ablation.json]
 
 Stable-Baselines3 (``pip install -r requirements-sb3.txt``) is needed for the ``sac`` variant only. An interrupted
 ``sac`` run starts again from its first step (SB3 keeps no resumable state of our vector env); its folder is
-moved aside, not overwritten.
+moved aside, not overwritten. An evaluation records the digest of the policy file it scored; ``table`` refuses one
+whose policy has changed since.
 """
 from __future__ import annotations
 
@@ -42,20 +50,29 @@ sys.path.insert(0, str(ROOT))
 import cli  # noqa: E402
 import cycles as cycles_mod  # noqa: E402
 import dp  # noqa: E402
+import files  # noqa: E402
 import evaluation as ev  # noqa: E402
 import hev_gym as hg  # noqa: E402
 import hev_model as hm  # noqa: E402
 import policies  # noqa: E402
 import runner  # noqa: E402
 import shield  # noqa: E402
+import sweep  # noqa: E402
 
-VARIANTS = ("pasac-lag", "pasac", "sac", "pasac-lag+shield")
 SEEDS = (0, 1, 2)
 CYCLES = cycles_mod.PAPER_CYCLES + ("whvc_full", "hhddt_transient")
 BASELINES = ("ecms", "rule")
 RUNS = ROOT / "runs" / "ablation"
 SHIPPED = ROOT / "checkpoints" / "ablation"
 BUDGET = {"total_episodes": 1024, "learning_starts": 10_000}  # the project track's, when these runs were trained
+MICRO = ("whvc",) + tuple(f"micro{k}" for k in range(8))  # decision 23a's validation set
+MIX = tuple(f"micro{k}" for k in range(1000, 1015))  # decision 23b's further training cycles
+TRAINED = {  # the variants this script trains: settings on top of the project track's defaults
+    "pasac-lag+shield": {"shield": True, **BUDGET},
+    "pasac-lag+micro": {"total_episodes": 1024, "validation": MICRO},
+    "pasac-lag+mix": {"total_episodes": 1024, "validation": MICRO, "mix": MIX},
+    "pasac-lag+mix+1to1": {"total_episodes": 1024, "validation": MICRO, "mix": MIX, "updates_per_transition": 1.0}}
+VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED)
 
 
 def policy_file(variant: str, seed: int) -> Path:
@@ -64,24 +81,24 @@ def policy_file(variant: str, seed: int) -> Path:
 
 
 def train(variant: str, seeds) -> None:
-    """Train the runs of ``variant`` whose policy does not exist yet (PASAC-Lag with the shield: all of them in one
-    process, ``pasac_lag.py train --seeds``, each run bit-identical to training it alone)."""
-    if variant not in ("sac", "pasac-lag+shield"):
+    """Train the runs of ``variant`` whose policy does not exist yet (a ``TRAINED`` variant: the runs in one process,
+    each as trained alone, a finished run folder exported without training, a ``state.pt`` resumed)."""
+    if variant != "sac" and variant not in TRAINED:
         raise ValueError(f"--variant: {variant} is a shipped checkpoint (python pasac_lag.py train --algo {variant} "
                          "--total-episodes 1024 --learning-starts 10000)")
     todo = [s for s in seeds if not policy_file(variant, s).exists()]
     for s in sorted(set(seeds) - set(todo)):
         print(f"{policy_file(variant, s).relative_to(ROOT)} exists: skipped", file=sys.stderr)
-    run_dir = str(RUNS / f"{variant.replace('+', '-')}_seed{{seed}}")
+    run_dir = lambda s: RUNS / f"{variant.replace('+', '-')}_seed{s}"  # noqa: E731
     if variant == "sac":
         for s in todo:
-            train_sac(s, Path(run_dir.format(seed=s)), policy_file(variant, s))
-    elif todo:
-        resume = ["--resume"] if all(Path(run_dir.format(seed=s), "state.pt").is_file() for s in todo) else []
-        export = str(SHIPPED / "pasac-lag-shield_seed{seed}.pt")
-        budget = [x for k, v in BUDGET.items() for x in (cli.flag(k), str(v))]
-        runner.main(["train", "--shield", "true", *budget, "--seeds", *map(str, todo), "--run-dir", run_dir,
-                        "--export", export, *resume])
+            train_sac(s, run_dir(s), policy_file(variant, s))
+        return
+    jobs = [sweep.Job(runner.args_for("project", seed=s, run_dir=str(run_dir(s)), threads=1, **TRAINED[variant]),
+                      policy_file(variant, s), f"python benchmarks/ablation.py train --variant {variant} --seeds {s}")
+            for s in todo]
+    for job, result in zip(jobs, sweep.train_run(*jobs) if jobs else ()):
+        sweep.write_export(job, result, force=False)
 
 
 def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
@@ -144,16 +161,23 @@ def sb3_actor(model):
     return lambda obs: model.predict(hg.scale_observation(obs), deterministic=True)[0].astype(np.float64)
 
 
-def load(variant: str, seed: int) -> tuple[ev.Policy, dict]:
-    """(policy, metadata with wall_s) of one trained run or a baseline."""
+def load(variant: str, seed: int) -> tuple[ev.Policy, dict, object]:
+    """(policy, metadata with wall_s, env_steps and updates, its actor or None) of one trained run or a baseline."""
     if variant in BASELINES:
-        return policies.load(variant).policy, {}
+        return policies.load(variant).policy, {}, None
     path = policy_file(variant, seed)
     if variant == "sac":
         from stable_baselines3 import SAC
-        return ev.rl_policy(sb3_actor(SAC.load(path, device="cpu"))), json.loads(path.with_suffix(".json").read_text())
-    loaded = policies.load(path)
-    return loaded.policy, loaded.meta
+        actor = sb3_actor(SAC.load(path, device="cpu"))
+        return ev.rl_policy(actor), json.loads(path.with_suffix(".json").read_text()), actor
+    actor, meta = policies.load_policy(path)
+    return ev.rl_policy(actor), meta, actor
+
+
+def policy_digest(variant: str, seed) -> str | None:
+    """The digest of the file a variant's run is scored from (None for a baseline)."""
+    path = None if variant in BASELINES else policy_file(variant, seed)
+    return None if path is None else files.digest(path.read_bytes()) if path.is_file() else "missing"
 
 
 def dp_reference(cycle: str):
@@ -176,7 +200,7 @@ def evaluate_all() -> None:
         path = out_dir / f"{variant.replace('+', '-')}_seed{seed}.json"
         if path.is_file() or (variant not in BASELINES and not policy_file(variant, seed).is_file()):
             continue
-        policy, meta = load(variant, seed)
+        policy, meta, actor = load(variant, seed)
         rows = []
         for use_shield in (False, True):
             for c in CYCLES:
@@ -189,12 +213,30 @@ def evaluate_all() -> None:
                 print(f"{variant} s{seed} {c} shield={use_shield} gap {row['gap']:+.2%} psi {row['psi']}",
                       file=sys.stderr)
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"variant": variant, "seed": seed, "wall_s": meta.get("wall_s"), "rows": rows}))
+        val = None if actor is None else ev.validate(actor, MICRO, hm.HEVParams())
+        tmp.write_text(json.dumps({"variant": variant, "seed": seed, "wall_s": meta.get("wall_s"),
+                                   "env_steps": meta.get("env_steps"), "updates": meta.get("updates"),
+                                   "validation": None if val is None else {k: val[k] for k in ("score", "cost")},
+                                   "policy_digest": policy_digest(variant, seed), "rows": rows}))
         os.replace(tmp, path)
 
 
 def gather() -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted((RUNS / "eval").glob("*.json"))]
+    """Every evaluation in runs/ablation/eval/, each checked against the policy file it scored."""
+    out = []
+    for path in sorted((RUNS / "eval").glob("*.json")):
+        r = json.loads(path.read_text())
+        if r.get("policy_digest") != policy_digest(r["variant"], r["seed"]):
+            raise files.CheckpointError(f"{path}: scored another {policy_file(r['variant'], r['seed']).name} than "
+                                        "the one shipped; remove it and run evaluate again")
+        out.append(r)
+    return out
+
+
+def mean_of(runs: list[dict], key: str) -> float | None:
+    """The mean of ``key`` over the runs, None where a run lacks it (a baseline, an older evaluation)."""
+    values = [r.get(key) for r in runs]
+    return None if any(v is None for v in values) else float(np.mean(values))
 
 
 def summary(results: list[dict]) -> list[dict]:
@@ -214,23 +256,30 @@ def summary(results: list[dict]) -> list[dict]:
                         "psi_per_seed": sum(psi.values()) / len(runs), "psi": psi,
                         "infeasible": int(sum(x["infeasible"] for rs in rows for x in rs)),
                         "all_valid": all(x["valid"] for rs in rows for x in rs),
-                        "train_s": float(np.mean([r["wall_s"] for r in runs])) if runs[0]["wall_s"] else None})
+                        "train_s": float(np.mean([r["wall_s"] for r in runs])) if runs[0]["wall_s"] else None,
+                        **{k: mean_of(runs, k) for k in ("env_steps", "updates")},
+                        **{f"val_{k}": mean_of([r.get("validation") or {} for r in runs], k) for k in ("score", "cost")}})
     return out
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = ["| variant | shield | seeds | WHVC gap | Table 4 gap | whvc_full + hhddt_transient gap | "
+    lines = ["| variant | shield | seeds | budget: transitions / gradient steps | validation score [kg] (violation "
+             "steps per episode) | WHVC gap | Table 4 gap | whvc_full + hhddt_transient gap | "
              "violations per seed, 7 cycles (T_m/omega/SOC) | no admissible action | train s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    million = lambda x: "" if x is None else f"{x / 1e6:.2f} M"  # noqa: E731
     for r in rows:
         p = r["psi"]
+        budget = "" if r.get("env_steps") is None else f"{million(r['env_steps'])} / {million(r['updates'])}"
+        val = "" if r.get("val_score") is None else f"{r['val_score']:.2f} ({r['val_cost']:.2f})"
         lines.append(f"| {r['variant']} | {'yes' if r['shield'] else 'no'} | "
-                     f"{'-' if r['variant'] in BASELINES else len(r['seeds'])} | "
+                     f"{'-' if r['variant'] in BASELINES else len(r['seeds'])} | {budget} | {val} | "
                      f"{r['whvc_gap']:.2%} | {r['table4_gap']:.2%} | {r['extra_gap']:.2%} | {r['psi_per_seed']:.1f} "
                      f"({p['tm']}/{p['omega']}/{p['soc']}) | {r['infeasible']} | "
                      f"{'' if r['train_s'] is None else round(r['train_s'])}{'' if r['all_valid'] else ' *'} |")
     return "\n".join(lines + ["gaps: means over seeds and cycles, SOC-corrected against DP; * some SOC correction "
-                              "invalid; violations: nominal runs, summed over cycles"])
+                              "invalid; violations: nominal runs, summed over cycles; validation: the micro-trip set "
+                              "(MICRO) without the shield, means over seeds"])
 
 
 def per_cycle(results: list[dict], variant: str, use_shield: bool) -> dict:
@@ -266,7 +315,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = cli.Parser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     tr = sub.add_parser("train", help="train one run of a variant")
-    tr.add_argument("--variant", required=True, choices=("sac", "pasac-lag+shield"))
+    tr.add_argument("--variant", required=True, choices=("sac", *TRAINED))
     tr.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     sub.add_parser("evaluate", help="evaluate every trained run on the seven cycles")
     tb = sub.add_parser("table", help="print the ablation table")

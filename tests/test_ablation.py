@@ -2,20 +2,24 @@
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import ablation  # noqa: E402
 
 
-def _run(variant, seed, gap, tm=0, valid=True, wall=100.0):
+def _run(variant, seed, gap, tm=0, valid=True, wall=100.0, val=None):
     rows = [{"cycle": c, "gap": gap + 0.01 * i, "psi": tm, "violations": {"tm": tm, "omega": 0, "soc": 0},
              "valid": valid, "shield": s, "infeasible": int(s)}
             for s in (False, True) for i, c in enumerate(ablation.CYCLES)]
-    return {"variant": variant, "seed": seed, "wall_s": wall, "rows": rows}
+    return {"variant": variant, "seed": seed, "wall_s": wall, "rows": rows, "env_steps": 921600, "updates": 115200,
+            "validation": val}
 
 
 def test_summary_means_and_sums():
-    results = [_run("pasac-lag", 0, 0.02, tm=1), _run("pasac-lag", 1, 0.04, tm=2, wall=300.0)]
+    results = [_run("pasac-lag", 0, 0.02, tm=1, val={"score": 3.0, "cost": 1.0}),
+               _run("pasac-lag", 1, 0.04, tm=2, wall=300.0, val={"score": 5.0, "cost": 2.0})]
     rows = {(r["variant"], r["shield"]): r for r in ablation.summary(results)}
     r = rows[("pasac-lag", False)]
     assert r["seeds"] == [0, 1]
@@ -25,10 +29,25 @@ def test_summary_means_and_sums():
     assert r["psi"] == {"tm": 3 * len(ablation.CYCLES), "omega": 0, "soc": 0}
     assert r["psi_per_seed"] == 1.5 * len(ablation.CYCLES)
     assert r["train_s"] == 200.0 and r["infeasible"] == 0
+    assert (r["val_score"], r["val_cost"], r["env_steps"]) == (4.0, 1.5, 921600)  # means over the seeds
     assert rows[("pasac-lag", True)]["infeasible"] == 2 * len(ablation.CYCLES)
     assert ("sac", False) not in rows  # a variant without runs gets no row
 
 
 def test_table_marks_invalid_corrections():
     table = ablation.format_table(ablation.summary([_run("sac", 0, 0.1, valid=False)]))
-    assert "| sac | no | 1 | 10.00% |" in table and table.splitlines()[2].endswith(" * |")
+    assert "| sac | no | 1 | 0.92 M / 0.12 M |  | 10.00% |" in table and table.splitlines()[2].endswith(" * |")
+
+
+def test_table_refuses_an_evaluation_of_another_policy_file(tmp_path, monkeypatch):
+    monkeypatch.setattr(ablation, "RUNS", tmp_path)
+    monkeypatch.setattr(ablation, "SHIPPED", tmp_path / "ckpt")
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "ckpt").mkdir()
+    ablation.policy_file("pasac-lag", 0).write_bytes(b"weights")
+    run = {**_run("pasac-lag", 0, 0.02), "policy_digest": ablation.policy_digest("pasac-lag", 0)}
+    (tmp_path / "eval" / "pasac-lag_seed0.json").write_text(ablation.json.dumps(run))
+    assert [r["seed"] for r in ablation.gather()] == [0]
+    ablation.policy_file("pasac-lag", 0).write_bytes(b"retrained")
+    with pytest.raises(ablation.files.CheckpointError, match="pasac-lag_seed0.json: scored another"):
+        ablation.gather()
