@@ -1,4 +1,4 @@
-"""What each piece of the method buys, at equal training budget, selected on validation only (3 seeds).
+"""What each piece of the method buys, at equal training budget, selected on validation only (3 seeds where trained).
 
 The first four variants train on the project track's settings and budget before its warm-up and length were
 re-chosen on validation episodes (``BUDGET``: WHVC urban, 1024 episodes = 921,600 transitions, 10 000 warm-up
@@ -67,11 +67,12 @@ SHIPPED = ROOT / "checkpoints" / "ablation"
 BUDGET = {"total_episodes": 1024, "learning_starts": 10_000}  # the project track's, when these runs were trained
 MICRO = ("whvc",) + tuple(f"micro{k}" for k in range(8))  # decision 23a's validation set
 MIX = tuple(f"micro{k}" for k in range(1000, 1015))  # decision 23b's further training cycles
-TRAINED = {  # the variants this script trains: settings on top of the project track's defaults
-    "pasac-lag+shield": {"shield": True, **BUDGET},
-    "pasac-lag+micro": {"total_episodes": 1024, "validation": MICRO},
-    "pasac-lag+mix": {"total_episodes": 1024, "validation": MICRO, "mix": MIX},
-    "pasac-lag+mix+1to1": {"total_episodes": 1024, "validation": MICRO, "mix": MIX, "updates_per_transition": 1.0}}
+PROTOCOL = {"total_episodes": 1024, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO}
+TRAINED = {  # the variants this script trains: every setting they vary pinned, on top of the project track's defaults
+    "pasac-lag+shield": {"shield": True, "validation": (), "mix": (), "updates_per_transition": 0.125, **BUDGET},
+    "pasac-lag+micro": {**PROTOCOL, "mix": ()},
+    "pasac-lag+mix": {**PROTOCOL, "mix": MIX},
+    "pasac-lag+mix+1to1": {**PROTOCOL, "mix": MIX, "updates_per_transition": 1.0}}
 VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED)
 
 
@@ -226,7 +227,11 @@ def gather() -> list[dict]:
     out = []
     for path in sorted((RUNS / "eval").glob("*.json")):
         r = json.loads(path.read_text())
-        if r.get("policy_digest") != policy_digest(r["variant"], r["seed"]):
+        digest = policy_digest(r["variant"], r["seed"])  # None for a baseline: nothing to check
+        if digest == "missing":
+            raise files.CheckpointError(f"{path}: scored {policy_file(r['variant'], r['seed']).name}, which is "
+                                        "missing; restore it, or remove the evaluation")
+        if r.get("policy_digest") != digest:
             raise files.CheckpointError(f"{path}: scored another {policy_file(r['variant'], r['seed']).name} than "
                                         "the one shipped; remove it and run evaluate again")
         out.append(r)
@@ -256,7 +261,7 @@ def summary(results: list[dict]) -> list[dict]:
                         "psi_per_seed": sum(psi.values()) / len(runs), "psi": psi,
                         "infeasible": int(sum(x["infeasible"] for rs in rows for x in rs)),
                         "all_valid": all(x["valid"] for rs in rows for x in rs),
-                        "train_s": float(np.mean([r["wall_s"] for r in runs])) if runs[0]["wall_s"] else None,
+                        "train_s": mean_of(runs, "wall_s"),
                         **{k: mean_of(runs, k) for k in ("env_steps", "updates")},
                         **{f"val_{k}": mean_of([r.get("validation") or {} for r in runs], k) for k in ("score", "cost")}})
     return out
@@ -314,9 +319,9 @@ def format_cycles(results: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = cli.Parser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    tr = sub.add_parser("train", help="train one run of a variant")
+    tr = sub.add_parser("train", help="train the seeds of a variant whose policy is missing")
     tr.add_argument("--variant", required=True, choices=("sac", *TRAINED))
-    tr.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    tr.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS), choices=SEEDS)
     sub.add_parser("evaluate", help="evaluate every trained run on the seven cycles")
     tb = sub.add_parser("table", help="print the ablation table")
     tb.add_argument("--json", default="", help="also write the table's rows and every run's per-cycle rows to this "

@@ -51,3 +51,11 @@ def test_table_refuses_an_evaluation_of_another_policy_file(tmp_path, monkeypatc
     ablation.policy_file("pasac-lag", 0).write_bytes(b"retrained")
     with pytest.raises(ablation.files.CheckpointError, match="pasac-lag_seed0.json: scored another"):
         ablation.gather()
+    ablation.policy_file("pasac-lag", 0).unlink()
+    with pytest.raises(ablation.files.CheckpointError, match="pasac-lag_seed0.pt, which is missing"):
+        ablation.gather()
+    ablation.policy_file("pasac-lag", 0).write_bytes(b"weights")
+    del run["policy_digest"]  # an evaluation that does not say what it scored
+    (tmp_path / "eval" / "pasac-lag_seed0.json").write_text(ablation.json.dumps(run))
+    with pytest.raises(ablation.files.CheckpointError, match="scored another"):
+        ablation.gather()
