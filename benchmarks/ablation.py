@@ -58,6 +58,7 @@ import policies  # noqa: E402
 import runner  # noqa: E402
 import shield  # noqa: E402
 import sweep  # noqa: E402
+import validation_set  # noqa: E402  (benchmarks/, beside this file)
 
 SEEDS = (0, 1, 2)
 CYCLES = cycles_mod.PAPER_CYCLES + ("whvc_full", "hhddt_transient")
@@ -65,7 +66,7 @@ BASELINES = ("ecms", "rule")
 RUNS = ROOT / "runs" / "ablation"
 SHIPPED = ROOT / "checkpoints" / "ablation"
 BUDGET = {"total_episodes": 1024, "learning_starts": 10_000}  # the project track's, when these runs were trained
-MICRO = ("whvc",) + tuple(f"micro{k}" for k in range(8))  # decision 23a's validation set
+MICRO = ("whvc",) + validation_set.MICRO  # decision 23a's validation set
 MIX = tuple(f"micro{k}" for k in range(1000, 1015))  # decision 23b's further training cycles
 PROTOCOL = {"total_episodes": 1024, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO}
 TRAINED = {  # the variants this script trains: every setting they vary pinned, on top of the project track's defaults
