@@ -55,19 +55,19 @@ import evaluation as ev  # noqa: E402
 import hev_gym as hg  # noqa: E402
 import hev_model as hm  # noqa: E402
 import policies  # noqa: E402
+import road_test  # noqa: E402  (benchmarks/, beside this file)
 import runner  # noqa: E402
-import shield  # noqa: E402
 import sweep  # noqa: E402
 import validation_set  # noqa: E402  (benchmarks/, beside this file)
 
 SEEDS = (0, 1, 2)
-CYCLES = cycles_mod.PAPER_CYCLES + ("whvc_full", "hhddt_transient")
+CYCLES = road_test.CYCLES
 BASELINES = ("ecms", "rule")
 RUNS = ROOT / "runs" / "ablation"
 SHIPPED = ROOT / "checkpoints" / "ablation"
 BUDGET = {"total_episodes": 1024, "learning_starts": 10_000}  # the project track's, when these runs were trained
 MICRO = ("whvc",) + validation_set.MICRO  # decision 23a's validation set
-MIX = tuple(f"micro{k}" for k in range(1000, 1015))  # decision 23b's further training cycles
+MIX = validation_set.MIX  # decision 23b's further training cycles
 PROTOCOL = {"total_episodes": 1024, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO}
 TRAINED = {  # the variants this script trains: every setting they vary pinned, on top of the project track's defaults
     "pasac-lag+shield": {"shield": True, "validation": (), "mix": (), "updates_per_transition": 0.125, **BUDGET},
@@ -203,17 +203,7 @@ def evaluate_all() -> None:
         if path.is_file() or (variant not in BASELINES and not policy_file(variant, seed).is_file()):
             continue
         policy, meta, actor = load(variant, seed)
-        rows = []
-        for use_shield in (False, True):
-            for c in CYCLES:
-                pol = shield.shielded(policy) if use_shield else policy
-                row = ev.evaluate(pol, c, dps[c], algo=variant, seed=seed, time_policy=c == "whvc")  # Table 2 times WHVC
-                infeasible = int(next(iter(pol.infeasible.values()))[0]) if use_shield else 0
-                rows.append(ev.jsonable({**{k: row[k] for k in ("cycle", "gap", "psi", "violations", "valid",
-                                                                "exec_ms_per_step", "fuel_e_kg", "soc_o")},
-                                         "shield": use_shield, "infeasible": infeasible}))
-                print(f"{variant} s{seed} {c} shield={use_shield} gap {row['gap']:+.2%} psi {row['psi']}",
-                      file=sys.stderr)
+        rows = road_test.seven_cycles(policy, dps, variant, seed)
         tmp = path.with_suffix(".tmp")
         val = None if actor is None else ev.validate(actor, MICRO, hm.HEVParams())
         tmp.write_text(json.dumps({"variant": variant, "seed": seed, "wall_s": meta.get("wall_s"),

@@ -1,7 +1,8 @@
 """The project track's validation set beside the cycles it must not touch: ``python benchmarks/validation_set.py``.
 
 1. Coverage: speed and acceleration ranges (max, 99th / 1st percentiles) of the training cycle, of the validation
-   micro-trip cycles (``cycles.micro_trips``) and, for comparison only, of the reported cycles.
+   micro-trip cycles (``cycles.micro_trips``), of the mix's further training cycles and, for comparison only, of
+   the reported cycles.
 2. Each shipped project-track policy (``checkpoints/<algo>_seed<k>.pt``, or ``--checkpoints``) scored by
    ``evaluation.validate`` on the validation set the runs were selected on (rotations of the training cycle) and on
    the micro-trip cycles: violation steps per episode and the score [kg]. Nothing here reads a reported cycle's
@@ -22,6 +23,7 @@ import hev_model as hm  # noqa: E402
 import policies  # noqa: E402
 
 MICRO = tuple(f"{cycles.MICRO}{k}" for k in range(8))  # our choice: eight cycles, seeds 0-7 fixed in advance
+MIX = tuple(f"{cycles.MICRO}{k}" for k in range(1000, 1015))  # the mix's training cycles (decision 23b): not MICRO's
 REPORTED = ("hd_udds", "chtc_lt", "je05", "hhddt", "whvc_full", "hhddt_transient")
 
 
@@ -43,6 +45,7 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of the tables")
     ns = parser.parse_args()
     out = {"coverage": {"training (whvc)": coverage(["whvc"]), "validation (micro0-7)": coverage(MICRO),
+                        "training mix (micro1000-1014)": coverage(MIX),
                         **{n: coverage([n]) for n in REPORTED}}, "policies": []}
     for algo in ns.algos:
         for seed in ns.seeds:
