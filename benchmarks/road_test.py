@@ -91,13 +91,14 @@ def meets_target(result: dict) -> bool:
 
 
 def per_cycle(results: list[dict], algo: str, use_shield: bool) -> dict:
-    """{cycle: {"mean", "ci", "gaps", "violations" summed over seeds}} of one algorithm."""
+    """{cycle: {"mean", "ci", "gaps", "invalid" (seeds), "violations" summed over seeds}} of one algorithm."""
     out = {}
     for c in CYCLES:
         here = [x for r in results if r["algo"] == algo for x in r["rows"] if x["cycle"] == c and
                 x["shield"] == use_shield]
         gaps = [x["gap"] for x in here]
         out[c] = {"mean": float(np.mean(gaps)), "ci": tables.bootstrap_ci(gaps), "gaps": gaps,
+                  "invalid": sum(not x["valid"] for x in here),
                   "violations": {k: int(sum(x["violations"][k] for x in here)) for k in CONSTRAINTS}}
     return out
 
@@ -119,16 +120,19 @@ def format_report(results: list[dict]) -> str:
     lines += ["cells: gap to DP, SOC-corrected (! invalid correction), and violation steps T_m/omega/SOC of the "
               "nominal run", "", "| algo | shield | seeds | " + " | ".join(CYCLES) + " |",
               "|" + "---|" * (len(CYCLES) + 3)]
-    for algo in dict.fromkeys(r["algo"] for r in results):
+    algos, met = dict.fromkeys(r["algo"] for r in results), []
+    for algo in algos:
         n = sum(r["algo"] == algo for r in results)
         for use_shield in (False, True):
             cells = per_cycle(results, algo, use_shield)
             lines.append(f"| {algo} | {'on' if use_shield else 'off'} | {n} | " + " | ".join(
-                f"{x['mean']:.2%} [{x['ci'][0]:.2%}, {x['ci'][1]:.2%}]" for x in cells.values()) + " |")
-        met = [r["seed"] for r in results if r["algo"] == algo and meets_target(r)]
-        lines.append(f"{algo}: {len(met)} of {n} seeds meet the target (0 violations and <= {GAP_MAX:.0%} on every "
-                     f"cycle, shield off): {met}")
-    return "\n".join(lines + ["cells: mean gap over seeds [bootstrap 95 % interval]"])
+                f"{x['mean']:.2%} [{x['ci'][0]:.2%}, {x['ci'][1]:.2%}]" + (f" ({x['invalid']} !)" if x["invalid"] else "")
+                for x in cells.values()) + " |")
+        seeds = [r["seed"] for r in results if r["algo"] == algo and meets_target(r)]
+        met.append(f"{algo}: {len(seeds)} of {n} seeds meet the target (0 violations and <= {GAP_MAX:.0%} on every "
+                   f"cycle, shield off): {seeds}")
+    return "\n".join(lines + ["cells: mean gap over seeds [bootstrap 95 % interval] (k !: k seeds' SOC corrections "
+                              "invalid)", ""] + met)
 
 
 def main(argv: list[str] | None = None) -> None:
