@@ -61,9 +61,9 @@ def main() -> None:
         print(json.dumps(out, indent=2))
         return
     keys = list(next(iter(out["coverage"].values())))
-    print(f"{'cycles':24s}" + "".join(f"{k:>19s}" for k in keys))
+    print(f"{'cycles':30s}" + "".join(f"{k:>19s}" for k in keys))
     for name, c in out["coverage"].items():
-        print(f"{name:24s}" + "".join(f"{c[k]:>19}" for k in keys))
+        print(f"{name:30s}" + "".join(f"{c[k]:>19}" for k in keys))
     print(f"\n{'policy':18s}{'psi/ep (old val)':>18s}{'score (old)':>13s}{'psi/ep (micro)':>16s}{'score (micro)':>15s}")
     for r in out["policies"]:
         print(f"{r['algo'] + ' s' + str(r['seed']):18s}{r['old_psi']:>18.2f}{r['old_score']:>13.4f}"
