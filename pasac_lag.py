@@ -41,9 +41,9 @@ alpha -> ``alpha``; lam -> ``lam``; eps -> ``cost_limit``; eta -> ``lam_lr``; be
 tau -> ``tau``; gamma -> ``gamma``; B -> ``batch_size``; D -> ``Replay``.
 
 For speed: ``num_envs`` environments in lockstep, the critics as one batched network under one Adam, one torch
-thread, and ``update`` as one pure function of one run's state, compiled whole (``start``'s ``compile``), vmapped over
-K stacked states by ``step_function(agent, runs=K)``. Run folders, exact resume, validation, logs, exports, several
-seeds in one process and the CLI live in ``runner.py`` (``python pasac_lag.py train ...`` runs it)."""
+thread, and ``update`` as one pure function of one run's state, which ``ensemble.py`` compiles whole and vmaps over
+several runs. Run folders, exact resume, validation, logs, exports and the CLI live in ``runner.py`` (``python
+pasac_lag.py train ...`` runs it)."""
 from __future__ import annotations
 
 import functools
@@ -80,7 +80,6 @@ PRESETS = {
 }
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
 REPLAY_FLOATS = 2 * hm.OBS_DIM + hm.ACTION_DIM + 2  # float32 numbers per stored transition (s, a, r, c, s')
-COMPILE_PAYS = 20_000  # gradient steps: compiling costs 15-30 s here, the time of about 5 000 eager steps
 
 
 @dataclass
@@ -239,10 +238,10 @@ class Critics(nn.Module):
 class Agent:
     """One run: the networks as templates (``actor``, ``critics``: their own weights unused) and ``state``, a
     plain dict of tensors (weights theta, w, targets w-, Adam moments, log alpha, lam, the step count) that the
-    pure function ``update`` maps to the next. ``step`` is ``update`` bound to this agent, eager or (``compiled``)
-    compiled whole."""
+    pure function ``update`` maps to the next. ``step`` is ``update`` bound to this agent (eager;
+    ``ensemble.compile_step`` compiles it whole)."""
 
-    def __init__(self, args: Args, compiled: bool = False, device: str = "cpu"):
+    def __init__(self, args: Args, device: str = "cpu"):
         self.args = args
         self.lagrangian = args.algo == "pasac-lag"
         self.device = torch.device(device)
@@ -257,7 +256,7 @@ class Agent:
                       "lam": torch.tensor(float(args.lam_init), device=self.device),
                       "step": torch.zeros((), device=self.device), "m": zeros,
                       "v": {g: {k: v.clone() for k, v in p.items()} for g, p in zeros.items()}}
-        self.step = step_function(self, compiled=compiled)
+        self.step = functools.partial(update, self)
 
     @property
     def alpha(self) -> float:
@@ -385,32 +384,6 @@ def update(agent: Agent, state: dict, obs, act, rew, cost, obs_next, delta_next,
     return new, {"critic_loss": loss_q, "qc_buffer": qc_buffer, "qc_policy": qc_pi.mean()}
 
 
-def step_function(agent: Agent, runs: int = 0, compiled: bool = True):
-    """``update`` bound to ``agent``'s templates and settings; ``runs`` > 0: vmapped over that many stacked states
-    (``runner.stack``); ``compiled``: one torch.compile graph, or eager where compilation fails (a one-line warning)."""
-    fn = functools.partial(update, agent)
-    fn = torch.func.vmap(fn) if runs else fn
-    return _CompiledOrEager(fn) if compiled else fn
-
-
-class _CompiledOrEager:
-    """``torch.compile(fn, fullgraph=True)``, or ``fn`` eager once a first compiled call fails (no C compiler)."""
-
-    def __init__(self, fn):
-        self.eager, self.fn, self.compiled = fn, torch.compile(fn, fullgraph=True), None
-
-    def __call__(self, *inputs):
-        if self.compiled is None:
-            try:
-                out, self.compiled = self.fn(*inputs), True
-                return out
-            except Exception as exc:  # torch raises many types: a missing compiler, an unsupported operation, ...
-                print(f"torch.compile unavailable ({type(exc).__name__}: {str(exc).splitlines()[0][:120]}); "
-                      "the gradient step runs eager", file=sys.stderr)
-                self.fn, self.compiled = self.eager, False
-        return self.fn(*inputs)
-
-
 class Replay:
     """Preallocated FIFO replay buffer D of (s, a, r, c, s') as float32 tensors."""
 
@@ -475,15 +448,13 @@ class Training:
     update_credit: float = 0.0  # the fraction of a gradient step owed (updates_per_transition < 1)
 
 
-def start(args: Args, device: str = "cpu", compile: bool = True) -> Training:
-    """Alg. 1, l.1-2 (in ``Agent``): the networks and targets, an empty D, the environments reset from ``args.seed``;
-    ``update`` compiled whole (``compile``) where it pays (``COMPILE_PAYS``), eager where compilation fails."""
+def start(args: Args, device: str = "cpu") -> Training:
+    """Alg. 1, l.1-2 (in ``Agent``): the networks and targets, an empty D, the environments reset from ``args.seed``."""
     torch.manual_seed(args.seed)
     params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
     env = he.HEVVecEnv(args.num_envs, he.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale, mix=args.mix),
                        params)
-    planned = args.total_episodes * env.cursor.n_steps * args.updates_per_transition  # gradient steps
-    agent = Agent(args, compiled=compile and planned >= COMPILE_PAYS, device=device)
+    agent = Agent(args, device=device)
     buffer = Replay(args.buffer_size, device)
     gen, rng = torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed)
     shield = shield_mod.Shield(params, env.cycle.dt) if args.shield else None

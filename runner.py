@@ -5,7 +5,8 @@
   ``select_best``: the actor of the round with the best score on validation episodes, ``evaluation.validate``),
   held by a lock for the whole run;
 - an exact resume: a resumed run equals the uninterrupted one, and refuses another run's state or a changed setting;
-- several seeds in one process (``train_many``): their gradient steps as one vmapped ``pasac_lag.update``;
+- several seeds in one process (``train_many``): their gradient steps as one vmapped ``pasac_lag.update``
+  (``ensemble.py``);
 - exports of a finished run's policy and log (``export_selected``), never over a finished one without ``force``;
 - the CLI: ``python runner.py train ...`` (``python pasac_lag.py train ...`` is the same command)."""
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 
 import cli
 import cycles as cycles_mod
+import ensemble
 import evaluation as ev
 import files
 import hev_env as he
@@ -43,7 +45,7 @@ class RunArgs(pl.Args):
     run_dir: str = ""
     """Output folder; '' = runs/[paper/]<algo>_<cycle>_seed<seed> (``run_dir_of``)."""
     compile: bool = True
-    """Compile the gradient step (``pasac_lag.update``) whole where it pays (``pasac_lag.COMPILE_PAYS``; about 3x
+    """Compile the gradient step (``pasac_lag.update``) whole where it pays (``ensemble.COMPILE_PAYS``; about 3x
     the updates/s of eager here, benchmarks/bench_train.py), eager with a warning where compilation fails. Compiled
     and eager agree to float rounding, not bit for bit (tests/test_pasac_lag.py)."""
     threads: int = 1
@@ -130,22 +132,6 @@ def run_dir_of(args: pl.Args) -> Path:
     return Path(as_run_args(args).run_dir or f"runs/{track}{name}")
 
 
-def tree_map(fn, tree):
-    """``fn`` on every tensor of nested dicts (an agent's state), the same nesting back."""
-    return {k: tree_map(fn, v) for k, v in tree.items()} if isinstance(tree, dict) else fn(tree)
-
-
-def stack(states: list[dict]) -> dict:
-    """K runs' states as one, each tensor with a leading run axis (``step_function(agent, runs=K)`` steps it)."""
-    return {k: stack([s[k] for s in states]) for k in states[0]} if isinstance(states[0], dict) else \
-        torch.stack(states)
-
-
-def unstack(state: dict, i: int) -> dict:
-    """Run ``i``'s state out of a stacked one (views)."""
-    return tree_map(lambda t: t[i], state)
-
-
 @dataclass
 class Run:
     """A training run in its folder: ``pasac_lag``'s run and what the machinery keeps beside it."""
@@ -166,7 +152,7 @@ def save_state(run: Run) -> dict:
     env = tr.env.snapshot()
     buffer = {"pos": tr.buffer.pos, "size": size, **{k: v[:size].clone() for k, v in tr.buffer.data.items()}}
     return {"args": asdict(tr.args), "cycle_digest": cycles_mod.load(tr.args.cycle).digest,
-            "agent": tree_map(torch.clone, tr.agent.state), "buffer": buffer,
+            "agent": ensemble.tree_map(torch.clone, tr.agent.state), "buffer": buffer,
             "torch_gen": tr.gen.get_state(), "torch_rng": torch.get_rng_state(),
             "np_rng": json.dumps(tr.rng.bit_generator.state), "env_rngs": json.dumps(env.pop("rngs")),
             "env_state": {k: torch.as_tensor(v) for k, v in env.items()}, "actor": tr.agent.actor_weights(),
@@ -177,10 +163,10 @@ def save_state(run: Run) -> dict:
 def restore_state(run: Run, ckpt: dict) -> None:
     """Continue ``run`` exactly from ``save_state``'s dict."""
     tr, agent = run.tr, run.tr.agent
-    if tree_map(lambda t: t.shape, ckpt["agent"]) != tree_map(lambda t: t.shape, agent.state):
+    if ensemble.tree_map(lambda t: t.shape, ckpt["agent"]) != ensemble.tree_map(lambda t: t.shape, agent.state):
         raise CheckpointError("agent state: its tensors do not match this run's networks (an older version's "
                               "state.pt, or other settings); start anew")
-    agent.state = tree_map(lambda t: t.to(agent.device, copy=True), ckpt["agent"])
+    agent.state = ensemble.tree_map(lambda t: t.to(agent.device, copy=True), ckpt["agent"])
     buffer, saved = tr.buffer, ckpt["buffer"]
     buffer.pos, buffer.size = int(saved["pos"]), int(saved["size"])
     for k in buffer.data:
@@ -201,7 +187,8 @@ def open_run(args: RunArgs, resume: bool, allow_changes: tuple[str, ...]) -> Run
     """A fresh run (Alg. 1, l.1-2: ``pasac_lag.start``), or the one in ``run_dir`` continued exactly from state.pt."""
     run_dir = run_dir_of(args)
     state_path = run_dir / "state.pt"
-    run = Run(run_dir, pl.start(args, args.device, args.compile))
+    tr = pl.start(args, args.device)
+    run = Run(run_dir, ensemble.compile_step(tr) if args.compile else tr)
     if not resume:
         if any((run_dir / f).exists() for f in RUN_FILES):
             hint = ("pass --resume (resume=True)" if state_path.exists() else
@@ -351,9 +338,10 @@ def train(args: pl.Args, resume: bool = False, max_rounds: int | None = None,
 def train_many(runs_args: list[pl.Args], resume: bool = False, max_rounds: int | None = None,
                allow_changes: tuple[str, ...] = ()) -> list[dict]:
     """``train`` for K runs of one setting that differ only in ``seed`` and ``run_dir``, in one process: their
-    environments step in lockstep and their gradient steps run as one vmapped ``pasac_lag.update``. Each run keeps
-    its own state, buffer, generators, folder, log, checkpoint and exported policies, and ends as trained alone
-    (to float rounding: vmap's batched kernels; bit for bit where they round as one run's do, tests/test_ensemble.py).
+    environments step in lockstep and their gradient steps run as one vmapped ``pasac_lag.update``
+    (``ensemble.train_lockstep``). Each run keeps its own state, buffer, generators, folder, log, checkpoint and
+    exported policies, and ends as trained alone (to float rounding: vmap's batched kernels; bit for bit where they
+    round as one run's do, tests/test_ensemble.py).
     Returns ``train``'s result per run."""
     runs_args = [as_run_args(args) for args in runs_args]
     for args in runs_args:
@@ -379,44 +367,20 @@ def train_many(runs_args: list[pl.Args], resume: bool = False, max_rounds: int |
                          until)
                 step = runs[0].tr.agent.step
             else:
-                step = _lockstep(runs, torch_rngs, until)
+                def on_round(k, tr, episodes, qc):
+                    torch.set_rng_state(torch_rngs[k])
+                    end_round(runs[k], episodes, qc)
+                step = ensemble.train_lockstep([run.tr for run in runs], on_round, until, runs[0].tr.args.compile)
         except pl.NonFiniteActions:  # mid-round: name the state entries at fault (the last good state.pt stays)
             for run in runs:
                 check_finite(run, run.tr.round + 1)
             raise
-        compiled = bool(getattr(step, "compiled", False))  # False: eager, or compilation fell back to eager
+        compiled = ensemble.is_compiled(step)
         results = []
         for run, rng in zip(runs, torch_rngs):
             torch.set_rng_state(rng)  # the run's own global generator state goes into its state.pt
             results.append(finish(run, compiled))
         return results
-
-
-def _lockstep(runs: list[Run], torch_rngs: list, until: int | None):
-    """``pasac_lag.train``'s rounds for K runs at once: each run collects its transitions (l.4-7), then one vmapped
-    step updates all K (l.8-14). Returns the vmapped step."""
-    trs = [run.tr for run in runs]
-    stacked = stack([tr.agent.state for tr in trs])
-    step = pl.step_function(trs[0].agent, len(trs), hasattr(trs[0].agent.step, "compiled"))
-    p_ref, args = hm.reference_penalty(trs[0].params), trs[0].args
-    while trs[0].round < (pl.rounds_of(args) if until is None else min(until, pl.rounds_of(args))):
-        episodes = [{k: np.zeros(args.num_envs) for k in pl.EPISODE_SUMS} for _ in trs]
-        qc_sum, updates = torch.zeros(len(trs), 2, device=trs[0].agent.device), trs[0].updates
-        for _ in range(trs[0].env.cursor.n_steps):
-            for tr, episode in zip(trs, episodes):
-                pl.collect(tr, episode, p_ref)
-            due = [pl.updates_due(tr) for tr in trs][0]  # the same in every run: one setting, in lockstep
-            for _ in range(due):
-                stacked, logs = step(stacked, *map(torch.stack, zip(*map(pl.minibatch, trs))))
-                qc_sum += torch.stack([logs["qc_buffer"], logs["qc_policy"]], -1)
-            for i, tr in enumerate(trs if due else ()):  # the runs act with their updated actors
-                tr.agent.state = unstack(stacked, i)
-        n = trs[0].updates - updates
-        for run, episode, rng, qc in zip(runs, episodes, torch_rngs, qc_sum / max(n, 1)):
-            run.tr.round += 1
-            torch.set_rng_state(rng)
-            end_round(run, episode, qc.tolist() if n else [math.nan] * 2)
-    return step
 
 
 def check_ensemble(runs_args: list[pl.Args], resume: bool) -> list[Path]:

@@ -84,7 +84,7 @@ MUTATIONS = [
     ("selection scored on the nominal run instead of validation episodes", "evaluation.py",
      'drawn["soc"], params, time_policy=False, start=drawn["start"])',
      "np.full(n, 0.6), params, time_policy=False, start=np.zeros(n, int))", "tests/test_pasac_lag.py::test_validation_episodes_are_not_the_reported_runs tests/test_pasac_lag.py::test_validation_score_against_a_plain_loop"),
-    ("several seeds in one process: the runs act with their actors of before the step", "runner.py",
+    ("several seeds in one process: the runs act with their actors of before the step", "ensemble.py",
      "for i, tr in enumerate(trs if due else ()):", "for i, tr in enumerate(()):",
      "tests/test_ensemble.py::test_train_many_equals_each_run_alone_and_resumes"),
     ("Sec. 5.3: SOC fit on 6 instead of 7 points", "evaluation.py",

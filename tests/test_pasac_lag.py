@@ -13,6 +13,7 @@ from torch.distributions.transforms import TanhTransform
 
 import cli
 import cycles
+import ensemble
 import evaluation
 import files
 import hev_env as he
@@ -148,40 +149,6 @@ def test_soft_target_update():
     agent.gradient_step(*buf.sample(64, gen), gen)
     for k, w in agent.state["critics"].items():
         torch.testing.assert_close(agent.state["critics_target"][k], 0.1 * w + 0.9 * old_target[k])  # Alg. 1, l.13
-
-
-def test_compiled_step_agrees_with_eager_over_300_steps():
-    """The whole step compiled (one graph) against eager, on the same minibatches and noise: float rounding only."""
-    args = pl.Args(batch_size=64, lam_lr=0.01, lam_init=0.5)
-    torch.manual_seed(0)
-    eager = pl.Agent(args)
-    compiled = pl.Agent(args, compiled=True)
-    compiled.state = runner.tree_map(torch.clone, eager.state)
-    before = runner.tree_map(torch.clone, eager.state)
-    buf = filled_buffer(1024, cost=0.5)
-    gens = [torch.Generator().manual_seed(3) for _ in range(2)]
-    for _ in range(300):
-        for agent, gen in zip((eager, compiled), gens):
-            agent.gradient_step(*buf.sample(64, gen), gen)
-    assert compiled.step.compiled  # not the eager fallback
-    # Adam steps near-zero gradient entries by about lr whatever their size, so rounding differences grow into single
-    # entries; what must hold is that both took the same path: apart by under 1 % of the distance each travelled
-    for group in ("actor", "critics", "critics_target"):
-        for k, v in eager.state[group].items():
-            travelled = (v - before[group][k]).norm()
-            assert (compiled.state[group][k] - v).norm() < 0.01 * travelled, (group, k)
-    assert compiled.lam == pytest.approx(eager.lam, rel=1e-4) and eager.lam != 0.5
-    assert compiled.alpha == pytest.approx(eager.alpha, rel=1e-4)
-    # the compiled vmapped step of train_many: two runs stacked, the first of them the run above
-    other = pl.Agent(args)
-    stacked = runner.stack([pl.Agent(args).state if i else runner.tree_map(lambda t: t.clone(), before) for i in range(2)])
-    step, gens = pl.step_function(other, runs=2, compiled=True), [torch.Generator().manual_seed(s) for s in (3, 9)]
-    for _ in range(300):
-        draws = [(*buf.sample(64, gen), *(torch.randn(64, 7, generator=gen) for _ in range(2))) for gen in gens]
-        stacked, _ = step(stacked, *map(torch.stack, zip(*draws)))
-    assert step.compiled
-    for k, v in eager.state["actor"].items():
-        assert (stacked["actor"][k][0] - v).norm() < 0.01 * (v - before["actor"][k]).norm(), k
 
 
 def _rows(path):
@@ -414,7 +381,7 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
     lag = algo == "pasac-lag"
     agent.state["lam"] = torch.tensor(0.7 if lag else 0.0)
     agent.state["critics_target"] = {k: w + 0.1 * torch.randn_like(w) for k, w in agent.state["critics"].items()}
-    before = runner.tree_map(torch.clone, agent.state)
+    before = ensemble.tree_map(torch.clone, agent.state)
     obs, act, rew, cost, obs_next = filled_buffer(cost=0.5).sample(32, torch.Generator().manual_seed(3))
     agent.gradient_step(obs, act, rew, cost, obs_next, torch.Generator().manual_seed(4))
 
@@ -643,23 +610,3 @@ def test_cli_fills_a_seed_template_from_seed_and_refuses_partial_rounds(tmp_path
         runner.main(["train", "--cycle", "tiny", "--num-envs", "3", "--total-episodes", "4", "--run-dir",
                  str(tmp_path / "odd")])
     assert exit_info.value.code == 2 and "must be a multiple of num_envs" in capsys.readouterr().err
-
-
-def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch, capsys):
-    """Where torch.compile cannot build the step (a machine without a C compiler), the run goes on eager."""
-    def no_compiler(fn, **kw):
-        def fails(*a):
-            raise RuntimeError("no C compiler found\n(details)")
-        return fails
-
-    monkeypatch.setattr(torch, "compile", no_compiler)
-    torch.manual_seed(0)
-    agent, eager = pl.Agent(pl.Args(batch_size=32), compiled=True), pl.Agent(pl.Args(batch_size=32))
-    eager.state = runner.tree_map(torch.clone, agent.state)
-    buf, gens = filled_buffer(256), [torch.Generator().manual_seed(1) for _ in range(2)]
-    for _ in range(3):
-        for a, gen in zip((agent, eager), gens):
-            a.gradient_step(*buf.sample(32, gen), gen)
-    assert agent.step.compiled is False
-    assert capsys.readouterr().err.count("torch.compile unavailable (RuntimeError: no C compiler found)") == 1
-    assert all(torch.equal(agent.state["actor"][k], v) for k, v in eager.state["actor"].items())
