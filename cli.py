@@ -79,7 +79,8 @@ def add_fields(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...]
         if isinstance(default, bool):
             kw.update(type=strict_bool, metavar="BOOL")
         elif isinstance(default, tuple):
-            kw.update(type=type(default[0]) if default else str if "str" in str(f.type) else float, nargs="+")
+            names = "str" in str(f.type)  # a tuple of names may be empty: the flag alone
+            kw.update(type=str if names else type(default[0]) if default else float, nargs="*" if names else "+")
         elif default is None:
             kw.update(type=int if "int" in str(f.type) else str)
         else:

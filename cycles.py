@@ -155,7 +155,7 @@ def synthetic(n_repeat: int = 1) -> Cycle:
     return _from_speed(SYNTHETIC, np.arange(len(speed), dtype=float), speed)
 
 
-#: Our choice, the project track's validation (issue-free of every reported cycle): ``load("micro<k>")`` is the
+#: Our choice, the project track's validation (free of every reported cycle): ``load("micro<k>")`` is the
 #: 900 s micro-trip cycle of ``micro_trips(k)``; speeds and accelerations over the truck's operating range, never
 #: a Table 3/4 trace nor ``whvc_full`` / ``hhddt_transient``.
 MICRO = "micro"
@@ -202,6 +202,12 @@ def micro_trips(seed: int, n_samples: int = 901) -> Cycle:
             speed += new
     speed += [0.0] * (n_samples - len(speed))
     return _from_speed(f"{MICRO}{seed}", np.arange(n_samples, dtype=float), np.asarray(speed))
+
+
+#: The project track's validation cycles (decision 23a: WHVC urban and micro0-7) and its further training traces
+#: (decision 23b: micro1000-1014), their seeds fixed in advance and apart; no reported cycle is among them.
+VALIDATION = ("whvc", *(f"{MICRO}{k}" for k in range(8)))
+MIX = tuple(f"{MICRO}{k}" for k in range(1000, 1015))
 
 
 def load(name: str | Path) -> Cycle:

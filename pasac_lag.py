@@ -58,6 +58,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import cycles
 import hev_env as he
 import hev_model as hm
 import shield as shield_mod
@@ -76,6 +77,8 @@ PRESETS = {
         "loss_on_regen": False,  # Eq. (29) as printed
         "gamma": 0.99,  # silent: the SAC convention
         "updates_per_transition": 1.0,  # Alg. 1, l.8-14: one gradient step per transition
+        "mix": (),  # Sec. 5.1: the training cycle only
+        "validation": (),  # logged only (select_best False): the training cycle's episodes
     },
 }
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
@@ -95,12 +98,12 @@ class Args:
     """Training cycle (Sec. 5.1: WHVC urban)."""
     seed: int = 0
     """Seed of torch, the replay sampler and the environments (Sec. 5.2: seeds 0, 1, 2)."""
-    total_episodes: int = 2048
-    """Training episodes of one cycle each (Sec. 5.1: 3000; ours 2048, decision 22)."""
+    total_episodes: int = 1024
+    """Training episodes of one cycle each (Sec. 5.1: 3000; ours 1024, decision 22)."""
     num_envs: int = 16
     """Environments in lockstep (our choice, by measurement: benchmarks/bench_train.py)."""
-    updates_per_transition: float = 0.125
-    """Gradient steps per transition (Alg. 1: 1; ours 1/8, chosen for compute, decision 21)."""
+    updates_per_transition: float = 1.0
+    """Gradient steps per transition (Alg. 1: 1, and ours: decision 23c; runs trained before it took 1/8)."""
     batch_size: int = 256
     """Minibatch size B (SAC's), drawn uniformly with replacement from D, also while D holds fewer than B."""
     hidden: int = 0
@@ -144,11 +147,12 @@ class Args:
     """Observation scale of v [m/s], a [m/s^2], T_w [Nm], SOC, i_g, clutch for the networks (ours)."""
     obs_offset: tuple = hm.OBS_OFFSET
     """Observation offset, subtracted before scaling (ours)."""
-    mix: tuple[str, ...] = ()
+    mix: tuple[str, ...] = cycles.MIX
     """Beyond the paper: further training traces of the cycle's length, one drawn per episode with ``cycle``
-    (``hev_env.EnvConfig.mix``; e.g. micro1000 .. micro1014, decision 23b)."""
-    validation: tuple[str, ...] = ()
-    """Cycles of the validation episodes (``evaluation.validate``); () = the training cycle's (decisions 23, 23a)."""
+    (``hev_env.EnvConfig.mix``; ours micro1000 .. micro1014, decision 23b); () = the training cycle only."""
+    validation: tuple[str, ...] = cycles.VALIDATION
+    """Cycles of the validation episodes (``evaluation.validate``; ours WHVC urban and micro0 .. micro7, decision
+    23a); () = the training cycle's (decision 23)."""
     shield: bool = False
     """Beyond the paper: every action passes the safety layer of ``shield.py``; D stores the executed action."""
 
@@ -548,10 +552,14 @@ def updates_due(run: Training) -> int:
 
 
 def args_for(preset: str = "project", **overrides) -> Args:
-    """The settings of a track (``PRESETS``), with ``overrides`` on top: ``args_for("paper", seed=1)``."""
+    """The settings of a track (``PRESETS``), with ``overrides`` on top: ``args_for("paper", seed=1)``. Another
+    training cycle than WHVC trains and validates on itself alone unless ``mix`` / ``validation`` are given."""
     if preset not in PRESETS:
         raise ValueError(f"preset: expected one of {tuple(PRESETS)}, got {preset!r}")
-    return Args(**{**PRESETS[preset], "preset": preset, **overrides})
+    settings = {**PRESETS[preset], "preset": preset, **overrides}
+    if str(settings.get("cycle", Args.cycle)).lower() != Args.cycle:  # ours: the mix and validation cycles are WHVC's
+        settings = {"mix": (), "validation": (), **settings}  # another cycle trains and validates on itself alone
+    return Args(**settings)
 
 
 if __name__ == "__main__":  # the training CLI lives with the run machinery above: hand the process over, no import

@@ -183,7 +183,7 @@ def _prepare(tmp: Path) -> None:
                            ("cut", ["--total-episodes", "16"])):
         cmd = [sys.executable, *TINY_TRAIN, "--run-dir", run_dir, *extra]
         if run_dir in ("half", "cut"):  # interrupted after one of two rounds: train(..., max_rounds=1)
-            cmd = PY + [f"import runner; runner.train(runner.RunArgs(cycle='tiny', total_episodes=16, "
+            cmd = PY + [f"import runner; runner.train(runner.args_for(cycle='tiny', total_episodes=16, "
                         f"num_envs=8, learning_starts=100, batch_size=32, progress=False, run_dir='{run_dir}'), "
                         "max_rounds=1)"]
         subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, check=True)

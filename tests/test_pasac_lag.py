@@ -25,7 +25,8 @@ import runner
 
 def tiny_args(tmp_path, **kw):
     base = dict(algo="pasac-lag", cycle="tiny", total_episodes=16, num_envs=8, learning_starts=200,
-                batch_size=64, checkpoint_every=1, run_dir=str(tmp_path / "run"), progress=False)
+                batch_size=64, checkpoint_every=1, run_dir=str(tmp_path / "run"), progress=False,
+                updates_per_transition=0.125, mix=(), validation=())  # the tiny cycle alone, a short schedule
     base.update(kw)
     return runner.RunArgs(**base)
 

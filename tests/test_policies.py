@@ -14,7 +14,7 @@ import runner
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("ckpt")
-    out = runner.train(runner.RunArgs(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
+    out = runner.train(runner.args_for(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
                                       run_dir=str(root / "run"), progress=False))
     return out["policy"]
 

@@ -28,7 +28,7 @@ def shipped(tmp_path_factory):
     ckpt, results = root / "checkpoints", root / "results"
     ckpt.mkdir()
     results.mkdir()
-    out = runner.train(runner.RunArgs(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
+    out = runner.train(runner.args_for(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
                                          run_dir=str(root / "run"), progress=False))
     shutil.copy(out["policy"], ckpt / "pasac-lag_seed0.pt")
     shutil.copy(root / "run" / "log.csv", ckpt / "pasac-lag_seed0_log.csv")

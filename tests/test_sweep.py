@@ -13,7 +13,8 @@ import sweep
 import tables as tb
 from test_ensemble import looped
 
-TINY = dict(cycle="tiny", total_episodes=16, num_envs=8, learning_starts=200, batch_size=64, checkpoint_every=1)
+TINY = dict(cycle="tiny", total_episodes=16, num_envs=8, learning_starts=200, batch_size=64, checkpoint_every=1,
+            updates_per_transition=0.125, mix=(), validation=())
 
 
 def config(tmp_path, **kw):
