@@ -58,7 +58,6 @@ import policies  # noqa: E402
 import road_test  # noqa: E402  (benchmarks/, beside this file)
 import runner  # noqa: E402
 import sweep  # noqa: E402
-import validation_set  # noqa: E402  (benchmarks/, beside this file)
 
 SEEDS = (0, 1, 2)
 CYCLES = road_test.CYCLES
@@ -66,8 +65,8 @@ BASELINES = ("ecms", "rule")
 RUNS = ROOT / "runs" / "ablation"
 SHIPPED = ROOT / "checkpoints" / "ablation"
 BUDGET = {"total_episodes": 1024, "learning_starts": 10_000}  # the project track's, when these runs were trained
-MICRO = ("whvc",) + validation_set.MICRO  # decision 23a's validation set
-MIX = validation_set.MIX  # decision 23b's further training cycles
+MICRO = cycles_mod.VALIDATION  # decision 23a's validation set
+MIX = cycles_mod.MIX  # decision 23b's further training cycles
 PROTOCOL = {"total_episodes": 1024, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO}
 TRAINED = {  # the variants this script trains: every setting they vary pinned, on top of the project track's defaults
     "pasac-lag+shield": {"shield": True, "validation": (), "mix": (), "updates_per_transition": 0.125, **BUDGET},

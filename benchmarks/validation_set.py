@@ -3,9 +3,9 @@
 1. Coverage: speed and acceleration ranges (max, 99th / 1st percentiles) of the training cycle, of the validation
    micro-trip cycles (``cycles.micro_trips``), of the mix's further training cycles and, for comparison only, of
    the reported cycles.
-2. Each shipped project-track policy (``checkpoints/<algo>_seed<k>.pt``, or ``--checkpoints``) scored by
-   ``evaluation.validate`` on the validation set the runs were selected on (rotations of the training cycle) and on
-   the micro-trip cycles: violation steps per episode and the score [kg]. Nothing here reads a reported cycle's
+2. Each shipped project-track policy (``checkpoints/<algo>_seed<k>.pt``, or ``--checkpoints``, e.g.
+   ``checkpoints/whvc_only``) scored by ``evaluation.validate`` on the training cycle's own validation episodes
+   (rotations of WHVC urban) and on the micro-trip cycles: violation steps per episode and the score [kg]. Nothing here reads a reported cycle's
    result; the reported cycles enter part 1 only, as the ranges the validation set must cover."""
 import argparse
 import json
@@ -22,8 +22,8 @@ import evaluation  # noqa: E402
 import hev_model as hm  # noqa: E402
 import policies  # noqa: E402
 
-MICRO = tuple(f"{cycles.MICRO}{k}" for k in range(8))  # our choice: eight cycles, seeds 0-7 fixed in advance
-MIX = tuple(f"{cycles.MICRO}{k}" for k in range(1000, 1015))  # the mix's training cycles (decision 23b): not MICRO's
+MICRO = tuple(c for c in cycles.VALIDATION if c.startswith(cycles.MICRO))  # micro0-7, seeds fixed in advance
+MIX = cycles.MIX  # the mix's training cycles (decision 23b): not MICRO's
 REPORTED = ("hd_udds", "chtc_lt", "je05", "hhddt", "whvc_full", "hhddt_transient")
 
 
@@ -64,7 +64,7 @@ def main() -> None:
     print(f"{'cycles':30s}" + "".join(f"{k:>19s}" for k in keys))
     for name, c in out["coverage"].items():
         print(f"{name:30s}" + "".join(f"{c[k]:>19}" for k in keys))
-    print(f"\n{'policy':18s}{'psi/ep (old val)':>18s}{'score (old)':>13s}{'psi/ep (micro)':>16s}{'score (micro)':>15s}")
+    print(f"\n{'policy':18s}{'psi/ep (whvc)':>18s}{'score (whvc)':>13s}{'psi/ep (micro)':>16s}{'score (micro)':>15s}")
     for r in out["policies"]:
         print(f"{r['algo'] + ' s' + str(r['seed']):18s}{r['old_psi']:>18.2f}{r['old_score']:>13.4f}"
               f"{r['micro_psi']:>16.2f}{r['micro_score']:>15.4f}")
