@@ -64,12 +64,13 @@ CYCLES = road_test.CYCLES
 BASELINES = ("ecms", "rule")
 RUNS = ROOT / "runs" / "ablation"
 SHIPPED = ROOT / "checkpoints" / "ablation"
-BUDGET = {"total_episodes": 1024, "learning_starts": 10_000}  # the project track's, when these runs were trained
+# the project track's budget when the first four variants were trained
+BUDGET = {"total_episodes": 1024, "learning_starts": 10_000, "updates_per_transition": 0.125}
 MICRO = cycles_mod.VALIDATION  # decision 23a's validation set
 MIX = cycles_mod.MIX  # decision 23b's further training cycles
 PROTOCOL = {"total_episodes": 1024, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO}
 TRAINED = {  # the variants this script trains: every setting they vary pinned, on top of the project track's defaults
-    "pasac-lag+shield": {"shield": True, "validation": (), "mix": (), "updates_per_transition": 0.125, **BUDGET},
+    "pasac-lag+shield": {"shield": True, "validation": (), "mix": (), **BUDGET},
     "pasac-lag+micro": {**PROTOCOL, "mix": ()},
     "pasac-lag+mix": {**PROTOCOL, "mix": MIX},
     "pasac-lag+mix+1to1": {**PROTOCOL, "mix": MIX, "updates_per_transition": 1.0}}
