@@ -149,10 +149,11 @@ class Args:
     """Observation offset, subtracted before scaling (ours)."""
     mix: tuple[str, ...] = cycles.MIX
     """Beyond the paper: further training traces of the cycle's length, one drawn per episode with ``cycle``
-    (``hev_env.EnvConfig.mix``; ours micro1000 .. micro1014, decision 23b); () = the training cycle only."""
+    (``hev_env.EnvConfig.mix``; ours micro1000 .. micro1014, decision 23b); () = the training cycle only (what
+    ``args_for`` gives another cycle than WHVC)."""
     validation: tuple[str, ...] = cycles.VALIDATION
     """Cycles of the validation episodes (``evaluation.validate``; ours WHVC urban and micro0 .. micro7, decision
-    23a); () = the training cycle's (decision 23)."""
+    23a); () = the training cycle's (decision 23; what ``args_for`` gives another cycle than WHVC)."""
     shield: bool = False
     """Beyond the paper: every action passes the safety layer of ``shield.py``; D stores the executed action."""
 

@@ -47,7 +47,7 @@ class RunArgs(pl.Args):
     compile: bool = True
     """Compile the gradient step (``pasac_lag.update``) whole where it pays (``ensemble.COMPILE_PAYS``; about 3x
     the updates/s of eager here, benchmarks/bench_train.py), eager with a warning where compilation fails. Compiled
-    and eager agree to float rounding, not bit for bit (tests/test_pasac_lag.py)."""
+    and eager agree to float rounding, not bit for bit (tests/test_ensemble.py)."""
     threads: int = 1
     """torch threads (small nets are fastest on one thread; two runs can share the two cores)."""
     device: str = "cpu"
@@ -239,7 +239,7 @@ def check_resume(new: dict, saved: dict, allow: tuple[str, ...], run_dir: Path) 
             raise CheckpointError(f"--allow-change {k}: not a setting (one of {', '.join(sorted(names))})")
         if k in SHAPE_FIELDS + IDENTITY_FIELDS:
             raise CheckpointError(f"--allow-change {k}: {k} is fixed for the life of a run; start a new run instead")
-    changed = changed_settings(new, saved)
+    changed = changed_settings(new, {**BEFORE_SETTING, **saved})  # a setting the run predates: as it trained
     fixed = [k for k in changed if k in SHAPE_FIELDS + IDENTITY_FIELDS]
     asked = [k for k in changed if k not in FREE_ON_RESUME and k not in allow]
     if fixed or asked:
@@ -496,7 +496,7 @@ def _cli_args(chosen: dict, resume: bool) -> RunArgs:
         saved = files.read_json(run_dir / "manifest.json").get("args")
         if not isinstance(saved, dict):
             raise CheckpointError(f"{run_dir / 'manifest.json'}: holds no settings ('args')")
-        args = files.settings({**saved, **chosen}, RunArgs)
+        args = files.settings({**BEFORE_SETTING, **saved, **chosen}, RunArgs)  # a setting added later: as before it
     else:
         args = args_for(**chosen)
     check_args(args)

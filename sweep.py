@@ -120,7 +120,7 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
     if set(overrides) & set(PER_RUN):
         raise ValueError(f"settings: {sorted(set(overrides) & set(PER_RUN))} are set per run by the sweep")
     checkpoints, runs, _ = track_dirs(config)
-    flags = [f"{cli.flag(k)} {' '.join(map(str, v)) if isinstance(v, tuple) else v}"
+    flags = [f"{cli.flag(k)} {' '.join(map(str, v)) if isinstance(v, tuple) else v}".rstrip()
              for k, v in sorted(overrides.items())]
     todo, skipped = [], []
     # seed-major; a seed or algorithm named twice is one run

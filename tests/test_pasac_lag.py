@@ -520,6 +520,39 @@ def test_paper_preset_is_algorithm_1_as_printed():
     assert runner.run_dir_of(paper) == Path("runs/paper/pasac-lag_whvc_seed2")
     with pytest.raises(ValueError, match="preset"):
         pl.args_for("papr")
+    # the project track's micro-trip protocol (decisions 22, 23a-23c); the paper trains and validates on WHVC alone
+    assert paper.mix == paper.validation == ()
+    assert (project.total_episodes, project.updates_per_transition, project.learning_starts) == (1024, 1.0, 0)
+    assert project.mix == cycles.MIX and project.validation == cycles.VALIDATION and "whvc" not in cycles.MIX
+    assert pl.args_for(cycle="tiny").mix == pl.args_for(cycle="tiny").validation == ()  # another cycle: itself alone
+    assert pl.args_for(cycle="tiny", mix=("x",)).mix == ("x",) and pl.args_for(cycle="WHVC").mix == cycles.MIX
+
+
+def test_a_name_list_flag_alone_is_the_empty_list():
+    parser = cli.Parser()
+    cli.add_fields(parser, runner.RunArgs)
+    ns = parser.parse_args(["--mix", "--validation", "--seed", "3"])
+    args = cli.build(runner.RunArgs, ns)
+    assert (args.mix, args.validation, args.seed) == ((), (), 3)
+    assert cli.build(runner.RunArgs, parser.parse_args(["--mix", "micro1000"])).mix == ("micro1000",)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--obs-scale"])  # a tuple of numbers needs its numbers
+
+
+def test_resume_of_a_run_saved_before_the_mix_and_validation_keeps_them_empty(tmp_path):
+    """A manifest without ``mix`` / ``validation`` (written before they existed) resumes as that run trained: on the
+    training cycle alone (``runner.BEFORE_SETTING``), not on today's defaults; asking for today's is a change."""
+    args = tiny_args(tmp_path, cycle="whvc", total_episodes=32, num_envs=16, learning_starts=10**6)
+    runner.train(args, max_rounds=1)
+    manifest = tmp_path / "run" / "manifest.json"
+    saved = json.loads(manifest.read_text())
+    for k in ("mix", "validation"):
+        del saved["args"][k]
+    manifest.write_text(json.dumps(saved))
+    resumed = runner._cli_args({"run_dir": str(tmp_path / "run")}, resume=True)
+    assert resumed.mix == resumed.validation == ()
+    with pytest.raises(files.CheckpointError, match="would change mix"):
+        runner.train(dataclasses.replace(args, mix=cycles.MIX), resume=True)
 
 
 def test_resume_rewrites_the_best_policy_of_the_checkpoint(tmp_path):
