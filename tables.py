@@ -514,8 +514,8 @@ def format_table4(t4: dict[str, list[dict]], track: str = "project") -> str:
                 + "".join(f"{'-':<{w}}" if r["strategy"] == "dp" else _pair(r["violations"][k], pv.get(k), _num, w)
                           for k, w in zip(VIOLATIONS, (13, 13, 15))))
 
-    L = [f"Table 4 ({track} track). Generalization (none of these cycles trained or validated on); cells: ours (paper); the paper's row is "
-         "beside our seed mean",
+    L = [f"Table 4 ({track} track). Generalization (none of these cycles trained or validated on); cells: ours "
+         "(paper); the paper's row is beside our seed mean",
          f"{'Cycle':<9}{'Strategy':<12}{'Seed':<6}{'Fuel_e [kg]':<18}{'Gap':<18}{'psi_Tm':<13}{'psi_omega':<13}psi_soc"]
     for table in t4.values():
         L += _lines(table, lambda i, r: f"{r['cycle'] if i == 0 else '':<9}{_lead(i, r)}", cells, 27)

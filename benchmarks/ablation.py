@@ -4,8 +4,8 @@ The first four variants train on the project track's settings and budget before 
 re-chosen on validation episodes (``BUDGET``: WHVC urban, 1024 episodes = 921,600 transitions, 10 000 warm-up
 transitions; 1/8 gradient step per transition, gamma 0.5, SOC price, 64 x 64 networks where the variant has no size
 of its own) and ship the round with the best score on ``evaluation.validate``'s episodes of WHVC urban. The last
-three take the project defaults of that time (no warm-up, 1/8; ``PROTOCOL``) at the same 1024 episodes and are selected on the micro-trip
-validation set (``MICRO``: WHVC and micro0-7, decision 23a). Table 3's nominal run, its correction runs and the
+three take the project defaults of that time (no warm-up, 1/8; ``PROTOCOL``) at the same 1024 episodes and are
+selected on the micro-trip validation set (``MICRO``: WHVC and micro0-7, decision 23a). Table 3's nominal run, its correction runs and the
 other cycles are only reported.
 
     pasac-lag           Alg. 1 with the project's departures: checkpoints/ablation/pasac-lag_seed<k>.pt
@@ -87,7 +87,8 @@ def train(variant: str, seeds) -> None:
     each as trained alone, a finished run folder exported without training, a ``state.pt`` resumed)."""
     if variant != "sac" and variant not in TRAINED:
         raise ValueError(f"--variant: {variant} is a shipped checkpoint (python pasac_lag.py train --algo {variant} "
-                         "--total-episodes 1024 --learning-starts 10000 --updates-per-transition 0.125 --mix --validation)")
+                         "--total-episodes 1024 --learning-starts 10000 --updates-per-transition 0.125 --mix "
+                         "--validation)")
     todo = [s for s in seeds if not policy_file(variant, s).exists()]
     for s in sorted(set(seeds) - set(todo)):
         print(f"{policy_file(variant, s).relative_to(ROOT)} exists: skipped", file=sys.stderr)

@@ -52,8 +52,8 @@ closure = sorted(set(loaded) & set(mods) - {"pasac_lag"})
 print("training closure (import pasac_lag loads):", ", ".join(closure))
 rules = {"evaluation does not import dp": "dp" not in graph["evaluation"],
          "tables does not import the trainer": not {"pasac_lag", "runner"} & set(graph["tables"]),
-         "the training closure is cycles, hev_model, hev_env, shield":
-             closure == ["cycles", "hev_env", "hev_model", "shield"]}
+         "the training closure is cycles, hev_model, hev_env, shield, tracks":
+             closure == ["cycles", "hev_env", "hev_model", "shield", "tracks"]}
 for rule, ok in rules.items():
     print(f"{'ok  ' if ok else 'FAIL'} {rule}")
 sys.exit(1 if cycle or not all(rules.values()) else 0)

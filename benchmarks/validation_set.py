@@ -5,8 +5,8 @@
    the reported cycles.
 2. Each shipped project-track policy (``checkpoints/<algo>_seed<k>.pt``, or ``--checkpoints``, e.g.
    ``checkpoints/whvc_only``) scored by ``evaluation.validate`` on the training cycle's own validation episodes
-   (rotations of WHVC urban) and on the micro-trip cycles: violation steps per episode and the score [kg]. Nothing here reads a reported cycle's
-   result; the reported cycles enter part 1 only, as the ranges the validation set must cover."""
+   (rotations of WHVC urban) and on the micro-trip cycles: violation steps per episode and the score [kg]. Nothing
+   here reads a reported cycle's result; the reported cycles enter part 1 only, as the ranges the validation set must cover."""
 import argparse
 import json
 import sys
