@@ -35,6 +35,7 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 import cli
@@ -99,9 +100,10 @@ class ECMS:
         q = self.params
         return q.s0 + q.k_p * (q.soc_target - soc)
 
-    def hamiltonian(self, obs: np.ndarray, env: he.HEVVecEnv, tab: dp_mod.StageTables | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """H [kg] over the candidates (N, 3 shifts in SHIFT_ORDER, U inputs), admissible mask, new gears (N, 3)."""
+    def hamiltonian(self, obs: np.ndarray, env: he.HEVVecEnv, tab: dp_mod.StageTables | None = None,
+                    s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """H [kg] over the candidates (N, 3 shifts in SHIFT_ORDER, U inputs), admissible mask, new gears (N, 3).
+        ``s``: the equivalence factor of each env (N,), instead of the A-ECMS feedback ``equivalence_factor``."""
         p = env.params
         tab = self.stage(obs, env) if tab is None else tab
         rows = np.arange(len(env.gear))[:, None]
@@ -113,16 +115,17 @@ class ECMS:
         ocv, _ = hm.battery_ocv_r(p, soc)
         p_chem = ocv * i_b  # [W] chemical power E * I_b: E * I_b * dt = -E * Q_max * dSOC exactly (Eq. 31),
         # so s prices the SOC change itself and the resistive loss is charged to the candidate that causes it
-        s = self.equivalence_factor(soc)
+        s = self.equivalence_factor(soc) if s is None else np.asarray(s, dtype=float).reshape(-1, 1, 1)
         h = fuel + s * p_chem * tab.dt / self.params.lhv  # [kg] fuel + equivalent fuel of the SOC change
         admissible = tab.feasible[rows, gears] & ~over_power & (soc_next >= p.soc_min) & (soc_next <= p.soc_max)
         return h, admissible, gears
 
-    def choose(self, obs: np.ndarray, env: he.HEVVecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def choose(self, obs: np.ndarray, env: he.HEVVecEnv, s: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The ECMS decision: (new gear index, shift, clutch, t_e [Nm]), each (N,). Candidates: DP's input grid in the
         three gears reachable in one step; ties go to "no shift", then to the lower input index."""
         tab = self.stage(obs, env)
-        h, admissible, gears = self.hamiltonian(obs, env, tab)
+        h, admissible, gears = self.hamiltonian(obs, env, tab, s)
         n, _, n_u = h.shape
         score = np.where(admissible, h, np.inf).reshape(n, -1)
         best = np.argmin(score, axis=1)  # first minimum: no shift before down/up, lower input first
@@ -143,11 +146,50 @@ class ECMS:
         order = np.lexsort((h.ravel(), outside.ravel(), cost.ravel()))  # last key first: cost, outside, H
         return int(order[0])
 
-    def __call__(self, obs: np.ndarray, env: he.HEVVecEnv) -> np.ndarray:
-        gear, shift, clutch, t_e = self.choose(obs, env)
+    def __call__(self, obs: np.ndarray, env: he.HEVVecEnv, s: np.ndarray | None = None) -> np.ndarray:
+        gear, shift, clutch, t_e = self.choose(obs, env, s)
         v = env.interval()[0]  # [m/s] interval-mean speed of the interval about to be driven
         t_max = hm.max_driving_torque(env.params, hm.engine_speed(env.params, v, gear, clutch))
         return hm.encode_action(env.params, shift, clutch, np.where(clutch > 0, t_e / t_max, 0.0))
+
+
+# --- ECMS with a learned equivalence factor (an RL-tuned ECMS) ----------------------------------------------
+
+#: the equivalence factors a learned ECMS sets (our choice: from free battery energy to about twice the calibrated s0)
+S_RANGE = (0.0, 4.0)
+
+
+def factor_of(action: np.ndarray) -> np.ndarray:
+    """The equivalence factor s (N,) of actions a (N, 1) in [-1, 1]: s = S_low + (a + 1) / 2 * (S_high - S_low)."""
+    lo, hi = S_RANGE
+    return lo + (np.clip(np.asarray(action, dtype=float).reshape(-1), -1.0, 1.0) + 1.0) / 2.0 * (hi - lo)
+
+
+class LearnedECMS:
+    """ECMS whose equivalence factor an actor sets at every step: ``LearnedECMS(actor)(obs, env) -> action (N, 7)``
+    with ``actor(obs (N, 6)) -> a (N, 1)`` in [-1, 1] (``factor_of``). The one-step choice among the admissible
+    candidates stays ECMS's, so the actor prices battery energy and ECMS keeps the constraints."""
+
+    def __init__(self, actor, params: ECMSParams | None = None):
+        self.actor, self.ecms = actor, ECMS(params)
+
+    def __call__(self, obs: np.ndarray, env: he.HEVVecEnv) -> np.ndarray:
+        return self.ecms(obs, env, factor_of(self.actor(obs)))
+
+
+class FactorAction(gym.ActionWrapper):
+    """``HEVTruck-v0`` (``hev_gym.GymHEVEnv``, wrapped directly) with ECMS's equivalence factor as its action,
+    a in [-1, 1]^1 (``factor_of``): each step executes ECMS's choice at that factor, so an agent of any library learns
+    the factor (the training of ``LearnedECMS``)."""
+
+    def __init__(self, env: gym.Env, params: ECMSParams | None = None):
+        super().__init__(env)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+        self.ecms = ECMS(params)
+
+    def action(self, action: np.ndarray) -> np.ndarray:
+        vec = self.env.unwrapped.env._vec  # the one-episode HEVVecEnv: exact (float64) demand, gear and SOC
+        return self.ecms(vec._obs(), vec, factor_of(action))[0]
 
 
 # --- Rule-based electric-assist strategy --------------------------------------------------------------------

@@ -163,16 +163,16 @@ VALIDATION_SEED = 20_240_501  # our choice: a seed no training run draws (traini
 N_VALIDATION = 8  # our choice: greedy validation episodes per score
 
 
-def validate(actor, cycle: str | tuple[str, ...], params: hm.HEVParams, n: int = N_VALIDATION,
+def validate(policy: Policy, cycle: str | tuple[str, ...], params: hm.HEVParams, n: int = N_VALIDATION,
              seed: int = VALIDATION_SEED) -> dict:
-    """Greedy ``actor`` on ``n`` validation episodes of each of ``cycle`` (a name, or several): random start times
+    """Greedy ``policy`` (an RL actor as ``rl_policy(actor)``) on ``n`` validation episodes of each of ``cycle`` (a name, or several): random start times
     and SOCs (the reset distribution of Sec. 5.1) drawn from ``seed``, never Table 3's nominal run (cycle start,
     SOC 0.6), its correction runs or a Table 4 cycle. Means over all the episodes: fuel [kg], violation steps, and
     the selection score [kg] = 1 kg per violation step + fuel + K_EQ x (SOC_start - SOC_end)."""
     fuel, psi, score, start, soc_start = [], [], [], [], []
     for name in cycle if isinstance(cycle, (tuple, list)) else (cycle,):
         _, drawn = he.HEVVecEnv(n, he.EnvConfig(cycle=name), params).reset(seed=seed)
-        traj = rollout(rl_policy(actor), name, drawn["soc"], params, time_policy=False, start=drawn["start"])
+        traj = rollout(policy, name, drawn["soc"], params, time_policy=False, start=drawn["start"])
         fuel.append(np.cumsum(traj.steps["fuel_rate"] * traj.dt, axis=1)[:, -1])  # [kg] summed in step order
         psi.append(traj.psi)
         score.append(traj.psi + fuel[-1] + hm.K_EQ * (traj.soc0 - traj.soc_final))

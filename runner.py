@@ -283,7 +283,7 @@ def end_round(run: Run, episodes: dict, qc: list[float]) -> None:
     run.wall_s = time.perf_counter() - run.t0
     check_finite(run, tr.round)  # before this round's checkpoint: state.pt stays the last good one
     actor = agent.act if tr.shield is None else lambda obs: tr.shield(obs, agent.act(obs))[0]
-    val = ev.validate(actor, args.validation or args.cycle, tr.params)
+    val = ev.validate(ev.rl_policy(actor), args.validation or args.cycle, tr.params)
     if args.select_best and val["score"] < run.best_score:  # our choice: the best round on validation episodes
         run.best_score, run.best_round = val["score"], tr.round
         run.best = export_policy(tr, run.dir / "policy_best.pt", {"round": tr.round, "val_score": val["score"]})

@@ -17,6 +17,9 @@ other cycles are only reported.
     pasac-lag+micro     PASAC-Lag selected on the micro-trip validation set, trained on WHVC alone
     pasac-lag+mix       ... and trained on fifteen further micro-trip cycles too (``MIX``, decision 23b)
     pasac-lag+mix+1to1  ... at Alg. 1's schedule, one gradient step per transition
+    rl-ecms             an RL-tuned ECMS: SAC of Stable-Baselines3 sets ECMS's equivalence factor at every step
+                        (``baselines.LearnedECMS``, ``baselines.FactorAction``) and ECMS makes the one-step choice;
+                        trained like pasac-lag+mix (mix, micro-trip validation, 1/8) for a quarter of its episodes
 
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
 hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and every RL variant on the micro-trip
@@ -28,8 +31,8 @@ steps) from its checkpoints.
     python benchmarks/ablation.py evaluate                          # every trained run -> runs/ablation/eval/
     python benchmarks/ablation.py table [--json results/ablation.json]
 
-Stable-Baselines3 (``pip install -r requirements-sb3.txt``) is needed for the ``sac`` variant only. An interrupted
-``sac`` run starts again from its first step (SB3 keeps no resumable state of our vector env); its folder is
+Stable-Baselines3 (``pip install -r requirements-sb3.txt``) is needed for the ``sac`` and ``rl-ecms`` variants only. An
+interrupted SB3 run starts again from its first step (SB3 keeps no resumable state of our vector env); its folder is
 moved aside, not overwritten. An evaluation records the digest of the policy file it scored; ``table`` refuses one
 whose policy has changed since.
 """
@@ -47,11 +50,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import baselines  # noqa: E402
 import cli  # noqa: E402
 import cycles as cycles_mod  # noqa: E402
 import dp  # noqa: E402
 import files  # noqa: E402
 import evaluation as ev  # noqa: E402
+import hev_env  # noqa: E402
 import hev_gym as hg  # noqa: E402
 import hev_model as hm  # noqa: E402
 import policies  # noqa: E402
@@ -74,18 +79,23 @@ TRAINED = {  # the variants this script trains: every setting they vary pinned, 
     "pasac-lag+micro": {**PROTOCOL, "mix": ()},
     "pasac-lag+mix": {**PROTOCOL, "mix": MIX},
     "pasac-lag+mix+1to1": {**PROTOCOL, "mix": MIX, "updates_per_transition": 1.0}}
-VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED)
+# our choice, for compute, not on validation: a quarter of the others' episodes at pasac-lag+mix's 1/8 schedule
+RL_ECMS = {"total_episodes": 256, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO, "mix": MIX}
+SB3 = {"sac": {**BUDGET, "mix": (), "validation": ()}, "rl-ecms": RL_ECMS}  # the SB3 variants and what they pin
+VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED, "rl-ecms")
+SETTINGS = ("cycle", "mix", "validation", "total_episodes", "num_envs", "updates_per_transition", "learning_starts",
+            "batch_size", "lr", "gamma", "tau", "soc_value", "soc_slope")  # what an SB3 run's meta records
 
 
 def policy_file(variant: str, seed: int) -> Path:
     """Where a variant's selected policy lives."""
-    return SHIPPED / f"{variant.replace('+', '-')}_seed{seed}{'.zip' if variant == 'sac' else '.pt'}"
+    return SHIPPED / f"{variant.replace('+', '-')}_seed{seed}{'.zip' if variant in SB3 else '.pt'}"
 
 
 def train(variant: str, seeds) -> None:
     """Train the runs of ``variant`` whose policy does not exist yet (a ``TRAINED`` variant: the runs in one process,
     each as trained alone, a finished run folder exported without training, a ``state.pt`` resumed)."""
-    if variant != "sac" and variant not in TRAINED:
+    if variant not in SB3 and variant not in TRAINED:
         raise ValueError(f"--variant: {variant} is a shipped checkpoint (python pasac_lag.py train --algo {variant} "
                          "--total-episodes 1024 --learning-starts 10000 --updates-per-transition 0.125 --mix "
                          "--validation)")
@@ -93,9 +103,9 @@ def train(variant: str, seeds) -> None:
     for s in sorted(set(seeds) - set(todo)):
         print(f"{policy_file(variant, s).relative_to(ROOT)} exists: skipped", file=sys.stderr)
     run_dir = lambda s: RUNS / f"{variant.replace('+', '-')}_seed{s}"  # noqa: E731
-    if variant == "sac":
+    if variant in SB3:
         for s in todo:
-            train_sac(s, run_dir(s), policy_file(variant, s))
+            train_sac(s, run_dir(s), policy_file(variant, s), variant)
         return
     jobs = [sweep.Job(runner.args_for("project", seed=s, run_dir=str(run_dir(s)), threads=1, **TRAINED[variant]),
                       policy_file(variant, s), f"python benchmarks/ablation.py train --variant {variant} --seeds {s}")
@@ -104,28 +114,34 @@ def train(variant: str, seeds) -> None:
         sweep.write_export(job, result, force=False)
 
 
-def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
-    """Stable-Baselines3 SAC with the project track's budget and the settings SAC shares with PASAC-Lag
-    (``overrides``: other ``runner.RunArgs`` values, for a short check)."""
-    import gymnasium as gym
+def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overrides) -> None:
+    """Stable-Baselines3 SAC with the settings ``SB3[variant]`` pins and those SAC shares with PASAC-Lag
+    (``overrides``: other ``runner.RunArgs`` values, for a short check); ``rl-ecms`` acts through ECMS."""
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    a = runner.args_for("project", seed=seed, **{**BUDGET, **overrides})
+    a = runner.args_for("project", seed=seed, **{**SB3[variant], **overrides})
+    factor = variant == "rl-ecms"
     torch.set_num_threads(a.threads)
     if run_dir.exists():  # an interrupted run: kept aside, never overwritten
         os.replace(run_dir, run_dir.with_name(f"{run_dir.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))
     run_dir.mkdir(parents=True)
     params = hm.HEVParams()
-    venv = DummyVecEnv([lambda: hg.ScaleObservation(gym.make("HEVTruck-v0", cycle=a.cycle, reward="soc_price"))
-                        for _ in range(a.num_envs)])
+
+    def make_env():  # SB3 sees the scaled observations; rl-ecms acts on the equivalence factor
+        env = hg.GymHEVEnv(reward="eq36", config=hev_env.EnvConfig(cycle=a.cycle, mix=tuple(a.mix)))
+        env = hg.SOCPriceReward(baselines.FactorAction(env) if factor else env, a.soc_value, a.soc_slope)
+        return hg.ScaleObservation(env)
+
+    venv = DummyVecEnv([make_env for _ in range(a.num_envs)])
     venv.seed(seed)  # env i: seed + i
     model = SAC("MlpPolicy", venv, learning_rate=a.lr, buffer_size=a.buffer_size, learning_starts=a.learning_starts,
                 batch_size=a.batch_size, tau=a.tau, gamma=a.gamma, train_freq=1,
                 gradient_steps=round(a.updates_per_transition * a.num_envs), ent_coef=f"auto_{a.alpha_init}",
-                target_entropy=a.target_entropy, policy_kwargs={"net_arch": [64, 64]}, seed=seed, verbose=0)
+                target_entropy="auto" if factor else a.target_entropy, policy_kwargs={"net_arch": [64, 64]},
+                seed=seed, verbose=0)  # rl-ecms: SB3's target entropy of its one-number action, -1
     steps = cycles_mod.load(a.cycle).n_steps
     rows, best, t0 = [], np.inf, time.perf_counter()
 
@@ -133,7 +149,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
         def _on_step(self) -> bool:
             nonlocal best
             if self.n_calls % steps == 0:
-                val = ev.validate(sb3_actor(self.model), a.cycle, params)
+                val = ev.validate(policy_of(sb3_actor(self.model), variant), a.validation or a.cycle, params)
                 rows.append({"round": len(rows) + 1, "env_steps": self.num_timesteps, "updates": self.model._n_updates,
                              "wall_s": round(time.perf_counter() - t0, 1), "val_fuel_kg": round(val["fuel_kg"], 5),
                              "val_cost": val["cost"], "val_score": round(val["score"], 6)})
@@ -147,9 +163,10 @@ def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
             return True
 
     model.learn(total_timesteps=a.total_episodes * steps, callback=Validate())
-    meta = {"variant": "sac", "seed": seed, "wall_s": round(time.perf_counter() - t0, 1), "best_val_score": best,
+    meta = {"variant": variant, "seed": seed, "wall_s": round(time.perf_counter() - t0, 1), "best_val_score": best,
             "best_round": min(rows, key=lambda r: r["val_score"])["round"], "updates": model._n_updates,
-            "env_steps": model.num_timesteps, "command": f"python benchmarks/ablation.py train --variant sac --seeds {seed}"}
+            "env_steps": model.num_timesteps, "settings": ev.jsonable({k: getattr(a, k) for k in SETTINGS}),
+            "command": f"python benchmarks/ablation.py train --variant {variant} --seeds {seed}"}
     (run_dir / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     out.parent.mkdir(parents=True, exist_ok=True)
     for src, dst in ((run_dir / "log.csv", out.with_name(out.stem + "_log.csv")),
@@ -160,8 +177,13 @@ def train_sac(seed: int, run_dir: Path, out: Path, **overrides) -> None:
 
 
 def sb3_actor(model):
-    """An SB3 model as an actor on raw observations (N, 6) -> actions (N, 7)."""
+    """An SB3 model as an actor on raw observations (N, 6) -> its actions (N, 7), or (N, 1) for rl-ecms."""
     return lambda obs: model.predict(hg.scale_observation(obs), deterministic=True)[0].astype(np.float64)
+
+
+def policy_of(actor, variant: str) -> ev.Policy:
+    """The policy an actor of ``variant`` drives: through ECMS for rl-ecms, else its composite actions."""
+    return baselines.LearnedECMS(actor) if variant == "rl-ecms" else ev.rl_policy(actor)
 
 
 def load(variant: str, seed: int) -> tuple[ev.Policy, dict, object]:
@@ -169,10 +191,10 @@ def load(variant: str, seed: int) -> tuple[ev.Policy, dict, object]:
     if variant in BASELINES:
         return policies.load(variant).policy, {}, None
     path = policy_file(variant, seed)
-    if variant == "sac":
+    if variant in SB3:
         from stable_baselines3 import SAC
         actor = sb3_actor(SAC.load(path, device="cpu"))
-        return ev.rl_policy(actor), json.loads(path.with_suffix(".json").read_text()), actor
+        return policy_of(actor, variant), json.loads(path.with_suffix(".json").read_text()), actor
     actor, meta = policies.load_policy(path)
     return ev.rl_policy(actor), meta, actor
 
@@ -206,7 +228,7 @@ def evaluate_all() -> None:
         policy, meta, actor = load(variant, seed)
         rows = road_test.seven_cycles(policy, dps, variant, seed)
         tmp = path.with_suffix(".tmp")
-        val = None if actor is None else ev.validate(actor, MICRO, hm.HEVParams())
+        val = None if actor is None else ev.validate(policy_of(actor, variant), MICRO, hm.HEVParams())
         tmp.write_text(json.dumps({"variant": variant, "seed": seed, "wall_s": meta.get("wall_s"),
                                    "env_steps": meta.get("env_steps"), "updates": meta.get("updates"),
                                    "validation": None if val is None else {k: val[k] for k in ("score", "cost")},
@@ -312,7 +334,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = cli.Parser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     tr = sub.add_parser("train", help="train the seeds of a variant whose policy is missing")
-    tr.add_argument("--variant", required=True, choices=("sac", *TRAINED))
+    tr.add_argument("--variant", required=True, choices=(*SB3, *TRAINED))
     tr.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS), choices=SEEDS)
     sub.add_parser("evaluate", help="evaluate every trained run on the seven cycles")
     tb = sub.add_parser("table", help="print the ablation table")

@@ -54,7 +54,7 @@ def main() -> None:
                 continue
             act, meta = policies.load_policy(path)
             params = hm.HEVParams(loss_on_regen=meta["loss_on_regen"])
-            old, new = evaluation.validate(act, meta["cycle"], params), evaluation.validate(act, MICRO, params)
+            old, new = (evaluation.validate(evaluation.rl_policy(act), c, params) for c in (meta["cycle"], MICRO))
             out["policies"].append({"algo": algo, "seed": seed, "old_psi": old["cost"], "old_score": old["score"],
                                     "micro_psi": new["cost"], "micro_score": new["score"]})
     if ns.json:

@@ -57,7 +57,7 @@ def rescore(log: Path, n: int) -> float:
     act, meta = policies.load_policy(policy)
     cycles = tuple(files.load_checkpoint(policy)["args"].get("validation") or ()) or meta["cycle"]
     params = hm.HEVParams(loss_on_regen=meta["loss_on_regen"])
-    return evaluation.validate(act, cycles, params, n, RESCORE_SEED)["score"]
+    return evaluation.validate(evaluation.rl_policy(act), cycles, params, n, RESCORE_SEED)["score"]
 
 
 @cli.guard

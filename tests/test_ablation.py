@@ -59,3 +59,28 @@ def test_table_refuses_an_evaluation_of_another_policy_file(tmp_path, monkeypatc
     (tmp_path / "eval" / "pasac-lag_seed0.json").write_text(ablation.json.dumps(run))
     with pytest.raises(ablation.files.CheckpointError, match="scored another"):
         ablation.gather()
+
+
+def test_rl_ecms_trains_selects_on_validation_and_drives_through_ecms(tmp_path):
+    """A short run of the rl-ecms variant: its files, what its meta records, and a best round whose logged validation
+    score is what the exported policy scores again, driven through ECMS."""
+    pytest.importorskip("stable_baselines3", reason="Stable-Baselines3 not installed "
+                        "(optional: pip install -r requirements-sb3.txt)")
+    from stable_baselines3 import SAC
+
+    out = tmp_path / "ckpt" / "rl-ecms_seed0.zip"
+    ablation.train_sac(0, tmp_path / "run", out, "rl-ecms", cycle="tiny", num_envs=8, total_episodes=16, mix=(),
+                       validation=("tiny", "micro0"))
+    meta = ablation.json.loads(out.with_suffix(".json").read_text())
+    assert meta["variant"] == "rl-ecms" and meta["settings"]["validation"] == ["tiny", "micro0"]
+    assert meta["settings"]["updates_per_transition"] == ablation.RL_ECMS["updates_per_transition"]
+    model = SAC.load(out, device="cpu")
+    assert model.action_space.shape == (1,)  # the equivalence factor
+    policy = ablation.policy_of(ablation.sb3_actor(model), "rl-ecms")
+    assert isinstance(policy, ablation.baselines.LearnedECMS)
+    log = (out.parent / "rl-ecms_seed0_log.csv").read_text().splitlines()
+    scores = [float(r.split(",")[-1]) for r in log[1:]]
+    assert len(scores) == 2 and meta["best_val_score"] == pytest.approx(min(scores), abs=1e-6)
+    assert meta["updates"] == meta["env_steps"] // 8 > 0  # 1/8: one gradient step per step of the 8 envs
+    val = ablation.ev.validate(policy, ("tiny", "micro0"), ablation.hm.HEVParams())
+    assert val["score"] == pytest.approx(min(scores), abs=1e-6)

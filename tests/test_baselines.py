@@ -81,6 +81,46 @@ def test_ecms_falls_back_to_the_least_violating_candidate():
     assert res.soc_next[0] - P.soc_max == pytest.approx(overshoot.min(), abs=1e-15)
 
 
+def test_a_learned_factor_is_ecms_at_that_factor_for_each_env():
+    """``s`` replaces the A-ECMS feedback env by env: the decision of ECMS without feedback at each env's factor."""
+    env = he.HEVVecEnv(3, he.EnvConfig(cycle="whvc", random_reset=False), P)
+    obs, _ = env.reset(options={"soc0": np.array([0.45, 0.6, 0.78]), "start": np.array([60, 215, 480])})
+    rule, differ = baselines.RuleBased(), 0
+    a = np.array([[-0.85], [0.2], [0.9]])  # -> s = 0.3, 2.4, 3.8
+    s = baselines.factor_of(a)
+    assert s == pytest.approx([0.3, 2.4, 3.8]) and baselines.factor_of(np.array([-3.0, 3.0])).tolist() == [0.0, 4.0]
+    learned = baselines.LearnedECMS(lambda o: a)
+    for _ in range(40):
+        got = baselines.ECMS().choose(obs, env, s)
+        for i in range(3):
+            alone = baselines.ECMS(baselines.ECMSParams(s0=s[i], k_p=0.0)).choose(obs, env)
+            assert [x[i] for x in got] == [x[i] for x in alone]
+        assert np.array_equal(learned(obs, env), baselines.ECMS()(obs, env, s))
+        low, high = (baselines.ECMS().choose(obs, env, np.full(3, f)) for f in (0.3, 3.8))
+        differ += int(np.any(low[3] != high[3]))  # the factor matters: cheap battery energy, less engine torque
+        obs, *_ = env.step(rule(obs, env))
+    assert differ >= 5
+
+
+def test_factor_action_steps_ecms_at_the_factor_of_the_action():
+    import gymnasium as gym
+
+    import hev_gym as hg
+
+    env = baselines.FactorAction(hg.GymHEVEnv(cycle="whvc"))
+    assert env.action_space.shape == (1,)
+    obs, info = env.reset(seed=3)
+    core = he.HEVVecEnv(1, he.EnvConfig(cycle="whvc", random_reset=False), P)
+    ref, _ = core.reset(options={"soc0": info["soc"], "start": info["start"]})
+    assert np.allclose(obs, ref[0], rtol=1e-6)
+    for k in range(30):
+        a = np.array([np.sin(k)], dtype=np.float32)
+        obs, reward, *_ = env.step(a)
+        ref, ref_reward, *_ = core.step(baselines.ECMS()(ref, core, baselines.factor_of(a)))
+        assert np.allclose(obs, ref[0], rtol=1e-6) and reward == pytest.approx(ref_reward[0])
+    assert isinstance(env, gym.ActionWrapper)
+
+
 def test_calibrated_ecms_is_charge_sustaining_on_whvc_without_violations():
     traj = ev.rollout(baselines.ECMS(), "whvc", 0.6, time_policy=False)
     assert traj.psi[0] == 0

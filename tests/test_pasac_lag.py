@@ -439,20 +439,20 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
 def test_validation_episodes_are_not_the_reported_runs():
     params = hm.HEVParams()
     actor = lambda obs: hm.encode_action(params, np.zeros(len(obs), int), np.ones(len(obs), int), np.full(len(obs), 0.3))
-    val = evaluation.validate(actor, "tiny", params)
+    val = evaluation.validate(evaluation.rl_policy(actor), "tiny", params)
     _, info = he.HEVVecEnv(evaluation.N_VALIDATION, he.EnvConfig(cycle="tiny")).reset(seed=evaluation.VALIDATION_SEED)
     assert val["start"] == info["start"].tolist() and val["soc_start"] == info["soc"].tolist()
     assert len(set(val["start"])) > 1 and len(set(val["soc_start"])) > 1  # random starts, never the nominal run
-    assert evaluation.validate(actor, "tiny", params) == val  # the same episodes every round
+    assert evaluation.validate(evaluation.rl_policy(actor), "tiny", params) == val  # the same episodes every round
 
 
 def test_validation_over_several_cycles_is_the_mean_over_all_their_episodes():
     params = hm.HEVParams()
     actor = lambda obs: hm.encode_action(params, np.zeros(len(obs), int), np.ones(len(obs), int),  # noqa: E731
                                          np.full(len(obs), 0.3))
-    one, two = (evaluation.validate(actor, c, params, n=3) for c in ("tiny", "micro0"))
-    both = evaluation.validate(actor, ("tiny", "micro0"), params, n=3)
-    assert evaluation.validate(actor, ("tiny",), params, n=3) == one
+    one, two = (evaluation.validate(evaluation.rl_policy(actor), c, params, n=3) for c in ("tiny", "micro0"))
+    both = evaluation.validate(evaluation.rl_policy(actor), ("tiny", "micro0"), params, n=3)
+    assert evaluation.validate(evaluation.rl_policy(actor), ("tiny",), params, n=3) == one
     assert both["start"] == one["start"] + two["start"] and both["soc_start"] == one["soc_start"] + two["soc_start"]
     for k in ("fuel_kg", "cost", "score"):
         assert both[k] == pytest.approx((one[k] + two[k]) / 2, rel=1e-12)
@@ -475,15 +475,15 @@ def test_a_run_scores_each_round_on_its_validation_cycles(tmp_path):
     with open(tmp_path / "run" / "log.csv") as f:
         row = next(csv.DictReader(f))
     act, meta = policies.load_policy(tmp_path / "run" / "policy.pt")  # the last (here: the only) round's actor
-    val = evaluation.validate(act, ("tiny", "micro0"), hm.HEVParams(loss_on_regen=meta["loss_on_regen"]))
+    val = evaluation.validate(evaluation.rl_policy(act), ("tiny", "micro0"), hm.HEVParams(loss_on_regen=meta["loss_on_regen"]))
     assert float(row["val_score"]) == pytest.approx(val["score"], rel=1e-6)
-    assert float(row["val_score"]) != pytest.approx(evaluation.validate(act, "tiny", hm.HEVParams())["score"])
+    assert float(row["val_score"]) != pytest.approx(evaluation.validate(evaluation.rl_policy(act), "tiny", hm.HEVParams())["score"])
 
 
 def test_validation_episodes_are_no_training_runs_episodes():
     """Training run ``seed`` resets its num_envs environments with seeds seed * 1000 + i; validation draws from its
     own seed, so no validation episode (start, SOC) is a first episode of seeds 0-9."""
-    val = {tuple(x) for x in zip(*(evaluation.validate(lambda o: np.zeros((len(o), 7)), "whvc", hm.HEVParams())[k]
+    val = {tuple(x) for x in zip(*(evaluation.validate(evaluation.rl_policy(lambda o: np.zeros((len(o), 7))), "whvc", hm.HEVParams())[k]
                                    for k in ("start", "soc_start")))}
     for seed in range(10):
         _, info = he.HEVVecEnv(20, he.EnvConfig(cycle="whvc")).reset(seed=seed * 1000)
@@ -574,7 +574,7 @@ def test_validation_score_against_a_plain_loop():
     for _ in range(env.cursor.n_steps):
         obs, _, cost, _, _, info = env.step(actor(obs))
         fuel, psi = fuel + info["fuel_rate"] * env.cursor.dt, psi + cost
-    val = evaluation.validate(actor, "tiny", params, n=3, seed=7)
+    val = evaluation.validate(evaluation.rl_policy(actor), "tiny", params, n=3, seed=7)
     assert val["fuel_kg"] == fuel.mean() and val["cost"] == psi.mean()
     assert val["score"] == (psi + fuel + hm.K_EQ * (soc_start - info["soc"])).mean()
 
