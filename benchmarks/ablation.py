@@ -166,6 +166,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overr
     meta = {"variant": variant, "seed": seed, "wall_s": round(time.perf_counter() - t0, 1), "best_val_score": best,
             "best_round": min(rows, key=lambda r: r["val_score"])["round"], "updates": model._n_updates,
             "env_steps": model.num_timesteps, "settings": ev.jsonable({k: getattr(a, k) for k in SETTINGS}),
+            "policy_digest": files.digest((run_dir / "best.zip").read_bytes()),
             "command": f"python benchmarks/ablation.py train --variant {variant} --seeds {seed}"}
     (run_dir / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -193,8 +194,13 @@ def load(variant: str, seed: int) -> tuple[ev.Policy, dict, object]:
     path = policy_file(variant, seed)
     if variant in SB3:
         from stable_baselines3 import SAC
+        meta = json.loads(path.with_suffix(".json").read_text())
+        if (meta["variant"], meta["seed"]) != (variant, seed) or meta.get("policy_digest") not in (
+                None, files.digest(path.read_bytes())):  # runs exported before the digest was recorded: None
+            raise files.CheckpointError(f"{path.with_suffix('.json')}: describes {meta['variant']} seed {meta['seed']} "
+                                        f"digest {meta.get('policy_digest')}, not the file {path.name}")
         actor = sb3_actor(SAC.load(path, device="cpu"))
-        return policy_of(actor, variant), json.loads(path.with_suffix(".json").read_text()), actor
+        return policy_of(actor, variant), meta, actor
     actor, meta = policies.load_policy(path)
     return ev.rl_policy(actor), meta, actor
 

@@ -61,7 +61,7 @@ def test_table_refuses_an_evaluation_of_another_policy_file(tmp_path, monkeypatc
         ablation.gather()
 
 
-def test_rl_ecms_trains_selects_on_validation_and_drives_through_ecms(tmp_path):
+def test_rl_ecms_trains_selects_on_validation_and_drives_through_ecms(tmp_path, monkeypatch):
     """A short run of the rl-ecms variant: its files, what its meta records, and a best round whose logged validation
     score is what the exported policy scores again, driven through ECMS."""
     pytest.importorskip("stable_baselines3", reason="Stable-Baselines3 not installed "
@@ -84,3 +84,8 @@ def test_rl_ecms_trains_selects_on_validation_and_drives_through_ecms(tmp_path):
     assert meta["updates"] == meta["env_steps"] // 8 > 0  # 1/8: one gradient step per step of the 8 envs
     val = ablation.ev.validate(policy, ("tiny", "micro0"), ablation.hm.HEVParams())
     assert val["score"] == pytest.approx(min(scores), abs=1e-6)
+    monkeypatch.setattr(ablation, "SHIPPED", out.parent)
+    assert ablation.load("rl-ecms", 0)[1] == meta
+    out.write_bytes(out.read_bytes() + b" ")  # a policy file the meta does not describe
+    with pytest.raises(ablation.files.CheckpointError, match="rl-ecms_seed0.json: describes rl-ecms seed 0 digest"):
+        ablation.load("rl-ecms", 0)
