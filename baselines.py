@@ -26,8 +26,8 @@ omega -> omega [rad/s] shaft speed; T_e,d -> t_e [Nm]; T_m -> t_m [Nm]; SOC -> s
 
 Our choices (decisions 32-33, docs/decisions.md) stand where they are made: the chemical power in H
 (``hamiltonian``), Q_lhv (``ECMSParams.lhv``), the candidates, their fallback and tie-breaks (``choose``,
-``_least_violating``, ``SHIFT_ORDER``), the online stage tables (``stage``), the WHVC-only calibration (``calibrate_ecms``)
-and the range of a learned factor (``S_RANGE``, decision 32a).
+``_least_violating``, ``SHIFT_ORDER``), the online stage tables (``stage``), the WHVC-only calibration
+(``calibrate_ecms``) and the range of a learned factor (``ECMSParams.s_range``, decision 32a).
 
 CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``python policies.py --baseline ecms``.
 """
@@ -72,6 +72,9 @@ class ECMSParams:
     Applied Thermosciences*, fuel property table); it only sets the unit of s (s / Q_lhv is what is calibrated)."""
     te_step: float = 5.0
     """Engine torque grid step [Nm] (Sec. 5.1, DP's discretization, so ECMS chooses from DP's input grid)."""
+    s_range: tuple = (0.0, 4.0)
+    """Range of a learned equivalence factor (``LearnedECMS``, ``FactorAction``) [-] (our choice: from free battery
+    energy to about twice the calibrated s0)."""
 
 
 class ECMS:
@@ -158,26 +161,22 @@ class ECMS:
 
 # --- ECMS with a learned equivalence factor (an RL-tuned ECMS) ----------------------------------------------
 
-#: the equivalence factors a learned ECMS sets (our choice: from free battery energy to about twice the calibrated s0)
-S_RANGE = (0.0, 4.0)
-
-
-def factor_of(action: np.ndarray) -> np.ndarray:
-    """The equivalence factor s (N,) of actions a (N, 1) in [-1, 1]: s = S_low + (a + 1) / 2 * (S_high - S_low)."""
-    lo, hi = S_RANGE
+def factor_of(action: np.ndarray, s_range: tuple = ECMSParams.s_range) -> np.ndarray:
+    """The equivalence factor s (N,) of actions a (N, 1) in [-1, 1]: s = s_low + (a + 1) / 2 * (s_high - s_low)."""
+    lo, hi = s_range
     return lo + (np.clip(np.asarray(action, dtype=float).reshape(-1), -1.0, 1.0) + 1.0) / 2.0 * (hi - lo)
 
 
 class LearnedECMS:
     """ECMS whose equivalence factor an actor sets at every step: ``LearnedECMS(actor)(obs, env) -> action (N, 7)``
-    with ``actor(obs (N, 6)) -> a (N, 1)`` in [-1, 1] (``factor_of``). The one-step choice among the admissible
-    candidates stays ECMS's, so the actor prices battery energy and ECMS keeps the constraints."""
+    with ``actor(obs (N, 6)) -> a (N, 1)`` in [-1, 1] (``factor_of`` over ``params.s_range``). The one-step choice
+    among the admissible candidates stays ECMS's, so the actor prices battery energy and ECMS keeps the constraints."""
 
     def __init__(self, actor, params: ECMSParams | None = None):
         self.actor, self.ecms = actor, ECMS(params)
 
     def __call__(self, obs: np.ndarray, env: he.HEVVecEnv) -> np.ndarray:
-        return self.ecms(obs, env, factor_of(self.actor(obs)))
+        return self.ecms(obs, env, factor_of(self.actor(obs), self.ecms.params.s_range))
 
 
 class FactorAction(gym.ActionWrapper):
@@ -191,8 +190,8 @@ class FactorAction(gym.ActionWrapper):
         self.ecms = ECMS(params)
 
     def action(self, action: np.ndarray) -> np.ndarray:
-        vec = self.env.unwrapped.env._vec  # the one-episode HEVVecEnv: exact (float64) demand, gear and SOC
-        return self.ecms(vec._obs(), vec, factor_of(action))[0]
+        vec = self.env.unwrapped.env.vec  # the episode's state: its exact (float64) demand, gear and SOC
+        return self.ecms(vec.observation(), vec, factor_of(action, self.ecms.params.s_range))[0]
 
 
 # --- Rule-based electric-assist strategy --------------------------------------------------------------------

@@ -96,8 +96,9 @@ class HEVVecEnv:
         own trace: what ``step`` drives and what a model-based controller may read."""
         return self._v[self.trace, self.idx], self._a[self.trace, self.idx]
 
-    def _obs(self) -> np.ndarray:
-        """Eq. (34): s = [v, a, T_w, SOC, i_g, clutch] with v, a, T_w of the interval about to be driven."""
+    def observation(self) -> np.ndarray:
+        """Eq. (34): s = [v, a, T_w, SOC, i_g, clutch] with v, a, T_w of the interval about to be driven (N, 6), in SI
+        units and float64: what ``step`` and ``reset`` return, and what a model-based controller reads between them."""
         p, (v, a) = self.params, self.interval()
         return np.stack([self._v0[self.trace, self.idx], a, wheel_torque(p, v, a), self.soc,
                          p.gear_ratios[self.gear], self.clutch.astype(float)], axis=-1)
@@ -139,7 +140,7 @@ class HEVVecEnv:
         self.gear, self.clutch = initial_gear(p, self._v[trace, start]), np.zeros(n, dtype=np.intp)
         self._needs_reset = False
         info = {"soc": self.soc.copy(), "start": start.copy()}
-        return self._obs(), {**info, "trace": trace.copy()} if self.config.mix else info
+        return self.observation(), {**info, "trace": trace.copy()} if self.config.mix else info
 
     def snapshot(self) -> dict:
         """The episodes' state (for resumable training): start index, step, SOC, gear, clutch as arrays, and
@@ -173,7 +174,7 @@ class HEVVecEnv:
             for r, s in zip(self._rngs, state["rngs"]):
                 r.bit_generator.state = s
         self._needs_reset = False
-        return self._obs()
+        return self.observation()
 
     def step(self, action: np.ndarray, _checked: bool = False):
         """One interval for all N: decode the action (Eq. 35), the physics (Eqs. 27-31), reward (Eq. 36), cost
@@ -200,7 +201,7 @@ class HEVVecEnv:
         self.gear, self.clutch, self.t = gear, clutch, self.t + 1
         self.idx = (self.start + self.t) % c.n_steps
         self._needs_reset = self.t >= c.n_steps  # all episodes end together: truncated at the cycle's end
-        return (self._obs(), reward, res.cost, np.zeros(self.num_envs, dtype=bool),  # res.cost: Eq. (37)
+        return (self.observation(), reward, res.cost, np.zeros(self.num_envs, dtype=bool),  # res.cost: Eq. (37)
                 np.full(self.num_envs, self._needs_reset), info)
 
 
@@ -209,16 +210,16 @@ class HEVEnv:
     view on ``HEVVecEnv`` with N = 1, so scalar and vectorized runs share every line of physics."""
 
     def __init__(self, config: EnvConfig | None = None, params: HEVParams | None = None):
-        self._vec = HEVVecEnv(1, config, params)
-        self.config, self.params, self.cycle = self._vec.config, self._vec.params, self._vec.cycle
-        self.n_steps = self._vec.cursor.n_steps
+        self.vec = HEVVecEnv(1, config, params)  # the state of the episode: what a model-based controller reads
+        self.config, self.params, self.cycle = self.vec.config, self.vec.params, self.vec.cycle
+        self.n_steps = self.vec.cursor.n_steps
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        obs, info = self._vec.reset(seed=None if seed is None else [seed], options=options)
+        obs, info = self.vec.reset(seed=None if seed is None else [seed], options=options)
         return obs[0], {k: v[0] for k, v in info.items()}
 
     def step(self, action: np.ndarray):
         action = check_action(action, ())
-        obs, reward, cost, term, trunc, info = self._vec.step(action[None], _checked=True)
+        obs, reward, cost, term, trunc, info = self.vec.step(action[None], _checked=True)
         return (obs[0], float(reward[0]), float(cost[0]), bool(term[0]), bool(trunc[0]),
                 {k: v[0] for k, v in info.items()})

@@ -19,7 +19,7 @@ other cycles are only reported.
     pasac-lag+mix+1to1  ... at Alg. 1's schedule, one gradient step per transition
     rl-ecms             an RL-tuned ECMS: SAC of Stable-Baselines3 sets ECMS's equivalence factor at every step
                         (``baselines.LearnedECMS``, ``baselines.FactorAction``) and ECMS makes the one-step choice;
-                        trained like pasac-lag+mix (mix, micro-trip validation, 1/8) for a quarter of its episodes
+                        trained like pasac-lag+mix (mix, micro-trip validation, 1/8), for ``RL_ECMS`` episodes
 
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
 hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and every RL variant on the micro-trip
@@ -39,6 +39,7 @@ whose policy has changed since.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import sys
@@ -63,6 +64,7 @@ import policies  # noqa: E402
 import road_test  # noqa: E402  (benchmarks/, beside this file)
 import runner  # noqa: E402
 import sweep  # noqa: E402
+import tables  # noqa: E402
 
 SEEDS = (0, 1, 2)
 CYCLES = road_test.CYCLES
@@ -80,7 +82,8 @@ TRAINED = {  # the variants this script trains: every setting they vary pinned, 
     "pasac-lag+mix": {**PROTOCOL, "mix": MIX},
     "pasac-lag+mix+1to1": {**PROTOCOL, "mix": MIX, "updates_per_transition": 1.0}}
 # our choice, for compute, not on validation: a quarter of the others' episodes at pasac-lag+mix's 1/8 schedule
-RL_ECMS = {"total_episodes": 256, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO, "mix": MIX}
+RL_ECMS = {"total_episodes": 256, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO,
+           "mix": MIX}
 SB3 = {"sac": {**BUDGET, "mix": (), "validation": ()}, "rl-ecms": RL_ECMS}  # the SB3 variants and what they pin
 VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED, "rl-ecms")
 SETTINGS = ("cycle", "mix", "validation", "total_episodes", "num_envs", "updates_per_transition", "learning_starts",
@@ -114,34 +117,46 @@ def train(variant: str, seeds) -> None:
         sweep.write_export(job, result, force=False)
 
 
+def sb3_env(a: runner.RunArgs, variant: str):
+    """One env of an SB3 variant: ``HEVTruck-v0`` on ``a``'s cycle and mix with the project's training reward (the SOC
+    price) and the trainer's observation scaling; ``rl-ecms`` acts on ECMS's equivalence factor (``FactorAction``)."""
+    env = hg.GymHEVEnv(reward="eq36", config=hev_env.EnvConfig(cycle=a.cycle, reward_scale=a.reward_scale,
+                                                               mix=tuple(a.mix)))
+    env = baselines.FactorAction(env) if variant == "rl-ecms" else env
+    return hg.ScaleObservation(hg.SOCPriceReward(env, a.soc_value, a.soc_slope))
+
+
 def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overrides) -> None:
     """Stable-Baselines3 SAC with the settings ``SB3[variant]`` pins and those SAC shares with PASAC-Lag
-    (``overrides``: other ``runner.RunArgs`` values, for a short check); ``rl-ecms`` acts through ECMS."""
+    (``overrides``: other ``runner.RunArgs`` values, for a short check); ``rl-ecms`` acts through ECMS. An existing
+    ``out`` is never overwritten: checked before training and again before the export."""
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     a = runner.args_for("project", seed=seed, **{**SB3[variant], **overrides})
+    runner.check_args(a)
+    gradient_steps = a.updates_per_transition * a.num_envs  # SB3: gradient steps per step of the num_envs envs
+    if gradient_steps < 1 or gradient_steps != int(gradient_steps):
+        raise ValueError(f"updates_per_transition x num_envs must be a whole number >= 1 for SB3, got "
+                         f"{a.updates_per_transition} x {a.num_envs}")
+    if out.exists():
+        raise FileExistsError(f"{tables.show_path(out)} exists; not overwritten")
     factor = variant == "rl-ecms"
     torch.set_num_threads(a.threads)
     if run_dir.exists():  # an interrupted run: kept aside, never overwritten
         os.replace(run_dir, run_dir.with_name(f"{run_dir.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))
     run_dir.mkdir(parents=True)
     params = hm.HEVParams()
-
-    def make_env():  # SB3 sees the scaled observations; rl-ecms acts on the equivalence factor
-        env = hg.GymHEVEnv(reward="eq36", config=hev_env.EnvConfig(cycle=a.cycle, mix=tuple(a.mix)))
-        env = hg.SOCPriceReward(baselines.FactorAction(env) if factor else env, a.soc_value, a.soc_slope)
-        return hg.ScaleObservation(env)
-
-    venv = DummyVecEnv([make_env for _ in range(a.num_envs)])
-    venv.seed(seed)  # env i: seed + i
+    venv = DummyVecEnv([lambda: sb3_env(a, variant) for _ in range(a.num_envs)])
+    venv.seed(seed)  # env i: seed + i (SAC's seed below does the same)
     model = SAC("MlpPolicy", venv, learning_rate=a.lr, buffer_size=a.buffer_size, learning_starts=a.learning_starts,
-                batch_size=a.batch_size, tau=a.tau, gamma=a.gamma, train_freq=1,
-                gradient_steps=round(a.updates_per_transition * a.num_envs), ent_coef=f"auto_{a.alpha_init}",
-                target_entropy="auto" if factor else a.target_entropy, policy_kwargs={"net_arch": [64, 64]},
-                seed=seed, verbose=0)  # rl-ecms: SB3's target entropy of its one-number action, -1
+                batch_size=a.batch_size, tau=a.tau, gamma=a.gamma, train_freq=1, gradient_steps=int(gradient_steps),
+                ent_coef=f"auto_{a.alpha_init}", target_entropy="auto" if factor else a.target_entropy,
+                policy_kwargs={"net_arch": [64, 64]}, seed=seed, verbose=0)  # rl-ecms: SB3's -1 for its one number
+    if factor:  # the runner's env seeds (seed * 1000 + i): no two seeds share an env's episodes
+        venv.seed(seed * 1000)
     steps = cycles_mod.load(a.cycle).n_steps
     rows, best, t0 = [], np.inf, time.perf_counter()
 
@@ -156,25 +171,33 @@ def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overr
                 if val["score"] < best:
                     best = val["score"]
                     self.model.save(run_dir / "best.zip")
-                with (run_dir / "log.csv").open("w", newline="") as f:
-                    w = csv.DictWriter(f, fieldnames=list(rows[0]))
-                    w.writeheader()
-                    w.writerows(rows)
+                cli.atomic_write(run_dir / "log.csv", lambda tmp: write_rows(tmp, rows))
             return True
 
     model.learn(total_timesteps=a.total_episodes * steps, callback=Validate())
+    settings = {**{k: getattr(a, k) for k in SETTINGS}, "gradient_steps": int(gradient_steps),
+                "target_entropy": float(model.target_entropy), "net_arch": [64, 64]}
     meta = {"variant": variant, "seed": seed, "wall_s": round(time.perf_counter() - t0, 1), "best_val_score": best,
             "best_round": min(rows, key=lambda r: r["val_score"])["round"], "updates": model._n_updates,
-            "env_steps": model.num_timesteps, "settings": ev.jsonable({k: getattr(a, k) for k in SETTINGS}),
+            "env_steps": model.num_timesteps, "settings": ev.jsonable(settings),
+            **({"ecms": dataclasses.asdict(baselines.ECMSParams())} if factor else {}),
             "policy_digest": files.digest((run_dir / "best.zip").read_bytes()),
             "command": f"python benchmarks/ablation.py train --variant {variant} --seeds {seed}"}
-    (run_dir / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    files.write_json(run_dir / "meta.json", meta)
+    if out.exists():
+        raise FileExistsError(f"{tables.show_path(out)}: appeared while the run trained; not overwritten")
     out.parent.mkdir(parents=True, exist_ok=True)
     for src, dst in ((run_dir / "log.csv", out.with_name(out.stem + "_log.csv")),
                      (run_dir / "meta.json", out.with_suffix(".json")), (run_dir / "best.zip", out)):
-        tmp = dst.with_name(dst.name + ".tmp")
-        tmp.write_bytes(src.read_bytes())
-        os.replace(tmp, dst)
+        data = src.read_bytes()  # the policy last, and only where none appeared meanwhile (``exclusive``)
+        cli.atomic_write(dst, lambda tmp: Path(tmp).write_bytes(data), exclusive=dst == out)
+
+
+def write_rows(path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
 
 
 def sb3_actor(model):
@@ -182,9 +205,9 @@ def sb3_actor(model):
     return lambda obs: model.predict(hg.scale_observation(obs), deterministic=True)[0].astype(np.float64)
 
 
-def policy_of(actor, variant: str) -> ev.Policy:
-    """The policy an actor of ``variant`` drives: through ECMS for rl-ecms, else its composite actions."""
-    return baselines.LearnedECMS(actor) if variant == "rl-ecms" else ev.rl_policy(actor)
+def policy_of(actor, variant: str, ecms: baselines.ECMSParams | None = None) -> ev.Policy:
+    """The policy an actor of ``variant`` drives: through ECMS (``ecms``) for rl-ecms, else its composite actions."""
+    return baselines.LearnedECMS(actor, ecms) if variant == "rl-ecms" else ev.rl_policy(actor)
 
 
 def load(variant: str, seed: int) -> tuple[ev.Policy, dict, object]:
@@ -195,12 +218,14 @@ def load(variant: str, seed: int) -> tuple[ev.Policy, dict, object]:
     if variant in SB3:
         from stable_baselines3 import SAC
         meta = json.loads(path.with_suffix(".json").read_text())
-        if (meta["variant"], meta["seed"]) != (variant, seed) or meta.get("policy_digest") not in (
-                None, files.digest(path.read_bytes())):  # runs exported before the digest was recorded: None
+        recorded = meta.get("policy_digest", "not recorded" if variant != "sac" else None)  # sac: shipped before
+        if (meta["variant"], meta["seed"]) != (variant, seed) or recorded not in (None,
+                                                                                 files.digest(path.read_bytes())):
             raise files.CheckpointError(f"{path.with_suffix('.json')}: describes {meta['variant']} seed {meta['seed']} "
-                                        f"digest {meta.get('policy_digest')}, not the file {path.name}")
+                                        f"digest {recorded}, not the file {path.name}")
         actor = sb3_actor(SAC.load(path, device="cpu"))
-        return policy_of(actor, variant), meta, actor
+        ecms = files.settings(meta["ecms"], baselines.ECMSParams) if "ecms" in meta else None
+        return policy_of(actor, variant, ecms), meta, actor
     actor, meta = policies.load_policy(path)
     return ev.rl_policy(actor), meta, actor
 

@@ -74,6 +74,7 @@ def test_rl_ecms_trains_selects_on_validation_and_drives_through_ecms(tmp_path, 
     meta = ablation.json.loads(out.with_suffix(".json").read_text())
     assert meta["variant"] == "rl-ecms" and meta["settings"]["validation"] == ["tiny", "micro0"]
     assert meta["settings"]["updates_per_transition"] == ablation.RL_ECMS["updates_per_transition"]
+    assert meta["settings"]["target_entropy"] == -1.0 and meta["ecms"]["s_range"] == [0.0, 4.0]
     model = SAC.load(out, device="cpu")
     assert model.action_space.shape == (1,)  # the equivalence factor
     policy = ablation.policy_of(ablation.sb3_actor(model), "rl-ecms")
@@ -89,3 +90,44 @@ def test_rl_ecms_trains_selects_on_validation_and_drives_through_ecms(tmp_path, 
     out.write_bytes(out.read_bytes() + b" ")  # a policy file the meta does not describe
     with pytest.raises(ablation.files.CheckpointError, match="rl-ecms_seed0.json: describes rl-ecms seed 0 digest"):
         ablation.load("rl-ecms", 0)
+
+
+def test_an_sb3_run_refuses_a_fractional_schedule_and_an_existing_policy(tmp_path):
+    pytest.importorskip("stable_baselines3", reason="Stable-Baselines3 not installed "
+                        "(optional: pip install -r requirements-sb3.txt)")
+    out = tmp_path / "rl-ecms_seed0.zip"
+    with pytest.raises(ValueError, match="updates_per_transition x num_envs must be a whole number >= 1 for SB3, "
+                                         "got 0.125 x 4"):
+        ablation.train_sac(0, tmp_path / "run", out, "rl-ecms", num_envs=4)
+    out.write_bytes(b"a finished policy")
+    with pytest.raises(FileExistsError, match="rl-ecms_seed0.zip exists; not overwritten"):
+        ablation.train_sac(0, tmp_path / "run", out, "rl-ecms")
+    assert out.read_bytes() == b"a finished policy" and not (tmp_path / "run").exists()
+
+
+def test_the_sb3_envs_train_on_the_project_reward_and_the_rl_ecms_one_on_the_mix():
+    """``sb3_env``: sac's is ``HEVTruck-v0`` with the SOC price as it always was; rl-ecms' drives the mix, acts on
+    the factor through ECMS and is rewarded with the same SOC price."""
+    import gymnasium as gym
+    import numpy as np
+
+    hg = ablation.hg
+    sac = ablation.runner.args_for("project", **ablation.SB3["sac"])
+    env, ref = ablation.sb3_env(sac, "sac"), hg.ScaleObservation(gym.make("HEVTruck-v0", reward="soc_price"))
+    rng = np.random.default_rng(0)
+    for x in (env, ref):
+        x.reset(seed=5)
+    for _ in range(50):
+        action = rng.uniform(-1, 1, 7).astype(np.float32)
+        (o1, r1, *_), (o2, r2, *_) = env.step(action), ref.step(action)
+        assert np.array_equal(o1, o2) and r1 == r2
+    rl = ablation.runner.args_for("project", **ablation.SB3["rl-ecms"])
+    env = ablation.sb3_env(rl, "rl-ecms")
+    assert env.action_space.shape == (1,) and env.unwrapped.config.mix == ablation.MIX
+    traces = {env.reset(seed=k)[1]["trace"] for k in range(40)}
+    assert len(traces) > 5  # episodes drive WHVC and the mix's cycles
+    _, reward, *_, info = env.step(np.array([0.5], dtype=np.float32))
+    price = ablation.hm.soc_price_reward(ablation.hm.HEVParams(), -info["fuel_rate"] * rl.reward_scale,
+                                         info["soc_prev"], info["soc"], 1.0, rl.reward_scale, rl.soc_value,
+                                         rl.soc_slope)
+    assert reward == pytest.approx(price) and reward != pytest.approx(-info["fuel_rate"] * rl.reward_scale)

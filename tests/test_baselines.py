@@ -83,42 +83,49 @@ def test_ecms_falls_back_to_the_least_violating_candidate():
 
 def test_a_learned_factor_is_ecms_at_that_factor_for_each_env():
     """``s`` replaces the A-ECMS feedback env by env: the decision of ECMS without feedback at each env's factor."""
-    env = he.HEVVecEnv(3, he.EnvConfig(cycle="whvc", random_reset=False), P)
-    obs, _ = env.reset(options={"soc0": np.array([0.45, 0.6, 0.78]), "start": np.array([60, 215, 480])})
+    env = he.HEVVecEnv(4, he.EnvConfig(cycle="whvc", random_reset=False), P)  # 4 envs: not the 3 shifts' axis
+    obs, _ = env.reset(options={"soc0": np.array([0.45, 0.6, 0.78, 0.5]), "start": np.array([60, 215, 480, 700])})
     rule, differ = baselines.RuleBased(), 0
-    a = np.array([[-0.85], [0.2], [0.9]])  # -> s = 0.3, 2.4, 3.8
+    a = np.array([[-0.85], [0.2], [0.9], [-0.05]])  # -> s = 0.3, 2.4, 3.8, 1.9
     s = baselines.factor_of(a)
-    assert s == pytest.approx([0.3, 2.4, 3.8]) and baselines.factor_of(np.array([-3.0, 3.0])).tolist() == [0.0, 4.0]
+    assert s == pytest.approx([0.3, 2.4, 3.8, 1.9]) and baselines.factor_of(np.array([-3.0, 3.0])).tolist() == [0, 4]
+    assert baselines.factor_of(a, (1.0, 2.0)) == pytest.approx([1.075, 1.6, 1.95, 1.475])
     learned = baselines.LearnedECMS(lambda o: a)
     for _ in range(40):
-        got = baselines.ECMS().choose(obs, env, s)
-        for i in range(3):
-            alone = baselines.ECMS(baselines.ECMSParams(s0=s[i], k_p=0.0)).choose(obs, env)
-            assert [x[i] for x in got] == [x[i] for x in alone]
-        assert np.array_equal(learned(obs, env), baselines.ECMS()(obs, env, s))
-        low, high = (baselines.ECMS().choose(obs, env, np.full(3, f)) for f in (0.3, 3.8))
+        got, acted = baselines.ECMS().choose(obs, env, s), learned(obs, env)
+        for i in range(4):
+            alone = baselines.ECMS(baselines.ECMSParams(s0=s[i], k_p=0.0))
+            assert [x[i] for x in got] == [x[i] for x in alone.choose(obs, env)]
+            assert np.array_equal(acted[i], alone(obs, env)[i])
+        narrow = baselines.LearnedECMS(lambda o: a, baselines.ECMSParams(s_range=(1.0, 2.0)))(obs, env)
+        assert np.array_equal(narrow, baselines.ECMS()(obs, env, baselines.factor_of(a, (1.0, 2.0))))
+        low, high = (baselines.ECMS().choose(obs, env, np.full(4, f)) for f in (0.3, 3.8))
         differ += int(np.any(low[3] != high[3]))  # the factor matters: cheap battery energy, less engine torque
         obs, *_ = env.step(rule(obs, env))
     assert differ >= 5
 
 
-def test_factor_action_steps_ecms_at_the_factor_of_the_action():
+def test_factor_action_steps_ecms_at_the_factor_of_the_action_across_episodes():
     import gymnasium as gym
 
     import hev_gym as hg
 
-    env = baselines.FactorAction(hg.GymHEVEnv(cycle="whvc"))
-    assert env.action_space.shape == (1,)
-    obs, info = env.reset(seed=3)
-    core = he.HEVVecEnv(1, he.EnvConfig(cycle="whvc", random_reset=False), P)
-    ref, _ = core.reset(options={"soc0": info["soc"], "start": info["start"]})
-    assert np.allclose(obs, ref[0], rtol=1e-6)
-    for k in range(30):
-        a = np.array([np.sin(k)], dtype=np.float32)
-        obs, reward, *_ = env.step(a)
-        ref, ref_reward, *_ = core.step(baselines.ECMS()(ref, core, baselines.factor_of(a)))
-        assert np.allclose(obs, ref[0], rtol=1e-6) and reward == pytest.approx(ref_reward[0])
-    assert isinstance(env, gym.ActionWrapper)
+    env = baselines.FactorAction(hg.GymHEVEnv(cycle="tiny"))
+    assert isinstance(env, gym.ActionWrapper) and env.action_space.shape == (1,)
+    core = he.HEVVecEnv(1, he.EnvConfig(cycle="tiny", random_reset=False), P)
+    steps = 0
+    for episode in range(2):  # the second episode: the wrapper reads the state of the new one
+        obs, info = env.reset(seed=3 + episode)
+        ref, _ = core.reset(options={"soc0": info["soc"], "start": info["start"]})
+        assert np.allclose(obs, ref[0], rtol=1e-6)
+        done = False
+        while not done:
+            a = np.array([np.sin(steps)], dtype=np.float32)
+            obs, reward, terminated, truncated, _ = env.step(a)
+            ref, ref_reward, *_ = core.step(baselines.ECMS()(ref, core, baselines.factor_of(a)))
+            assert np.allclose(obs, ref[0], rtol=1e-6) and reward == pytest.approx(ref_reward[0])
+            done, steps = terminated or truncated, steps + 1
+    assert steps == 2 * core.cursor.n_steps
 
 
 def test_calibrated_ecms_is_charge_sustaining_on_whvc_without_violations():

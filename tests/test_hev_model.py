@@ -729,7 +729,7 @@ def test_restore_refuses_a_state_no_episode_can_be_in():
     env = he.HEVVecEnv(3, he.EnvConfig(cycle="tiny"))
     env.reset(seed=0)
     state = env.snapshot()
-    np.testing.assert_array_equal(env.restore(state), env._obs())  # a real state restores
+    np.testing.assert_array_equal(env.restore(state), env.observation())  # a real state restores
     for key, value in (("gear", np.array([9, 0, 0])), ("soc", np.array([0.5, 2.0, 0.5])), ("start", np.zeros(2))):
         with pytest.raises(ValueError, match=re.escape(f"restore: state[{key!r}]")):
             env.restore({**state, key: value})

@@ -475,15 +475,17 @@ def test_a_run_scores_each_round_on_its_validation_cycles(tmp_path):
     with open(tmp_path / "run" / "log.csv") as f:
         row = next(csv.DictReader(f))
     act, meta = policies.load_policy(tmp_path / "run" / "policy.pt")  # the last (here: the only) round's actor
-    val = evaluation.validate(evaluation.rl_policy(act), ("tiny", "micro0"), hm.HEVParams(loss_on_regen=meta["loss_on_regen"]))
+    policy = evaluation.rl_policy(act)
+    val = evaluation.validate(policy, ("tiny", "micro0"), hm.HEVParams(loss_on_regen=meta["loss_on_regen"]))
     assert float(row["val_score"]) == pytest.approx(val["score"], rel=1e-6)
-    assert float(row["val_score"]) != pytest.approx(evaluation.validate(evaluation.rl_policy(act), "tiny", hm.HEVParams())["score"])
+    assert float(row["val_score"]) != pytest.approx(evaluation.validate(policy, "tiny", hm.HEVParams())["score"])
 
 
 def test_validation_episodes_are_no_training_runs_episodes():
     """Training run ``seed`` resets its num_envs environments with seeds seed * 1000 + i; validation draws from its
     own seed, so no validation episode (start, SOC) is a first episode of seeds 0-9."""
-    val = {tuple(x) for x in zip(*(evaluation.validate(evaluation.rl_policy(lambda o: np.zeros((len(o), 7))), "whvc", hm.HEVParams())[k]
+    idle = evaluation.rl_policy(lambda o: np.zeros((len(o), 7)))
+    val = {tuple(x) for x in zip(*(evaluation.validate(idle, "whvc", hm.HEVParams())[k]
                                    for k in ("start", "soc_start")))}
     for seed in range(10):
         _, info = he.HEVVecEnv(20, he.EnvConfig(cycle="whvc")).reset(seed=seed * 1000)
