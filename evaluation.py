@@ -167,8 +167,9 @@ def validate(policy: Policy, cycle: str | tuple[str, ...], params: hm.HEVParams,
              seed: int = VALIDATION_SEED) -> dict:
     """Greedy ``policy`` (an RL actor as ``rl_policy(actor)``) on ``n`` validation episodes of each of ``cycle`` (a
     name, or several): random start times and SOCs (the reset distribution of Sec. 5.1) drawn from ``seed``, never
-    Table 3's nominal run (cycle start, SOC 0.6), its correction runs or a Table 4 cycle. Means over all the episodes: fuel [kg], violation steps, and
-    the selection score [kg] = 1 kg per violation step + fuel + K_EQ x (SOC_start - SOC_end)."""
+    Table 3's nominal run (cycle start, SOC 0.6), its correction runs or a Table 4 cycle. Means over all the
+    episodes: fuel [kg], violation steps, and the selection score [kg] = 1 kg per violation step + fuel + K_EQ x
+    (SOC_start - SOC_end)."""
     fuel, psi, score, start, soc_start = [], [], [], [], []
     for name in cycle if isinstance(cycle, (tuple, list)) else (cycle,):
         _, drawn = he.HEVVecEnv(n, he.EnvConfig(cycle=name), params).reset(seed=seed)
