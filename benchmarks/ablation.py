@@ -22,8 +22,8 @@ other cycles are only reported.
                         trained like pasac-lag+mix (mix, micro-trip validation, 1/8), for ``RL_ECMS`` episodes
 
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
-hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and every RL variant on the micro-trip
-validation set (its score, ``evaluation.validate``); the table gives each variant's budget (transitions and gradient
+hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and on the micro-trip validation set
+(its score, ``evaluation.validate``; the baselines' too, for comparison); the table gives each variant's budget (transitions and gradient
 steps) from its checkpoints.
 
     python benchmarks/ablation.py train --variant sac [--seeds 0 1 2]   # a finished run is skipped
@@ -210,10 +210,10 @@ def policy_of(actor, variant: str, ecms: baselines.ECMSParams | None = None) -> 
     return baselines.LearnedECMS(actor, ecms) if variant == "rl-ecms" else ev.rl_policy(actor)
 
 
-def load(variant: str, seed: int) -> tuple[ev.Policy, dict, object]:
-    """(policy, metadata with wall_s, env_steps and updates, its actor or None) of one trained run or a baseline."""
+def load(variant: str, seed: int) -> tuple[ev.Policy, dict]:
+    """(policy, metadata with wall_s, env_steps and updates) of one trained run or a baseline."""
     if variant in BASELINES:
-        return policies.load(variant).policy, {}, None
+        return policies.load(variant).policy, {}
     path = policy_file(variant, seed)
     if variant in SB3:
         from stable_baselines3 import SAC
@@ -225,9 +225,9 @@ def load(variant: str, seed: int) -> tuple[ev.Policy, dict, object]:
                                         f"digest {recorded}, not the file {path.name}")
         actor = sb3_actor(SAC.load(path, device="cpu"))
         ecms = files.settings(meta["ecms"], baselines.ECMSParams) if "ecms" in meta else None
-        return policy_of(actor, variant, ecms), meta, actor
+        return policy_of(actor, variant, ecms), meta
     actor, meta = policies.load_policy(path)
-    return ev.rl_policy(actor), meta, actor
+    return ev.rl_policy(actor), meta
 
 
 def policy_digest(variant: str, seed) -> str | None:
@@ -256,13 +256,13 @@ def evaluate_all() -> None:
         path = out_dir / f"{variant.replace('+', '-')}_seed{seed}.json"
         if path.is_file() or (variant not in BASELINES and not policy_file(variant, seed).is_file()):
             continue
-        policy, meta, actor = load(variant, seed)
+        policy, meta = load(variant, seed)
         rows = road_test.seven_cycles(policy, dps, variant, seed)
         tmp = path.with_suffix(".tmp")
-        val = None if actor is None else ev.validate(policy_of(actor, variant), MICRO, hm.HEVParams())
+        val = ev.validate(policy, MICRO, hm.HEVParams())
         tmp.write_text(json.dumps({"variant": variant, "seed": seed, "wall_s": meta.get("wall_s"),
                                    "env_steps": meta.get("env_steps"), "updates": meta.get("updates"),
-                                   "validation": None if val is None else {k: val[k] for k in ("score", "cost")},
+                                   "validation": {k: val[k] for k in ("score", "cost")},
                                    "policy_digest": policy_digest(variant, seed), "rows": rows}))
         os.replace(tmp, path)
 
