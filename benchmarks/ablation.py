@@ -20,6 +20,7 @@ other cycles are only reported.
     rl-ecms             an RL-tuned ECMS: SAC of Stable-Baselines3 sets ECMS's equivalence factor at every step
                         (``baselines.LearnedECMS``, ``baselines.FactorAction``) and ECMS makes the one-step choice;
                         trained like pasac-lag+mix (mix, micro-trip validation, 1/8), for ``RL_ECMS`` episodes
+    rl-ecms+1to1        ... at one gradient step per transition
 
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
 hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and on the micro-trip validation set
@@ -84,8 +85,10 @@ TRAINED = {  # the variants this script trains: every setting they vary pinned, 
 # our choice, for compute, not on validation: a quarter of the others' episodes at pasac-lag+mix's 1/8 schedule
 RL_ECMS = {"total_episodes": 256, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO,
            "mix": MIX}
-SB3 = {"sac": {**BUDGET, "mix": (), "validation": ()}, "rl-ecms": RL_ECMS}  # the SB3 variants and what they pin
-VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED, "rl-ecms")
+SB3 = {"sac": {**BUDGET, "mix": (), "validation": ()}, "rl-ecms": RL_ECMS,  # the SB3 variants and what they pin
+       "rl-ecms+1to1": {**RL_ECMS, "updates_per_transition": 1.0}}
+LEARNED_ECMS = ("rl-ecms", "rl-ecms+1to1")  # the variants that act through ECMS
+VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED, *LEARNED_ECMS)
 SETTINGS = ("cycle", "mix", "validation", "total_episodes", "num_envs", "updates_per_transition", "learning_starts",
             "batch_size", "lr", "gamma", "tau", "soc_value", "soc_slope")  # what an SB3 run's meta records
 
@@ -122,7 +125,7 @@ def sb3_env(a: runner.RunArgs, variant: str):
     price) and the trainer's observation scaling; ``rl-ecms`` acts on ECMS's equivalence factor (``FactorAction``)."""
     env = hg.GymHEVEnv(reward="eq36", config=hev_env.EnvConfig(cycle=a.cycle, reward_scale=a.reward_scale,
                                                                mix=tuple(a.mix)))
-    env = baselines.FactorAction(env) if variant == "rl-ecms" else env
+    env = baselines.FactorAction(env) if variant in LEARNED_ECMS else env
     return hg.ScaleObservation(hg.SOCPriceReward(env, a.soc_value, a.soc_slope))
 
 
@@ -143,7 +146,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overr
                          f"{a.updates_per_transition} x {a.num_envs}")
     if out.exists():
         raise FileExistsError(f"{tables.show_path(out)} exists; not overwritten")
-    factor = variant == "rl-ecms"
+    factor = variant in LEARNED_ECMS
     torch.set_num_threads(a.threads)
     if run_dir.exists():  # an interrupted run: kept aside, never overwritten
         os.replace(run_dir, run_dir.with_name(f"{run_dir.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))
@@ -207,7 +210,7 @@ def sb3_actor(model):
 
 def policy_of(actor, variant: str, ecms: baselines.ECMSParams | None = None) -> ev.Policy:
     """The policy an actor of ``variant`` drives: through ECMS (``ecms``) for rl-ecms, else its composite actions."""
-    return baselines.LearnedECMS(actor, ecms) if variant == "rl-ecms" else ev.rl_policy(actor)
+    return baselines.LearnedECMS(actor, ecms) if variant in LEARNED_ECMS else ev.rl_policy(actor)
 
 
 def load(variant: str, seed: int) -> tuple[ev.Policy, dict]:
