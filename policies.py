@@ -145,6 +145,9 @@ def sb3_policy(path: str, algo: str):
     if cls is None:
         raise ValueError(f"--sb3-algo: {algo!r} is not a Stable-Baselines3 algorithm")
     model = cls.load(path, device="cpu")
+    if model.action_space.shape == (1,):
+        raise ValueError(f"--sb3 {path}: its action is ECMS's equivalence factor (baselines.FactorAction), not the "
+                         "composite action: score it with python benchmarks/ablation.py evaluate")
     return lambda obs: model.predict(obs, deterministic=True)[0]
 
 

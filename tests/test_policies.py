@@ -1,6 +1,8 @@
 """Tests of policies.py: a policy by name or checkpoint, with the physics its args say, and the one-row CLI."""
+import importlib.util
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -104,6 +106,9 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
     (tmp_path / "junk.pt").write_bytes(b"junk")
     assert "not a readable torch checkpoint" in error(["--checkpoint", str(tmp_path / "junk.pt"), "--cycle", "tiny"])
     assert "invalid choice" in error(["--baseline", "mpc"])
+    if importlib.util.find_spec("stable_baselines3") is not None:  # optional: the learned ECMS's model
+        factor = str(Path(__file__).resolve().parents[1] / "checkpoints" / "ablation" / "rl-ecms_seed0.zip")
+        assert "its action is ECMS's equivalence factor" in error(["--sb3", factor, "--cycle", "tiny"])
 
 
 def test_score_any_policy_on_raw_or_scaled_observations(tmp_path):
