@@ -179,13 +179,14 @@ class LearnedECMS:
         return self.ecms(obs, env, factor_of(self.actor(obs), self.ecms.params.s_range))
 
 
-class FactorAction(gym.ActionWrapper):
+class FactorAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """``HEVTruck-v0`` (``hev_gym.GymHEVEnv``, wrapped directly) with ECMS's equivalence factor as its action,
     a in [-1, 1]^1 (``factor_of``): each step executes ECMS's choice at that factor, so an agent of any library learns
     the factor (the training of ``LearnedECMS``)."""
 
     def __init__(self, env: gym.Env, params: ECMSParams | None = None):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, params=params)
+        gym.ActionWrapper.__init__(self, env)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
         self.ecms = ECMS(params)
 
