@@ -75,6 +75,9 @@ class ECMSParams:
     s_range: tuple = (0.0, 4.0)
     """Range of a learned equivalence factor (``LearnedECMS``, ``FactorAction``) [-] (our choice: from free battery
     energy to about twice the calibrated s0)."""
+    s_residual: float | None = None
+    """Half-width of a learned correction to the A-ECMS factor [-]: s = s(SOC) + a * s_residual, so a = 0 is this
+    ECMS (``LearnedECMS``, ``FactorAction``); None: a sets s itself over ``s_range``."""
 
 
 class ECMS:
@@ -105,6 +108,15 @@ class ECMS:
         """s(SOC) [-]: the A-ECMS proportional feedback around the target SOC."""
         q = self.params
         return q.s0 + q.k_p * (q.soc_target - soc)
+
+    def learned_factor(self, action: np.ndarray, soc: np.ndarray) -> np.ndarray:
+        """s (N,) of an actor's actions a (N, 1) in [-1, 1] at the envs' SOC (N,): ``factor_of`` over ``s_range``, or
+        the A-ECMS feedback plus a * ``s_residual``."""
+        q = self.params
+        if q.s_residual is None:
+            return factor_of(action, q.s_range)
+        a = np.clip(np.asarray(action, dtype=float).reshape(-1), -1.0, 1.0)
+        return self.equivalence_factor(np.asarray(soc, dtype=float).reshape(-1)) + q.s_residual * a
 
     def hamiltonian(self, obs: np.ndarray, env: he.HEVVecEnv, tab: dp_mod.StageTables | None = None,
                     s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -169,20 +181,20 @@ def factor_of(action: np.ndarray, s_range: tuple = ECMSParams.s_range) -> np.nda
 
 class LearnedECMS:
     """ECMS whose equivalence factor an actor sets at every step: ``LearnedECMS(actor)(obs, env) -> action (N, 7)``
-    with ``actor(obs (N, 6)) -> a (N, 1)`` in [-1, 1] (``factor_of`` over ``params.s_range``). The one-step choice
+    with ``actor(obs (N, 6)) -> a (N, 1)`` in [-1, 1] (``ECMS.learned_factor``). The one-step choice
     among the admissible candidates stays ECMS's, so the actor prices battery energy and ECMS keeps the constraints."""
 
     def __init__(self, actor, params: ECMSParams | None = None):
         self.actor, self.ecms = actor, ECMS(params)
 
     def __call__(self, obs: np.ndarray, env: he.HEVVecEnv) -> np.ndarray:
-        return self.ecms(obs, env, factor_of(self.actor(obs), self.ecms.params.s_range))
+        return self.ecms(obs, env, self.ecms.learned_factor(self.actor(obs), env.soc))
 
 
 class FactorAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """``HEVTruck-v0`` (``hev_gym.GymHEVEnv``, wrapped directly) with ECMS's equivalence factor as its action,
-    a in [-1, 1]^1 (``factor_of``): each step executes ECMS's choice at that factor, so an agent of any library learns
-    the factor (the training of ``LearnedECMS``)."""
+    a in [-1, 1]^1 (``ECMS.learned_factor``): each step executes ECMS's choice at that factor, so an agent of any
+    library learns the factor (the training of ``LearnedECMS``)."""
 
     def __init__(self, env: gym.Env, params: ECMSParams | None = None):
         gym.utils.RecordConstructorArgs.__init__(self, params=params)
@@ -192,7 +204,7 @@ class FactorAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
     def action(self, action: np.ndarray) -> np.ndarray:
         vec = self.env.unwrapped.env.vec  # the episode's state: its exact (float64) demand, gear and SOC
-        return self.ecms(vec.observation(), vec, factor_of(action, self.ecms.params.s_range))[0]
+        return self.ecms(vec.observation(), vec, self.ecms.learned_factor(action, vec.soc))[0]
 
 
 # --- Rule-based electric-assist strategy --------------------------------------------------------------------

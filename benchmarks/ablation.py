@@ -21,6 +21,8 @@ other cycles are only reported.
                         (``baselines.LearnedECMS``, ``baselines.FactorAction``) and ECMS makes the one-step choice;
                         trained like pasac-lag+mix (mix, micro-trip validation, 1/8), for ``RL_ECMS`` episodes
     rl-ecms+1to1        ... at one gradient step per transition
+    rl-ecms+residual    ... with the actor correcting the A-ECMS factor instead of setting it
+                        (``ECMSParams.s_residual``): a = 0 is the ECMS baseline, a warm start by construction
 
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
 hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and on the micro-trip validation set
@@ -86,8 +88,10 @@ TRAINED = {  # the variants this script trains: every setting they vary pinned, 
 RL_ECMS = {"total_episodes": 256, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO,
            "mix": MIX}
 SB3 = {"sac": {**BUDGET, "mix": (), "validation": ()}, "rl-ecms": RL_ECMS,  # the SB3 variants and what they pin
-       "rl-ecms+1to1": {**RL_ECMS, "updates_per_transition": 1.0}}
-LEARNED_ECMS = ("rl-ecms", "rl-ecms+1to1")  # the variants that act through ECMS
+       "rl-ecms+1to1": {**RL_ECMS, "updates_per_transition": 1.0}, "rl-ecms+residual": RL_ECMS}
+LEARNED_ECMS = {"rl-ecms": baselines.ECMSParams(), "rl-ecms+1to1": baselines.ECMSParams(),  # act through ECMS
+                # our choice, not on any run: a correction of up to half the calibrated s0 either way
+                "rl-ecms+residual": baselines.ECMSParams(s_residual=0.95)}
 VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED, *LEARNED_ECMS)
 SETTINGS = ("cycle", "mix", "validation", "total_episodes", "num_envs", "updates_per_transition", "learning_starts",
             "batch_size", "lr", "gamma", "tau", "soc_value", "soc_slope")  # what an SB3 run's meta records
@@ -125,7 +129,7 @@ def sb3_env(a: runner.RunArgs, variant: str):
     price) and the trainer's observation scaling; ``rl-ecms`` acts on ECMS's equivalence factor (``FactorAction``)."""
     env = hg.GymHEVEnv(reward="eq36", config=hev_env.EnvConfig(cycle=a.cycle, reward_scale=a.reward_scale,
                                                                mix=tuple(a.mix)))
-    env = baselines.FactorAction(env) if variant in LEARNED_ECMS else env
+    env = baselines.FactorAction(env, LEARNED_ECMS[variant]) if variant in LEARNED_ECMS else env
     return hg.ScaleObservation(hg.SOCPriceReward(env, a.soc_value, a.soc_slope))
 
 
@@ -183,7 +187,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overr
     meta = {"variant": variant, "seed": seed, "wall_s": round(time.perf_counter() - t0, 1), "best_val_score": best,
             "best_round": min(rows, key=lambda r: r["val_score"])["round"], "updates": model._n_updates,
             "env_steps": model.num_timesteps, "settings": ev.jsonable(settings),
-            **({"ecms": dataclasses.asdict(baselines.ECMSParams())} if factor else {}),
+            **({"ecms": dataclasses.asdict(LEARNED_ECMS[variant])} if factor else {}),
             "policy_digest": files.digest((run_dir / "best.zip").read_bytes()),
             "command": f"python benchmarks/ablation.py train --variant {variant} --seeds {seed}"}
     files.write_json(run_dir / "meta.json", meta)
@@ -209,8 +213,11 @@ def sb3_actor(model):
 
 
 def policy_of(actor, variant: str, ecms: baselines.ECMSParams | None = None) -> ev.Policy:
-    """The policy an actor of ``variant`` drives: through ECMS (``ecms``) for rl-ecms, else its composite actions."""
-    return baselines.LearnedECMS(actor, ecms) if variant in LEARNED_ECMS else ev.rl_policy(actor)
+    """The policy an actor of ``variant`` drives: through ECMS (``ecms``, else the variant's) for rl-ecms, else its
+    composite actions."""
+    if variant not in LEARNED_ECMS:
+        return ev.rl_policy(actor)
+    return baselines.LearnedECMS(actor, ecms or LEARNED_ECMS[variant])
 
 
 def load(variant: str, seed: int) -> tuple[ev.Policy, dict]:

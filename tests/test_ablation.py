@@ -131,3 +131,7 @@ def test_the_sb3_envs_train_on_the_project_reward_and_the_rl_ecms_one_on_the_mix
                                          info["soc_prev"], info["soc"], 1.0, rl.reward_scale, rl.soc_value,
                                          rl.soc_slope)
     assert reward == pytest.approx(price) and reward != pytest.approx(-info["fuel_rate"] * rl.reward_scale)
+    residual = ablation.sb3_env(rl, "rl-ecms+residual")  # its factor corrects the A-ECMS feedback
+    factor = next(w for w in (residual.env, residual.env.env) if isinstance(w, ablation.baselines.FactorAction))
+    assert factor.ecms.params.s_residual == 0.95 and ablation.policy_of(None, "rl-ecms+residual").ecms.params == \
+        factor.ecms.params and ablation.policy_of(None, "rl-ecms").ecms.params.s_residual is None

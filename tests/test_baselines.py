@@ -105,6 +105,23 @@ def test_a_learned_factor_is_ecms_at_that_factor_for_each_env():
     assert differ >= 5
 
 
+def test_a_residual_factor_corrects_the_a_ecms_feedback():
+    """``s_residual``: a = 0 is the ECMS baseline; a shifts s(SOC) by a * s_residual, clipped at |a| = 1."""
+    env = he.HEVVecEnv(3, he.EnvConfig(cycle="whvc", random_reset=False), P)
+    obs, _ = env.reset(options={"soc0": np.array([0.45, 0.6, 0.7]), "start": np.array([60, 215, 480])})
+    a = np.array([[0.0], [0.4], [-2.0]])  # -> corrections 0, +0.2, -0.5 (clipped to -1)
+    q = baselines.ECMSParams(s_residual=0.5)
+    learned, rule = baselines.LearnedECMS(lambda o: a, q), baselines.RuleBased()
+    assert baselines.ECMS(q).learned_factor(a, env.soc) == pytest.approx(
+        baselines.ECMS().equivalence_factor(env.soc) + [0.0, 0.2, -0.5])
+    for _ in range(30):
+        acted = learned(obs, env)
+        for i, shift in enumerate((0.0, 0.2, -0.5)):  # A-ECMS with its s0 moved: the same feedback, shifted
+            assert np.array_equal(acted[i], baselines.ECMS(baselines.ECMSParams(s0=q.s0 + shift))(obs, env)[i])
+        assert np.array_equal(baselines.LearnedECMS(lambda o: np.zeros((3, 1)), q)(obs, env), baselines.ECMS()(obs, env))
+        obs, *_ = env.step(rule(obs, env))
+
+
 def test_factor_action_steps_ecms_at_the_factor_of_the_action_across_episodes():
     import gymnasium as gym
 
