@@ -5,8 +5,9 @@ real-time references an engineer would ask for next: an adaptive equivalent cons
 (A-ECMS) and the kind of rule-based controller a production truck ships with. Both run through
 ``evaluation.rollout`` / ``evaluation.evaluate`` as policies ``policy(obs (N, 6), env) -> action (N, 7)`` on
 exactly the physics of ``hev_model`` (the candidate physics of ECMS are DP's stage tables, ``dp.stage_tables``).
-A third, ``LearnedECMS``, is ECMS with the equivalence factor set at every step by a learned actor (an RL-tuned ECMS);
-``FactorAction`` is the Gymnasium env it learns on, whose action is that factor (``benchmarks/ablation.py``, rl-ecms).
+A third, ``LearnedECMS``, is ECMS with the equivalence factor set, or the A-ECMS factor corrected
+(``ECMSParams.s_residual``), at every step by a learned actor (an RL-tuned ECMS); ``FactorAction`` is the Gymnasium
+env it learns on, whose action is that number (``benchmarks/ablation.py``, rl-ecms).
 
 Paper map
 ---------
@@ -27,7 +28,8 @@ omega -> omega [rad/s] shaft speed; T_e,d -> t_e [Nm]; T_m -> t_m [Nm]; SOC -> s
 Our choices (decisions 32-33, docs/decisions.md) stand where they are made: the chemical power in H
 (``hamiltonian``), Q_lhv (``ECMSParams.lhv``), the candidates, their fallback and tie-breaks (``choose``,
 ``_least_violating``, ``SHIFT_ORDER``), the online stage tables (``stage``), the WHVC-only calibration
-(``calibrate_ecms``) and the range of a learned factor (``ECMSParams.s_range``, decision 32a).
+(``calibrate_ecms``), the range of a learned factor (``ECMSParams.s_range``, decision 32a) and of a learned
+correction (``ECMSParams.s_residual``, decision 32b).
 
 CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``python policies.py --baseline ecms``.
 """

@@ -3,10 +3,10 @@
 The first four variants train on the project track's settings and budget before its warm-up and length were
 re-chosen on validation episodes (``BUDGET``: WHVC urban, 1024 episodes = 921,600 transitions, 10 000 warm-up
 transitions; 1/8 gradient step per transition, gamma 0.5, SOC price, 64 x 64 networks where the variant has no size
-of its own) and ship the round with the best score on ``evaluation.validate``'s episodes of WHVC urban. The last
-three take the project defaults of that time (no warm-up, 1/8; ``PROTOCOL``) at the same 1024 episodes and are
-selected on the micro-trip validation set (``MICRO``: WHVC and micro0-7, decision 23a). Table 3's nominal run, its correction runs and the
-other cycles are only reported.
+of its own) and ship the round with the best score on ``evaluation.validate``'s episodes of WHVC urban. The
+others take the project defaults of that time (no warm-up, 1/8; ``PROTOCOL``), at the same 1024 episodes (the
+rl-ecms ones at 256, ``RL_ECMS``), and are selected on the micro-trip validation set (``MICRO``: WHVC and micro0-7,
+decision 23a). Table 3's nominal run, its correction runs and the other cycles are only reported.
 
     pasac-lag           Alg. 1 with the project's departures: checkpoints/ablation/pasac-lag_seed<k>.pt
     pasac               the penalty (Eq. 40) instead of the Lagrangian (128 x 128, Sec. 5.1): .../pasac_seed<k>.pt
@@ -126,7 +126,8 @@ def train(variant: str, seeds) -> None:
 
 def sb3_env(a: runner.RunArgs, variant: str):
     """One env of an SB3 variant: ``HEVTruck-v0`` on ``a``'s cycle and mix with the project's training reward (the SOC
-    price) and the trainer's observation scaling; ``rl-ecms`` acts on ECMS's equivalence factor (``FactorAction``)."""
+    price) and the trainer's observation scaling; a ``LEARNED_ECMS`` variant acts on ECMS's factor
+    (``FactorAction``)."""
     env = hg.GymHEVEnv(reward="eq36", config=hev_env.EnvConfig(cycle=a.cycle, reward_scale=a.reward_scale,
                                                                mix=tuple(a.mix)))
     env = baselines.FactorAction(env, LEARNED_ECMS[variant]) if variant in LEARNED_ECMS else env
@@ -150,54 +151,57 @@ def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overr
                          f"{a.updates_per_transition} x {a.num_envs}")
     if out.exists():
         raise FileExistsError(f"{tables.show_path(out)} exists; not overwritten")
-    factor = variant in LEARNED_ECMS
-    torch.set_num_threads(a.threads)
-    if run_dir.exists():  # an interrupted run: kept aside, never overwritten
-        os.replace(run_dir, run_dir.with_name(f"{run_dir.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))
-    run_dir.mkdir(parents=True)
-    params = hm.HEVParams()
-    venv = DummyVecEnv([lambda: sb3_env(a, variant) for _ in range(a.num_envs)])
-    venv.seed(seed)  # env i: seed + i (SAC's seed below does the same)
-    model = SAC("MlpPolicy", venv, learning_rate=a.lr, buffer_size=a.buffer_size, learning_starts=a.learning_starts,
-                batch_size=a.batch_size, tau=a.tau, gamma=a.gamma, train_freq=1, gradient_steps=int(gradient_steps),
-                ent_coef=f"auto_{a.alpha_init}", target_entropy="auto" if factor else a.target_entropy,
-                policy_kwargs={"net_arch": [64, 64]}, seed=seed, verbose=0)  # rl-ecms: SB3's -1 for its one number
-    if factor:  # the runner's env seeds (seed * 1000 + i): no two seeds share an env's episodes
-        venv.seed(seed * 1000)
-    steps = cycles_mod.load(a.cycle).n_steps
-    rows, best, t0 = [], np.inf, time.perf_counter()
+    # one process per run: a second is refused (the lock lives beside the folder an interrupted run is moved from)
+    with runner.claimed(run_dir.parent / "locks" / run_dir.name):
+        factor = variant in LEARNED_ECMS
+        torch.set_num_threads(a.threads)
+        if run_dir.exists():  # an interrupted run: kept aside, never overwritten
+            os.replace(run_dir, run_dir.with_name(f"{run_dir.name}.interrupted-{time.strftime('%Y%m%d-%H%M%S')}"))
+        run_dir.mkdir(parents=True)
+        params = hm.HEVParams()
+        venv = DummyVecEnv([lambda: sb3_env(a, variant) for _ in range(a.num_envs)])
+        venv.seed(seed)  # env i: seed + i (SAC's seed below does the same)
+        model = SAC("MlpPolicy", venv, learning_rate=a.lr, buffer_size=a.buffer_size, learning_starts=a.learning_starts,
+                    batch_size=a.batch_size, tau=a.tau, gamma=a.gamma, train_freq=1, gradient_steps=int(gradient_steps),
+                    ent_coef=f"auto_{a.alpha_init}", target_entropy="auto" if factor else a.target_entropy,
+                    policy_kwargs={"net_arch": [64, 64]}, seed=seed, verbose=0)  # rl-ecms: SB3's -1 for its one number
+        if factor:  # the runner's env seeds (seed * 1000 + i): no two seeds share an env's episodes
+            venv.seed(seed * 1000)
+        steps = cycles_mod.load(a.cycle).n_steps
+        rows, best, t0 = [], np.inf, time.perf_counter()
 
-    class Validate(BaseCallback):  # after each round of num_envs episodes: the validation score, the best round
-        def _on_step(self) -> bool:
-            nonlocal best
-            if self.n_calls % steps == 0:
-                val = ev.validate(policy_of(sb3_actor(self.model), variant), a.validation or a.cycle, params)
-                rows.append({"round": len(rows) + 1, "env_steps": self.num_timesteps, "updates": self.model._n_updates,
-                             "wall_s": round(time.perf_counter() - t0, 1), "val_fuel_kg": round(val["fuel_kg"], 5),
-                             "val_cost": val["cost"], "val_score": round(val["score"], 6)})
-                if val["score"] < best:
-                    best = val["score"]
-                    self.model.save(run_dir / "best.zip")
-                cli.atomic_write(run_dir / "log.csv", lambda tmp: write_rows(tmp, rows))
-            return True
+        class Validate(BaseCallback):  # after each round of num_envs episodes: the validation score, the best round
+            def _on_step(self) -> bool:
+                nonlocal best
+                if self.n_calls % steps == 0:
+                    val = ev.validate(policy_of(sb3_actor(self.model), variant), a.validation or a.cycle, params)
+                    rows.append({"round": len(rows) + 1, "env_steps": self.num_timesteps,
+                                 "updates": self.model._n_updates, "wall_s": round(time.perf_counter() - t0, 1),
+                                 "val_fuel_kg": round(val["fuel_kg"], 5), "val_cost": val["cost"],
+                                 "val_score": round(val["score"], 6)})
+                    if val["score"] < best:
+                        best = val["score"]
+                        self.model.save(run_dir / "best.zip")
+                    cli.atomic_write(run_dir / "log.csv", lambda tmp: write_rows(tmp, rows))
+                return True
 
-    model.learn(total_timesteps=a.total_episodes * steps, callback=Validate())
-    settings = {**{k: getattr(a, k) for k in SETTINGS}, "gradient_steps": int(gradient_steps),
-                "target_entropy": float(model.target_entropy), "net_arch": [64, 64]}
-    meta = {"variant": variant, "seed": seed, "wall_s": round(time.perf_counter() - t0, 1), "best_val_score": best,
-            "best_round": min(rows, key=lambda r: r["val_score"])["round"], "updates": model._n_updates,
-            "env_steps": model.num_timesteps, "settings": ev.jsonable(settings),
-            **({"ecms": dataclasses.asdict(LEARNED_ECMS[variant])} if factor else {}),
-            "policy_digest": files.digest((run_dir / "best.zip").read_bytes()),
-            "command": f"python benchmarks/ablation.py train --variant {variant} --seeds {seed}"}
-    files.write_json(run_dir / "meta.json", meta)
-    if out.exists():
-        raise FileExistsError(f"{tables.show_path(out)}: appeared while the run trained; not overwritten")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    for src, dst in ((run_dir / "log.csv", out.with_name(out.stem + "_log.csv")),
-                     (run_dir / "meta.json", out.with_suffix(".json")), (run_dir / "best.zip", out)):
-        data = src.read_bytes()  # the policy last, and only where none appeared meanwhile (``exclusive``)
-        cli.atomic_write(dst, lambda tmp: Path(tmp).write_bytes(data), exclusive=dst == out)
+        model.learn(total_timesteps=a.total_episodes * steps, callback=Validate())
+        settings = {**{k: getattr(a, k) for k in SETTINGS}, "gradient_steps": int(gradient_steps),
+                    "target_entropy": float(model.target_entropy), "net_arch": [64, 64]}
+        meta = {"variant": variant, "seed": seed, "wall_s": round(time.perf_counter() - t0, 1), "best_val_score": best,
+                "best_round": min(rows, key=lambda r: r["val_score"])["round"], "updates": model._n_updates,
+                "env_steps": model.num_timesteps, "settings": ev.jsonable(settings),
+                **({"ecms": dataclasses.asdict(LEARNED_ECMS[variant])} if factor else {}),
+                "policy_digest": files.digest((run_dir / "best.zip").read_bytes()),
+                "command": f"python benchmarks/ablation.py train --variant {variant} --seeds {seed}"}
+        files.write_json(run_dir / "meta.json", meta)
+        if out.exists():
+            raise FileExistsError(f"{tables.show_path(out)}: appeared while the run trained; not overwritten")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        for src, dst in ((run_dir / "log.csv", out.with_name(out.stem + "_log.csv")),
+                         (run_dir / "meta.json", out.with_suffix(".json")), (run_dir / "best.zip", out)):
+            data = src.read_bytes()  # the policy last, and only where none appeared meanwhile (``exclusive``)
+            cli.atomic_write(dst, lambda tmp: Path(tmp).write_bytes(data), exclusive=dst == out)
 
 
 def write_rows(path, rows: list[dict]) -> None:

@@ -86,7 +86,10 @@ def test_rl_ecms_trains_selects_on_validation_and_drives_through_ecms(tmp_path, 
     val = ablation.ev.validate(policy, ("tiny", "micro0"), ablation.hm.HEVParams())
     assert val["score"] == pytest.approx(min(scores), abs=1e-6)
     monkeypatch.setattr(ablation, "SHIPPED", out.parent)
-    assert ablation.load("rl-ecms", 0)[1] == meta
+    assert ablation.load("rl-ecms", 0)[1] == meta and ablation.load("rl-ecms", 0)[0].ecms.params.s_residual is None
+    meta_file = out.with_suffix(".json")  # the loader drives ECMS at the settings the meta records
+    ablation.files.write_json(meta_file, {**meta, "ecms": {**meta["ecms"], "s_residual": 0.3}})
+    assert ablation.load("rl-ecms", 0)[0].ecms.params.s_residual == 0.3
     out.write_bytes(out.read_bytes() + b" ")  # a policy file the meta does not describe
     with pytest.raises(ablation.files.CheckpointError, match="rl-ecms_seed0.json: describes rl-ecms seed 0 digest"):
         ablation.load("rl-ecms", 0)
@@ -103,6 +106,11 @@ def test_an_sb3_run_refuses_a_fractional_schedule_and_an_existing_policy(tmp_pat
     with pytest.raises(FileExistsError, match="rl-ecms_seed0.zip exists; not overwritten"):
         ablation.train_sac(0, tmp_path / "run", out, "rl-ecms")
     assert out.read_bytes() == b"a finished policy" and not (tmp_path / "run").exists()
+    out.unlink()
+    with ablation.runner.claimed(tmp_path / "locks" / "run"), pytest.raises(
+            ablation.files.CheckpointError, match="another process is training in this folder"):
+        ablation.train_sac(0, tmp_path / "run", out, "rl-ecms", cycle="tiny", mix=(), validation=())  # a second
+    assert not (tmp_path / "run").exists()
 
 
 def test_the_sb3_envs_train_on_the_project_reward_and_the_rl_ecms_one_on_the_mix():

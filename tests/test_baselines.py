@@ -118,16 +118,18 @@ def test_a_residual_factor_corrects_the_a_ecms_feedback():
         acted = learned(obs, env)
         for i, shift in enumerate((0.0, 0.2, -0.5)):  # A-ECMS with its s0 moved: the same feedback, shifted
             assert np.array_equal(acted[i], baselines.ECMS(baselines.ECMSParams(s0=q.s0 + shift))(obs, env)[i])
-        assert np.array_equal(baselines.LearnedECMS(lambda o: np.zeros((3, 1)), q)(obs, env), baselines.ECMS()(obs, env))
+        zero = baselines.LearnedECMS(lambda o: np.zeros((3, 1)), q)
+        assert np.array_equal(zero(obs, env), baselines.ECMS()(obs, env))
         obs, *_ = env.step(rule(obs, env))
 
 
-def test_factor_action_steps_ecms_at_the_factor_of_the_action_across_episodes():
+@pytest.mark.parametrize("q", [None, baselines.ECMSParams(s_residual=0.5)], ids=["factor", "residual"])
+def test_factor_action_steps_ecms_at_the_factor_of_the_action_across_episodes(q):
     import gymnasium as gym
 
     import hev_gym as hg
 
-    env = baselines.FactorAction(hg.GymHEVEnv(cycle="tiny"))
+    env, factor = baselines.FactorAction(hg.GymHEVEnv(cycle="tiny"), q), baselines.ECMS(q).learned_factor
     assert isinstance(env, gym.ActionWrapper) and env.action_space.shape == (1,)
     core = he.HEVVecEnv(1, he.EnvConfig(cycle="tiny", random_reset=False), P)
     steps = 0
@@ -139,7 +141,7 @@ def test_factor_action_steps_ecms_at_the_factor_of_the_action_across_episodes():
         while not done:
             a = np.array([np.sin(steps)], dtype=np.float32)
             obs, reward, terminated, truncated, _ = env.step(a)
-            ref, ref_reward, *_ = core.step(baselines.ECMS()(ref, core, baselines.factor_of(a)))
+            ref, ref_reward, *_ = core.step(baselines.ECMS()(ref, core, factor(a, core.soc)))
             assert np.allclose(obs, ref[0], rtol=1e-6) and reward == pytest.approx(ref_reward[0])
             done, steps = terminated or truncated, steps + 1
     assert steps == 2 * core.cursor.n_steps
