@@ -384,7 +384,8 @@ def main(argv: list[str] | None = None) -> None:
     sub.add_parser("evaluate", help="evaluate every trained run on the seven cycles")
     tb = sub.add_parser("table", help="print the ablation table")
     tb.add_argument("--json", default="", help="also write the table's rows and every run's per-cycle rows to this "
-                    "file (refuses to overwrite)")
+                    "file (refuses to overwrite one without --force)")
+    tb.add_argument("--force", action="store_true", help="replace an existing --json file")
     ns = parser.parse_args(argv)
     if ns.command == "train":
         train(ns.variant, ns.seeds)
@@ -397,9 +398,10 @@ def main(argv: list[str] | None = None) -> None:
         print(format_cycles(results))
         if ns.json:
             path = Path(ns.json)
-            if path.exists():
-                raise FileExistsError(f"--json: {path} exists; remove it first")
-            path.write_text(json.dumps({"summary": rows, "runs": results}) + "\n")
+            if path.exists() and not ns.force:
+                raise FileExistsError(f"--json: {path} exists; pass --force to replace it")
+            text = json.dumps({"summary": rows, "runs": results}) + "\n"
+            cli.atomic_write(path, lambda tmp: Path(tmp).write_text(text), exclusive=not ns.force)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ import ablation  # noqa: E402
 
 def _run(variant, seed, gap, tm=0, valid=True, wall=100.0, val=None):
     rows = [{"cycle": c, "gap": gap + 0.01 * i, "psi": tm, "violations": {"tm": tm, "omega": 0, "soc": 0},
-             "valid": valid, "shield": s, "infeasible": int(s)}
+             "valid": valid, "shield": s, "infeasible": int(s), "exec_ms_per_step": 0.1 if c == "whvc" else None}
             for s in (False, True) for i, c in enumerate(ablation.CYCLES)]
     return {"variant": variant, "seed": seed, "wall_s": wall, "rows": rows, "env_steps": 921600, "updates": 115200,
             "validation": val}
@@ -143,3 +143,16 @@ def test_the_sb3_envs_train_on_the_project_reward_and_the_rl_ecms_one_on_the_mix
     factor = next(w for w in (residual.env, residual.env.env) if isinstance(w, ablation.baselines.FactorAction))
     assert factor.ecms.params.s_residual == 0.95 and ablation.policy_of(None, "rl-ecms+residual").ecms.params == \
         factor.ecms.params and ablation.policy_of(None, "rl-ecms").ecms.params.s_residual is None
+
+
+def test_table_json_is_never_replaced_without_force(tmp_path, monkeypatch, capsys):
+    runs = [_run("ecms", None, 0.001)]
+    monkeypatch.setattr(ablation, "gather", lambda: runs)
+    out = tmp_path / "ablation.json"
+    out.write_text("an earlier table")
+    with pytest.raises(SystemExit) as stop:
+        ablation.main(["table", "--json", str(out)])
+    assert stop.value.code == 2 and "pass --force to replace it" in capsys.readouterr().err
+    assert out.read_text() == "an earlier table"
+    ablation.main(["table", "--json", str(out), "--force"])
+    assert ablation.json.loads(out.read_text())["runs"] == runs
