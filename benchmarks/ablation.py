@@ -23,7 +23,7 @@ decision 23a). Table 3's nominal run, its correction runs and the other cycles a
     rl-ecms+1to1        ... at one gradient step per transition
     rl-ecms+residual    ... with the actor correcting the A-ECMS factor instead of setting it
                         (``ECMSParams.s_residual``): a = 0 is the ECMS baseline, a warm start by construction
-    rl-ecms+small-residual  ... with a quarter of that correction (one seed, a pilot)
+    rl-ecms+small-residual  ... with a quarter of that correction (0.25; better on validation)
 
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
 hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and on the micro-trip validation set
@@ -94,7 +94,7 @@ SB3 = {"sac": {**BUDGET, "mix": (), "validation": ()}, "rl-ecms": RL_ECMS,  # th
 LEARNED_ECMS = {"rl-ecms": baselines.ECMSParams(), "rl-ecms+1to1": baselines.ECMSParams(),  # act through ECMS
                 # our choice, not on any run: a correction of up to half the calibrated s0 either way
                 "rl-ecms+residual": baselines.ECMSParams(s_residual=0.95),
-                # a pilot, to be judged on validation: does a quarter of that correction keep what ECMS does?
+                # a quarter of that correction: seed 0 as a pilot, then seeds 1-2 as validation preferred it
                 "rl-ecms+small-residual": baselines.ECMSParams(s_residual=0.25)}
 VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED, *LEARNED_ECMS)
 SETTINGS = ("cycle", "mix", "validation", "total_episodes", "num_envs", "updates_per_transition", "learning_starts",
