@@ -65,7 +65,6 @@ import shield as shield_mod
 from tracks import ALGOS, PRESETS, Args, args_for  # noqa: F401  (what a run learns, and the two tracks)
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
-REPLAY_FLOATS = 2 * hm.OBS_DIM + hm.ACTION_DIM + 2  # float32 numbers per stored transition (s, a, r, c, s')
 
 
 # --- Networks -----------------------------------------------------------------------------------------------
@@ -188,10 +187,6 @@ class Agent:
         obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         mu, _ = torch.func.functional_call(self.actor, self.state["actor"], (obs,))
         return torch.tanh(mu).cpu().numpy().astype(np.float64)
-
-    def actor_weights(self) -> dict:
-        """The actor's state dict (weights theta and observation scale) as ``Actor.load_state_dict`` takes it."""
-        return {**self.actor.state_dict(), **self.state["actor"]}
 
     def gradient_step(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
         """One gradient step (Alg. 1, l.9-14) on a minibatch (s_i, a_i, r_i, c_i, s_{i+1}), the noise of a_{i+1} and
@@ -382,11 +377,9 @@ def rounds_of(args: Args) -> int:
 def train(args: Args, run: Training | None = None, on_round=None, until: int | None = None) -> Training:
     """Train PASAC-Lag (Alg. 1) or PASAC (``args.algo``) in rounds of ``num_envs`` episodes; returns the run.
 
-    ``run``: a run to continue (as ``runner`` restores one) instead of a fresh ``start(args)`` (on the CPU; another
-    device: ``train(args, start(args, device))``). ``on_round(run,
-    episodes, qc)``: called after every round with the round's per-episode sums (``collect``) and its mean Q_phi
-    at the buffer's and the policy's actions; the run machinery logs, validates and checkpoints there. ``until``:
-    stop after that round (default: all of ``total_episodes``)."""
+    ``run``: a run to continue (``runner`` restores one) instead of ``start(args)``. ``on_round(run, episodes, qc)``:
+    called after every round with its per-episode sums (``collect``) and mean Q_phi at the buffer's and the policy's
+    actions (``runner`` logs, validates and checkpoints there). ``until``: stop after that round."""
     run = run or start(args)  # Alg. 1, l.1-2
     p_ref, end = hm.reference_penalty(run.params), rounds_of(args) if until is None else min(until, rounds_of(args))
     while run.round < end:  # l.3: t = 1..T, num_envs episodes a round

@@ -63,6 +63,7 @@ SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the sav
 IDENTITY_FIELDS = ("seed", "cycle", "preset")  # they say which run it is: never change, even when asked
 BEFORE_SETTING = {"shield": False, "validation": (), "mix": ()}  # added later: how runs saved before them trained
 RUN_FILES = ("manifest.json", "state.pt", "log.csv")
+REPLAY_FLOATS = 2 * hm.OBS_DIM + hm.ACTION_DIM + 2  # float32 numbers per stored transition (s, a, r, c, s')
 
 
 def args_for(preset: str = "project", **overrides) -> RunArgs:
@@ -105,7 +106,7 @@ def check_args(args: pl.Args) -> None:
     ranges = {
         "seed": (0, 2**32 - 1, "[]"),  # torch.manual_seed and numpy both take it (the envs draw from seed * 1000 + i)
         "total_episodes": (1, 10**7, "[]"), "num_envs": (1, 4096, "[]"), "batch_size": (1, 65536, "[]"),
-        "buffer_size": (args.batch_size, ram // 2 // (4 * pl.REPLAY_FLOATS), "[]"), "checkpoint_every": (1, inf, "[)"),
+        "buffer_size": (args.batch_size, ram // 2 // (4 * REPLAY_FLOATS), "[]"), "checkpoint_every": (1, inf, "[)"),
         "threads": (1, 256, "[]"), "hidden": (0, 4096, "[]"), "learning_starts": (0, inf, "[)"),
         "updates_per_transition": (0, 64, "(]"), "lr": (0, 1, "(]"), "gamma": (0, 1, "()"), "tau": (0, 1, "(]"),
         "alpha_init": (0, 100, "(]"), "target_entropy": (-100, 100, "[]"), "cost_limit": (0, 1e6, "[]"),
@@ -155,7 +156,7 @@ def save_state(run: Run) -> dict:
             "agent": ensemble.tree_map(torch.clone, tr.agent.state), "buffer": buffer,
             "torch_gen": tr.gen.get_state(), "torch_rng": torch.get_rng_state(),
             "np_rng": json.dumps(tr.rng.bit_generator.state), "env_rngs": json.dumps(env.pop("rngs")),
-            "env_state": {k: torch.as_tensor(v) for k, v in env.items()}, "actor": tr.agent.actor_weights(),
+            "env_state": {k: torch.as_tensor(v) for k, v in env.items()}, "actor": actor_weights(tr.agent),
             "rows": run.rows, **{k: getattr(tr, k) for k in ("round", "env_steps", "updates", "update_credit")},
             **{k: getattr(run, k) for k in ("wall_s", "best_score", "best_round", "best")}}
 
@@ -401,10 +402,15 @@ def check_ensemble(runs_args: list[pl.Args], resume: bool) -> list[Path]:
     return dirs
 
 
+def actor_weights(agent: pl.Agent) -> dict:
+    """The actor's state dict (weights theta and observation scale) as ``pasac_lag.Actor.load_state_dict`` takes it."""
+    return {**agent.actor.state_dict(), **agent.state["actor"]}
+
+
 def export_policy(tr: pl.Training, path: Path, meta: dict) -> dict:
     """Write the small shipped checkpoint (actor weights, args and metadata, loadable with weights_only); returns it."""
     args, agent = tr.args, tr.agent
-    ckpt = {"args": asdict(args), "actor": {k: v.to("cpu", copy=True) for k, v in agent.actor_weights().items()},
+    ckpt = {"args": asdict(args), "actor": {k: v.to("cpu", copy=True) for k, v in actor_weights(agent).items()},
             "lam": float(agent.lam), "alpha": agent.alpha,
             "meta": {"algo": args.algo, "seed": args.seed, "cycle": args.cycle, "track": args.preset,
                      "cycle_digest": cycles_mod.load(args.cycle).digest,

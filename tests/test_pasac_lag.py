@@ -121,7 +121,7 @@ def test_actor_gradient_is_lagrangian_rescaled_by_one_plus_lambda():
     grad = torch.func.grad(lambda th: pl.actor_loss(agent, th, w, alpha, 3.0, obs, delta)[0])(agent.state["actor"])
     # the Lagrangian of Eq. (23), written out independently on an nn.Module copy of the actor, unscaled
     actor = pl.Actor(6, 7, 64, pl.Args().obs_offset, pl.Args().obs_scale)
-    actor.load_state_dict(agent.actor_weights())
+    actor.load_state_dict(runner.actor_weights(agent))
     mu, log_std = actor(obs)
     u = mu + log_std.exp() * delta
     logp = TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform()]).log_prob(torch.tanh(u)).sum(-1)
