@@ -31,6 +31,7 @@ import evaluation as ev
 import files
 import hev_env as he
 import hev_model as hm
+import imitation
 import pasac_lag as pl
 from files import CheckpointError
 
@@ -61,7 +62,8 @@ class RunArgs(pl.Args):
 FREE_ON_RESUME = tuple(f.name for f in fields(RunArgs) if f.name not in {g.name for g in fields(pl.Args)})
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
 IDENTITY_FIELDS = ("seed", "cycle", "preset")  # they say which run it is: never change, even when asked
-BEFORE_SETTING = {"shield": False, "validation": (), "mix": ()}  # added later: how runs saved before them trained
+# added later: how runs saved before them trained
+BEFORE_SETTING = {"shield": False, "validation": (), "mix": (), "warm_start": ""}
 RUN_FILES = ("manifest.json", "state.pt", "log.csv")
 REPLAY_FLOATS = 2 * hm.OBS_DIM + hm.ACTION_DIM + 2  # float32 numbers per stored transition (s, a, r, c, s')
 
@@ -84,6 +86,8 @@ def check_args(args: pl.Args) -> None:
         raise ValueError(f"algo: expected one of {pl.ALGOS}, got {args.algo!r}")
     if args.preset not in pl.PRESETS:
         raise ValueError(f"preset: expected one of {tuple(pl.PRESETS)}, got {args.preset!r}")
+    if args.warm_start not in ("", *imitation.TEACHERS):
+        raise ValueError(f"warm_start: expected '' or one of {tuple(imitation.TEACHERS)}, got {args.warm_start!r}")
     train = cycles_mod.load(args.cycle).name  # CycleError (a ValueError) naming the valid cycles
     keys = {setting: {cycles_mod.load(n).name: n for n in getattr(args, setting)} for setting in ("validation", "mix")}
     for setting, named in keys.items():
@@ -195,7 +199,8 @@ def open_run(args: RunArgs, resume: bool, allow_changes: tuple[str, ...]) -> Run
             hint = ("pass --resume (resume=True)" if state_path.exists() else
                     "it stopped in its first round: move it away")
             raise FileExistsError(f"{run_dir} already holds a run; {hint} or use another run_dir")
-        files.write_json(run_dir / "manifest.json", {"args": asdict(args), "changes": []})
+        cloned = {"warm_start": imitation.warm_start(tr)} if args.warm_start else {}  # the fit, in the manifest
+        files.write_json(run_dir / "manifest.json", {"args": asdict(args), "changes": [], **cloned})
         return run
     ckpt = files.load_checkpoint(state_path)
     if "rows" not in ckpt:

@@ -101,6 +101,9 @@ class Args:
     23a); () = the training cycle's (decision 23; what ``args_for`` gives another cycle than WHVC)."""
     shield: bool = False
     """Beyond the paper: every action passes the safety layer of ``shield.py``; D stores the executed action."""
+    warm_start: str = ""
+    """Beyond the paper: '' (Alg. 1, l.1's random actor) or a teacher the actor imitates before the first step,
+    'ecms' (``imitation.py``)."""
 
     def resolved_hidden(self) -> int:
         return self.hidden or (64 if self.algo == "pasac-lag" else 128)

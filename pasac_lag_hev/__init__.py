@@ -17,7 +17,8 @@ from pathlib import Path
 __version__ = "1.0.0"
 #: every flat module, each after the ones it imports (tests/test_package.py checks the order)
 MODULES = ("cli", "cycles", "hev_model", "hev_env", "shield", "hev_gym", "evaluation", "dp", "baselines", "files",
-           "tracks", "pasac_lag", "ensemble", "runner", "policies", "tables", "figures", "sweep", "reproduce")
+           "tracks", "pasac_lag", "ensemble", "imitation", "runner", "policies", "tables", "figures", "sweep",
+           "reproduce")
 _here = Path(__file__).resolve().parent
 SOURCE = _here if (_here / "hev_model.py").is_file() else _here.parent  # installed, or the clone this sits in
 

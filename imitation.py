@@ -1,0 +1,75 @@
+"""Beyond the paper: the actor's warm start by imitation of a teacher (behaviour cloning), ``Args.warm_start``.
+
+Before Alg. 1's first step, ``clone`` fits the actor's mean to a teacher's choices (``demonstrations``: ECMS on
+episodes of the training cycles, never a validation or reported cycle): the joint (shift, clutch) choice by
+cross-entropy on the six scores, class-balanced, and the T_e command by squared error of tanh(mu). Balanced because
+a shift is a few % of the steps: an unbalanced fit scores "no shift" everywhere and over-speeds in second gear.
+The log std stays as initialized; everything after the warm start is Alg. 1 unchanged."""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+import baselines
+import hev_env as he
+import hev_model as hm
+import pasac_lag as pl
+
+TEACHERS = {"ecms": baselines.ECMS}  # Args.warm_start: the teacher's name
+SEED_OFFSET = 10**6  # the demonstration episodes' env seeds start here: never the training run's (seed * 1000 + i)
+
+
+def demonstrations(teacher, cycles: tuple[str, ...], params: hm.HEVParams, n_envs: int, seed: int,
+                   steps: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(obs (M, 6), action (M, 7)): ``teacher(obs, env)`` driving ``n_envs`` episodes of each cycle from the reset
+    distribution of Sec. 5.1 (random start and SOC), for ``steps`` steps each (None: one episode)."""
+    obs_all, act_all = [], []
+    for k, name in enumerate(cycles):
+        env = he.HEVVecEnv(n_envs, he.EnvConfig(cycle=name), params)
+        obs, _ = env.reset(seed=SEED_OFFSET + 1000 * seed + n_envs * k)
+        for _ in range(env.cursor.n_steps if steps is None else steps):  # one episode: the cycle's intervals
+            action = teacher(obs, env)
+            obs_all.append(obs.copy())
+            act_all.append(action)
+            obs = env.step(action)[0]
+    return np.concatenate(obs_all), np.concatenate(act_all)
+
+
+def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, seed: int,
+          batch_size: int = 1024, lr: float = 1e-3) -> dict:
+    """Fit ``agent``'s actor weights (``agent.state["actor"]``, in place) to the teacher's ``action`` at ``obs``;
+    returns the fit's agreement on these samples: the discrete choice's, the shifts' alone, and the mean T_e error."""
+    actor = copy.deepcopy(agent.actor)
+    actor.load_state_dict(agent.state["actor"], strict=False)  # the buffers (observation scaling) are the template's
+    x = torch.as_tensor(obs, dtype=torch.float32, device=agent.device)
+    y = torch.as_tensor(action, dtype=torch.float32, device=agent.device)
+    choice, t_e = y[:, :hm.N_DISCRETE].argmax(1), y[:, hm.N_DISCRETE]
+    weight = torch.bincount(choice, minlength=hm.N_DISCRETE).clamp(min=1).float().rsqrt()  # our choice: 1/sqrt(n)
+    weight = weight / weight.mean()
+    gen = torch.Generator().manual_seed(seed)  # its own draws: the run's generators are untouched
+    opt = torch.optim.Adam(actor.parameters(), lr)
+    for _ in range(epochs):
+        for batch in torch.randperm(len(x), generator=gen).split(batch_size):
+            mu, _ = actor(x[batch])
+            loss = (torch.nn.functional.cross_entropy(mu[:, :hm.N_DISCRETE], choice[batch], weight=weight)
+                    + ((torch.tanh(mu[:, hm.N_DISCRETE]) - t_e[batch]) ** 2).mean())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    agent.state["actor"] = {k: v.detach().clone() for k, v in actor.named_parameters()}
+    with torch.no_grad():
+        mu, _ = actor(x)
+        hit = mu[:, :hm.N_DISCRETE].argmax(1) == choice
+        shifts = torch.as_tensor(hm.SHIFTS[choice.cpu().numpy()] != 0, device=hit.device)
+    return {"samples": len(x), "choice": float(hit.float().mean()),
+            "shift": float(hit[shifts].float().mean()) if shifts.any() else float("nan"),
+            "t_e_error": float((torch.tanh(mu[:, hm.N_DISCRETE]) - t_e).abs().mean())}
+
+
+def warm_start(tr: pl.Training, epochs: int = 100, n_envs: int = 8) -> dict:
+    """``clone`` the run's actor from ``Args.warm_start``'s teacher on the run's training cycles (cycle and mix)."""
+    teacher = TEACHERS[tr.args.warm_start]()
+    obs, action = demonstrations(teacher, (tr.args.cycle, *tr.args.mix), tr.params, n_envs, tr.args.seed)
+    return clone(tr.agent, obs, action, epochs, tr.args.seed)

@@ -1,0 +1,66 @@
+"""The warm start by imitation of ECMS (``imitation.py``, ``Args.warm_start``)."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import baselines
+import hev_model as hm
+import imitation
+import pasac_lag as pl
+import runner
+from test_pasac_lag import tiny_args
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return imitation.demonstrations(baselines.ECMS(), ("whvc",), hm.HEVParams(), 4, 0, steps=300)
+
+
+def test_demonstrations_are_the_teachers_choices_on_its_own_episodes(demos):
+    obs, action = demos
+    assert obs.shape == (1200, hm.OBS_DIM) and action.shape == (1200, hm.ACTION_DIM)
+    assert len(np.unique(obs[:4, 3])) == 4  # four episodes from the reset distribution: four initial SOCs
+    shift = hm.SHIFTS[action[:, :hm.N_DISCRETE].argmax(1)]
+    assert 0 < np.mean(shift != 0) < 0.2  # shifts are rare: what the class balance is for
+
+
+def test_clone_makes_the_greedy_actor_choose_as_the_teacher(demos):
+    obs, action = demos
+    tr = pl.start(runner.args_for("project", mix=()))
+    before = {k: v.clone() for k, v in tr.agent.state["actor"].items()}
+    gen, rng = tr.gen.get_state(), torch.get_rng_state()
+    fit = imitation.clone(tr.agent, obs, action, 100, 0, batch_size=256)
+    assert torch.equal(tr.gen.get_state(), gen) and torch.equal(torch.get_rng_state(), rng)  # the run's draws
+    assert not torch.equal(tr.agent.state["actor"]["mu.weight"], before["mu.weight"])
+    greedy = tr.agent.act(obs)  # through the agent's state: the fit is where Alg. 1 starts from
+    choice = greedy[:, :hm.N_DISCRETE].argmax(1) == action[:, :hm.N_DISCRETE].argmax(1)
+    shifts = hm.SHIFTS[action[:, :hm.N_DISCRETE].argmax(1)] != 0
+    assert choice.mean() > 0.8 and choice[shifts].mean() > 0.4, fit
+    assert np.abs(greedy[:, hm.N_DISCRETE] - action[:, hm.N_DISCRETE]).mean() < 0.15
+    assert fit["choice"] == pytest.approx(choice.mean(), abs=1e-6) and fit["shift"] == pytest.approx(
+        choice[shifts].mean(), abs=1e-6)
+    again = pl.start(runner.args_for("project", mix=()))
+    assert imitation.clone(again.agent, obs, action, 100, 0, batch_size=256) == fit  # same seed, same fit
+
+
+def test_unbalanced_cloning_never_learns_to_shift(demos, monkeypatch):
+    """The reason for the class weights: without them the fit scores "no shift" nearly everywhere."""
+    obs, action = demos
+    monkeypatch.setattr(imitation.torch, "bincount", lambda c, minlength: torch.ones(minlength))
+    fit = imitation.clone(pl.start(runner.args_for("project", mix=())).agent, obs, action, 100, 0, batch_size=256)
+    assert fit["shift"] < 0.25
+
+
+def test_a_warm_started_run_records_its_fit_and_refuses_an_unknown_teacher(tmp_path):
+    args = tiny_args(tmp_path, warm_start="ecms", total_episodes=8)
+    runner.train(args)
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert manifest["args"]["warm_start"] == "ecms" and manifest["warm_start"]["samples"] == 8 * 41
+    assert manifest["warm_start"]["choice"] > 0.5
+    with pytest.raises(ValueError, match="warm_start: expected '' or one of"):
+        runner.check_args(tiny_args(tmp_path, warm_start="dp"))
+    cold = tiny_args(tmp_path, run_dir=str(tmp_path / "cold"), total_episodes=8)
+    runner.train(cold)
+    assert "warm_start" not in json.loads((tmp_path / "cold" / "manifest.json").read_text())
