@@ -445,7 +445,8 @@ def main(argv: list[str] | None = None) -> None:
     tr = sub.add_parser("train", help="train one run (or, with --seeds, several in one process)",
                         description="Train one run. Flags typed here override the preset's values; with --resume the "
                         "settings come from the run's manifest.json.")
-    cli.add_fields(tr, RunArgs, choices={"preset": tuple(pl.PRESETS), "algo": pl.ALGOS},
+    cli.add_fields(tr, RunArgs, choices={"preset": tuple(pl.PRESETS), "algo": pl.ALGOS,
+                                        "warm_start": ("", *imitation.TEACHERS)},
                    groups={"the algorithm and its track (pasac_lag.Args; --preset picks the track's defaults)":
                            tuple(f.name for f in fields(pl.Args)),
                            "the run (runner.RunArgs: how it computes and keeps its files, free to change on --resume)":
