@@ -18,7 +18,7 @@ import hev_model as hm
 import pasac_lag as pl
 
 TEACHERS = {"ecms": baselines.ECMS}  # Args.warm_start: the teacher's name
-SEED_OFFSET = 10**6  # the demonstration episodes' env seeds start here: never the training run's (seed * 1000 + i)
+SEED_OFFSET = 10**6  # demonstration env seeds: SEED_OFFSET + 1000 seed + ..., never the same run's own (1000 seed + i)
 
 
 def demonstrations(teacher, cycles: tuple[str, ...], params: hm.HEVParams, n_envs: int, seed: int,
