@@ -4,7 +4,8 @@ Before Alg. 1's first step, ``clone`` fits the actor's mean to a teacher's choic
 episodes of the training cycles, never a validation or reported cycle): the joint (shift, clutch) choice by
 cross-entropy on the six scores, class-balanced, and the T_e command by squared error of tanh(mu). Balanced because
 a shift is a few % of the steps: an unbalanced fit scores "no shift" everywhere and over-speeds in second gear.
-The log std stays as initialized; everything after the warm start is Alg. 1 unchanged."""
+The log-std head keeps its initial weights (the shared layers are refit); everything after the warm start is Alg. 1
+unchanged. ``runner`` warm-starts a fresh run; ``pasac_lag.train`` alone ignores the setting."""
 from __future__ import annotations
 
 import copy
@@ -47,7 +48,6 @@ def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, see
     y = torch.as_tensor(action, dtype=torch.float32, device=agent.device)
     choice, t_e = y[:, :hm.N_DISCRETE].argmax(1), y[:, hm.N_DISCRETE]
     weight = torch.bincount(choice, minlength=hm.N_DISCRETE).clamp(min=1).float().rsqrt()  # our choice: 1/sqrt(n)
-    weight = weight / weight.mean()
     gen = torch.Generator().manual_seed(seed)  # its own draws: the run's generators are untouched
     opt = torch.optim.Adam(actor.parameters(), lr)
     for _ in range(epochs):
@@ -58,7 +58,7 @@ def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, see
             opt.zero_grad()
             loss.backward()
             opt.step()
-    agent.state["actor"] = {k: v.detach().clone() for k, v in actor.named_parameters()}
+    agent.state["actor"] = pl._weights(actor)
     with torch.no_grad():
         mu, _ = actor(x)
         hit = mu[:, :hm.N_DISCRETE].argmax(1) == choice

@@ -61,7 +61,8 @@ class RunArgs(pl.Args):
 
 FREE_ON_RESUME = tuple(f.name for f in fields(RunArgs) if f.name not in {g.name for g in fields(pl.Args)})
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
-IDENTITY_FIELDS = ("seed", "cycle", "preset")  # they say which run it is: never change, even when asked
+# they say which run it is (warm_start: how it began): never change, even when asked
+IDENTITY_FIELDS = ("seed", "cycle", "preset", "warm_start")
 # added later: how runs saved before them trained
 BEFORE_SETTING = {"shield": False, "validation": (), "mix": (), "warm_start": ""}
 RUN_FILES = ("manifest.json", "state.pt", "log.csv")
@@ -207,10 +208,11 @@ def open_run(args: RunArgs, resume: bool, allow_changes: tuple[str, ...]) -> Run
         raise CheckpointError(f"checkpoint {state_path}: written by an older version (no log rows); start anew")
     manifest = files.read_json(run_dir / "manifest.json")
     changes = check_resume(asdict(args), manifest["args"], allow_changes, run_dir)
+    saved = {**BEFORE_SETTING, **manifest["args"]}  # a setting the manifest predates: as the run trained
     for k in IDENTITY_FIELDS + SHAPE_FIELDS:  # a state.pt copied in from another run is not this run's
-        if k in ckpt["args"] and ckpt["args"][k] != manifest["args"].get(k):
+        if k in ckpt["args"] and ckpt["args"][k] != saved.get(k):
             raise CheckpointError(f"{state_path}: the state of another run ({k} {ckpt['args'][k]!r}; the run's "
-                                  f"manifest.json says {manifest['args'].get(k)!r})")
+                                  f"manifest.json says {saved.get(k)!r})")
     digest = cycles_mod.load(args.cycle).digest
     if ckpt.get("cycle_digest", digest) != digest:
         raise CheckpointError(f"{state_path}: trained on a {args.cycle} trace with digest {ckpt['cycle_digest']}, "

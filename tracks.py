@@ -103,7 +103,7 @@ class Args:
     """Beyond the paper: every action passes the safety layer of ``shield.py``; D stores the executed action."""
     warm_start: str = ""
     """Beyond the paper: '' (Alg. 1, l.1's random actor) or a teacher the actor imitates before the first step,
-    'ecms' (``imitation.py``)."""
+    'ecms' (``imitation.py``; a fresh run of ``runner``, which records the fit in its manifest)."""
 
     def resolved_hidden(self) -> int:
         return self.hidden or (64 if self.algo == "pasac-lag" else 128)

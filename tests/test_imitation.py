@@ -43,6 +43,8 @@ def test_clone_makes_the_greedy_actor_choose_as_the_teacher(demos):
         choice[shifts].mean(), abs=1e-6)
     again = pl.start(runner.args_for("project", mix=()))
     assert imitation.clone(again.agent, obs, action, 100, 0, batch_size=256) == fit  # same seed, same fit
+    other = pl.start(runner.args_for("project", mix=()))
+    assert imitation.clone(other.agent, obs, action, 100, 1, batch_size=256) != fit  # the seed orders the batches
 
 
 def test_unbalanced_cloning_never_learns_to_shift(demos, monkeypatch):
@@ -64,3 +66,35 @@ def test_a_warm_started_run_records_its_fit_and_refuses_an_unknown_teacher(tmp_p
     cold = tiny_args(tmp_path, run_dir=str(tmp_path / "cold"), total_episodes=8)
     runner.train(cold)
     assert "warm_start" not in json.loads((tmp_path / "cold" / "manifest.json").read_text())
+
+
+def test_the_warm_start_is_the_seeds_and_leaves_the_runs_draws_alone(tmp_path):
+    args = tiny_args(tmp_path, warm_start="ecms")
+    runs = [pl.start(args) for _ in range(2)] + [pl.start(tiny_args(tmp_path, warm_start="ecms", seed=1))]
+    cold = pl.start(tiny_args(tmp_path))
+    fits = [imitation.warm_start(tr) for tr in runs]
+    assert fits[0] == fits[1] and fits[0] != fits[2]  # same seed, same demonstrations and fit; another seed, others
+    assert all(torch.equal(runs[0].agent.state["actor"][k], runs[1].agent.state["actor"][k])
+               for k in runs[0].agent.state["actor"])
+    snapshot = cold.env.snapshot()
+    for k, v in runs[0].env.snapshot().items():  # the training envs: where the run's first episodes start
+        assert v == snapshot[k] if k == "rngs" else np.array_equal(v, snapshot[k]), k
+    assert runs[0].rng.bit_generator.state == cold.rng.bit_generator.state
+    assert torch.equal(runs[0].gen.get_state(), cold.gen.get_state())
+    obs, _ = imitation.demonstrations(baselines.ECMS(), ("tiny", "tiny"), runs[0].params, 8, 0, steps=1)
+    soc0 = obs[:, 3]  # each block of episodes from its own seeds, none the training run's own first episodes
+    assert len(np.unique(soc0)) == 16 and not np.isin(soc0, cold.env.soc).any()
+
+
+def test_a_run_older_than_the_setting_resumes_and_the_setting_never_changes_on_resume(tmp_path):
+    args = tiny_args(tmp_path, total_episodes=24)
+    runner.train(args, max_rounds=1)
+    path = tmp_path / "run" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    del manifest["args"]["warm_start"]  # as a run saved before the setting existed
+    path.write_text(json.dumps(manifest))
+    runner.train(args, resume=True, max_rounds=1)  # its state.pt now records warm_start ''
+    with pytest.raises(runner.CheckpointError, match="warm_start is fixed for the life of a run"):
+        runner.train(tiny_args(tmp_path, total_episodes=24, warm_start="ecms"), resume=True,
+                     allow_changes=("warm_start",))
+    runner.train(args, resume=True)
