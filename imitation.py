@@ -41,7 +41,8 @@ def demonstrations(teacher, cycles: tuple[str, ...], params: hm.HEVParams, n_env
 def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, seed: int,
           batch_size: int = 1024, lr: float = 1e-3) -> dict:
     """Fit ``agent``'s actor weights (``agent.state["actor"]``, in place) to the teacher's ``action`` at ``obs``;
-    returns the fit's agreement on these samples: the discrete choice's, the shifts' alone, and the mean T_e error."""
+    returns the fit's agreement on these samples: the discrete choice's, the shifts' alone (None without a shift),
+    and the mean T_e error."""
     actor = copy.deepcopy(agent.actor)
     actor.load_state_dict(agent.state["actor"], strict=False)  # the buffers (observation scaling) are the template's
     x = torch.as_tensor(obs, dtype=torch.float32, device=agent.device)
@@ -64,7 +65,7 @@ def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, see
         hit = mu[:, :hm.N_DISCRETE].argmax(1) == choice
         shifts = torch.as_tensor(hm.SHIFTS[choice.cpu().numpy()] != 0, device=hit.device)
     return {"samples": len(x), "choice": float(hit.float().mean()),
-            "shift": float(hit[shifts].float().mean()) if shifts.any() else float("nan"),
+            "shift": float(hit[shifts].float().mean()) if shifts.any() else None,  # None: no shift shown (JSON null)
             "t_e_error": float((torch.tanh(mu[:, hm.N_DISCRETE]) - t_e).abs().mean())}
 
 

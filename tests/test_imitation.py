@@ -45,6 +45,8 @@ def test_clone_makes_the_greedy_actor_choose_as_the_teacher(demos):
     assert imitation.clone(again.agent, obs, action, 100, 0, batch_size=256) == fit  # same seed, same fit
     other = pl.start(runner.args_for("project", mix=()))
     assert imitation.clone(other.agent, obs, action, 100, 1, batch_size=256) != fit  # the seed orders the batches
+    still = ~shifts  # the steps without a shift alone
+    assert imitation.clone(other.agent, obs[still], action[still], 1, 0)["shift"] is None  # JSON null, never NaN
 
 
 def test_unbalanced_cloning_never_learns_to_shift(demos, monkeypatch):
