@@ -31,7 +31,8 @@ Our choices (decisions 32-33, docs/decisions.md) stand where they are made: the 
 (``calibrate_ecms``), the range of a learned factor (``ECMSParams.s_range``, decision 32a) and of a learned
 correction (``ECMSParams.s_residual``, decision 32b).
 
-CLI: ``python baselines.py calibrate`` (the WHVC grid search); evaluation: ``python policies.py --baseline ecms``.
+CLI: ``python baselines.py calibrate`` (the WHVC grid search), ``python baselines.py validate`` (that grid
+scored on the validation episodes, ``score_ecms_on_validation``); evaluation: ``python policies.py --baseline ecms``.
 """
 from __future__ import annotations
 
@@ -343,6 +344,26 @@ def calibrate_ecms(dp_result, grid: CalibrationGrid | None = None, base: ECMSPar
     return replace(base, s0=best["s0"], k_p=best["k_p"]), rows
 
 
+def score_ecms_on_validation(grid: CalibrationGrid | None = None, base: ECMSParams | None = None,
+                             params: hm.HEVParams | None = None, validation: tuple = cycles_mod.VALIDATION,
+                             n: int = evaluation.N_VALIDATION) -> tuple[ECMSParams, list[dict]]:
+    """The same (s0, k_p) grid scored on the validation episodes of the project track (``evaluation.validate``,
+    never a reported run) -> (the best point, one row per point); best: the least score among the points with no
+    violation. It checks how much the WHVC calibration, a choice on a reported run, moves a validation score."""
+    grid, base, params = grid or CalibrationGrid(), base or ECMSParams(), params or hm.HEVParams()
+    rows = []
+    for s0 in grid.s0:
+        for k_p in grid.k_p:
+            v = evaluation.validate(ECMS(replace(base, s0=float(s0), k_p=float(k_p))), validation, params, n=n)
+            rows.append({"s0": float(s0), "k_p": float(k_p), "score": v["score"], "fuel_kg": v["fuel_kg"],
+                         "violation_steps": v["cost"]})
+    clean = [r for r in rows if r["violation_steps"] == 0]
+    if not clean:
+        raise RuntimeError("score_ecms_on_validation: every grid point violates a constraint on validation")
+    best = min(clean, key=lambda r: r["score"])
+    return replace(base, s0=best["s0"], k_p=best["k_p"]), rows
+
+
 def make(name: str):
     """A baseline policy by name: 'ecms' (calibrated defaults) or 'rule'."""
     if name not in NAMES:
@@ -352,29 +373,40 @@ def make(name: str):
 
 @cli.guard
 def main(argv: list[str] | None = None) -> None:
-    parser = cli.Parser(description="Real-time baselines: calibrate ECMS on WHVC.")
+    parser = cli.Parser(description="Real-time baselines: calibrate ECMS on WHVC; score that grid on validation.")
     sub = parser.add_subparsers(dest="cmd", required=True)
     cal = sub.add_parser("calibrate", help="grid search of ECMS (s0, k_p) on WHVC against DP")
     cal.add_argument("--results-dir", default="results", help="folder holding dp_whvc.npz")
     cal.add_argument("--out", default="results/baselines_ecms_calibration.json", help="JSON written here")
-    cal.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    val = sub.add_parser("validate", help="the same grid scored on the project track's validation episodes")
+    val.add_argument("--out", default="results/baselines_ecms_validation.json", help="JSON written here")
+    for p in (cal, val):
+        p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     args = parser.parse_args(argv)
     out = Path(args.out)
     if out.is_dir() or (out.exists() and not args.force):
         parser.error(f"--out {out}: {'is a folder' if out.is_dir() else 'exists; add --force to overwrite it'}")
-    dp_result = dp_mod.load_dp("whvc", args.results_dir)  # a missing or corrupt file: one line (cli.guard)
     t0 = time.perf_counter()
-    best, rows = calibrate_ecms(dp_result)
-    for r in rows:
-        print(f"s0={r['s0']:5.2f} k_p={r['k_p']:5.1f} SOC_o={r['soc_o']:.4f} Fuel_o={r['fuel_o_kg']:.4f} "
-              f"Fuel_e={r['fuel_e_kg']:.4f} gap={r['gap']:+.2%} psi(7 runs)={r['psi_all_runs']} "
-              f"max|SOC_f-target|={r['max_final_soc_error']:.4f} {'ok' if r['admissible'] else '-'}")
+    if args.cmd == "validate":
+        best, rows = score_ecms_on_validation()
+        for r in rows:
+            print(f"s0={r['s0']:5.2f} k_p={r['k_p']:5.1f} score={r['score']:.5f} kg fuel={r['fuel_kg']:.5f} kg "
+                  f"violation steps/episode={r['violation_steps']:.3f}")
+        record = {"best": asdict(best), "search": asdict(CalibrationGrid()), "grid": rows,
+                  "validation": {"cycles": list(cycles_mod.VALIDATION), "episodes_per_cycle": evaluation.N_VALIDATION,
+                                 "seed": evaluation.VALIDATION_SEED}}
+    else:
+        dp_result = dp_mod.load_dp("whvc", args.results_dir)  # a missing or corrupt file: one line (cli.guard)
+        best, rows = calibrate_ecms(dp_result)
+        for r in rows:
+            print(f"s0={r['s0']:5.2f} k_p={r['k_p']:5.1f} SOC_o={r['soc_o']:.4f} Fuel_o={r['fuel_o_kg']:.4f} "
+                  f"Fuel_e={r['fuel_e_kg']:.4f} gap={r['gap']:+.2%} psi(7 runs)={r['psi_all_runs']} "
+                  f"max|SOC_f-target|={r['max_final_soc_error']:.4f} {'ok' if r['admissible'] else '-'}")
+        record = {"best": asdict(best), "search": asdict(CalibrationGrid()),
+                  "dp": {"fuel_kg": float(dp_result.fuel_kg), "soc_final": float(dp_result.soc_final)}, "grid": rows}
     print(f"best: s0={best.s0} k_p={best.k_p} ({time.perf_counter() - t0:.0f} s)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    record = {"best": asdict(best), "search": asdict(CalibrationGrid()),
-              "dp": {"fuel_kg": float(dp_result.fuel_kg), "soc_final": float(dp_result.soc_final)}, "grid": rows}
     cli.atomic_write(out, lambda tmp: Path(tmp).write_text(json.dumps(evaluation.jsonable(record), indent=2) + "\n"))
-
 
 if __name__ == "__main__":
     main()

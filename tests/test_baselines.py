@@ -183,8 +183,37 @@ def test_calibration_picks_the_least_gap_among_admissible_points():
         baselines.calibrate_ecms(dp_result, replace(grid, cs_tol=0.0))
 
 
+def test_validation_scoring_picks_the_least_score_among_points_without_violations(monkeypatch):
+    grid = baselines.CalibrationGrid(s0=(1.4, 1.9), k_p=(0.0, 5.0))
+    best, rows = baselines.score_ecms_on_validation(grid, validation=("tiny",), n=2)
+    assert [(r["s0"], r["k_p"]) for r in rows] == [(1.4, 0.0), (1.4, 5.0), (1.9, 0.0), (1.9, 5.0)]
+    one = ev.validate(baselines.ECMS(baselines.ECMSParams(s0=1.4, k_p=5.0)), ("tiny",), P, n=2)
+    assert rows[1]["score"] == one["score"] and rows[1]["violation_steps"] == one["cost"]
+    assert len({r["score"] for r in rows}) == 4  # distinct, so the choice below is not a tie
+    assert (best.s0, best.k_p) == min((r["score"], r["s0"], r["k_p"]) for r in rows if r["violation_steps"] == 0)[1:]
+    real = ev.validate  # a point that violates is never chosen, however low its score
+    low = {"s0": best.s0, "k_p": best.k_p}
+    monkeypatch.setattr(ev, "validate", lambda policy, *a, **k: {**real(policy, *a, **k), "cost": 1.0} if (
+        policy.params.s0, policy.params.k_p) == (low["s0"], low["k_p"]) else real(policy, *a, **k))
+    again, _ = baselines.score_ecms_on_validation(grid, validation=("tiny",), n=2)
+    assert (again.s0, again.k_p) != (best.s0, best.k_p)
+    monkeypatch.setattr(ev, "validate", lambda *a, **k: {**real(*a, **k), "cost": 0.5})
+    with pytest.raises(RuntimeError, match="every grid point violates"):
+        baselines.score_ecms_on_validation(grid, validation=("tiny",), n=2)
+
+
 def test_make_rejects_unknown_names():
     assert isinstance(baselines.make("ecms"), baselines.ECMS)
     assert isinstance(baselines.make("rule"), baselines.RuleBased)
     with pytest.raises(ValueError, match="unknown baseline"):
         baselines.make("mpc")
+
+
+@pytest.mark.parametrize("cmd", ["calibrate", "validate"])
+def test_cli_never_overwrites_a_result_without_force(tmp_path, capsys, cmd):
+    out = tmp_path / "done.json"
+    out.write_text("{}")
+    with pytest.raises(SystemExit) as stop:
+        baselines.main([cmd, "--out", str(out)])
+    assert stop.value.code == 2 and "exists; add --force" in capsys.readouterr().err
+    assert out.read_text() == "{}"
