@@ -392,7 +392,8 @@ def main(argv: list[str] | None = None) -> None:
         for r in rows:
             print(f"s0={r['s0']:5.2f} k_p={r['k_p']:5.1f} score={r['score']:.5f} kg fuel={r['fuel_kg']:.5f} kg "
                   f"violation steps/episode={r['violation_steps']:.3f}")
-        record = {"best": asdict(best), "search": asdict(CalibrationGrid()), "grid": rows,
+        grid = CalibrationGrid()
+        record = {"best": asdict(best), "search": {"s0": grid.s0, "k_p": grid.k_p}, "grid": rows,
                   "validation": {"cycles": list(cycles_mod.VALIDATION), "episodes_per_cycle": evaluation.N_VALIDATION,
                                  "seed": evaluation.VALIDATION_SEED}}
     else:
