@@ -26,6 +26,8 @@ decision 23a). Table 3's nominal run, its correction runs and the other cycles a
                         (``ECMSParams.s_residual``): a = 0 is the ECMS baseline, a warm start by construction
     rl-ecms+small-residual  ... with a quarter of that correction (0.25; better on validation)
     rl-ecms+small-residual+1to1  ... at one gradient step per transition
+    rl-ecms+small-residual+val-s0  rl-ecms+small-residual on ECMS's base factor as validation picks it (s0 = 1.8,
+                        ``baselines.score_ecms_on_validation``), not WHVC's (s0 = 1.9): no choice on a reported run
 
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
 hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and on the micro-trip validation set
@@ -93,13 +95,16 @@ RL_ECMS = {"total_episodes": 256, "learning_starts": 0, "updates_per_transition"
            "mix": MIX}
 SB3 = {"sac": {**BUDGET, "mix": (), "validation": ()}, "rl-ecms": RL_ECMS,  # the SB3 variants and what they pin
        "rl-ecms+1to1": {**RL_ECMS, "updates_per_transition": 1.0}, "rl-ecms+residual": RL_ECMS,
-       "rl-ecms+small-residual": RL_ECMS, "rl-ecms+small-residual+1to1": {**RL_ECMS, "updates_per_transition": 1.0}}
+       "rl-ecms+small-residual": RL_ECMS, "rl-ecms+small-residual+1to1": {**RL_ECMS, "updates_per_transition": 1.0},
+       "rl-ecms+small-residual+val-s0": RL_ECMS}
 LEARNED_ECMS = {"rl-ecms": baselines.ECMSParams(), "rl-ecms+1to1": baselines.ECMSParams(),  # act through ECMS
                 # our choice, not on any run: a correction of up to half the calibrated s0 either way
                 "rl-ecms+residual": baselines.ECMSParams(s_residual=0.95),
                 # a quarter of that correction: seed 0 as a pilot, then seeds 1-2 as validation preferred it
                 "rl-ecms+small-residual": baselines.ECMSParams(s_residual=0.25),
-                "rl-ecms+small-residual+1to1": baselines.ECMSParams(s_residual=0.25)}
+                "rl-ecms+small-residual+1to1": baselines.ECMSParams(s_residual=0.25),
+                # the grid point validation prefers (results/baselines_ecms_validation.json), k_p = 5 as on WHVC
+                "rl-ecms+small-residual+val-s0": baselines.ECMSParams(s0=1.8, s_residual=0.25)}
 VARIANTS = ("pasac-lag", "pasac", "sac", *TRAINED, *LEARNED_ECMS)
 SETTINGS = ("cycle", "mix", "validation", "total_episodes", "num_envs", "updates_per_transition", "learning_starts",
             "batch_size", "lr", "gamma", "tau", "soc_value", "soc_slope")  # what an SB3 run's meta records
