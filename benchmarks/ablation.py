@@ -79,6 +79,7 @@ CYCLES = road_test.CYCLES
 BASELINES = ("ecms", "rule")
 RUNS = ROOT / "runs" / "ablation"
 SHIPPED = ROOT / "checkpoints" / "ablation"
+SHIPPED_TABLE = ROOT / "results" / "ablation.json"  # the table as shipped: its runs and their digests
 # the project track's budget when the first four variants were trained
 BUDGET = {"total_episodes": 1024, "learning_starts": 10_000, "updates_per_transition": 0.125}
 MICRO = cycles_mod.VALIDATION  # decision 23a's validation set
@@ -272,11 +273,18 @@ def dp_reference(cycle: str):
     return dp.load_dp(cycle)
 
 
-def evaluate_all() -> None:
+def evaluate_all(shipped: Path = SHIPPED_TABLE) -> None:
     """Evaluate every trained run (and the baselines), without and with the shield, on the seven cycles; one JSON per
-    policy in runs/ablation/eval/ (existing ones are kept, so an interrupted evaluation resumes)."""
+    policy in runs/ablation/eval/ (existing ones are kept, so an interrupted evaluation resumes). A run of the
+    shipped table ``shipped`` whose policy file is unchanged (the same digest) is taken from it, not evaluated
+    again."""
     out_dir = RUNS / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
+    for r in json.loads(shipped.read_text())["runs"] if shipped.is_file() else ():
+        path = out_dir / f"{r['variant'].replace('+', '-')}_seed{r['seed']}.json"
+        if r["variant"] in (*BASELINES, *VARIANTS) and not path.is_file() and \
+                r.get("policy_digest") == policy_digest(r["variant"], r["seed"]):
+            cli.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(r)))
     dps = {c: dp_reference(c) for c in CYCLES}
     jobs = [(b, None) for b in BASELINES] + [(v, s) for v in VARIANTS for s in SEEDS]
     for variant, seed in jobs:

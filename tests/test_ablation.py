@@ -61,6 +61,29 @@ def test_table_refuses_an_evaluation_of_another_policy_file(tmp_path, monkeypatc
         ablation.gather()
 
 
+def test_evaluate_takes_the_shipped_tables_runs_whose_policy_is_unchanged(tmp_path, monkeypatch):
+    monkeypatch.setattr(ablation, "RUNS", tmp_path)
+    monkeypatch.setattr(ablation, "SHIPPED", tmp_path / "ckpt")
+    (tmp_path / "ckpt").mkdir()
+    for seed in (0, 1):
+        ablation.policy_file("pasac-lag", seed).write_bytes(b"weights")
+    shipped = [{**_run("pasac-lag", 0, 0.02), "policy_digest": ablation.policy_digest("pasac-lag", 0)},
+               {**_run("pasac-lag", 1, 0.02), "policy_digest": ablation.files.digest(b"older weights")},
+               {**_run("ecms", None, 0.001), "policy_digest": None}]
+    table = tmp_path / "ablation.json"
+    table.write_text(ablation.json.dumps({"summary": [], "runs": shipped}))
+    scored = []
+    monkeypatch.setattr(ablation, "dp_reference", lambda cycle: None)
+    monkeypatch.setattr(ablation, "load", lambda variant, seed: (None, {}))
+    monkeypatch.setattr(ablation.ev, "validate", lambda *a, **k: {"score": 1.0, "cost": 0.0})
+    monkeypatch.setattr(ablation.road_test, "seven_cycles",
+                        lambda policy, dps, variant, seed: scored.append((variant, seed)) or [])
+    ablation.evaluate_all(table)
+    assert scored == [("rule", None), ("pasac-lag", 1)]  # the changed policy and the run not in the table
+    assert ablation.json.loads((tmp_path / "eval" / "pasac-lag_seed0.json").read_text()) == shipped[0]
+    assert ablation.json.loads((tmp_path / "eval" / "ecms_seedNone.json").read_text()) == shipped[2]
+
+
 def test_rl_ecms_trains_selects_on_validation_and_drives_through_ecms(tmp_path, monkeypatch):
     """A short run of the rl-ecms variant: its files, what its meta records, and a best round whose logged validation
     score is what the exported policy scores again, driven through ECMS."""
