@@ -37,6 +37,7 @@ steps) from its checkpoints.
     python benchmarks/ablation.py train --variant sac [--seeds 0 1 2]   # a finished run is skipped
     python benchmarks/ablation.py train --variant pasac-lag+mix        # the seeds in one process; resumes
     python benchmarks/ablation.py evaluate                          # every trained run -> runs/ablation/eval/
+                                                                    # (unchanged ones from results/ablation.json)
     python benchmarks/ablation.py table [--json results/ablation.json]
 
 Stable-Baselines3 (``pip install -r requirements-sb3.txt``) is needed for the ``sac`` and ``rl-ecms`` variants only. An
