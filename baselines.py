@@ -409,5 +409,6 @@ def main(argv: list[str] | None = None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     cli.atomic_write(out, lambda tmp: Path(tmp).write_text(json.dumps(evaluation.jsonable(record), indent=2) + "\n"))
 
+
 if __name__ == "__main__":
     main()

@@ -37,7 +37,7 @@ steps) from its checkpoints.
     python benchmarks/ablation.py train --variant sac [--seeds 0 1 2]   # a finished run is skipped
     python benchmarks/ablation.py train --variant pasac-lag+mix        # the seeds in one process; resumes
     python benchmarks/ablation.py evaluate                          # every trained run -> runs/ablation/eval/
-                                                                    # (unchanged ones from results/ablation.json)
+                                                                    # (unchanged trained ones: results/ablation.json)
     python benchmarks/ablation.py table [--json results/ablation.json]
 
 Stable-Baselines3 (``pip install -r requirements-sb3.txt``) is needed for the ``sac`` and ``rl-ecms`` variants only. An
@@ -276,14 +276,14 @@ def dp_reference(cycle: str):
 
 def evaluate_all(shipped: Path = SHIPPED_TABLE) -> None:
     """Evaluate every trained run (and the baselines), without and with the shield, on the seven cycles; one JSON per
-    policy in runs/ablation/eval/ (existing ones are kept, so an interrupted evaluation resumes). A run of the
-    shipped table ``shipped`` whose policy file is unchanged (the same digest) is taken from it, not evaluated
-    again."""
+    policy in runs/ablation/eval/ (existing ones are kept, so an interrupted evaluation resumes). A trained run of
+    the shipped table ``shipped`` whose policy file is unchanged (the same digest) is taken from it, not evaluated
+    again; the baselines, with no file to check, are always evaluated anew."""
     out_dir = RUNS / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
     for r in json.loads(shipped.read_text())["runs"] if shipped.is_file() else ():
         path = out_dir / f"{r['variant'].replace('+', '-')}_seed{r['seed']}.json"
-        if r["variant"] in (*BASELINES, *VARIANTS) and not path.is_file() and \
+        if r["variant"] in VARIANTS and not path.is_file() and \
                 r.get("policy_digest") == policy_digest(r["variant"], r["seed"]):
             cli.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(r)))
     dps = {c: dp_reference(c) for c in CYCLES}

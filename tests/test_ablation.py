@@ -79,9 +79,9 @@ def test_evaluate_takes_the_shipped_tables_runs_whose_policy_is_unchanged(tmp_pa
     monkeypatch.setattr(ablation.road_test, "seven_cycles",
                         lambda policy, dps, variant, seed: scored.append((variant, seed)) or [])
     ablation.evaluate_all(table)
-    assert scored == [("rule", None), ("pasac-lag", 1)]  # the changed policy and the run not in the table
+    # the baselines (nothing to check their rows against) and the changed policy; the unchanged one taken verbatim
+    assert scored == [("ecms", None), ("rule", None), ("pasac-lag", 1)]
     assert ablation.json.loads((tmp_path / "eval" / "pasac-lag_seed0.json").read_text()) == shipped[0]
-    assert ablation.json.loads((tmp_path / "eval" / "ecms_seedNone.json").read_text()) == shipped[2]
 
 
 def test_rl_ecms_trains_selects_on_validation_and_drives_through_ecms(tmp_path, monkeypatch):
