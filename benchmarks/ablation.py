@@ -281,26 +281,25 @@ def evaluate_all(shipped: Path = SHIPPED_TABLE) -> None:
     again; the baselines, with no file to check, are always evaluated anew."""
     out_dir = RUNS / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
+    path_of = lambda variant, seed: out_dir / f"{variant.replace('+', '-')}_seed{seed}.json"  # noqa: E731
     for r in json.loads(shipped.read_text())["runs"] if shipped.is_file() else ():
-        path = out_dir / f"{r['variant'].replace('+', '-')}_seed{r['seed']}.json"
+        path = path_of(r["variant"], r["seed"])
         if r["variant"] in VARIANTS and not path.is_file() and \
                 r.get("policy_digest") == policy_digest(r["variant"], r["seed"]):
             cli.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(r)))
     dps = {c: dp_reference(c) for c in CYCLES}
     jobs = [(b, None) for b in BASELINES] + [(v, s) for v in VARIANTS for s in SEEDS]
     for variant, seed in jobs:
-        path = out_dir / f"{variant.replace('+', '-')}_seed{seed}.json"
+        path = path_of(variant, seed)
         if path.is_file() or (variant not in BASELINES and not policy_file(variant, seed).is_file()):
             continue
         policy, meta = load(variant, seed)
         rows = road_test.seven_cycles(policy, dps, variant, seed)
-        tmp = path.with_suffix(".tmp")
         val = ev.validate(policy, MICRO, hm.HEVParams())
-        tmp.write_text(json.dumps({"variant": variant, "seed": seed, "wall_s": meta.get("wall_s"),
-                                   "env_steps": meta.get("env_steps"), "updates": meta.get("updates"),
-                                   "validation": {k: val[k] for k in ("score", "cost")},
-                                   "policy_digest": policy_digest(variant, seed), "rows": rows}))
-        os.replace(tmp, path)
+        record = {"variant": variant, "seed": seed, "wall_s": meta.get("wall_s"), "env_steps": meta.get("env_steps"),
+                  "updates": meta.get("updates"), "validation": {k: val[k] for k in ("score", "cost")},
+                  "policy_digest": policy_digest(variant, seed), "rows": rows}
+        cli.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(record)))
 
 
 def gather() -> list[dict]:
