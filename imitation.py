@@ -4,11 +4,13 @@ Before Alg. 1's first step, ``clone`` fits the actor's mean to a teacher's choic
 episodes of the training cycles, never a validation or reported cycle): the joint (shift, clutch) choice by
 cross-entropy on the six scores, class-balanced, and the T_e command by squared error of tanh(mu). Balanced because
 a shift is a few % of the steps: an unbalanced fit scores "no shift" everywhere and over-speeds in second gear.
-The log-std head keeps its initial weights (the shared layers are refit); everything after the warm start is Alg. 1
-unchanged. ``runner`` warm-starts a fresh run; ``pasac_lag.train`` alone ignores the setting."""
+The log-std head keeps its initial weights (the shared layers are refit). With '+critics' (``warm_up_critics``) the
+critics then learn the clone's values on its own episodes before the actor moves. Everything after the warm start is
+Alg. 1 unchanged. ``runner`` warm-starts a fresh run; ``pasac_lag.train`` alone ignores the setting."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import torch
@@ -18,7 +20,8 @@ import hev_env as he
 import hev_model as hm
 import pasac_lag as pl
 
-TEACHERS = {"ecms": baselines.ECMS}  # Args.warm_start: the teacher's name
+TEACHERS = {"ecms": baselines.ECMS}  # Args.warm_start: the teacher's name, and '+critics' for ``warm_up_critics``
+WARM_STARTS = (*TEACHERS, *(f"{t}+critics" for t in TEACHERS))
 SEED_OFFSET = 10**6  # demonstration env seeds: SEED_OFFSET + 1000 seed + ..., never the same run's own (1000 seed + i)
 
 
@@ -69,8 +72,35 @@ def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, see
             "t_e_error": float((torch.tanh(mu[:, hm.N_DISCRETE]) - t_e).abs().mean())}
 
 
+def warm_up_critics(tr: pl.Training, n_envs: int = 8) -> dict:
+    """Our choice: the cloned actor drives ``n_envs`` episodes of each training cycle (a~ ~ pi_theta, Alg. 1, l.4-7,
+    into the run's D), and after each of its steps the critics alone take one gradient step per transition (l.8-11,
+    13): the actor, alpha and lam are put back after every step, and the step count restarts at 0 after the last, so
+    Alg. 1 begins as a fresh run would, with critics that know the clone's values. Its own draws and resets, as
+    ``demonstrations``'. Returns the transitions (= gradient steps) it took."""
+    held = ("actor", "log_alpha")
+    gen = torch.Generator().manual_seed(SEED_OFFSET + tr.args.seed)
+    p_ref, steps, agent = hm.reference_penalty(tr.params), 0, tr.agent
+    for k, name in enumerate((tr.args.cycle, *tr.args.mix)):
+        env = he.HEVVecEnv(n_envs, he.EnvConfig(cycle=name, reward_scale=tr.args.reward_scale), tr.params)
+        obs = env.reset(seed=2 * SEED_OFFSET + 1000 * tr.args.seed + n_envs * k)[0].astype(np.float32)
+        w = dataclasses.replace(tr, args=dataclasses.replace(tr.args, num_envs=n_envs), env=env, obs=obs, gen=gen)
+        episodes = {key: np.zeros(n_envs) for key in pl.EPISODE_SUMS}
+        for _ in range(env.cursor.n_steps):
+            pl.collect(w, episodes, p_ref)
+            for _ in range(n_envs):
+                new, _ = agent.step(agent.state, *pl.minibatch(w))
+                agent.state = {**new, **{g: agent.state[g] for g in (*held, "lam")},
+                               **{m: {**new[m], **{g: agent.state[m][g] for g in held}} for m in ("m", "v")}}
+            steps += n_envs
+    agent.state["step"] = torch.zeros_like(agent.state["step"])
+    return {"critic_steps": steps}
+
+
 def warm_start(tr: pl.Training, epochs: int = 100, n_envs: int = 8) -> dict:
-    """``clone`` the run's actor from ``Args.warm_start``'s teacher on the run's training cycles (cycle and mix)."""
-    teacher = TEACHERS[tr.args.warm_start]()
-    obs, action = demonstrations(teacher, (tr.args.cycle, *tr.args.mix), tr.params, n_envs, tr.args.seed)
-    return clone(tr.agent, obs, action, epochs, tr.args.seed)
+    """``clone`` the run's actor from ``Args.warm_start``'s teacher on the run's training cycles (cycle and mix);
+    with '+critics', then ``warm_up_critics``. Returns the fit (and the critics' steps)."""
+    teacher, critics = tr.args.warm_start.split("+")[0], tr.args.warm_start.endswith("+critics")
+    obs, action = demonstrations(TEACHERS[teacher](), (tr.args.cycle, *tr.args.mix), tr.params, n_envs, tr.args.seed)
+    fit = clone(tr.agent, obs, action, epochs, tr.args.seed)
+    return {**fit, **(warm_up_critics(tr, n_envs) if critics else {})}

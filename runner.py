@@ -87,8 +87,8 @@ def check_args(args: pl.Args) -> None:
         raise ValueError(f"algo: expected one of {pl.ALGOS}, got {args.algo!r}")
     if args.preset not in pl.PRESETS:
         raise ValueError(f"preset: expected one of {tuple(pl.PRESETS)}, got {args.preset!r}")
-    if args.warm_start not in ("", *imitation.TEACHERS):
-        raise ValueError(f"warm_start: expected '' or one of {tuple(imitation.TEACHERS)}, got {args.warm_start!r}")
+    if args.warm_start not in ("", *imitation.WARM_STARTS):
+        raise ValueError(f"warm_start: expected '' or one of {imitation.WARM_STARTS}, got {args.warm_start!r}")
     train = cycles_mod.load(args.cycle).name  # CycleError (a ValueError) naming the valid cycles
     keys = {setting: {cycles_mod.load(n).name: n for n in getattr(args, setting)} for setting in ("validation", "mix")}
     for setting, named in keys.items():
@@ -448,7 +448,7 @@ def main(argv: list[str] | None = None) -> None:
                         description="Train one run. Flags typed here override the preset's values; with --resume the "
                         "settings come from the run's manifest.json.")
     cli.add_fields(tr, RunArgs, choices={"preset": tuple(pl.PRESETS), "algo": pl.ALGOS,
-                                        "warm_start": ("", *imitation.TEACHERS)},
+                                        "warm_start": ("", *imitation.WARM_STARTS)},
                    groups={"the algorithm and its track (pasac_lag.Args; --preset picks the track's defaults)":
                            tuple(f.name for f in fields(pl.Args)),
                            "the run (runner.RunArgs: how it computes and keeps its files, free to change on --resume)":

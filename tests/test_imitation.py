@@ -100,3 +100,32 @@ def test_a_run_older_than_the_setting_resumes_and_the_setting_never_changes_on_r
         runner.train(tiny_args(tmp_path, total_episodes=24, warm_start="ecms"), resume=True,
                      allow_changes=("warm_start",))
     runner.train(args, resume=True)
+
+
+def test_the_critics_warm_up_moves_the_critics_alone_and_alg1_then_starts_afresh(tmp_path):
+    args = tiny_args(tmp_path, warm_start="ecms+critics")
+    tr = pl.start(args)
+    imitation.clone(tr.agent, *imitation.demonstrations(baselines.ECMS(), ("tiny",), tr.params, 8, 0), 5, 0)
+    before = {g: {k: v.clone() for k, v in tr.agent.state[g].items()} for g in ("actor", "critics", "log_alpha")}
+    moments = {m: {g: {k: v.clone() for k, v in tr.agent.state[m][g].items()} for g in ("actor", "log_alpha")}
+               for m in ("m", "v")}
+    lam, gen = tr.agent.state["lam"].clone(), tr.gen.get_state()
+    fit = imitation.warm_up_critics(tr, n_envs=4)  # fewer episodes than the run has environments
+    state = tr.agent.state
+    assert fit == {"critic_steps": 4 * 41} and tr.buffer.size == 4 * 41  # the clone's own episodes, in D
+    assert all(torch.equal(state[g][k], before[g][k]) for g in ("actor", "log_alpha") for k in before[g])
+    assert all(torch.equal(state[m][g][k], v) for m in moments for g in moments[m] for k, v in moments[m][g].items())
+    assert torch.equal(state["lam"], lam) and float(state["step"]) == 0  # Alg. 1's first step is a fresh Adam's
+    assert not torch.equal(state["critics"]["weights.0"], before["critics"]["weights.0"])
+    assert not torch.equal(state["critics_target"]["weights.0"], before["critics"]["weights.0"])  # l.13 too
+    assert torch.equal(tr.gen.get_state(), gen) and tr.env_steps == 0 and tr.round == 0  # the run's own: untouched
+    again = pl.start(args)
+    imitation.clone(again.agent, *imitation.demonstrations(baselines.ECMS(), ("tiny",), again.params, 8, 0), 5, 0)
+    imitation.warm_up_critics(again, n_envs=4)
+    assert all(torch.equal(again.agent.state["critics"][k], v) for k, v in state["critics"].items())  # same seed
+
+
+def test_a_run_warm_started_with_its_critics_records_their_steps(tmp_path):
+    runner.train(tiny_args(tmp_path, warm_start="ecms+critics", total_episodes=8))
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert manifest["warm_start"]["critic_steps"] == 8 * 41 and manifest["warm_start"]["samples"] == 8 * 41
