@@ -22,6 +22,9 @@ import pasac_lag as pl
 
 TEACHERS = {"ecms": baselines.ECMS}  # Args.warm_start: the teacher's name, and '+critics' for ``warm_up_critics``
 WARM_STARTS = (*TEACHERS, *(f"{t}+critics" for t in TEACHERS))
+#: Our choice: log sigma of the actor that ``warm_up_critics`` starts from: the median over the action's dims of the
+#: project track's PASAC-Lag seeds 0-3 (selected actors) on ECMS's WHVC-urban training episodes, -1.1 to -1.8
+CLONE_LOG_STD = -1.3
 SEED_OFFSET = 10**6  # demonstration env seeds: SEED_OFFSET + 1000 seed + ..., never the same run's own (1000 seed + i)
 
 
@@ -73,11 +76,13 @@ def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, see
 
 
 def warm_up_critics(tr: pl.Training, n_envs: int = 8) -> dict:
-    """Our choice: the cloned actor drives ``n_envs`` episodes of each training cycle (a~ ~ pi_theta, Alg. 1, l.4-7,
+    """Our choice: the cloned actor, its sigma first set to ``CLONE_LOG_STD``'s everywhere, drives ``n_envs`` episodes of each training cycle (a~ ~ pi_theta, Alg. 1, l.4-7,
     into the run's D), and after each of its steps the critics alone take one gradient step per transition (l.8-11,
     13): the actor, alpha and lam are put back after every step, and the step count restarts at 0 after the last, so
     Alg. 1 begins as a fresh run would, with critics that know the clone's values. Its own draws and resets, as
     ``demonstrations``'. Returns the transitions (= gradient steps) it took."""
+    tr.agent.state["actor"]["log_std.weight"].zero_()
+    tr.agent.state["actor"]["log_std.bias"].fill_(CLONE_LOG_STD)
     held = ("actor", "log_alpha")
     gen = torch.Generator().manual_seed(SEED_OFFSET + tr.args.seed)
     p_ref, steps, agent = hm.reference_penalty(tr.params), 0, tr.agent

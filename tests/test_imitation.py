@@ -113,7 +113,11 @@ def test_the_critics_warm_up_moves_the_critics_alone_and_alg1_then_starts_afresh
     fit = imitation.warm_up_critics(tr, n_envs=4)  # fewer episodes than the run has environments
     state = tr.agent.state
     assert fit == {"critic_steps": 4 * 41} and tr.buffer.size == 4 * 41  # the clone's own episodes, in D
-    assert all(torch.equal(state[g][k], before[g][k]) for g in ("actor", "log_alpha") for k in before[g])
+    narrowed = {k: v for k, v in before["actor"].items() if not k.startswith("log_std")}
+    assert all(torch.equal(state["actor"][k], v) for k, v in narrowed.items())  # the clone's mean, held
+    assert torch.equal(state["log_alpha"]["log_alpha"], before["log_alpha"]["log_alpha"])
+    _, log_std = torch.func.functional_call(tr.agent.actor, state["actor"], (torch.as_tensor(tr.obs),))
+    assert torch.allclose(log_std, torch.full_like(log_std, imitation.CLONE_LOG_STD))  # sigma as a trained actor's
     assert all(torch.equal(state[m][g][k], v) for m in moments for g in moments[m] for k, v in moments[m][g].items())
     assert torch.equal(state["lam"], lam) and float(state["step"]) == 0  # Alg. 1's first step is a fresh Adam's
     assert not torch.equal(state["critics"]["weights.0"], before["critics"]["weights.0"])
