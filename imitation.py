@@ -25,6 +25,8 @@ WARM_STARTS = (*TEACHERS, *(f"{t}+critics" for t in TEACHERS))
 #: Our choice: log sigma of the actor that ``warm_up_critics`` starts from: the median over the action's dims of the
 #: project track's PASAC-Lag seeds 0-3 (selected actors) on ECMS's WHVC-urban training episodes, -1.1 to -1.8
 CLONE_LOG_STD = -1.3
+#: Our choice: ``clone``'s mu_bound with '+critics': seeds 0-2's |mu| there (max over the dims: median 1.4-1.7)
+CLONE_MU_BOUND = 1.5
 SEED_OFFSET = 10**6  # demonstration env seeds: SEED_OFFSET + 1000 seed + ..., never the same run's own (1000 seed + i)
 
 
@@ -45,10 +47,11 @@ def demonstrations(teacher, cycles: tuple[str, ...], params: hm.HEVParams, n_env
 
 
 def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, seed: int,
-          batch_size: int = 1024, lr: float = 1e-3) -> dict:
+          batch_size: int = 1024, lr: float = 1e-3, mu_bound: float | None = None) -> dict:
     """Fit ``agent``'s actor weights (``agent.state["actor"]``, in place) to the teacher's ``action`` at ``obs``;
     returns the fit's agreement on these samples: the discrete choice's, the shifts' alone (None without a shift),
-    and the mean T_e error."""
+    and the mean T_e error. ``mu_bound``: a squared penalty on |mu| beyond it, for a mean that tanh leaves
+    unsaturated (an unbounded fit's scores reach |mu| ~ 6, and log pi ~ 30 where Alg. 1 aims alpha at 7)."""
     actor = copy.deepcopy(agent.actor)
     actor.load_state_dict(agent.state["actor"], strict=False)  # the buffers (observation scaling) are the template's
     x = torch.as_tensor(obs, dtype=torch.float32, device=agent.device)
@@ -61,7 +64,8 @@ def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, see
         for batch in torch.randperm(len(x), generator=gen).split(batch_size):
             mu, _ = actor(x[batch])
             loss = (torch.nn.functional.cross_entropy(mu[:, :hm.N_DISCRETE], choice[batch], weight=weight)
-                    + ((torch.tanh(mu[:, hm.N_DISCRETE]) - t_e[batch]) ** 2).mean())
+                    + ((torch.tanh(mu[:, hm.N_DISCRETE]) - t_e[batch]) ** 2).mean()
+                    + (((mu.abs() - mu_bound).clamp(min=0) ** 2).mean() if mu_bound is not None else 0.0))
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -76,7 +80,7 @@ def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, see
 
 
 def warm_up_critics(tr: pl.Training, n_envs: int = 8) -> dict:
-    """Our choice: the cloned actor, its sigma first set to ``CLONE_LOG_STD``'s everywhere, drives ``n_envs`` episodes of each training cycle (a~ ~ pi_theta, Alg. 1, l.4-7,
+    """Our choice: the cloned actor (mu bounded), its sigma first set to ``CLONE_LOG_STD``'s everywhere, drives ``n_envs`` episodes of each training cycle (a~ ~ pi_theta, Alg. 1, l.4-7,
     into the run's D), and after each of its steps the critics alone take one gradient step per transition (l.8-11,
     13): the actor, alpha and lam are put back after every step, and the step count restarts at 0 after the last, so
     Alg. 1 begins as a fresh run would, with critics that know the clone's values. Its own draws and resets, as
@@ -107,5 +111,5 @@ def warm_start(tr: pl.Training, epochs: int = 100, n_envs: int = 8) -> dict:
     with '+critics', then ``warm_up_critics``. Returns the fit (and the critics' steps)."""
     teacher, critics = tr.args.warm_start.split("+")[0], tr.args.warm_start.endswith("+critics")
     obs, action = demonstrations(TEACHERS[teacher](), (tr.args.cycle, *tr.args.mix), tr.params, n_envs, tr.args.seed)
-    fit = clone(tr.agent, obs, action, epochs, tr.args.seed)
+    fit = clone(tr.agent, obs, action, epochs, tr.args.seed, mu_bound=CLONE_MU_BOUND if critics else None)
     return {**fit, **(warm_up_critics(tr, n_envs) if critics else {})}

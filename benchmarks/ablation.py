@@ -18,9 +18,11 @@ decision 23a). Table 3's nominal run, its correction runs and the other cycles a
     pasac-lag+mix       ... and trained on fifteen further micro-trip cycles too (``MIX``, decision 23b)
     pasac-lag+mix+1to1  ... at Alg. 1's schedule, one gradient step per transition
     pasac-lag+mix+1to1+imitation  ... with the actor first fitted to ECMS's choices (``imitation.py``)
-    pasac-lag+mix+1to1+imitation+critics  ... and then, with sigma and alpha where the cold runs end, the critics
-                        alone fitted to the clone's values on its own episodes before Alg. 1's first step
-                        (``imitation.warm_up_critics``; 115,200 more transitions and critic steps)
+    pasac-lag+mix+1to1+imitation+critics+lr1e-4  ... with the clone's mu bounded, then, with sigma and alpha where
+                        the cold runs end, the critics alone fitted to the clone's values on its own episodes before
+                        Alg. 1's first step (``imitation.warm_up_critics``; 115,200 more transitions and critic steps),
+                        and Alg. 1 at a third of Sec. 5.1's learning rate (1e-4)
+    pasac-lag+mix+1to1+imitation+critics+lr3e-5  ... at a tenth (3e-5)
     rl-ecms             an RL-tuned ECMS: SAC of Stable-Baselines3 sets ECMS's equivalence factor at every step
                         (``baselines.LearnedECMS``, ``baselines.FactorAction``) and ECMS makes the one-step choice;
                         trained like pasac-lag+mix (mix, micro-trip validation, 1/8), for ``RL_ECMS`` episodes
@@ -95,9 +97,9 @@ TRAINED = {  # the variants this script trains: every setting they vary pinned, 
     "pasac-lag+mix": {**PROTOCOL, "mix": MIX},
     "pasac-lag+mix+1to1": {**PROTOCOL, "mix": MIX, "updates_per_transition": 1.0},
     "pasac-lag+mix+1to1+imitation": {**PROTOCOL, "mix": MIX, "updates_per_transition": 1.0, "warm_start": "ecms"},
-    # alpha_init: our choice, about the cold runs' last alpha (0.007-0.008), for a start that is no longer random
-    "pasac-lag+mix+1to1+imitation+critics": {**PROTOCOL, "mix": MIX, "updates_per_transition": 1.0,
-                                             "warm_start": "ecms+critics", "alpha_init": 0.01}}
+    **{f"pasac-lag+mix+1to1+imitation+critics+lr{lr}": {  # alpha_init: our choice, near the cold runs' last alpha
+        **PROTOCOL, "mix": MIX, "updates_per_transition": 1.0, "warm_start": "ecms+critics", "alpha_init": 0.01,
+        "lr": float(lr)} for lr in ("1e-4", "3e-5")}}  # our choice: a tenth and a third of Sec. 5.1's lr
 # our choice, for compute, not on validation: a quarter of the others' episodes at pasac-lag+mix's 1/8 schedule
 RL_ECMS = {"total_episodes": 256, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO,
            "mix": MIX}

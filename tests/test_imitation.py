@@ -49,6 +49,18 @@ def test_clone_makes_the_greedy_actor_choose_as_the_teacher(demos):
     assert imitation.clone(other.agent, obs[still], action[still], 1, 0)["shift"] is None  # JSON null, never NaN
 
 
+def test_a_bounded_clone_keeps_its_mean_where_tanh_is_unsaturated_and_still_chooses_as_the_teacher(demos):
+    obs, action = demos
+    fits = {}
+    for bound in (None, 1.5):
+        tr = pl.start(runner.args_for("project", mix=()))
+        fits[bound] = imitation.clone(tr.agent, obs, action, 100, 0, batch_size=256, mu_bound=bound)
+        mu, _ = torch.func.functional_call(tr.agent.actor, tr.agent.state["actor"], (torch.as_tensor(obs, dtype=torch.float32),))
+        fits[bound]["mu"] = float(mu.detach().abs().max(1).values.median())
+    assert fits[None]["mu"] > 3.0 and fits[1.5]["mu"] < 2.0, fits
+    assert fits[1.5]["choice"] > 0.8, fits
+
+
 def test_unbalanced_cloning_never_learns_to_shift(demos, monkeypatch):
     """The reason for the class weights: without them the fit scores "no shift" nearly everywhere."""
     obs, action = demos
