@@ -4,9 +4,9 @@ Before Alg. 1's first step, ``clone`` fits the actor's mean to a teacher's choic
 episodes of the training cycles, never a validation or reported cycle): the joint (shift, clutch) choice by
 cross-entropy on the six scores, class-balanced, and the T_e command by squared error of tanh(mu). Balanced because
 a shift is a few % of the steps: an unbalanced fit scores "no shift" everywhere and over-speeds in second gear.
-The log-std head keeps its initial weights (the shared layers are refit). With '+critics' (``warm_up_critics``) the
-critics then learn the clone's values on its own episodes before the actor moves. Everything after the warm start is
-Alg. 1 unchanged. ``runner`` warm-starts a fresh run; ``pasac_lag.train`` alone ignores the setting."""
+The log-std head keeps its initial weights (the shared layers are refit). With '+critics' the mean is bounded and,
+after the fit, the critics learn the clone's values on its own episodes before the actor moves (``warm_up_critics``).
+Everything after the warm start is Alg. 1 unchanged. ``runner`` warm-starts a fresh run; ``pasac_lag.train`` alone ignores the setting."""
 from __future__ import annotations
 
 import copy
@@ -80,11 +80,12 @@ def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, see
 
 
 def warm_up_critics(tr: pl.Training, n_envs: int = 8) -> dict:
-    """Our choice: the cloned actor (mu bounded), its sigma first set to ``CLONE_LOG_STD``'s everywhere, drives ``n_envs`` episodes of each training cycle (a~ ~ pi_theta, Alg. 1, l.4-7,
-    into the run's D), and after each of its steps the critics alone take one gradient step per transition (l.8-11,
-    13): the actor, alpha and lam are put back after every step, and the step count restarts at 0 after the last, so
-    Alg. 1 begins as a fresh run would, with critics that know the clone's values. Its own draws and resets, as
-    ``demonstrations``'. Returns the transitions (= gradient steps) it took."""
+    """Our choice: the cloned actor, its sigma first set to ``CLONE_LOG_STD``'s everywhere, drives ``n_envs``
+    episodes of each training cycle (a~ ~ pi_theta, Alg. 1, l.4-7, into the run's D), and after each of its steps the
+    critics alone take one gradient step per transition (l.8-11, 13): the actor, alpha and lam are put back after
+    every step, and the step count restarts at 0 after the last, so Alg. 1 begins as a fresh run would, with critics
+    that know the clone's values. Its own draws and resets, as ``demonstrations``'. Returns the transitions
+    (= gradient steps) it took."""
     tr.agent.state["actor"]["log_std.weight"].zero_()
     tr.agent.state["actor"]["log_std.bias"].fill_(CLONE_LOG_STD)
     held = ("actor", "log_alpha")
