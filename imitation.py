@@ -6,7 +6,8 @@ cross-entropy on the six scores, class-balanced, and the T_e command by squared 
 a shift is a few % of the steps: an unbalanced fit scores "no shift" everywhere and over-speeds in second gear.
 The log-std head keeps its initial weights (the shared layers are refit). With '+critics' the mean is bounded and,
 after the fit, the critics learn the clone's values on its own episodes before the actor moves (``warm_up_critics``).
-Everything after the warm start is Alg. 1 unchanged. ``runner`` warm-starts a fresh run; ``pasac_lag.train`` alone ignores the setting."""
+Everything after the warm start is Alg. 1 unchanged. ``runner`` warm-starts a fresh run; ``pasac_lag.train`` alone
+ignores the setting."""
 from __future__ import annotations
 
 import copy
