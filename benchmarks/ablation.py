@@ -99,7 +99,7 @@ TRAINED = {  # the variants this script trains: every setting they vary pinned, 
     "pasac-lag+mix+1to1+imitation": {**PROTOCOL, "mix": MIX, "updates_per_transition": 1.0, "warm_start": "ecms"},
     **{f"pasac-lag+mix+1to1+imitation+critics+lr{lr}": {  # alpha_init: our choice, near the cold runs' last alpha
         **PROTOCOL, "mix": MIX, "updates_per_transition": 1.0, "warm_start": "ecms+critics", "alpha_init": 0.01,
-        "lr": float(lr)} for lr in ("1e-4", "3e-5")}}  # our choice: a tenth and a third of Sec. 5.1's lr
+        "lr": float(lr)} for lr in ("1e-4", "3e-5")}}  # our choice: a third and a tenth of Sec. 5.1's lr
 # our choice, for compute, not on validation: a quarter of the others' episodes at pasac-lag+mix's 1/8 schedule
 RL_ECMS = {"total_episodes": 256, "learning_starts": 0, "updates_per_transition": 0.125, "validation": MICRO,
            "mix": MIX}
