@@ -104,7 +104,8 @@ class Args:
     warm_start: str = ""
     """Beyond the paper: '' (Alg. 1, l.1's random actor) or a teacher the actor imitates before the first step,
     'ecms' (``imitation.py``; a fresh run of ``runner``, which records the fit in its manifest), or 'ecms+critics':
-    then the critics alone learn the clone's values on its own episodes (``imitation.warm_up_critics``)."""
+    the clone's mean bounded and its sigma a trained actor's, then the critics alone learn its values on its own
+    episodes (``imitation.warm_up_critics``)."""
 
     def resolved_hidden(self) -> int:
         return self.hidden or (64 if self.algo == "pasac-lag" else 128)

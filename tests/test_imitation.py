@@ -55,7 +55,8 @@ def test_a_bounded_clone_keeps_its_mean_where_tanh_is_unsaturated_and_still_choo
     for bound in (None, 1.5):
         tr = pl.start(runner.args_for("project", mix=()))
         fits[bound] = imitation.clone(tr.agent, obs, action, 100, 0, batch_size=256, mu_bound=bound)
-        mu, _ = torch.func.functional_call(tr.agent.actor, tr.agent.state["actor"], (torch.as_tensor(obs, dtype=torch.float32),))
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        mu, _ = torch.func.functional_call(tr.agent.actor, tr.agent.state["actor"], (x,))
         fits[bound]["mu"] = float(mu.detach().abs().max(1).values.median())
     assert fits[None]["mu"] > 3.0 and fits[1.5]["mu"] < 2.0, fits
     assert fits[1.5]["choice"] > 0.8, fits
