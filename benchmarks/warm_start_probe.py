@@ -26,7 +26,9 @@ import pasac_lag as pl  # noqa: E402
 from ablation import TRAINED  # noqa: E402
 
 VARIANT = "pasac-lag+mix+1to1+imitation+critics+lr1e-4"
-PROBES = {  # hold: state entries (and their Adam moments) put back after every step; actor_step: the actor's step scaled
+# as printed: Alg. 1's step unchanged; hold: state entries (and their Adam moments) put back after every step;
+# actor_step: the actor's step scaled; lam: the multiplier's value when the round starts
+PROBES = {
     "as printed": {}, "actor held": {"hold": ("actor",)}, "alpha held": {"hold": ("log_alpha",)},
     "lam held": {"hold": ("lam",)}, "actor step x0.1": {"actor_step": 0.1}, "lam from 1": {"lam": 1.0}}
 
