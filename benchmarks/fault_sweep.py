@@ -148,6 +148,8 @@ CASES += [  # the issue's raw cases: each now a one-line error naming the argume
      "clear", None),
 ]
 CASES.append(("benchmarks", "bench_env.py --repeats 0", ["benchmarks/bench_env.py", "--repeats", "0"], "clear", None))
+CASES.append(("benchmarks", "warm_start_probe.py --seed -1", ["benchmarks/warm_start_probe.py", "--seed", "-1"],
+              "clear", None))
 if importlib.util.find_spec("stable_baselines3") is None:  # the install hint; with SB3 installed the run would train
     CASES.append(("examples", "sb3_sac.py without Stable-Baselines3", ["examples/sb3_sac.py", "--cycle", "tiny"],
                   "clear", None))

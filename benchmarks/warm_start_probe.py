@@ -9,7 +9,6 @@
 then starts from the variant's -1.3 either way."""
 from __future__ import annotations
 
-import argparse
 import copy
 import sys
 import time
@@ -20,9 +19,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import cli  # noqa: E402
 import evaluation as ev  # noqa: E402
 import imitation  # noqa: E402
 import pasac_lag as pl  # noqa: E402
+import runner  # noqa: E402
 from ablation import TRAINED  # noqa: E402
 
 VARIANT = "pasac-lag+mix+1to1+imitation+critics+lr1e-4"
@@ -53,14 +54,17 @@ def score(tr: pl.Training) -> dict:
             "lam": tr.agent.lam}
 
 
+@cli.guard
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = cli.Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--warm-up-log-std", type=float, default=imitation.CLONE_LOG_STD)
     p.add_argument("--probes", nargs="+", default=list(PROBES), choices=list(PROBES))
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    tr = pl.start(pl.args_for("project", seed=a.seed, **TRAINED[VARIANT]))
+    args = pl.args_for("project", seed=a.seed, **TRAINED[VARIANT])
+    runner.check_args(args)  # a bad --seed: one line, exit 2
+    tr = pl.start(args)
     imitation.CLONE_LOG_STD, log_std = a.warm_up_log_std, imitation.CLONE_LOG_STD
     t0, fit = time.perf_counter(), imitation.warm_start(tr)
     tr.agent.state["actor"]["log_std.bias"].fill_(log_std)  # Alg. 1 starts at the variant's sigma

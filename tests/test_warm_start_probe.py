@@ -13,9 +13,10 @@ from test_pasac_lag import filled_buffer, tiny_args  # noqa: E402
 
 
 def _steps(tmp_path, **probe):
+    torch.manual_seed(0)  # the networks' initial weights
     agent, gen = pl.Agent(tiny_args(tmp_path)), torch.Generator().manual_seed(0)
     batch = (*filled_buffer().sample(64, gen), *(torch.randn(64, 7, generator=gen) for _ in range(2)))
-    state = agent.state
+    state = {**agent.state, "lam": torch.tensor(1.0)}  # off the projection's bound: one step moves it either way
     return state, agent.step(state, *batch)[0], wp.probed_step(agent.step, **probe)(state, *batch)[0]
 
 
