@@ -80,16 +80,21 @@ def clone(agent: pl.Agent, obs: np.ndarray, action: np.ndarray, epochs: int, see
             "t_e_error": float((torch.tanh(mu[:, hm.N_DISCRETE]) - t_e).abs().mean())}
 
 
-def warm_up_critics(tr: pl.Training, n_envs: int = 8) -> dict:
-    """Our choice: the cloned actor, its sigma first set to ``CLONE_LOG_STD``'s everywhere, drives ``n_envs``
+def held(new: dict, old: dict, groups: tuple[str, ...]) -> dict:
+    """The agent state ``new`` with the entries ``groups`` (and their Adam moments, where they have them) of ``old``."""
+    return {**new, **{g: old[g] for g in groups},
+            **{m: {**new[m], **{g: old[m][g] for g in groups if g in new[m]}} for m in ("m", "v")}}
+
+
+def warm_up_critics(tr: pl.Training, n_envs: int = 8, log_std: float = CLONE_LOG_STD) -> dict:
+    """Our choice: the cloned actor, its sigma first set to ``log_std``'s everywhere, drives ``n_envs``
     episodes of each training cycle (a~ ~ pi_theta, Alg. 1, l.4-7, into the run's D), and after each of its steps the
     critics alone take one gradient step per transition (l.8-11, 13): the actor, alpha and lam are put back after
     every step, and the step count restarts at 0 after the last, so Alg. 1 begins as a fresh run would, with critics
     that know the clone's values. Its own draws and resets, as ``demonstrations``'. Returns the transitions
     (= gradient steps) it took."""
     tr.agent.state["actor"]["log_std.weight"].zero_()
-    tr.agent.state["actor"]["log_std.bias"].fill_(CLONE_LOG_STD)
-    held = ("actor", "log_alpha")
+    tr.agent.state["actor"]["log_std.bias"].fill_(log_std)
     gen = torch.Generator().manual_seed(SEED_OFFSET + tr.args.seed)
     p_ref, steps, agent = hm.reference_penalty(tr.params), 0, tr.agent
     for k, name in enumerate((tr.args.cycle, *tr.args.mix)):
@@ -101,17 +106,16 @@ def warm_up_critics(tr: pl.Training, n_envs: int = 8) -> dict:
             pl.collect(w, episodes, p_ref)
             for _ in range(n_envs):
                 new, _ = agent.step(agent.state, *pl.minibatch(w))
-                agent.state = {**new, **{g: agent.state[g] for g in (*held, "lam")},
-                               **{m: {**new[m], **{g: agent.state[m][g] for g in held}} for m in ("m", "v")}}
+                agent.state = held(new, agent.state, ("actor", "log_alpha", "lam"))
             steps += n_envs
     agent.state["step"] = torch.zeros_like(agent.state["step"])
     return {"critic_steps": steps}
 
 
-def warm_start(tr: pl.Training, epochs: int = 100, n_envs: int = 8) -> dict:
+def warm_start(tr: pl.Training, epochs: int = 100, n_envs: int = 8, log_std: float = CLONE_LOG_STD) -> dict:
     """``clone`` the run's actor from ``Args.warm_start``'s teacher on the run's training cycles (cycle and mix);
-    with '+critics', then ``warm_up_critics``. Returns the fit (and the critics' steps)."""
+    with '+critics', then ``warm_up_critics`` at ``log_std``. Returns the fit (and the critics' steps)."""
     teacher, critics = tr.args.warm_start.split("+")[0], tr.args.warm_start.endswith("+critics")
     obs, action = demonstrations(TEACHERS[teacher](), (tr.args.cycle, *tr.args.mix), tr.params, n_envs, tr.args.seed)
     fit = clone(tr.agent, obs, action, epochs, tr.args.seed, mu_bound=CLONE_MU_BOUND if critics else None)
-    return {**fit, **(warm_up_critics(tr, n_envs) if critics else {})}
+    return {**fit, **(warm_up_critics(tr, n_envs, log_std) if critics else {})}

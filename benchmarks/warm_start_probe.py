@@ -40,11 +40,7 @@ def probed_step(step, hold=(), actor_step=1.0):
         new, logs = step(state, *batch)
         if actor_step != 1.0:
             new["actor"] = {k: v + actor_step * (new["actor"][k] - v) for k, v in state["actor"].items()}
-        for g in hold:
-            new[g] = state[g]
-            if g in new["m"]:
-                new["m"], new["v"] = {**new["m"], g: state["m"][g]}, {**new["v"], g: state["v"][g]}
-        return new, logs
+        return imitation.held(new, state, hold), logs
     return probed
 
 
@@ -65,9 +61,8 @@ def main(argv=None) -> None:
     args = pl.args_for("project", seed=a.seed, **TRAINED[VARIANT])
     runner.check_args(args)  # a bad --seed: one line, exit 2
     tr = pl.start(args)
-    imitation.CLONE_LOG_STD, log_std = a.warm_up_log_std, imitation.CLONE_LOG_STD
-    t0, fit = time.perf_counter(), imitation.warm_start(tr)
-    tr.agent.state["actor"]["log_std.bias"].fill_(log_std)  # Alg. 1 starts at the variant's sigma
+    t0, fit = time.perf_counter(), imitation.warm_start(tr, log_std=a.warm_up_log_std)
+    tr.agent.state["actor"]["log_std.bias"].fill_(imitation.CLONE_LOG_STD)  # Alg. 1 starts at the variant's sigma
     print(f"warm start ({time.perf_counter() - t0:.0f} s): {fit}", file=sys.stderr, flush=True)
     rows = [("warm start (round 0)", score(tr))]
     for name in a.probes:
