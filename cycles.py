@@ -20,10 +20,8 @@ CLI: ``python cycles.py`` prints a statistics table, ``python cycles.py --json``
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import hashlib
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,6 +83,17 @@ class Cycle:
         return hashlib.sha256(data.tobytes()).hexdigest()[:16]
 
 
+class Cursor:
+    """The cycle as a periodic sequence of N - 1 intervals (sample N - 1 equals sample 0: both standstill)."""
+
+    def __init__(self, cycle: Cycle):
+        self.n_steps = n = cycle.n_steps
+        self.dt = cycle.dt
+        self.v0 = cycle.speed[:n]  # [m/s] speed at the interval start
+        self.a = cycle.accel[:n]  # [m/s^2]
+        self.v = 0.5 * (cycle.speed[:n] + cycle.speed[1:n + 1])  # [m/s] interval-mean speed: exact energy
+
+
 class CycleError(ValueError):
     """A cycle file or name is not usable; the message names the file and the row."""
 
@@ -99,7 +108,7 @@ def read_csv(path: str | Path, name: str | None = None) -> Cycle:
     """Read a ``time_s,speed_kmh`` file, checking every row; errors name the file and the row.
     Besides the format (header, two numbers per row, uniform 1 s steps) a trace must be plausible: speeds in
     [0, V_MAX_KMH], |acceleration| <= A_MAX, and it starts and ends at standstill (episodes wrap around from the
-    last sample to the first, ``hev_model.Cursor``)."""
+    last sample to the first, ``Cursor``)."""
     path = Path(path)
     if not path.is_file():
         raise CycleError(f"{path}: file not found" if not path.exists() else f"{path}: not a file")
@@ -243,19 +252,7 @@ def statistics(cycle: Cycle) -> dict:
             "idle_share": round(float(np.mean(cycle.speed == 0.0)), 4)}
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Statistics of the shipped driving cycles.")
-    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    args = parser.parse_args(argv)
-    stats = {name: statistics(load(name)) for name in CYCLES}
-    if args.json:
-        print(json.dumps(stats, indent=2))
-        return
-    print(f"{'cycle':<16}{'samples':>8}{'dur [s]':>9}{'dist [km]':>11}{'mean [km/h]':>13}{'max [km/h]':>12}{'idle':>7}")
-    for name, s in stats.items():
-        print(f"{name:<16}{s['samples']:>8}{s['duration_s']:>9.0f}{s['distance_km']:>11.3f}"
-              f"{s['mean_kmh']:>13.2f}{s['max_kmh']:>12.2f}{s['idle_share']:>7.1%}")
+if __name__ == "__main__":  # the statistics of the shipped cycles: python cycles.py [--json]
+    from pasac_lag_hev.cli import cycles_main
 
-
-if __name__ == "__main__":
-    main()
+    cycles_main()

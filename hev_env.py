@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import cycles as cycles_mod
-from hev_model import (N_GEARS, Cursor, HEVParams, check_action, decode_action, initial_gear, step_physics,
+from hev_model import (N_GEARS, HEVParams, check_action, decode_action, initial_gear, step_physics,
                        wheel_torque)
 
 @dataclass
@@ -82,9 +82,9 @@ class HEVVecEnv:
             raise ValueError(f"num_envs: must be an integer in 1..{MAX_ENVS}, got {num_envs!r}")
         self.num_envs, self.config, self.params = num_envs, config or EnvConfig(), params or HEVParams()
         self.cycle = cycles_mod.load(self.config.cycle)
-        self.cursor = Cursor(self.cycle)
+        self.cursor = cycles_mod.Cursor(self.cycle)
         # the traces an episode may drive (``mix``), stacked: (K, n_steps); env i drives trace ``self.trace[i]``
-        traces = [self.cursor, *(Cursor(cycles_mod.load(name)) for name in self.config.mix)]
+        traces = [self.cursor, *(cycles_mod.Cursor(cycles_mod.load(name)) for name in self.config.mix)]
         self._v0, self._a, self._v = (np.stack([getattr(t, k) for t in traces]) for k in ("v0", "a", "v"))
         self.trace = np.zeros(num_envs, dtype=np.intp)
         self._rngs = [np.random.default_rng() for _ in range(num_envs)]

@@ -41,7 +41,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-import cycles as cycles_mod
 
 MAPS_DIR = Path(__file__).resolve().parent / "data" / "maps"
 N_GEARS = 6
@@ -409,18 +408,7 @@ def check_action(action: np.ndarray, batch_shape: tuple) -> np.ndarray:
     return action
 
 
-# --- The cycle as the physics drives it, and the SOC price of the project's reward ---------------------------
-
-class Cursor:
-    """The cycle as a periodic sequence of N - 1 intervals (sample N - 1 equals sample 0: both standstill)."""
-
-    def __init__(self, cycle: cycles_mod.Cycle):
-        self.n_steps = n = cycle.n_steps
-        self.dt = cycle.dt
-        self.v0 = cycle.speed[:n]  # [m/s] speed at the interval start
-        self.a = cycle.accel[:n]  # [m/s^2]
-        self.v = 0.5 * (cycle.speed[:n] + cycle.speed[1:n + 1])  # [m/s] interval-mean speed: exact energy
-
+# --- The SOC price of the project's reward ---------------------------------------------------------------------
 
 def initial_gear(p: HEVParams, v: np.ndarray) -> np.ndarray:
     """Our choice for a reset mid-cycle: the lowest gear that keeps omega <= omega_max at speed v."""

@@ -42,17 +42,15 @@ alpha -> ``alpha``; lam -> ``lam``; eps -> ``cost_limit``; eta -> ``lam_lr``; be
 tau -> ``tau``; gamma -> ``gamma``; B -> ``batch_size``; D -> ``Replay``.
 
 For speed: ``num_envs`` environments in lockstep, the critics as one batched network under one Adam, one torch
-thread, and ``update`` as one pure function of one run's state, which ``ensemble.py`` compiles whole and vmaps over
-several runs. Run folders, exact resume, validation, logs, exports and the CLI live in ``runner.py`` (``python
-pasac_lag.py train ...`` runs it)."""
+thread, and ``update`` as one pure function of one run's state, which the run machinery
+(``pasac_lag_hev/runner.py``: run folders, exact resume, validation, logs, exports, the CLI ``python pasac_lag.py
+train ...``) compiles whole and vmaps over several runs."""
 from __future__ import annotations
 
 import functools
 import math
-import os
-import sys
 from dataclasses import dataclass
-from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -61,7 +59,6 @@ import torch.nn.functional as F
 
 import hev_env as he
 import hev_model as hm
-import shield as shield_mod
 from tracks import ALGOS, PRESETS, Args, args_for  # noqa: F401  (what a run learns, and the two tracks)
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
@@ -150,7 +147,7 @@ class Agent:
     """One run: the networks as templates (``actor``, ``critics``: their own weights unused) and ``state``, a
     plain dict of tensors (weights theta, w, targets w-, Adam moments, log alpha, lam, the step count) that the
     pure function ``update`` maps to the next. ``step`` is ``update`` bound to this agent (eager;
-    ``ensemble.compile_step`` compiles it whole)."""
+    ``runner.compile_step`` compiles it whole)."""
 
     def __init__(self, args: Args, device: str = "cpu"):
         self.args = args
@@ -347,7 +344,7 @@ class Training:
     buffer: Replay
     gen: torch.Generator  # replay sampling and the actor's noise
     rng: np.random.Generator  # uniform warm-up actions
-    shield: shield_mod.Shield | None  # the safety layer (Args.shield)
+    action_filter: Callable | None  # (obs, act) -> (act, info with 'infeasible'): the caller's safety layer
     obs: np.ndarray  # s_t of every environment, float32 as the networks see it
     round: int = 0  # rounds of num_envs episodes done
     env_steps: int = 0
@@ -355,8 +352,11 @@ class Training:
     update_credit: float = 0.0  # the fraction of a gradient step owed (updates_per_transition < 1)
 
 
-def start(args: Args, device: str = "cpu") -> Training:
-    """Alg. 1, l.1-2 (in ``Agent``): the networks and targets, an empty D, the environments reset from ``args.seed``."""
+def start(args: Args, device: str = "cpu", action_filter: Callable | None = None) -> Training:
+    """Alg. 1, l.1-2 (in ``Agent``): the networks and targets, an empty D, the environments reset from ``args.seed``.
+    ``action_filter``: what a_t passes through before the environment (``Args.shield``: the runner hands the shield)."""
+    if args.shield and action_filter is None:
+        raise ValueError("shield: Args.shield needs the shield as action_filter (pasac_lag_hev.runner passes it)")
     torch.manual_seed(args.seed)
     params = hm.HEVParams(loss_on_regen=args.loss_on_regen)
     env = he.HEVVecEnv(args.num_envs, he.EnvConfig(cycle=args.cycle, reward_scale=args.reward_scale, mix=args.mix),
@@ -364,9 +364,8 @@ def start(args: Args, device: str = "cpu") -> Training:
     agent = Agent(args, device=device)
     buffer = Replay(args.buffer_size, device)
     gen, rng = torch.Generator().manual_seed(args.seed), np.random.default_rng(args.seed)
-    shield = shield_mod.Shield(params, env.cycle.dt) if args.shield else None
     obs = env.reset(seed=args.seed * 1000)[0].astype(np.float32)
-    return Training(args, params, env, agent, buffer, gen, rng, shield, obs)
+    return Training(args, params, env, agent, buffer, gen, rng, action_filter, obs)
 
 
 def rounds_of(args: Args) -> int:
@@ -417,7 +416,7 @@ def collect(run: Training, episodes: dict, p_ref: float) -> None:
 
 def select_action(run: Training) -> tuple[np.ndarray, np.ndarray]:
     """Alg. 1, l.4: a_t ~ pi_theta(.|s_t); uniform random during the first ``learning_starts`` transitions. With the
-    shield, the nearest admissible action; also returns where none existed (N,)."""
+    action filter (the shield), the nearest admissible action; also returns where none existed (N,)."""
     if run.env_steps < run.args.learning_starts:
         act = run.rng.uniform(-1.0, 1.0, (run.args.num_envs, hm.ACTION_DIM))
     else:
@@ -427,9 +426,9 @@ def select_action(run: Training) -> tuple[np.ndarray, np.ndarray]:
         act = act.cpu().numpy().astype(np.float64)
         if not np.isfinite(act).all():
             raise NonFiniteActions(f"diverged in round {run.round + 1}: the policy's actions are not finite")
-    if run.shield is None:
+    if run.action_filter is None:
         return act, np.zeros(run.args.num_envs)
-    act, info = run.shield(run.obs, act)
+    act, info = run.action_filter(run.obs, act)
     return act, info["infeasible"]
 
 
@@ -452,5 +451,7 @@ def updates_due(run: Training) -> int:
     return n
 
 
-if __name__ == "__main__":  # the training CLI lives with the run machinery above: hand the process over, no import
-    os.execv(sys.executable, [sys.executable, str(Path(__file__).with_name("runner.py")), *sys.argv[1:]])
+if __name__ == "__main__":  # the training CLI lives with the run machinery: python pasac_lag.py train ...
+    from pasac_lag_hev.runner import main
+
+    main()

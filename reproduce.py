@@ -25,14 +25,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cli
+from pasac_lag_hev import cli
 import dp
+from pasac_lag_hev import dp_results
 import evaluation as ev
-import policies
-import sweep
-import tables as tb
-from figures import write_figures
-from tables import ALGOS, CHECKPOINTS, LABELS, RESULTS, ROOT, SEEDS, TABLE_CYCLES, dp_references, find_logs, show_path
+from pasac_lag_hev import policies
+from pasac_lag_hev import sweep
+from pasac_lag_hev import report as tb
+from pasac_lag_hev.report import (ALGOS, CHECKPOINTS, LABELS, RESULTS, ROOT, SEEDS, TABLE_CYCLES, find_logs, show_path,
+                                  write_figures)
 
 FIGURES = ROOT / "figures"
 TRACK_NOTES = {
@@ -134,9 +135,9 @@ def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)
         return {"track": "paper", "note": f"{TRACK_NOTES['paper']}: no checkpoints in "
                 f"{show_path(config.checkpoints)} yet; train them with `python reproduce.py --retrain --preset paper`"}
     logs, missing_logs = find_logs(config.checkpoints, config.seeds)
-    dps, dp_source = dp_references(config.cycles, config.results, config.solve_missing_dp, dp.params_for(config.track))
+    dps, dp_source = dp_results.references(config.cycles, config.results, config.solve_missing_dp, dp_results.params_for(config.track))
     keep = tuple(set(keep_trajectories) | {"whvc"})
-    rows, trajs, problems = tb.evaluate_checkpoints(found, dps, config.cycles, keep_trajectories=keep,
+    rows, trajs, problems = policies.evaluate_checkpoints(found, dps, config.cycles, keep_trajectories=keep,
                                                     track=config.track)
     extra, missing_baselines = tb.baseline_rows(dps, config.results, config.cycles) if config.baselines else ([], [])
     report = {

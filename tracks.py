@@ -101,12 +101,6 @@ class Args:
     23a); () = the training cycle's (decision 23; what ``args_for`` gives another cycle than WHVC)."""
     shield: bool = False
     """Beyond the paper: every action passes the safety layer of ``shield.py``; D stores the executed action."""
-    warm_start: str = ""
-    """Beyond the paper: '' (Alg. 1, l.1's random actor) or a teacher the actor imitates before the first step,
-    'ecms' (``imitation.py``; a fresh run of ``runner``, which records the fit in its manifest), or 'ecms+critics':
-    the clone's mean bounded and its sigma a trained actor's, then the critics alone learn its values on its own
-    episodes (``imitation.warm_up_critics``)."""
-
     def resolved_hidden(self) -> int:
         return self.hidden or (64 if self.algo == "pasac-lag" else 128)
 

@@ -32,7 +32,7 @@ decision 23a). Table 3's nominal run, its correction runs and the other cycles a
     rl-ecms+small-residual  ... with a quarter of that correction (0.25; better on validation)
     rl-ecms+small-residual+1to1  ... at one gradient step per transition
     rl-ecms+small-residual+val-s0  rl-ecms+small-residual on ECMS's base factor as validation picks it (s0 = 1.8,
-                        ``baselines.score_ecms_on_validation``), not WHVC's (s0 = 1.9): no choice on a reported run
+                        ``calibrate.score_ecms_on_validation``), not WHVC's (s0 = 1.9): no choice on a reported run
 
 Each is evaluated without and with the shield on the seven cycles (the five of Tables 3-4, whvc_full,
 hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and on the micro-trip validation set
@@ -65,20 +65,21 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import baselines  # noqa: E402
-import cli  # noqa: E402
+from pasac_lag_hev import baselines  # noqa: E402
+from pasac_lag_hev import cli  # noqa: E402
 import cycles as cycles_mod  # noqa: E402
 import dp  # noqa: E402
-import files  # noqa: E402
+from pasac_lag_hev import dp_results  # noqa: E402
+from pasac_lag_hev import files  # noqa: E402
 import evaluation as ev  # noqa: E402
 import hev_env  # noqa: E402
-import hev_gym as hg  # noqa: E402
+from pasac_lag_hev import hev_gym as hg  # noqa: E402
 import hev_model as hm  # noqa: E402
-import policies  # noqa: E402
+from pasac_lag_hev import policies  # noqa: E402
 import road_test  # noqa: E402  (benchmarks/, beside this file)
-import runner  # noqa: E402
-import sweep  # noqa: E402
-import tables  # noqa: E402
+from pasac_lag_hev import runner  # noqa: E402
+from pasac_lag_hev import sweep  # noqa: E402
+from pasac_lag_hev import report  # noqa: E402
 
 SEEDS = (0, 1, 2)
 CYCLES = road_test.CYCLES
@@ -173,7 +174,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overr
         raise ValueError(f"updates_per_transition x num_envs must be a whole number >= 1 for SB3, got "
                          f"{a.updates_per_transition} x {a.num_envs}")
     if out.exists():
-        raise FileExistsError(f"{tables.show_path(out)} exists; not overwritten")
+        raise FileExistsError(f"{report.show_path(out)} exists; not overwritten")
     # one process per run: a second is refused (the lock lives beside the folder an interrupted run is moved from)
     with runner.claimed(run_dir.parent / "locks" / run_dir.name):
         factor = variant in LEARNED_ECMS
@@ -205,7 +206,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overr
                     if val["score"] < best:
                         best = val["score"]
                         self.model.save(run_dir / "best.zip")
-                    cli.atomic_write(run_dir / "log.csv", lambda tmp: write_rows(tmp, rows))
+                    files.atomic_write(run_dir / "log.csv", lambda tmp: write_rows(tmp, rows))
                 return True
 
         model.learn(total_timesteps=a.total_episodes * steps, callback=Validate())
@@ -219,12 +220,12 @@ def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overr
                 "command": f"python benchmarks/ablation.py train --variant {variant} --seeds {seed}"}
         files.write_json(run_dir / "meta.json", meta)
         if out.exists():
-            raise FileExistsError(f"{tables.show_path(out)}: appeared while the run trained; not overwritten")
+            raise FileExistsError(f"{report.show_path(out)}: appeared while the run trained; not overwritten")
         out.parent.mkdir(parents=True, exist_ok=True)
         for src, dst in ((run_dir / "log.csv", out.with_name(out.stem + "_log.csv")),
                          (run_dir / "meta.json", out.with_suffix(".json")), (run_dir / "best.zip", out)):
             data = src.read_bytes()  # the policy last, and only where none appeared meanwhile (``exclusive``)
-            cli.atomic_write(dst, lambda tmp: Path(tmp).write_bytes(data), exclusive=dst == out)
+            files.atomic_write(dst, lambda tmp: Path(tmp).write_bytes(data), exclusive=dst == out)
 
 
 def write_rows(path, rows: list[dict]) -> None:
@@ -275,11 +276,11 @@ def policy_digest(variant: str, seed) -> str | None:
 
 def dp_reference(cycle: str):
     """DP on the project's physics: results/dp_<cycle>.npz, solved and saved first where missing."""
-    path = dp.dp_path(cycle)
+    path = dp_results.dp_path(cycle)
     if not path.is_file():
         print(f"solving DP for {cycle} -> {path.relative_to(ROOT)}", file=sys.stderr)
-        dp.solve(dp.DPArgs(cycle=cycle)).save(path)
-    return dp.load_dp(cycle)
+        dp_results.save(dp.solve(dp.DPArgs(cycle=cycle)), path)
+    return dp_results.load_dp(cycle)
 
 
 def evaluate_all(shipped: Path = SHIPPED_TABLE) -> None:
@@ -294,7 +295,7 @@ def evaluate_all(shipped: Path = SHIPPED_TABLE) -> None:
         path = path_of(r["variant"], r["seed"])
         if r["variant"] in VARIANTS and not path.is_file() and \
                 r.get("policy_digest") == policy_digest(r["variant"], r["seed"]):
-            cli.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(r)))
+            files.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(r)))
     dps = {c: dp_reference(c) for c in CYCLES}
     jobs = [(b, None) for b in BASELINES] + [(v, s) for v in VARIANTS for s in SEEDS]
     for variant, seed in jobs:
@@ -307,7 +308,7 @@ def evaluate_all(shipped: Path = SHIPPED_TABLE) -> None:
         record = {"variant": variant, "seed": seed, "wall_s": meta.get("wall_s"), "env_steps": meta.get("env_steps"),
                   "updates": meta.get("updates"), "validation": {k: val[k] for k in ("score", "cost")},
                   "policy_digest": policy_digest(variant, seed), "rows": rows}
-        cli.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(record)))
+        files.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(record)))
 
 
 def gather() -> list[dict]:
@@ -430,7 +431,7 @@ def main(argv: list[str] | None = None) -> None:
             if path.exists() and not ns.force:
                 raise FileExistsError(f"--json: {path} exists; pass --force to replace it")
             text = json.dumps({"summary": rows, "runs": results}) + "\n"
-            cli.atomic_write(path, lambda tmp: Path(tmp).write_text(text), exclusive=not ns.force)
+            files.atomic_write(path, lambda tmp: Path(tmp).write_text(text), exclusive=not ns.force)
 
 
 if __name__ == "__main__":

@@ -116,7 +116,7 @@ def _ref_interp_boundary_cell(nxt: dp.Stage, gear: np.ndarray, x: np.ndarray, gr
 def reference_backward(args: dp.DPArgs, params: hm.HEVParams) -> dp.CostToGo:
     """The same Bellman recursion as dp.backward, computed the plain way."""
     p = params
-    cur = hm.Cursor(dp._prefix(cycles.load(args.cycle), args.n_steps))
+    cur = cycles.Cursor(dp._prefix(cycles.load(args.cycle), args.n_steps))
     t_e, clutch = dp.input_grid(p, args.te_step)
     grid = dp.soc_grid(p, args.n_soc)
     gear = np.arange(hm.N_GEARS)
@@ -147,7 +147,7 @@ def reference_backward(args: dp.DPArgs, params: hm.HEVParams) -> dp.CostToGo:
 def reference_forward_fuel(ctg: dp.CostToGo, args: dp.DPArgs, params: hm.HEVParams) -> float:
     """Forward pass of the reference on the continuous SOC, also on the full grid of inputs."""
     p = params
-    cur = hm.Cursor(dp._prefix(cycles.load(args.cycle), args.n_steps))
+    cur = cycles.Cursor(dp._prefix(cycles.load(args.cycle), args.n_steps))
     t_e, clutch = dp.input_grid(p, args.te_step)
     grid = dp.soc_grid(p, args.n_soc)
     soc, g_prev, fuel = args.soc0, args.gear0, 0.0

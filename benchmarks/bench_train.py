@@ -2,7 +2,7 @@
 
 Every rate is the same work: the paper preset's PASAC-Lag (64 hidden units, three critics) at batch 256 on one
 torch thread, on a filled replay buffer, through ``Agent.gradient_step`` (one run) or the vmapped step of
-``ensemble.train_lockstep`` (K runs, each on its own minibatch and noise). The first call of a compiled step
+``runner.train_lockstep`` (K runs, each on its own minibatch and noise). The first call of a compiled step
 compiles it; its time in the first repeat is reported apart (later repeats find the compiled graph cached) and the
 rates are timed after it. Repeated in this one process; medians.
 
@@ -24,9 +24,8 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-import ensemble  # noqa: E402
 import pasac_lag as pl  # noqa: E402
-import runner  # noqa: E402
+from pasac_lag_hev import runner  # noqa: E402
 
 
 def filled(args: runner.RunArgs, n: int, seed: int) -> pl.Replay:
@@ -47,11 +46,11 @@ def rate(args: runner.RunArgs, k: int, compiled: bool, steps: int) -> tuple[floa
         runs.append((filled(args, 4096, seed), torch.Generator().manual_seed(seed)))
     if k == 1:
         agent, (buf, gen) = agents[0], runs[0]
-        agent.step = ensemble.step_function(agent, compiled=compiled)
+        agent.step = runner.step_function(agent, compiled=compiled)
         step = lambda: agent.gradient_step(*buf.sample(args.batch_size, gen), gen)  # noqa: E731
     else:
-        stacked = [ensemble.stack([a.state for a in agents])]
-        vstep = ensemble.step_function(agents[0], runs=k, compiled=compiled)
+        stacked = [runner.stack([a.state for a in agents])]
+        vstep = runner.step_function(agents[0], runs=k, compiled=compiled)
 
         def step():
             draws = [(*buf.sample(args.batch_size, gen), *(pl.noise((args.batch_size, 7), gen, args.device)

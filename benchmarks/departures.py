@@ -24,12 +24,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import cli  # noqa: E402
+from pasac_lag_hev import cli  # noqa: E402
 import cycles as cycles_mod  # noqa: E402
 import dp  # noqa: E402
+from pasac_lag_hev import dp_results  # noqa: E402
 import evaluation as ev  # noqa: E402
-import files  # noqa: E402
-import policies  # noqa: E402
+from pasac_lag_hev import files  # noqa: E402
+from pasac_lag_hev import policies  # noqa: E402
 
 RUNS = {"paper": "", "soc": "--soc-value 0.45", "gamma": "--gamma 0.5", "lamon": "--lam-on-policy true",
         "warm": "--learning-starts 10000", "select": "--select-best true"}
@@ -41,8 +42,8 @@ def evaluate_run(run_dir: Path) -> list[dict]:
     best = files.load_checkpoint(run_dir / "policy.pt")["args"]["select_best"]
     path = run_dir / ("policy_best.pt" if best else "policy.pt")
     loaded = policies.load(path)
-    results = dp.results_dir("project" if loaded.params.loss_on_regen else "paper")
-    return [ev.evaluate(loaded.policy, c, dp.load_dp(c, results), algo=loaded.algo, seed=loaded.seed,
+    results = dp_results.results_dir("project" if loaded.params.loss_on_regen else "paper")
+    return [ev.evaluate(loaded.policy, c, dp_results.load_dp(c, results), algo=loaded.algo, seed=loaded.seed,
                         params=loaded.params, time_policy=False) for c in cycles_mod.PAPER_CYCLES]
 
 

@@ -8,7 +8,7 @@ seeds meet the road targets (no violation step and at most ``GAP_MAX`` above DP 
 
 Each policy's rows are kept in runs/road_test/<algo>_seed<k>_<digest>.json, named by the digest of the policy file
 they scored: a rerun scores only what is new, and a changed policy is never read under its old rows. DP is on the
-policy's own physics (``tables.dp_references``: results/, or results/paper for the paper track; solved in memory
+policy's own physics (``report.dp_references``: results/, or results/paper for the paper track; solved in memory
 where missing). The seven cycles are reported ones: nothing here selects or tunes anything."""
 from __future__ import annotations
 
@@ -25,11 +25,12 @@ sys.path.insert(0, str(ROOT))
 
 import cycles  # noqa: E402
 import dp  # noqa: E402
+from pasac_lag_hev import dp_results  # noqa: E402
 import evaluation as ev  # noqa: E402
-import files  # noqa: E402
-import policies  # noqa: E402
-import shield  # noqa: E402
-import tables  # noqa: E402
+from pasac_lag_hev import files  # noqa: E402
+from pasac_lag_hev import policies  # noqa: E402
+from pasac_lag_hev import shield  # noqa: E402
+from pasac_lag_hev import report  # noqa: E402
 
 CYCLES = cycles.PAPER_CYCLES + ("whvc_full", "hhddt_transient")
 CONSTRAINTS = ("tm", "omega", "soc")
@@ -59,7 +60,7 @@ def score_folder(checkpoints: Path, algos, seeds, cache: Path = CACHE) -> list[d
     out, dps = [], {}
     for algo in algos:
         for seed in seeds:
-            path = tables.checkpoint_path(algo, seed, checkpoints)
+            path = report.checkpoint_path(algo, seed, checkpoints)
             if not path.is_file():
                 continue
             digest = files.digest(path.read_bytes())
@@ -72,9 +73,9 @@ def score_folder(checkpoints: Path, algos, seeds, cache: Path = CACHE) -> list[d
                 raise files.CheckpointError(f"{path}: holds {loaded.meta['algo']} seed {loaded.meta['seed']}, not "
                                             "what its name says")
             if loaded.track not in dps:
-                dps[loaded.track] = tables.dp_references(CYCLES, dp.results_dir(loaded.track), True,
+                dps[loaded.track] = dp_results.references(CYCLES, dp_results.results_dir(loaded.track), True,
                                                          loaded.params)[0]
-            result = {"algo": algo, "seed": seed, "track": loaded.track, "policy": tables.show_path(path),
+            result = {"algo": algo, "seed": seed, "track": loaded.track, "policy": report.show_path(path),
                       "policy_digest": digest,
                       "rows": seven_cycles(loaded.policy, dps[loaded.track], algo, seed, loaded.params)}
             cache.mkdir(parents=True, exist_ok=True)
@@ -97,7 +98,7 @@ def per_cycle(results: list[dict], algo: str, use_shield: bool) -> dict:
         here = [x for r in results if r["algo"] == algo for x in r["rows"] if x["cycle"] == c and
                 x["shield"] == use_shield]
         gaps = [x["gap"] for x in here]
-        out[c] = {"mean": float(np.mean(gaps)), "ci": tables.bootstrap_ci(gaps), "gaps": gaps,
+        out[c] = {"mean": float(np.mean(gaps)), "ci": report.bootstrap_ci(gaps), "gaps": gaps,
                   "invalid": sum(not x["valid"] for x in here),
                   "violations": {k: int(sum(x["violations"][k] for x in here)) for k in CONSTRAINTS}}
     return out
@@ -151,7 +152,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--checkpoints: no <algo>_seed<k>.pt of {ns.algos} seeds {ns.seeds} in {ns.checkpoints}")
     print(format_report(results))
     if ns.json is not None:
-        ns.json.write_text(json.dumps({"checkpoints": tables.show_path(ns.checkpoints), "runs": results}) + "\n")
+        ns.json.write_text(json.dumps({"checkpoints": report.show_path(ns.checkpoints), "runs": results}) + "\n")
 
 
 if __name__ == "__main__":

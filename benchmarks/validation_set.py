@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 import cycles  # noqa: E402
 import evaluation  # noqa: E402
 import hev_model as hm  # noqa: E402
-import policies  # noqa: E402
+from pasac_lag_hev import policies  # noqa: E402
 
 MICRO = tuple(c for c in cycles.VALIDATION if c.startswith(cycles.MICRO))  # micro0-7, seeds fixed in advance
 MIX = cycles.MIX  # the mix's training cycles (decision 23b): not MICRO's

@@ -22,11 +22,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import cli  # noqa: E402
+from pasac_lag_hev import cli  # noqa: E402
 import evaluation  # noqa: E402
-import files  # noqa: E402
+from pasac_lag_hev import files  # noqa: E402
 import hev_model as hm  # noqa: E402
-import policies  # noqa: E402
+from pasac_lag_hev import policies  # noqa: E402
 
 RESCORE_SEED = evaluation.VALIDATION_SEED + 10_000  # fresh episodes: env i of a reset draws seed + i; no training run uses it
 

@@ -24,10 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import gymnasium as gym  # noqa: E402
 
-import cli  # noqa: E402
+from pasac_lag_hev import cli  # noqa: E402
 import cycles  # noqa: E402
-import hev_gym as hg  # noqa: E402
-import policies  # noqa: E402
+from pasac_lag_hev import hev_gym as hg  # noqa: E402
+from pasac_lag_hev import policies  # noqa: E402
 
 
 @dataclass

@@ -1,11 +1,11 @@
-"""The project's flat modules as one installed package: ``from pasac_lag_hev import hev_model, dp, policies``.
+"""Everything beyond the paper's pieces: the run machinery and CLIs, the report, the baselines, the shield and the
+Gymnasium adapter; and, by the same names, the paper's modules: ``from pasac_lag_hev import hev_model, dp, policies``.
 
-In a clone the modules sit at the top, readable beside the paper, and import one another by bare name (``import
-hev_model``). ``pip install .`` copies them unchanged into this package (pyproject.toml), and importing one loads it
-as ``pasac_lag_hev.<name>``, after the modules before it in ``MODULES``; the bare names are bound only while they
-load, so no generic name (``dp``, ``cycles``, ``tables``, ...) lands in site-packages or stays in ``sys.modules``,
-and a user's own module of such a name neither shadows ours nor is shadowed. Importing the package loads the
-environment (``hev_gym``, no torch) and registers it: ``gymnasium.make("pasac_lag_hev:HEVTruck-v0")``."""
+In a clone the paper's modules sit at the top, readable beside the paper, and import one another by bare name
+(``import hev_model``); ``pasac_lag_hev.hev_model`` is that same module. ``pip install .`` copies them unchanged into
+this package (pyproject.toml) and loads each as ``pasac_lag_hev.<name>``, after the ones before it in ``PAPER``, with
+the bare names bound only while they load: no generic name (``dp``, ``cycles``, ...) lands in site-packages or stays in
+``sys.modules``. Importing the package registers the environment: ``gymnasium.make("pasac_lag_hev:HEVTruck-v0")``."""
 from __future__ import annotations
 
 import importlib
@@ -15,50 +15,52 @@ import sys
 from pathlib import Path
 
 __version__ = "1.0.0"
-#: every flat module, each after the ones it imports (tests/test_package.py checks the order)
-MODULES = ("cli", "cycles", "hev_model", "hev_env", "shield", "hev_gym", "evaluation", "dp", "baselines", "files",
-           "tracks", "pasac_lag", "ensemble", "imitation", "runner", "policies", "tables", "figures", "sweep",
-           "reproduce")
+#: the paper's modules, each after the ones it imports (tests/test_package.py checks the order)
+PAPER = ("cycles", "hev_model", "hev_env", "tracks", "pasac_lag", "dp", "evaluation", "reproduce")
 _here = Path(__file__).resolve().parent
-SOURCE = _here if (_here / "hev_model.py").is_file() else _here.parent  # installed, or the clone this sits in
+INSTALLED = (_here / "hev_model.py").is_file()
+ROOT = _here if INSTALLED else _here.parent  #: where the paper's modules, data/, results/ and checkpoints/ are
 
 
 def _load(name: str):
-    """``pasac_lag_hev.<name>`` and the modules before it in ``MODULES``, each loaded once from ``SOURCE``."""
-    package = sys.modules[__name__]
-    saved = {n: sys.modules.pop(n) for n in MODULES if n in sys.modules}  # a user's modules of these names
+    """``pasac_lag_hev.<name>``: in a clone the top-level module itself; installed, loaded from this folder."""
+    if not INSTALLED:
+        return importlib.import_module(name)
+    saved = {n: sys.modules.pop(n) for n in PAPER if n in sys.modules}  # a user's modules of these names
     try:
-        for n in MODULES[:MODULES.index(name) + 1]:
+        for n in PAPER[:PAPER.index(name) + 1]:
             qualified = f"{__name__}.{n}"
             if qualified not in sys.modules:
-                spec = importlib.util.spec_from_file_location(qualified, SOURCE / f"{n}.py")
+                spec = importlib.util.spec_from_file_location(qualified, ROOT / f"{n}.py")
                 module = sys.modules[qualified] = importlib.util.module_from_spec(spec)
                 try:
                     spec.loader.exec_module(module)
                 except BaseException:
                     del sys.modules[qualified]
                     raise
-                setattr(package, n, module)
             sys.modules[n] = sys.modules[qualified]  # the bare name, for the modules after it
     finally:
-        for n in MODULES:
+        for n in PAPER:
             sys.modules.pop(n, None)
         sys.modules.update(saved)
     return sys.modules[f"{__name__}.{name}"]
 
 
 class _Finder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """``import pasac_lag_hev.<name>`` (and console scripts, Gymnasium entry points): the module ``_load`` gives."""
+    """``import pasac_lag_hev.<paper module>`` (and ``from pasac_lag_hev.dp import ...``): the module ``_load`` gives."""
 
     def find_spec(self, fullname, path=None, target=None):
         package, _, name = fullname.partition(".")
-        return importlib.util.spec_from_loader(fullname, self) if package == __name__ and name in MODULES else None
+        return importlib.util.spec_from_loader(fullname, self) if package == __name__ and name in PAPER else None
 
     def create_module(self, spec):
-        return _load(spec.name.partition(".")[2])
+        module = _load(spec.name.partition(".")[2])
+        spec.loader_state = module.__spec__  # the import system sets ``__spec__`` to ``spec``; exec_module puts it back
+        return module
 
     def exec_module(self, module):
-        pass  # ``_load`` ran it
+        module.__spec__ = module.__spec__.loader_state  # ``_load`` ran it
+        setattr(sys.modules[__name__], module.__name__.rpartition(".")[2], module)
 
 
 if not any(isinstance(f, _Finder) for f in sys.meta_path):
@@ -66,9 +68,9 @@ if not any(isinstance(f, _Finder) for f in sys.meta_path):
 
 
 def __getattr__(name: str):
-    if name in MODULES:
+    if name in PAPER:
         return importlib.import_module(f"{__name__}.{name}")
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-_load("hev_gym")  # registers HEVTruck-v0 and HEVTruckSafe-v0
+from pasac_lag_hev import hev_gym  # noqa: E402,F401  (registers HEVTruck-v0 and HEVTruckSafe-v0)

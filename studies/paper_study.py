@@ -43,8 +43,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import files  # noqa: E402
-import runner  # noqa: E402
+from pasac_lag_hev import files  # noqa: E402
+from pasac_lag_hev import runner  # noqa: E402
 
 ARMS = {
     "gamma0.95": {"gamma": 0.95},

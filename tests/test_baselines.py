@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-import baselines
+from pasac_lag_hev import baselines, calibrate
 import evaluation as ev
 import hev_env as he
 import hev_model as hm
@@ -127,7 +127,7 @@ def test_a_residual_factor_corrects_the_a_ecms_feedback():
 def test_factor_action_steps_ecms_at_the_factor_of_the_action_across_episodes(q):
     import gymnasium as gym
 
-    import hev_gym as hg
+    from pasac_lag_hev import hev_gym as hg
 
     env, factor = baselines.FactorAction(hg.GymHEVEnv(cycle="tiny"), q), baselines.ECMS(q).learned_factor
     assert isinstance(env, gym.ActionWrapper) and env.action_space.shape == (1,)
@@ -174,18 +174,18 @@ def test_rule_based_reads_only_obs_gear_soc_and_the_current_interval():
 
 def test_calibration_picks_the_least_gap_among_admissible_points():
     dp_result = SimpleNamespace(fuel_kg=0.025, soc_final=0.59)
-    grid = baselines.CalibrationGrid(s0=(1.8, 2.0), k_p=(10.0, 20.0), cycle="tiny", cs_tol=0.2)
-    best, rows = baselines.calibrate_ecms(dp_result, grid)
+    grid = calibrate.CalibrationGrid(s0=(1.8, 2.0), k_p=(10.0, 20.0), cycle="tiny", cs_tol=0.2)
+    best, rows = calibrate.calibrate_ecms(dp_result, grid)
     assert len(rows) == 4
     admissible = [r for r in rows if r["admissible"]]
     assert admissible and (best.s0, best.k_p) == min(((r["gap"], r["s0"], r["k_p"]) for r in admissible))[1:]
     with pytest.raises(RuntimeError, match="no grid point"):
-        baselines.calibrate_ecms(dp_result, replace(grid, cs_tol=0.0))
+        calibrate.calibrate_ecms(dp_result, replace(grid, cs_tol=0.0))
 
 
 def test_validation_scoring_picks_the_least_score_among_points_without_violations(monkeypatch):
-    grid = baselines.CalibrationGrid(s0=(1.4, 1.9), k_p=(0.0, 5.0))
-    best, rows = baselines.score_ecms_on_validation(grid, validation=("tiny",), n=2)
+    grid = calibrate.CalibrationGrid(s0=(1.4, 1.9), k_p=(0.0, 5.0))
+    best, rows = calibrate.score_ecms_on_validation(grid, validation=("tiny",), n=2)
     assert [(r["s0"], r["k_p"]) for r in rows] == [(1.4, 0.0), (1.4, 5.0), (1.9, 0.0), (1.9, 5.0)]
     one = ev.validate(baselines.ECMS(baselines.ECMSParams(s0=1.4, k_p=5.0)), ("tiny",), P, n=2)
     assert rows[1]["score"] == one["score"] and rows[1]["violation_steps"] == one["cost"]
@@ -195,11 +195,11 @@ def test_validation_scoring_picks_the_least_score_among_points_without_violation
     low = {"s0": best.s0, "k_p": best.k_p}
     monkeypatch.setattr(ev, "validate", lambda policy, *a, **k: {**real(policy, *a, **k), "cost": 1.0} if (
         policy.params.s0, policy.params.k_p) == (low["s0"], low["k_p"]) else real(policy, *a, **k))
-    again, _ = baselines.score_ecms_on_validation(grid, validation=("tiny",), n=2)
+    again, _ = calibrate.score_ecms_on_validation(grid, validation=("tiny",), n=2)
     assert (again.s0, again.k_p) != (best.s0, best.k_p)
     monkeypatch.setattr(ev, "validate", lambda *a, **k: {**real(*a, **k), "cost": 0.5})
     with pytest.raises(RuntimeError, match="every grid point violates"):
-        baselines.score_ecms_on_validation(grid, validation=("tiny",), n=2)
+        calibrate.score_ecms_on_validation(grid, validation=("tiny",), n=2)
 
 
 def test_make_rejects_unknown_names():
@@ -214,6 +214,6 @@ def test_cli_never_overwrites_a_result_without_force(tmp_path, capsys, cmd):
     out = tmp_path / "done.json"
     out.write_text("{}")
     with pytest.raises(SystemExit) as stop:
-        baselines.main([cmd, "--out", str(out)])
+        calibrate.main([cmd, "--out", str(out)])
     assert stop.value.code == 2 and "exists; add --force" in capsys.readouterr().err
     assert out.read_text() == "{}"

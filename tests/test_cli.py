@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-import cli
+from pasac_lag_hev import cli, files
 
 
 @pytest.mark.parametrize("text, value", [("true", True), ("YES", True), ("1", True), ("false", False),
@@ -24,7 +24,7 @@ def test_strict_bool_refuses_anything_else(text):
 
 def test_atomic_write_replaces_whole_or_leaves_the_old_file(tmp_path):
     path = tmp_path / "out.json"
-    cli.atomic_write(path, lambda tmp: Path(tmp).write_text("first"))
+    files.atomic_write(path, lambda tmp: Path(tmp).write_text("first"))
     assert path.read_text() == "first"
 
     def broken(tmp):
@@ -32,7 +32,7 @@ def test_atomic_write_replaces_whole_or_leaves_the_old_file(tmp_path):
         raise OSError("disk full")
 
     with pytest.raises(OSError, match="disk full"):
-        cli.atomic_write(path, broken)
+        files.atomic_write(path, broken)
     assert path.read_text() == "first" and [p.name for p in tmp_path.iterdir()] == ["out.json"]
 
 
@@ -44,9 +44,9 @@ def test_exclusive_write_never_replaces_a_file_written_meanwhile(tmp_path):
         Path(tmp).write_text("mine")
 
     with pytest.raises(FileExistsError, match="written since this command started"):
-        cli.atomic_write(path, write, exclusive=True)
+        files.atomic_write(path, write, exclusive=True)
     assert path.read_text() == "the other process's finished result" and len(list(tmp_path.iterdir())) == 1
-    cli.atomic_write(tmp_path / "new.npz", lambda tmp: Path(tmp).write_text("mine"), exclusive=True)
+    files.atomic_write(tmp_path / "new.npz", lambda tmp: Path(tmp).write_text("mine"), exclusive=True)
     assert (tmp_path / "new.npz").read_text() == "mine"
 
 
@@ -67,11 +67,11 @@ def test_a_write_that_fails_on_a_full_disk_says_so_and_keeps_the_old_file(tmp_pa
 
     def torch_save_on_a_full_disk(tmp):
         raise RuntimeError("[enforce fail at inline_container.cc:626] . unexpected pos 64 vs 0")
-    monkeypatch.setattr(cli.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 1000, 1000))
+    monkeypatch.setattr(files.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 1000, 1000))
     full = r"result.pt: the disk is full \(RuntimeError while writing\); nothing was replaced"
     with pytest.raises(OSError, match=full):
-        cli.atomic_write(path, torch_save_on_a_full_disk)
+        files.atomic_write(path, torch_save_on_a_full_disk)
     assert path.read_bytes() == b"finished result" and os.listdir(tmp_path) == ["result.pt"]
-    monkeypatch.setattr(cli.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**12, 0, 10**12))
+    monkeypatch.setattr(files.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**12, 0, 10**12))
     with pytest.raises(RuntimeError, match="unexpected pos"):  # space left: the error is not the disk's
-        cli.atomic_write(path, torch_save_on_a_full_disk)
+        files.atomic_write(path, torch_save_on_a_full_disk)

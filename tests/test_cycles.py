@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import cycles
+from pasac_lag_hev import cli
 
 REPO = Path(__file__).resolve().parents[1]
 MPH = 1.609344  # [km/h per mph]
@@ -181,7 +182,7 @@ def test_cli_json_subprocess():
 
 
 def test_cli_table_main(capsys):
-    cycles.main([])
+    cli.cycles_main([])
     out = capsys.readouterr().out
     for name in cycles.CYCLES:
         assert name in out

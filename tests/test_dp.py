@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cli
+from pasac_lag_hev import cli
 import cycles
 import dp
+from pasac_lag_hev import dp_results
 import hev_env as he
 import hev_model as hm
 
@@ -44,7 +45,7 @@ def _loop_oracle(p, cycle, te_step, n_soc, soc_final):
     """J_k on the grid nodes and the boundary lines (lo, hi, J(lo), J(hi)) by explicit loops: one scalar
     ``step_physics`` call per node, previous gear, shift and input; bisection for the boundary lines;
     inf = infeasible."""
-    cur = hm.Cursor(cycle)
+    cur = cycles.Cursor(cycle)
     t_e, clutch = dp.input_grid(p, te_step)
     grid = np.linspace(p.soc_min, p.soc_max, n_soc)
     h = grid[1] - grid[0]
@@ -135,7 +136,7 @@ def _loop_oracle(p, cycle, te_step, n_soc, soc_final):
 
 def _exhaustive(p, cycle, te_step, soc0, gear0, soc_final):
     """Minimum fuel over every input sequence (3 shifts x U inputs per step) on the continuous SOC."""
-    cur = hm.Cursor(cycle)
+    cur = cycles.Cursor(cycle)
     t_e, clutch = dp.input_grid(p, te_step)
     n_u = len(t_e)
     soc, gear, fuel = np.array([soc0]), np.array([gear0]), np.zeros(1)
@@ -196,7 +197,7 @@ def test_battery_over_power_is_infeasible():
     ctg = dp.backward(tables, args, p)
     _assert_same(ctg, _loop_oracle(p, cycle, args.te_step, args.n_soc, args.soc_final_min))
     pol = dp.forward(tables, ctg, args, p)
-    cur, soc = hm.Cursor(cycle), args.soc0
+    cur, soc = cycles.Cursor(cycle), args.soc0
     for k in range(cycle.n_steps):
         r = hm.step_physics(p, cur.v[k], cur.a[k], pol.gear[k], tables.clutch[pol.u[k]], tables.t_e[pol.u[k]], soc)
         assert r.cost == 0 and r.soc_next == pol.soc[k + 1], k
@@ -263,7 +264,7 @@ def test_boundary_lines_ignore_inputs_that_cannot_reach():
 @pytest.mark.parametrize("first, n_steps", [(0, 4), (8, 4), (18, 4)])
 def test_dp_equals_exhaustive_search_loose_end(first, n_steps):
     cycle = _slice(first, n_steps)
-    gear0 = int(hm.initial_gear(P, hm.Cursor(cycle).v[:1])[0])  # moving starts need a higher gear
+    gear0 = int(hm.initial_gear(P, cycles.Cursor(cycle).v[:1])[0])  # moving starts need a higher gear
     args = dp.DPArgs(n_soc=50, te_step=100.0, gear0=gear0, soc_final_min=P.soc_min)
     best = _exhaustive(P, cycle, args.te_step, args.soc0, args.gear0, P.soc_min)
     tables = dp.stage_tables(P, cycle, args.te_step)
@@ -323,7 +324,7 @@ def test_dp_beats_random_feasible_sequences():
 
 def test_replay_through_env_agrees():
     res = dp.solve(dp.DPArgs(cycle="whvc", n_steps=240), P)
-    check = dp.replay(res, P)
+    check = dp_results.replay(res, P)
     assert check["violations"] == 0
     assert check["fuel_kg"] == pytest.approx(res.fuel_kg, rel=5e-3)
     assert abs(check["fuel_kg"] - res.fuel_kg) < 1e-9  # same physics: far tighter than the 0.5 % asked
@@ -342,34 +343,34 @@ def test_paper_eq29_replay_and_trajectory_fields():
     assert np.all(res.t_e[res.clutch == 0] == 0.0)
     assert res.fuel_kg == pytest.approx(float(np.sum(res.fuel_rate)), rel=1e-12)
     with pytest.raises(ValueError, match="loss_on_regen"):
-        dp.replay(res, P)
-    check = dp.replay(res, p)
+        dp_results.replay(res, P)
+    check = dp_results.replay(res, p)
     assert check["violations"] == 0 and abs(check["fuel_kg"] - res.fuel_kg) < 1e-9
 
 
 def test_save_load_roundtrip(tmp_path):
     res = dp.solve(dp.DPArgs(cycle="tiny", n_soc=100, te_step=25.0), P)
     path = tmp_path / "dp_tiny.npz"
-    res.save(path)
-    back = dp.DPResult.load(path)
+    dp_results.save(res, path)
+    back = dp_results.load(path)
     for name in ("soc", "gear", "clutch", "shift", "t_e", "t_m", "t_b", "fuel_rate"):
         np.testing.assert_array_equal(getattr(back, name), getattr(res, name))
     assert back.fuel_kg == res.fuel_kg and back.cycle == "tiny" and back.n_soc == 100 and back.te_step == 25.0
     assert back.args == res.args
     with pytest.raises(FileNotFoundError, match="no such DP result"):
-        dp.DPResult.load(tmp_path / "missing.npz")
+        dp_results.load(tmp_path / "missing.npz")
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(ValueError, match="missing arrays"):
-        dp.DPResult.load(tmp_path / "other.npz")
+        dp_results.load(tmp_path / "other.npz")
 
 
 def test_shipped_results_replay_on_current_physics():
     # results/dp_whvc.npz must still be the optimum of today's hev_model: replaying it must give its fuel
     from pathlib import Path
     root = Path(dp.__file__).resolve().parent / "results"
-    res = dp.DPResult.load(root / "dp_whvc.npz")
+    res = dp_results.load(root / "dp_whvc.npz")
     assert res.n_soc == 400 and res.te_step == 5.0 and len(res.gear) == 900
-    check = dp.replay(res, hm.HEVParams(loss_on_regen=res.loss_on_regen))
+    check = dp_results.replay(res, hm.HEVParams(loss_on_regen=res.loss_on_regen))
     assert check["violations"] == 0 and abs(check["fuel_kg"] - res.fuel_kg) < 1e-9
     summary = json.loads((root / "dp_summary.json").read_text())
     assert summary["cycles"]["whvc"]["loss_on_regen"]["fuel_kg"] == pytest.approx(res.fuel_kg, abs=1e-6)
@@ -382,7 +383,7 @@ def test_stage_tables_layout():
     assert t.clutch[0] == 0 and np.all(t.clutch[1:] == 1) and t.t_e[0] == 0.0 and t.t_e[-1] == 575.0
     np.testing.assert_allclose(np.diff(t.t_e[1:]), 5.0)
     k, g, u = 5, 1, 40
-    d = hm.drivetrain(P, hm.Cursor(c).v[k], c.accel[k], np.array(g), np.array(1), np.array(t.t_e[u]))
+    d = hm.drivetrain(P, cycles.Cursor(c).v[k], c.accel[k], np.array(g), np.array(1), np.array(t.t_e[u]))
     assert t.fuel[k, g, u] == d.fuel_rate * c.dt and t.p_batt[k, g, u] == d.p_batt
     assert t.feasible[k, g, u] == (not (d.viol_omega or d.viol_tm or d.viol_te))
     assert not t.feasible.all() and t.feasible.any(axis=(1, 2)).all()
@@ -414,25 +415,25 @@ def test_cycle_name_is_canonical():
 def test_corrupt_result_file_names_it(tmp_path):
     res = dp.solve(dp.DPArgs(cycle="tiny", n_soc=50, te_step=50.0, n_steps=3), P)
     path = tmp_path / "dp_tiny.npz"
-    res.save(path)
+    dp_results.save(res, path)
     path.write_bytes(path.read_bytes()[:200])  # truncated
     with pytest.raises(ValueError, match="dp_tiny.npz: not a DP result"):
-        dp.DPResult.load(path)
+        dp_results.load(path)
 
 
 def test_tracks():
-    assert dp.params_for("project").loss_on_regen and not dp.params_for("paper").loss_on_regen
-    assert dp.results_dir("paper") == dp.results_dir("project") / "paper"
-    assert dp.results_dir("project") == Path(dp.__file__).resolve().parent / "results"
-    for fn in (dp.params_for, dp.results_dir):
+    assert dp_results.params_for("project").loss_on_regen and not dp_results.params_for("paper").loss_on_regen
+    assert dp_results.results_dir("paper") == dp_results.results_dir("project") / "paper"
+    assert dp_results.results_dir("project") == Path(dp.__file__).resolve().parent / "results"
+    for fn in (dp_results.params_for, dp_results.results_dir):
         with pytest.raises(ValueError, match="track"):
             fn("Paper")
 
 
 @pytest.mark.parametrize("track", ["paper", "project"])
 def test_solve_paper_cycles_writes_the_tracks_physics(tmp_path, track):
-    out = dp.solve_paper_cycles(tmp_path, dp.DPArgs(n_soc=50, te_step=50.0), track=track, names=("tiny",))
-    res = dp.DPResult.load(tmp_path / "dp_tiny.npz")
+    out = dp_results.solve_paper_cycles(tmp_path, dp.DPArgs(n_soc=50, te_step=50.0), track=track, names=("tiny",))
+    res = dp_results.load(tmp_path / "dp_tiny.npz")
     assert res.loss_on_regen == (track == "project")
     saved = json.loads((tmp_path / "dp_summary.json").read_text())
     assert saved == out and saved["track"] == track
@@ -444,12 +445,12 @@ def test_solve_paper_cycles_writes_the_tracks_physics(tmp_path, track):
 
 
 def test_shipped_paper_track_results():
-    root = dp.results_dir("paper")
+    root = dp_results.results_dir("paper")
     summary = json.loads((root / "dp_summary.json").read_text())
     assert summary["track"] == "paper" and set(summary["cycles"]) == set(cycles.PAPER_CYCLES)
-    res = dp.DPResult.load(root / "dp_whvc.npz")
+    res = dp_results.load(root / "dp_whvc.npz")
     assert not res.loss_on_regen and res.n_soc == 400 and res.te_step == 5.0
-    check = dp.replay(res, dp.params_for("paper"))
+    check = dp_results.replay(res, dp_results.params_for("paper"))
     assert check["violations"] == 0 and abs(check["fuel_kg"] - res.fuel_kg) < 1e-9
     assert summary["cycles"]["whvc"]["paper_eq29"]["fuel_kg"] == pytest.approx(res.fuel_kg, abs=1e-6)
 
@@ -462,10 +463,10 @@ TINY = ["--cycle", "tiny", "--n-soc", "50", "--te-step", "50", "--n-steps", "5",
 
 
 def _run(capsys, argv):
-    """(exit status, stdout, stderr) of ``dp.main(argv)``."""
+    """(exit status, stdout, stderr) of ``dp_results.main(argv)``."""
     code = 0
     try:
-        dp.main(argv)
+        dp_results.main(argv)
     except SystemExit as exc:
         code = exc.code
     out = capsys.readouterr()
@@ -504,15 +505,15 @@ def test_cli_save_checked_before_the_solve(capsys, tmp_path, monkeypatch):
 def test_cli_save_force_and_paper_preset(capsys, tmp_path):
     path = tmp_path / "dp_tiny.npz"
     code, out, _ = _run(capsys, TINY + ["--save", str(path), "--json"])
-    assert code == 0 and json.loads(out)["loss_on_regen"] is True and dp.DPResult.load(path).loss_on_regen
+    assert code == 0 and json.loads(out)["loss_on_regen"] is True and dp_results.load(path).loss_on_regen
     code, _, err = _run(capsys, TINY + ["--save", str(path), "--preset", "paper"])
-    assert code == 2 and "pass --force" in err and dp.DPResult.load(path).loss_on_regen
+    assert code == 2 and "pass --force" in err and dp_results.load(path).loss_on_regen
     code, out, _ = _run(capsys, TINY + ["--save", str(path), "--force", "--json", "--preset", "paper"])
-    assert code == 0 and json.loads(out)["loss_on_regen"] is False and not dp.DPResult.load(path).loss_on_regen
+    assert code == 0 and json.loads(out)["loss_on_regen"] is False and not dp_results.load(path).loss_on_regen
 
 
 def test_cli_paper_cycles_refuses_existing_files_before_solving(capsys, tmp_path, monkeypatch):
-    monkeypatch.setattr(dp, "solve_paper_cycles", lambda *a: pytest.fail("solved before checking the folder"))
+    monkeypatch.setattr(dp_results, "solve_paper_cycles", lambda *a: pytest.fail("solved before checking the folder"))
     (tmp_path / "dp_summary.json").write_text("{}")
     code, _, err = _run(capsys, ["--paper-cycles", str(tmp_path)])
     assert code == 2 and "dp_summary.json exists; pass --force" in err

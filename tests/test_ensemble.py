@@ -1,4 +1,4 @@
-"""ensemble.py: the gradient step compiled (as eager, to float rounding) and vmapped over several runs; train_many
+"""runner.py's speed: the gradient step compiled (as eager, to float rounding) and vmapped over several runs; train_many
 (one vmapped ``update``): each run ends exactly as trained alone."""
 import csv
 import subprocess
@@ -8,9 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-import ensemble
 import pasac_lag as pl
-import runner
+from pasac_lag_hev import runner
 from test_pasac_lag import filled_buffer, tiny_args
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,7 +35,7 @@ def looped(monkeypatch):
     """Replace vmap in ``step_function(agent, runs=K)`` by K single steps in turn (stacked in, stacked out): the run
     machinery of several seeds then must give each run exactly as trained alone, on any CPU. vmap's own numerics are
     checked step by step below (its batched matmuls may round otherwise than one run's, as on AMD EPYC here)."""
-    one = ensemble.step_function
+    one = runner.step_function
 
     def step_function(agent, runs=0, compiled=True):
         single = one(agent, compiled=False)
@@ -44,10 +43,10 @@ def looped(monkeypatch):
             return single
 
         def step(state, *batch):
-            out = [single(ensemble.unstack(state, i), *(b[i] for b in batch)) for i in range(runs)]
-            return ensemble.stack([s for s, _ in out]), {k: torch.stack([logs[k] for _, logs in out]) for k in out[0][1]}
+            out = [single(runner.unstack(state, i), *(b[i] for b in batch)) for i in range(runs)]
+            return runner.stack([s for s, _ in out]), {k: torch.stack([logs[k] for _, logs in out]) for k in out[0][1]}
         return step
-    monkeypatch.setattr(ensemble, "step_function", step_function)
+    monkeypatch.setattr(runner, "step_function", step_function)
 
 
 @pytest.mark.parametrize("kw", [{}, {"algo": "pasac"}, {"lam_on_policy": False, "autotune_alpha": False}])
@@ -63,10 +62,10 @@ def test_vmapped_steps_equal_single_agents(kw):
         torch.manual_seed(seed)
         agents.append(pl.Agent(args))
         agents[-1].state["lam"] = torch.tensor(0.3 * seed if agents[-1].lagrangian else 0.0)
-    before = [ensemble.tree_map(torch.clone, a.state) for a in agents]
+    before = [runner.tree_map(torch.clone, a.state) for a in agents]
     buffers = [filled_buffer(256, cost=0.5, seed=s) for s in range(3)]
     gens, gens_alone = ([torch.Generator().manual_seed(10 + s) for s in range(3)] for _ in range(2))
-    stacked, step = ensemble.stack([a.state for a in agents]), ensemble.step_function(agents[0], runs=3, compiled=False)
+    stacked, step = runner.stack([a.state for a in agents]), runner.step_function(agents[0], runs=3, compiled=False)
     for _ in range(20):
         draws = []
         for buffer, gen in zip(buffers, gens):  # what pasac_lag.minibatch draws, in Agent.gradient_step's order
@@ -75,7 +74,7 @@ def test_vmapped_steps_equal_single_agents(kw):
         for agent, buffer, gen in zip(agents, buffers, gens_alone):
             agent.gradient_step(*buffer.sample(32, gen), gen)
     for i, agent in enumerate(agents):
-        vmapped = ensemble.unstack(stacked, i)
+        vmapped = runner.unstack(stacked, i)
         for group in ("actor", "critics", "critics_target"):
             for k, v in agent.state[group].items():
                 travelled = (v - before[i][group][k]).norm()
@@ -128,7 +127,7 @@ def test_cli_seeds_one_folder_each(tmp_path):
 
 def compiled_agent(args: pl.Args) -> pl.Agent:
     agent = pl.Agent(args)
-    agent.step = ensemble.step_function(agent, compiled=True)
+    agent.step = runner.step_function(agent, compiled=True)
     return agent
 
 
@@ -138,8 +137,8 @@ def test_compiled_step_agrees_with_eager_over_300_steps():
     torch.manual_seed(0)
     eager = pl.Agent(args)
     compiled = compiled_agent(args)
-    compiled.state = ensemble.tree_map(torch.clone, eager.state)
-    before = ensemble.tree_map(torch.clone, eager.state)
+    compiled.state = runner.tree_map(torch.clone, eager.state)
+    before = runner.tree_map(torch.clone, eager.state)
     buf = filled_buffer(1024, cost=0.5)
     gens = [torch.Generator().manual_seed(3) for _ in range(2)]
     for _ in range(300):
@@ -156,8 +155,8 @@ def test_compiled_step_agrees_with_eager_over_300_steps():
     assert compiled.alpha == pytest.approx(eager.alpha, rel=1e-4)
     # the compiled vmapped step of train_many: two runs stacked, the first of them the run above
     other = pl.Agent(args)
-    stacked = ensemble.stack([pl.Agent(args).state if i else ensemble.tree_map(lambda t: t.clone(), before) for i in range(2)])
-    step, gens = ensemble.step_function(other, runs=2, compiled=True), [torch.Generator().manual_seed(s) for s in (3, 9)]
+    stacked = runner.stack([pl.Agent(args).state if i else runner.tree_map(lambda t: t.clone(), before) for i in range(2)])
+    step, gens = runner.step_function(other, runs=2, compiled=True), [torch.Generator().manual_seed(s) for s in (3, 9)]
     for _ in range(300):
         draws = [(*buf.sample(64, gen), *(torch.randn(64, 7, generator=gen) for _ in range(2))) for gen in gens]
         stacked, _ = step(stacked, *map(torch.stack, zip(*draws)))
@@ -176,7 +175,7 @@ def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch, capsy
     monkeypatch.setattr(torch, "compile", no_compiler)
     torch.manual_seed(0)
     agent, eager = compiled_agent(pl.Args(batch_size=32)), pl.Agent(pl.Args(batch_size=32))
-    eager.state = ensemble.tree_map(torch.clone, agent.state)
+    eager.state = runner.tree_map(torch.clone, agent.state)
     buf, gens = filled_buffer(256), [torch.Generator().manual_seed(1) for _ in range(2)]
     for _ in range(3):
         for a, gen in zip((agent, eager), gens):

@@ -6,9 +6,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-import baselines
+from pasac_lag_hev import baselines
 import cycles
 import dp
+from pasac_lag_hev import dp_results
 import evaluation as ev
 import hev_env as he
 import hev_model as hm
@@ -229,39 +230,39 @@ def test_evaluate_refuses_a_dp_reference_on_other_physics():
 
 
 def test_load_dp_names_a_truncated_file(tmp_path):
-    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
+    dp_results.save(dp.solve(dp.DPArgs(cycle="tiny")), tmp_path / "dp_tiny.npz")
     data = (tmp_path / "dp_tiny.npz").read_bytes()
     (tmp_path / "dp_tiny.npz").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="dp_tiny.npz cannot be read"):
-        dp.load_dp("tiny", tmp_path)
+        dp_results.load_dp("tiny", tmp_path)
 
 
 def test_load_dp_hint_solves_the_folders_track(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"python dp.py --cycle tiny --save"):
-        dp.load_dp("tiny", tmp_path)
+        dp_results.load_dp("tiny", tmp_path)
     with pytest.raises(FileNotFoundError, match=r"python dp.py --cycle tiny --preset paper --save"):
-        dp.load_dp("tiny", tmp_path / "paper")
+        dp_results.load_dp("tiny", tmp_path / "paper")
 
 
 def test_load_dp_checks_what_the_file_says_it_is(tmp_path):
     """A DP reference is trusted by what it records, not by its file name: the cycle, the trace's digest, an optimum."""
     res = dp.solve(dp.DPArgs(cycle="tiny"))
     assert res.cycle_digest == cycles.load("tiny").digest
-    res.save(tmp_path / "dp_whvc.npz")  # the tiny cycle's result under WHVC's name
+    dp_results.save(res, tmp_path / "dp_whvc.npz")  # the tiny cycle's result under WHVC's name
     with pytest.raises(ValueError, match="solved on cycle 'tiny', not 'whvc'"):
-        dp.load_dp("whvc", tmp_path)
+        dp_results.load_dp("whvc", tmp_path)
     trace = tmp_path / "mine.csv"
     speeds = lambda k: "".join(f"{t},{min(t, 20 - t) * k}\n" for t in range(21))  # noqa: E731 (0 at both ends)
     trace.write_text("time_s,speed_kmh\n" + speeds(3.0))
     edited = dp.solve(dp.DPArgs(cycle=str(trace)))
     trace.write_text("time_s,speed_kmh\n" + speeds(3.1))  # edited in place after the solve
-    edited.save(tmp_path / f"dp_{edited.cycle}.npz")
+    dp_results.save(edited, tmp_path / f"dp_{edited.cycle}.npz")
     with pytest.raises(ValueError, match=r"digest .*, the cycle now has .* \(its file changed since\)"):
-        dp.load_dp(str(trace), tmp_path)
+        dp_results.load_dp(str(trace), tmp_path)
     for fuel in (-0.7, 0.0):
         res.fuel_kg = fuel
-        res.save(tmp_path / "dp_tiny.npz")
+        dp_results.save(res, tmp_path / "dp_tiny.npz")
         with pytest.raises(ValueError, match="are no DP optimum"):
-            dp.load_dp("tiny", tmp_path)
+            dp_results.load_dp("tiny", tmp_path)
     with pytest.raises(ValueError, match="are no DP optimum"):  # a NaN cannot be saved (strict JSON meta)
-        dp.check_dp(SimpleNamespace(cycle="tiny", cycle_digest="", fuel_kg=float("nan"), soc_final=0.6), "tiny", "x")
+        dp_results.check_dp(SimpleNamespace(cycle="tiny", cycle_digest="", fuel_kg=float("nan"), soc_final=0.6), "tiny", "x")

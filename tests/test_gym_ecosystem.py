@@ -18,7 +18,7 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
 import hev_env as he
-import hev_gym as hg
+from pasac_lag_hev import hev_gym as hg
 import hev_model as hm
 
 REPO = Path(__file__).resolve().parents[1]
@@ -245,7 +245,7 @@ def test_an_sb3_model_file_is_scored_through_the_cli(tmp_path):
                          text=True, cwd=REPO)
     assert out.returncode == 0, out.stderr
     row = json.loads(out.stdout)
-    import policies
+    from pasac_lag_hev import policies
 
     here = policies.score(policies.sb3_policy(str(tmp_path / "sac.zip"), "SAC"), "tiny", "scaled",
                           results_dir=tmp_path)

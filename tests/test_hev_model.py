@@ -275,7 +275,7 @@ def test_whole_cycle_wheel_work_is_aero_plus_rolling(name):
     # standstill to standstill, so sum T_w v / r dt = sum F_aero v dt + mu m g * distance exactly. Rolling is
     # switched off only where v = 0, where it contributes no work anyway.
     c = cycles.load(name)
-    cur = hm.Cursor(c)
+    cur = cycles.Cursor(c)
     t_w = hm.wheel_torque(P, cur.v, cur.a)
     work = np.sum(t_w * cur.v / 0.5715 * cur.dt)  # [J]
     v_mean = 0.5 * (c.speed[1:] + c.speed[:-1])
@@ -481,7 +481,7 @@ def test_start_wraps_around_the_cycle():
     env = he.HEVEnv(he.EnvConfig(cycle="whvc"))
     start = 897
     info, _, _ = run_episode(env, random_policy(0, ()), seed=0, options={"start": start, "soc0": 0.6})
-    cur = hm.Cursor(env.cycle)
+    cur = cycles.Cursor(env.cycle)
     assert len(info["v"]) == 900
     np.testing.assert_array_equal(info["v"], np.roll(cur.v, -start))
     np.testing.assert_array_equal(info["a"], np.roll(cur.a, -start))

@@ -11,16 +11,15 @@ import torch
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
-import cli
+from pasac_lag_hev import cli
 import cycles
-import ensemble
 import evaluation
-import files
+from pasac_lag_hev import files
 import hev_env as he
 import hev_model as hm
 import pasac_lag as pl
-import policies
-import runner
+from pasac_lag_hev import policies
+from pasac_lag_hev import runner
 
 
 def tiny_args(tmp_path, **kw):
@@ -382,7 +381,7 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
     lag = algo == "pasac-lag"
     agent.state["lam"] = torch.tensor(0.7 if lag else 0.0)
     agent.state["critics_target"] = {k: w + 0.1 * torch.randn_like(w) for k, w in agent.state["critics"].items()}
-    before = ensemble.tree_map(torch.clone, agent.state)
+    before = runner.tree_map(torch.clone, agent.state)
     obs, act, rew, cost, obs_next = filled_buffer(cost=0.5).sample(32, torch.Generator().manual_seed(3))
     agent.gradient_step(obs, act, rew, cost, obs_next, torch.Generator().manual_seed(4))
 

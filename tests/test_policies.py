@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 import dp
-import files
-import policies
-import runner
+from pasac_lag_hev import dp_results
+from pasac_lag_hev import files
+from pasac_lag_hev import policies
+from pasac_lag_hev import runner
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +50,7 @@ def test_checkpoint_track_and_physics_come_from_its_file(checkpoint, tmp_path):
 
 
 def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):
-    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
+    dp_results.save(dp.solve(dp.DPArgs(cycle="tiny")), tmp_path / "dp_tiny.npz")
     policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json",
                    "--allow-invalid"])  # tiny is too short for a trustworthy SOC correction: ECMS lands below DP
     row = json.loads(capsys.readouterr().out)
@@ -68,7 +69,7 @@ def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):
 
 
 def test_cli_shield_wraps_any_policy_and_counts_steps_without_an_admissible_action(tmp_path, capsys, checkpoint):
-    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
+    dp_results.save(dp.solve(dp.DPArgs(cycle="tiny")), tmp_path / "dp_tiny.npz")
     for source in (["--checkpoint", str(checkpoint)], ["--baseline", "rule"]):
         policies.main([*source, "--cycle", "tiny", "--results-dir", str(tmp_path), "--json", "--shield",
                        "--allow-invalid"])

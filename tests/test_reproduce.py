@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 
 import dp
+from pasac_lag_hev import dp_results
 import evaluation as ev
-import figures as fg
-import files
-import policies
+from pasac_lag_hev import report as fg
+from pasac_lag_hev import files
+from pasac_lag_hev import policies
 import reproduce as rp
-import runner
-import tables as tb
+from pasac_lag_hev import runner
+from pasac_lag_hev import report as tb
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def shipped(tmp_path_factory):
     shutil.copy(out["policy"], ckpt / "pasac-lag_seed0.pt")
     shutil.copy(root / "run" / "log.csv", ckpt / "pasac-lag_seed0_log.csv")
     coarse = dp.solve(dp.DPArgs(cycle="whvc", n_soc=41, te_step=25.0))  # fast; the tables only need a reference
-    coarse.save(dp.dp_path("whvc", results))
+    dp_results.save(coarse, dp_results.dp_path("whvc", results))
     shutil.copy(tb.RESULTS / "baselines_whvc.json", results / "baselines_whvc.json")
     return SimpleNamespace(ckpt=ckpt, results=results, dp=coarse)
 
@@ -91,7 +92,7 @@ def test_corrupt_checkpoint_is_reported_not_raised(shipped, tmp_path):
     (tmp_path / "pasac_seed1.pt").write_bytes(b"not a checkpoint")
     shutil.copy(shipped.ckpt / "pasac-lag_seed0.pt", tmp_path / "pasac_seed2.pt")  # a Lag policy under PASAC's name
     found, _ = tb.find_checkpoints(tmp_path)
-    rows, _, problems = tb.evaluate_checkpoints(found, {"tiny": shipped.dp}, cycle_names=("tiny",),
+    rows, _, problems = policies.evaluate_checkpoints(found, {"tiny": shipped.dp}, cycle_names=("tiny",),
                                                 time_cycles=())
     assert [(r["algo"], r["seed"]) for r in rows] == [("pasac-lag", 0)]
     assert len(problems) == 2
@@ -126,9 +127,9 @@ def test_read_log_names_the_bad_column_and_row(shipped, tmp_path):
 
 
 def test_missing_dp_is_reported_or_solved(tmp_path):
-    dps, source = tb.dp_references(("tiny",), tmp_path, solve_missing=False)
+    dps, source = dp_results.references(("tiny",), tmp_path, solve_missing=False)
     assert dps == {} and "missing" in source["tiny"]
-    dps, source = tb.dp_references(("tiny",), tmp_path, solve_missing=True)
+    dps, source = dp_results.references(("tiny",), tmp_path, solve_missing=True)
     assert dps["tiny"].fuel_kg > 0 and source["tiny"].startswith("solved now")
     assert not (tmp_path / "dp_tiny.npz").exists()  # solved in memory, never written
 
@@ -314,13 +315,13 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys, monkeypatch):
 
 
 def test_corrupt_dp_result_is_named_and_solved_in_memory(tmp_path):
-    dp.solve(dp.DPArgs(cycle="tiny")).save(tmp_path / "dp_tiny.npz")
+    dp_results.save(dp.solve(dp.DPArgs(cycle="tiny")), tmp_path / "dp_tiny.npz")
     data = (tmp_path / "dp_tiny.npz").read_bytes()
     (tmp_path / "dp_tiny.npz").write_bytes(data[:100])  # truncated
-    dps, source = tb.dp_references(("tiny",), tmp_path)
+    dps, source = dp_results.references(("tiny",), tmp_path)
     assert dps["tiny"].fuel_kg > 0 and source["tiny"].startswith("solved now") and "dp_tiny.npz" in source["tiny"]
     assert (tmp_path / "dp_tiny.npz").read_bytes() == data[:100]  # never rewritten
-    paper = tb.dp_references(("tiny",), tmp_path / "none", params=tb.hm.HEVParams(loss_on_regen=False))[0]
+    paper = dp_results.references(("tiny",), tmp_path / "none", params=tb.hm.HEVParams(loss_on_regen=False))[0]
     assert paper["tiny"].loss_on_regen is False
 
 
@@ -347,7 +348,7 @@ def test_invalid_baselines_file_is_named_and_skipped(tmp_path):
 
 def test_checkpoint_of_another_track_is_skipped(shipped):
     found, _ = tb.find_checkpoints(shipped.ckpt, seeds=(0,))
-    rows, _, problems = tb.evaluate_checkpoints(found, {"tiny": shipped.dp}, ("tiny",), time_cycles=(),
+    rows, _, problems = policies.evaluate_checkpoints(found, {"tiny": shipped.dp}, ("tiny",), time_cycles=(),
                                                 track="paper")
     assert rows == [] and "belongs to the project track" in problems[0]
 
@@ -363,15 +364,15 @@ def test_paper_track_evaluates_each_checkpoint_on_its_physics(shipped, tmp_path)
     state.setdefault("meta", {})["track"] = "paper"
     torch.save(state, ckpt / "pasac-lag_seed0.pt")
     paper_physics = tb.hm.HEVParams(loss_on_regen=False)
-    dp.solve(dp.DPArgs(cycle="whvc", n_soc=41, te_step=25.0), paper_physics).save(results / "dp_whvc.npz")
+    dp_results.save(dp.solve(dp.DPArgs(cycle="whvc", n_soc=41, te_step=25.0), paper_physics), results / "dp_whvc.npz")
     report = rp.reproduce(rp.ReproduceConfig(checkpoints=ckpt, results=results, figures=None, cycles=("whvc",),
                                              baselines=False, track="paper"))
     assert report["checkpoints"]["problems"] == [] and [r["algo"] for r in report["rows"]] == ["pasac-lag"]
     direct = ev.evaluate(ev.rl_policy(policies.load_policy(ckpt / "pasac-lag_seed0.pt")[0]), "whvc",
-                         dp.DPResult.load(results / "dp_whvc.npz"), params=paper_physics, time_policy=False)
+                         dp_results.load(results / "dp_whvc.npz"), params=paper_physics, time_policy=False)
     assert report["rows"][0]["fuel_o_kg"] == pytest.approx(direct["fuel_o_kg"], rel=1e-12)
     text = rp.format_report(report)
     assert text.startswith("Paper track") and "Table 3 (paper track)" in text and "Table 2 (paper track)" in text
     # the project track's DP file is on the other physics: the paper track never uses it
-    dps, source = tb.dp_references(("whvc",), shipped.results, params=paper_physics, solve_missing=False)
+    dps, source = dp_results.references(("whvc",), shipped.results, params=paper_physics, solve_missing=False)
     assert dps == {} and "loss_on_regen=True" in source["whvc"]

@@ -8,7 +8,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import files  # noqa: E402
+from pasac_lag_hev import files  # noqa: E402
 import road_test  # noqa: E402
 
 
@@ -43,7 +43,7 @@ def test_per_cycle_means_over_seeds_and_sums_violations():
 def test_rows_are_kept_by_digest_and_a_misnamed_policy_is_refused(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(road_test, "seven_cycles", lambda *a, **k: calls.append(a[2:4]) or _rows(0.01))
-    monkeypatch.setattr(road_test.tables, "dp_references", lambda *a, **k: ({}, {}))
+    monkeypatch.setattr(road_test.dp_results, "references", lambda *a, **k: ({}, {}))
     folder, cache = tmp_path / "ckpt", tmp_path / "cache"
     folder.mkdir()
     shutil.copy(ROOT / "checkpoints" / "pasac-lag_seed0.pt", folder / "pasac-lag_seed0.pt")

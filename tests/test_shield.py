@@ -7,7 +7,7 @@ import cycles
 import evaluation as ev
 import hev_env as he
 import hev_model as hm
-import shield
+from pasac_lag_hev import shield
 
 P = hm.HEVParams()
 N_STATES = 200

@@ -7,10 +7,10 @@ import shutil
 import pytest
 import torch
 
-import files
-import runner
-import sweep
-import tables as tb
+from pasac_lag_hev import files
+from pasac_lag_hev import runner
+from pasac_lag_hev import sweep
+from pasac_lag_hev import report as tb
 from test_ensemble import looped
 
 TINY = dict(cycle="tiny", total_episodes=16, num_envs=8, learning_starts=200, batch_size=64, checkpoint_every=1,

@@ -1,12 +1,12 @@
 """Statistics over seeds in tables.py: the percentile bootstrap against a case worked by hand, the IQM against its
-definition, and where both reach the printed tables."""
+definition, and where both reach the printed report."""
 import shutil
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-import tables as tb
+from pasac_lag_hev import report as tb
 
 
 def test_bootstrap_ci_of_a_hand_worked_case():

@@ -9,7 +9,7 @@ candidate actions says which are admissible; no formula of the powertrain is rep
 Paper map
 ---------
 Eq. (34)        observation [v, a, T_w, SOC, i_g, rho]   -> ``obs`` (N, 6); the interval's mean speed is
-                v + a * dt / 2 (a = (v_k+1 - v_k) / dt, as ``hev_model.Cursor`` drives it)
+                v + a * dt / 2 (a = (v_k+1 - v_k) / dt, as ``cycles.Cursor`` drives it)
 Eq. (35)        composite action (6 scores, torque)      -> ``action`` (N, 7), read by ``hev_model.decode_action``
 Eqs. (37)-(38)  I(omega), I(T_m), I(SOC)                 -> ``hev_model.StepResult`` costs
 
@@ -43,8 +43,8 @@ from typing import Callable
 
 import numpy as np
 
-import hev_env as he
-import hev_model as hm
+from pasac_lag_hev import hev_env as he
+from pasac_lag_hev import hev_model as hm
 
 
 @dataclass(frozen=True)

@@ -5,14 +5,16 @@
   ``select_best``: the actor of the round with the best score on validation episodes, ``evaluation.validate``),
   held by a lock for the whole run;
 - an exact resume: a resumed run equals the uninterrupted one, and refuses another run's state or a changed setting;
-- several seeds in one process (``train_many``): their gradient steps as one vmapped ``pasac_lag.update``
-  (``ensemble.py``);
+- speed without a second dialect of Alg. 1 (decision 24b): ``pasac_lag.update``, one pure function of one run's
+  state, compiled whole (``compile_step``), and several seeds in one process (``train_many``: their gradient steps
+  as one vmapped ``update``, ``train_lockstep``);
 - exports of a finished run's policy and log (``export_selected``), never over a finished one without ``force``;
-- the CLI: ``python runner.py train ...`` (``python pasac_lag.py train ...`` is the same command)."""
+- the CLI: ``python pasac_lag.py train ...`` (``pasac-lag train ...`` installed)."""
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import json
 import math
 import os
@@ -24,16 +26,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import cli
-import cycles as cycles_mod
-import ensemble
-import evaluation as ev
-import files
-import hev_env as he
-import hev_model as hm
-import imitation
-import pasac_lag as pl
-from files import CheckpointError
+from pasac_lag_hev import cli
+from pasac_lag_hev import cycles as cycles_mod
+from pasac_lag_hev import evaluation as ev
+from pasac_lag_hev import files
+from pasac_lag_hev import hev_env as he
+from pasac_lag_hev import hev_model as hm
+from pasac_lag_hev import pasac_lag as pl
+from pasac_lag_hev import shield
+from pasac_lag_hev.files import CheckpointError
 
 
 @dataclass
@@ -46,7 +47,7 @@ class RunArgs(pl.Args):
     run_dir: str = ""
     """Output folder; '' = runs/[paper/]<algo>_<cycle>_seed<seed> (``run_dir_of``)."""
     compile: bool = True
-    """Compile the gradient step (``pasac_lag.update``) whole where it pays (``ensemble.COMPILE_PAYS``; about 3x
+    """Compile the gradient step (``pasac_lag.update``) whole where it pays (``COMPILE_PAYS``; about 3x
     the updates/s of eager here, benchmarks/bench_train.py), eager with a warning where compilation fails. Compiled
     and eager agree to float rounding, not bit for bit (tests/test_ensemble.py)."""
     threads: int = 1
@@ -61,10 +62,10 @@ class RunArgs(pl.Args):
 
 FREE_ON_RESUME = tuple(f.name for f in fields(RunArgs) if f.name not in {g.name for g in fields(pl.Args)})
 SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the saved tensors' shapes: never change
-# they say which run it is (warm_start: how it began): never change, even when asked
-IDENTITY_FIELDS = ("seed", "cycle", "preset", "warm_start")
+# they say which run it is: never change, even when asked
+IDENTITY_FIELDS = ("seed", "cycle", "preset")
 # added later: how runs saved before them trained
-BEFORE_SETTING = {"shield": False, "validation": (), "mix": (), "warm_start": ""}
+BEFORE_SETTING = {"shield": False, "validation": (), "mix": ()}
 RUN_FILES = ("manifest.json", "state.pt", "log.csv")
 REPLAY_FLOATS = 2 * hm.OBS_DIM + hm.ACTION_DIM + 2  # float32 numbers per stored transition (s, a, r, c, s')
 
@@ -87,8 +88,6 @@ def check_args(args: pl.Args) -> None:
         raise ValueError(f"algo: expected one of {pl.ALGOS}, got {args.algo!r}")
     if args.preset not in pl.PRESETS:
         raise ValueError(f"preset: expected one of {tuple(pl.PRESETS)}, got {args.preset!r}")
-    if args.warm_start not in ("", *imitation.WARM_STARTS):
-        raise ValueError(f"warm_start: expected '' or one of {imitation.WARM_STARTS}, got {args.warm_start!r}")
     train = cycles_mod.load(args.cycle).name  # CycleError (a ValueError) naming the valid cycles
     keys = {setting: {cycles_mod.load(n).name: n for n in getattr(args, setting)} for setting in ("validation", "mix")}
     for setting, named in keys.items():
@@ -158,7 +157,7 @@ def save_state(run: Run) -> dict:
     env = tr.env.snapshot()
     buffer = {"pos": tr.buffer.pos, "size": size, **{k: v[:size].clone() for k, v in tr.buffer.data.items()}}
     return {"args": asdict(tr.args), "cycle_digest": cycles_mod.load(tr.args.cycle).digest,
-            "agent": ensemble.tree_map(torch.clone, tr.agent.state), "buffer": buffer,
+            "agent": tree_map(torch.clone, tr.agent.state), "buffer": buffer,
             "torch_gen": tr.gen.get_state(), "torch_rng": torch.get_rng_state(),
             "np_rng": json.dumps(tr.rng.bit_generator.state), "env_rngs": json.dumps(env.pop("rngs")),
             "env_state": {k: torch.as_tensor(v) for k, v in env.items()}, "actor": actor_weights(tr.agent),
@@ -169,10 +168,10 @@ def save_state(run: Run) -> dict:
 def restore_state(run: Run, ckpt: dict) -> None:
     """Continue ``run`` exactly from ``save_state``'s dict."""
     tr, agent = run.tr, run.tr.agent
-    if ensemble.tree_map(lambda t: t.shape, ckpt["agent"]) != ensemble.tree_map(lambda t: t.shape, agent.state):
+    if tree_map(lambda t: t.shape, ckpt["agent"]) != tree_map(lambda t: t.shape, agent.state):
         raise CheckpointError("agent state: its tensors do not match this run's networks (an older version's "
                               "state.pt, or other settings); start anew")
-    agent.state = ensemble.tree_map(lambda t: t.to(agent.device, copy=True), ckpt["agent"])
+    agent.state = tree_map(lambda t: t.to(agent.device, copy=True), ckpt["agent"])
     buffer, saved = tr.buffer, ckpt["buffer"]
     buffer.pos, buffer.size = int(saved["pos"]), int(saved["size"])
     for k in buffer.data:
@@ -189,24 +188,32 @@ def restore_state(run: Run, ckpt: dict) -> None:
     run.best, run.rows = ckpt.get("best"), list(ckpt["rows"])
 
 
+def action_filter(args: pl.Args) -> shield.Shield | None:
+    """The safety layer (``Args.shield``) that Alg. 1's actions pass through, or None."""
+    return shield.Shield(hm.HEVParams(loss_on_regen=args.loss_on_regen), cycles_mod.load(args.cycle).dt) \
+        if args.shield else None
+
+
 def open_run(args: RunArgs, resume: bool, allow_changes: tuple[str, ...]) -> Run:
     """A fresh run (Alg. 1, l.1-2: ``pasac_lag.start``), or the one in ``run_dir`` continued exactly from state.pt."""
     run_dir = run_dir_of(args)
     state_path = run_dir / "state.pt"
-    tr = pl.start(args, args.device)
-    run = Run(run_dir, ensemble.compile_step(tr) if args.compile else tr)
+    tr = pl.start(args, args.device, action_filter(args))
+    run = Run(run_dir, compile_step(tr) if args.compile else tr)
     if not resume:
         if any((run_dir / f).exists() for f in RUN_FILES):
             hint = ("pass --resume (resume=True)" if state_path.exists() else
                     "it stopped in its first round: move it away")
             raise FileExistsError(f"{run_dir} already holds a run; {hint} or use another run_dir")
-        cloned = {"warm_start": imitation.warm_start(tr)} if args.warm_start else {}  # the fit, in the manifest
-        files.write_json(run_dir / "manifest.json", {"args": asdict(args), "changes": [], **cloned})
+        files.write_json(run_dir / "manifest.json", {"args": asdict(args), "changes": []})
         return run
     ckpt = files.load_checkpoint(state_path)
     if "rows" not in ckpt:
         raise CheckpointError(f"checkpoint {state_path}: written by an older version (no log rows); start anew")
     manifest = files.read_json(run_dir / "manifest.json")
+    if manifest["args"].get("warm_start"):  # the ECMS imitation, removed at 8f19506 (docs/decisions.md 23e)
+        raise CheckpointError(f"{run_dir}: warm-started ({manifest['args']['warm_start']!r}), which this version "
+                              "no longer does; resume it at commit 8f19506")
     changes = check_resume(asdict(args), manifest["args"], allow_changes, run_dir)
     saved = {**BEFORE_SETTING, **manifest["args"]}  # a setting the manifest predates: as the run trained
     for k in IDENTITY_FIELDS + SHAPE_FIELDS:  # a state.pt copied in from another run is not this run's
@@ -290,7 +297,7 @@ def end_round(run: Run, episodes: dict, qc: list[float]) -> None:
     tr, args, agent = run.tr, run.tr.args, run.tr.agent
     run.wall_s = time.perf_counter() - run.t0
     check_finite(run, tr.round)  # before this round's checkpoint: state.pt stays the last good one
-    actor = agent.act if tr.shield is None else lambda obs: tr.shield(obs, agent.act(obs))[0]
+    actor = agent.act if tr.action_filter is None else lambda obs: tr.action_filter(obs, agent.act(obs))[0]
     val = ev.validate(ev.rl_policy(actor), args.validation or args.cycle, tr.params)
     if args.select_best and val["score"] < run.best_score:  # our choice: the best round on validation episodes
         run.best_score, run.best_round = val["score"], tr.round
@@ -347,7 +354,7 @@ def train_many(runs_args: list[pl.Args], resume: bool = False, max_rounds: int |
                allow_changes: tuple[str, ...] = ()) -> list[dict]:
     """``train`` for K runs of one setting that differ only in ``seed`` and ``run_dir``, in one process: their
     environments step in lockstep and their gradient steps run as one vmapped ``pasac_lag.update``
-    (``ensemble.train_lockstep``). Each run keeps its own state, buffer, generators, folder, log, checkpoint and
+    (``train_lockstep``). Each run keeps its own state, buffer, generators, folder, log, checkpoint and
     exported policies, and ends as trained alone (to float rounding: vmap's batched kernels; bit for bit where they
     round as one run's do, tests/test_ensemble.py).
     Returns ``train``'s result per run."""
@@ -378,12 +385,12 @@ def train_many(runs_args: list[pl.Args], resume: bool = False, max_rounds: int |
                 def on_round(k, tr, episodes, qc):
                     torch.set_rng_state(torch_rngs[k])
                     end_round(runs[k], episodes, qc)
-                step = ensemble.train_lockstep([run.tr for run in runs], on_round, until, runs[0].tr.args.compile)
+                step = train_lockstep([run.tr for run in runs], on_round, until, runs[0].tr.args.compile)
         except pl.NonFiniteActions:  # mid-round: name the state entries at fault (the last good state.pt stays)
             for run in runs:
                 check_finite(run, run.tr.round + 1)
             raise
-        compiled = ensemble.is_compiled(step)
+        compiled = is_compiled(step)
         results = []
         for run, rng in zip(runs, torch_rngs):
             torch.set_rng_state(rng)  # the run's own global generator state goes into its state.pt
@@ -434,7 +441,99 @@ def export_selected(ckpt: dict, log_text: str, export: Path, command: str, force
     ckpt["meta"].update(command=command, log_digest=files.digest(log_text.encode()))  # the log says whose it is
     export.parent.mkdir(parents=True, exist_ok=True)
     files.save(ckpt, export, exclusive=not force)
-    cli.atomic_write(export.with_name(export.stem + "_log.csv"), lambda tmp: Path(tmp).write_text(log_text))
+    files.atomic_write(export.with_name(export.stem + "_log.csv"), lambda tmp: Path(tmp).write_text(log_text))
+
+
+# --- Speed: the one update compiled whole, and vmapped over K runs ------------------------------------------
+
+COMPILE_PAYS = 20_000  # gradient steps: compiling costs 15-30 s here, the time of about 5 000 eager steps
+
+
+def step_function(agent: pl.Agent, runs: int = 0, compiled: bool = True):
+    """``update`` bound to ``agent``'s templates and settings; ``runs`` > 0: vmapped over that many stacked states
+    (``stack``); ``compiled``: one torch.compile graph, or eager where compilation fails (a one-line warning)."""
+    fn = functools.partial(pl.update, agent)
+    fn = torch.func.vmap(fn) if runs else fn
+    return _CompiledOrEager(fn) if compiled else fn
+
+
+class _CompiledOrEager:
+    """``torch.compile(fn, fullgraph=True)``, or ``fn`` eager once a first compiled call fails (no C compiler)."""
+
+    def __init__(self, fn):
+        self.eager, self.fn, self.compiled = fn, torch.compile(fn, fullgraph=True), None
+
+    def __call__(self, *inputs):
+        if self.compiled is None:
+            try:
+                out, self.compiled = self.fn(*inputs), True
+                return out
+            except Exception as exc:  # torch raises many types: a missing compiler, an unsupported operation, ...
+                print(f"torch.compile unavailable ({type(exc).__name__}: {str(exc).splitlines()[0][:120]}); "
+                      "the gradient step runs eager", file=sys.stderr)
+                self.fn, self.compiled = self.eager, False
+        return self.fn(*inputs)
+
+
+def pays(tr: pl.Training) -> bool:
+    """Whether the run plans at least ``COMPILE_PAYS`` gradient steps."""
+    args = tr.args
+    return args.total_episodes * tr.env.cursor.n_steps * args.updates_per_transition >= COMPILE_PAYS
+
+
+def compile_step(tr: pl.Training) -> pl.Training:
+    """The run's ``agent.step`` compiled whole where it pays; returns the run."""
+    if pays(tr):
+        tr.agent.step = step_function(tr.agent, compiled=True)
+    return tr
+
+
+def is_compiled(step) -> bool:
+    """Whether ``step`` ran compiled (False: eager, or compilation fell back to eager)."""
+    return bool(getattr(step, "compiled", False))
+
+
+def tree_map(fn, tree):
+    """``fn`` on every tensor of nested dicts (an agent's state), the same nesting back."""
+    return {k: tree_map(fn, v) for k, v in tree.items()} if isinstance(tree, dict) else fn(tree)
+
+
+def stack(states: list[dict]) -> dict:
+    """K runs' states as one, each tensor with a leading run axis (``step_function(agent, runs=K)`` steps it)."""
+    return {k: stack([s[k] for s in states]) for k in states[0]} if isinstance(states[0], dict) else \
+        torch.stack(states)
+
+
+def unstack(state: dict, i: int) -> dict:
+    """Run ``i``'s state out of a stacked one (views)."""
+    return tree_map(lambda t: t[i], state)
+
+
+def train_lockstep(trs: list[pl.Training], on_round, until: int | None = None, compiled: bool = True):
+    """``pasac_lag.train``'s rounds for K runs of one setting at once: each run collects its transitions (l.4-7),
+    then one vmapped step updates all K (l.8-14). ``on_round(k, run, episodes, qc)``: called for each run ``k``
+    after every round, as ``pasac_lag.train``'s hook. ``compiled``: compile the step where it pays. Returns the
+    vmapped step (``is_compiled`` says how it ran)."""
+    stacked = stack([tr.agent.state for tr in trs])
+    step = step_function(trs[0].agent, len(trs), compiled and pays(trs[0]))
+    p_ref, args = hm.reference_penalty(trs[0].params), trs[0].args
+    while trs[0].round < (pl.rounds_of(args) if until is None else min(until, pl.rounds_of(args))):
+        episodes = [{k: np.zeros(args.num_envs) for k in pl.EPISODE_SUMS} for _ in trs]
+        qc_sum, updates = torch.zeros(len(trs), 2, device=trs[0].agent.device), trs[0].updates
+        for _ in range(trs[0].env.cursor.n_steps):
+            for tr, episode in zip(trs, episodes):
+                pl.collect(tr, episode, p_ref)
+            due = [pl.updates_due(tr) for tr in trs][0]  # the same in every run: one setting, in lockstep
+            for _ in range(due):
+                stacked, logs = step(stacked, *map(torch.stack, zip(*map(pl.minibatch, trs))))
+                qc_sum += torch.stack([logs["qc_buffer"], logs["qc_policy"]], -1)
+            for i, tr in enumerate(trs if due else ()):  # the runs act with their updated actors
+                tr.agent.state = unstack(stacked, i)
+        n = trs[0].updates - updates
+        for k, (tr, episode, qc) in enumerate(zip(trs, episodes, qc_sum / max(n, 1))):
+            tr.round += 1
+            on_round(k, tr, episode, qc.tolist() if n else [math.nan] * 2)
+    return step
 
 
 # --- CLI ----------------------------------------------------------------------------------------------------
@@ -447,8 +546,7 @@ def main(argv: list[str] | None = None) -> None:
     tr = sub.add_parser("train", help="train one run (or, with --seeds, several in one process)",
                         description="Train one run. Flags typed here override the preset's values; with --resume the "
                         "settings come from the run's manifest.json.")
-    cli.add_fields(tr, RunArgs, choices={"preset": tuple(pl.PRESETS), "algo": pl.ALGOS,
-                                        "warm_start": ("", *imitation.WARM_STARTS)},
+    cli.add_fields(tr, RunArgs, choices={"preset": tuple(pl.PRESETS), "algo": pl.ALGOS},
                    groups={"the algorithm and its track (pasac_lag.Args; --preset picks the track's defaults)":
                            tuple(f.name for f in fields(pl.Args)),
                            "the run (runner.RunArgs: how it computes and keeps its files, free to change on --resume)":

@@ -15,8 +15,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from hev_env import EnvConfig, HEVEnv, HEVVecEnv
-from hev_model import ACTION_DIM, K_EQ, OBS_OFFSET, OBS_SCALE, HEVParams, soc_price_reward
+from pasac_lag_hev.hev_env import EnvConfig, HEVEnv, HEVVecEnv
+from pasac_lag_hev.hev_model import ACTION_DIM, K_EQ, OBS_OFFSET, OBS_SCALE, HEVParams, soc_price_reward
 
 REWARDS = ("eq36", "soc_price")
 

@@ -11,16 +11,14 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
-import errno
 import functools
 import inspect
-import os
-import shutil
+import json
 import sys
-import tempfile
 import textwrap
-from pathlib import Path
 from typing import Callable
+
+from pasac_lag_hev import cycles
 
 TRUE, FALSE = ("true", "1", "yes"), ("false", "0", "no")
 
@@ -109,37 +107,6 @@ def fail(message: str, prog: str | None = None) -> None:
     sys.exit(2)
 
 
-DISK_FULL = 64 * 2**20  # [B] our choice: a failed write with less free space than this is named "disk full"
-
-
-def atomic_write(path: Path, write: Callable[[str], object], exclusive: bool = False) -> None:
-    """``write(tmp)`` to a temporary file beside path, then rename it over path: a failed write leaves no file.
-    ``exclusive``: link it to path only if path does not exist at that moment (FileExistsError otherwise), so a
-    finished result written meanwhile by another process is never replaced."""
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        try:
-            write(tmp)
-        except Exception as exc:  # torch.save on a full disk raises a RuntimeError ("unexpected pos ...")
-            if shutil.disk_usage(path.parent).free < DISK_FULL:
-                raise OSError(errno.ENOSPC, f"{path}: the disk is full ({type(exc).__name__} while writing); nothing "
-                              "was replaced, free some space and run the command again") from None
-            raise
-        os.chmod(tmp, 0o644)
-        if not exclusive:
-            os.replace(tmp, path)
-        else:
-            try:
-                os.link(tmp, path)
-            except FileExistsError:
-                raise FileExistsError(f"{path} exists (written since this command started); pass --force to "
-                                      "overwrite it") from None
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 def guard(main: Callable, errors: tuple[type[BaseException], ...] = (ValueError, OSError)) -> Callable:
     """Wrap a CLI ``main``: ``errors`` raised inside it (user errors: bad values, missing or corrupt files) exit 2
     with one line; a KeyboardInterrupt exits 130 with one line (the run's checkpoint says where to resume)."""
@@ -155,3 +122,18 @@ def guard(main: Callable, errors: tuple[type[BaseException], ...] = (ValueError,
             sys.exit(130)
 
     return wrapped
+
+
+def cycles_main(argv: list[str] | None = None) -> None:
+    """``python cycles.py [--json]`` (``pasac-lag-cycles``): the statistics of the shipped driving cycles."""
+    parser = argparse.ArgumentParser(description="Statistics of the shipped driving cycles.")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    args = parser.parse_args(argv)
+    stats = {name: cycles.statistics(cycles.load(name)) for name in cycles.CYCLES}
+    if args.json:
+        print(json.dumps(stats, indent=2))
+        return
+    print(f"{'cycle':<16}{'samples':>8}{'dur [s]':>9}{'dist [km]':>11}{'mean [km/h]':>13}{'max [km/h]':>12}{'idle':>7}")
+    for name, s in stats.items():
+        print(f"{name:<16}{s['samples']:>8}{s['duration_s']:>9.0f}{s['distance_km']:>11.3f}"
+              f"{s['mean_kmh']:>13.2f}{s['max_kmh']:>12.2f}{s['idle_share']:>7.1%}")

@@ -29,16 +29,16 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-import baselines
-import cli
-import cycles as cycles_mod
-import dp
-import evaluation as ev
-import files
-import hev_gym as hg
-import hev_model as hm
-import pasac_lag
-import shield
+from pasac_lag_hev import baselines
+from pasac_lag_hev import cli
+from pasac_lag_hev import cycles as cycles_mod
+from pasac_lag_hev import dp_results
+from pasac_lag_hev import evaluation as ev
+from pasac_lag_hev import files
+from pasac_lag_hev import hev_gym as hg
+from pasac_lag_hev import hev_model as hm
+from pasac_lag_hev import pasac_lag
+from pasac_lag_hev import shield
 
 TRACKS = ("project", "paper")
 
@@ -95,16 +95,6 @@ def load(spec: str | Path) -> Loaded:
     return Loaded(ev.rl_policy(actor), str(meta.get("algo", "")), meta.get("seed"), track, params, meta)
 
 
-def dp_reference(cycle: str, params: hm.HEVParams | None = None, results_dir: str | Path | None = None):
-    """DP's optimum of ``cycle`` (a name or a CSV path) on the physics ``params``: ``dp_<cycle>.npz`` of
-    ``results_dir`` (default: the track's folder, ``dp.results_dir``) where it exists, else solved now in memory."""
-    params = params or hm.HEVParams()
-    results = results_dir or dp.results_dir("project" if params.loss_on_regen else "paper")
-    if dp.dp_path(cycle, results).is_file():
-        return dp.load_dp(cycle, results)
-    return dp.solve(dp.DPArgs(cycle=cycle), params)
-
-
 def score(policy, cycle: str = "whvc", observations: str = "raw", params: hm.HEVParams | None = None,
           results_dir: str | Path | None = None, algo: str = "", seed=None) -> dict:
     """The Sec. 5.3 row (Table 3/4: SOC correction, gap to DP, violations per constraint, ``valid`` / ``reason``)
@@ -117,7 +107,44 @@ def score(policy, cycle: str = "whvc", observations: str = "raw", params: hm.HEV
     scale = hg.scale_observation if observations == "scaled" else (lambda obs: obs)
     params = params or hm.HEVParams()
     actor = ev.rl_policy(lambda obs: np.asarray(policy(scale(obs)), dtype=np.float64))
-    return ev.evaluate(actor, cycle, dp_reference(cycle, params, results_dir), algo=algo, seed=seed, params=params)
+    return ev.evaluate(actor, cycle, dp_results.references((cycle,), results_dir, params=params)[0][cycle], algo=algo, seed=seed, params=params)
+
+
+def evaluate_checkpoints(found: dict, dps: dict, cycle_names=cycles_mod.PAPER_CYCLES, time_cycles=("whvc",),
+                         keep_trajectories=("whvc",), track: str | None = None) -> tuple[list[dict], dict, list[str]]:
+    """``evaluation.evaluate`` of every policy in ``found`` {(algo, seed): path} on every cycle of ``dps``, on the
+    physics its args say (``load``), timed (Table 2) only on ``time_cycles`` -> (rows, {(algo, seed,
+    cycle): Trajectory} for ``keep_trajectories``, [problems: a checkpoint unreadable, not matching its file name
+    or ``track``, or on other physics than DP])."""
+    rows, trajs, problems = [], {}, []
+    for (algo, seed), path in sorted(found.items()):
+        try:
+            loaded = load(path)
+        except files.CheckpointError as exc:
+            problems.append(str(exc))
+            continue
+        meta, why = loaded.meta, None
+        if meta.get("algo") != algo or int(meta.get("seed", -1)) != seed:
+            why = f"holds algo={meta.get('algo')!r} seed={meta.get('seed')!r}, not what its name says"
+        elif track is not None and loaded.track != track:
+            why = f"belongs to the {loaded.track} track, not the {track} track of its folder"
+        if why:
+            problems.append(f"checkpoint {files.show_path(path)}: {why}; skipped")
+            continue
+        for name in (c for c in cycle_names if c in dps):
+            try:
+                row, traj = ev.evaluate(loaded.policy, name, dps[name], algo=algo, seed=seed, params=loaded.params,
+                                        time_policy=name in time_cycles, return_trajectory=True)
+            except ValueError as exc:  # DP solved on other physics than the policy's
+                problems.append(f"checkpoint {files.show_path(path)} on {name}: {exc}; skipped")
+                continue
+            row["train_cycle"] = meta.get("cycle")
+            row["policy_meta"] = {k: meta[k] for k in ("round", "final_round", "score", "val_score", "wall_s")
+                                  if k in meta}
+            rows.append(row)
+            if name in keep_trajectories:
+                trajs[algo, seed, name] = traj
+    return rows, trajs, problems
 
 
 def importable(spec: str):
@@ -194,7 +221,7 @@ def main(argv: list[str] | None = None) -> None:
     except files.CheckpointError as exc:
         parser.error(f"--checkpoint {args.checkpoint}: {exc}")
     # a folder named by --results-dir must hold the cycle's DP (else one line, cli.guard); the default: solved if absent
-    dp_result = dp.load_dp(args.cycle, args.results_dir) if args.results_dir else dp_reference(args.cycle,
+    dp_result = dp_results.load_dp(args.cycle, args.results_dir) if args.results_dir else dp_results.references((args.cycle,), None, params=
                                                                                                loaded.params)
     policy = shield.shielded(loaded.policy, loaded.params) if args.shield else loaded.policy
     row = ev.evaluate(policy, args.cycle, dp_result, algo=loaded.algo, seed=loaded.seed, params=loaded.params)

@@ -1,17 +1,22 @@
 """Files that say what they are: checkpoints, the training log's columns, JSON settings, and the error a bad one
-raises. Every write is atomic (``cli.atomic_write``): an interrupted one leaves the old file whole."""
+raises. Every write is atomic (``atomic_write``): an interrupted one leaves the old file whole."""
 from __future__ import annotations
 
 import csv
 import dataclasses
+import errno
 import hashlib
 import json
 import math
+import os
+import shutil
+import tempfile
 from pathlib import Path
+from typing import Callable
 
 import torch
 
-import cli
+import pasac_lag_hev
 
 LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fuel_kg", "soc_final",
               "psi_tm", "psi_omega", "psi_soc", "lam", "alpha", "val_fuel_kg", "val_cost", "val_score", "infeasible",
@@ -19,6 +24,37 @@ LOG_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "cost", "fu
 #: columns a shipped log may lack: steps without an admissible action (shielded runs); the round's mean Q_phi
 #: (logs written before it was logged)
 LOG_DEFAULTS = {"infeasible": 0.0, "qc_buffer": math.nan, "qc_policy": math.nan}
+
+
+DISK_FULL = 64 * 2**20  # [B] our choice: a failed write with less free space than this is named "disk full"
+
+
+def atomic_write(path: Path, write: Callable[[str], object], exclusive: bool = False) -> None:
+    """``write(tmp)`` to a temporary file beside path, then rename it over path: a failed write leaves no file.
+    ``exclusive``: link it to path only if path does not exist at that moment (FileExistsError otherwise), so a
+    finished result written meanwhile by another process is never replaced."""
+    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        try:
+            write(tmp)
+        except Exception as exc:  # torch.save on a full disk raises a RuntimeError ("unexpected pos ...")
+            if shutil.disk_usage(path.parent).free < DISK_FULL:
+                raise OSError(errno.ENOSPC, f"{path}: the disk is full ({type(exc).__name__} while writing); nothing "
+                              "was replaced, free some space and run the command again") from None
+            raise
+        os.chmod(tmp, 0o644)
+        if not exclusive:
+            os.replace(tmp, path)
+        else:
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                raise FileExistsError(f"{path} exists (written since this command started); pass --force to "
+                                      "overwrite it") from None
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def digest(data: bytes) -> str:
@@ -64,7 +100,7 @@ def nonfinite(tree: dict, prefix: str = "") -> list[str]:
 
 def save(obj: dict, path: Path, exclusive: bool = False) -> None:
     """``torch.save`` atomically; ``exclusive``: only if no file exists at ``path`` when it is written."""
-    cli.atomic_write(path, lambda tmp: torch.save(obj, tmp), exclusive=exclusive)
+    atomic_write(path, lambda tmp: torch.save(obj, tmp), exclusive=exclusive)
 
 
 def read_json(path: Path) -> dict:
@@ -75,7 +111,7 @@ def read_json(path: Path) -> dict:
 
 
 def write_json(path: Path, obj: dict) -> None:
-    cli.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1) + "\n"))
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1) + "\n"))
 
 
 def write_log(path: Path, rows: list[dict]) -> None:
@@ -85,4 +121,13 @@ def write_log(path: Path, rows: list[dict]) -> None:
             w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
             w.writeheader()
             w.writerows(rows)
-    cli.atomic_write(path, write)
+    atomic_write(path, write)
+
+
+def show_path(path: Path) -> str:
+    """A path relative to the repository where it lies inside it."""
+    path = Path(path)
+    try:
+        return str(path.resolve().relative_to(pasac_lag_hev.ROOT))
+    except ValueError:
+        return str(path)

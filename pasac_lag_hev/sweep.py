@@ -34,15 +34,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-import cli
-import dp
-import evaluation as ev
-import files
-import pasac_lag
-import runner
-import tables
+from pasac_lag_hev import cli
+from pasac_lag_hev import dp
+from pasac_lag_hev import dp_results
+from pasac_lag_hev import evaluation as ev
+from pasac_lag_hev import files
+from pasac_lag_hev import pasac_lag
+from pasac_lag_hev import runner
+from pasac_lag_hev import policies
+from pasac_lag_hev import report as rp
 
-RUNS = tables.ROOT / "runs"
+RUNS = rp.ROOT / "runs"
 PER_RUN = ("preset", "algo", "seed", "run_dir", "progress")  # set by the sweep for each run, not by a flag
 PROGRESS_EVERY = 60.0  # seconds between the driver's progress lines while Ray tasks train
 RAY_HINT = "Ray is not installed: pip install -r requirements-ray.txt, or pass --local to run the tasks here in turn"
@@ -55,17 +57,17 @@ class SweepConfig:
 
     preset: str = "project"
     """The track: 'project' (our defaults) or 'paper' (Alg. 1 and Eq. 29 as printed), ``pasac_lag.PRESETS``."""
-    algos: tuple = tables.ALGOS
+    algos: tuple = rp.ALGOS
     """Algorithms trained."""
-    seeds: tuple = tables.SEEDS
+    seeds: tuple = rp.SEEDS
     """Seeds trained per algorithm (Sec. 5.2: three; ten give the bootstrap interval something to resample)."""
-    checkpoints: Path = tables.CHECKPOINTS
+    checkpoints: Path = rp.CHECKPOINTS
     """Export folder of <algo>_seed<k>.pt and <algo>_seed<k>_log.csv (the paper track's: DIR/paper)."""
     runs: Path = RUNS
     """Run folders (log, state.pt): <algo>_<cycle>_seed<k> (the paper track's: DIR/paper/<algo>_seed<k>)."""
-    results: Path = tables.RESULTS
+    results: Path = rp.RESULTS
     """Folder of the DP results dp_<cycle>.npz (the paper track's: DIR/paper); a missing one is solved in memory."""
-    cycles: tuple = tables.TABLE_CYCLES
+    cycles: tuple = rp.TABLE_CYCLES
     """Cycles every policy is evaluated on: whvc (Table 3), the other four (Table 4)."""
     ensemble: int = 1
     """Runs of one algorithm per task, trained as one vmapped step (``runner.train_many``: each as trained
@@ -95,7 +97,7 @@ class Job(NamedTuple):
 
     @property
     def log(self) -> Path:
-        return tables.log_path(self.args.algo, self.args.seed, self.export.parent)
+        return rp.log_path(self.args.algo, self.args.seed, self.export.parent)
 
 
 # --- The plan: which runs to train, which are done ----------------------------------------------------------
@@ -130,16 +132,16 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
         folder = f"{algo}_seed{seed}" if config.preset == "paper" else f"{algo}_{args.cycle}_seed{seed}"
         args = dataclasses.replace(args, run_dir=str(runs / folder))
         runner.check_args(args)
-        job = Job(args, tables.checkpoint_path(algo, seed, checkpoints), " ".join(
+        job = Job(args, rp.checkpoint_path(algo, seed, checkpoints), " ".join(
             ["python pasac_lag.py train --preset", config.preset, "--algo", algo, "--seed", str(seed),
-             "--run-dir", tables.show_path(args.run_dir), *flags]))
+             "--run-dir", rp.show_path(args.run_dir), *flags]))
         for path in (job.export, job.log):
             if path.is_dir():
-                raise IsADirectoryError(f"--checkpoints: {tables.show_path(path)} is a folder")
+                raise IsADirectoryError(f"--checkpoints: {rp.show_path(path)} is a folder")
         if job.export.exists() and not config.force:
             differs = settings_differ(args, files.load_checkpoint(job.export)["args"])
             if differs:
-                raise ValueError(f"{tables.show_path(job.export)} exists, trained with other settings ({differs}): "
+                raise ValueError(f"{rp.show_path(job.export)} exists, trained with other settings ({differs}): "
                                  "pass another --checkpoints, or --force to retrain it")
             skipped.append(job)
         else:
@@ -195,11 +197,11 @@ def train_run(*jobs: Job) -> list[dict]:
 
 def evaluate_run(name: str, policy: bytes, algo: str, seed: int, cycle: str, dp_result, track: str
                  ) -> tuple[list[dict], list[str]]:
-    """``tables.evaluate_checkpoints`` of one exported policy (its bytes) on one cycle -> (rows, problems)."""
+    """``policies.evaluate_checkpoints`` of one exported policy (its bytes) on one cycle -> (rows, problems)."""
     with tempfile.TemporaryDirectory() as tmp:
-        path = tables.checkpoint_path(algo, seed, tmp)
+        path = rp.checkpoint_path(algo, seed, tmp)
         path.write_bytes(policy)
-        rows, _, problems = tables.evaluate_checkpoints({(algo, seed): path}, {cycle: dp_result}, (cycle,),
+        rows, _, problems = policies.evaluate_checkpoints({(algo, seed): path}, {cycle: dp_result}, (cycle,),
                                                         time_cycles=(), keep_trajectories=(), track=track)
     return rows, [p.replace(str(path), name) for p in problems]
 
@@ -240,8 +242,8 @@ def _ray(config: SweepConfig):
     import ray
 
     if not ray.is_initialized():
-        code = {"working_dir": str(tables.ROOT), "excludes": CLUSTER_EXCLUDES} if config.address else \
-            {"env_vars": {"PYTHONPATH": str(tables.ROOT)}}  # local workers import the modules from here
+        code = {"working_dir": str(rp.ROOT), "excludes": CLUSTER_EXCLUDES} if config.address else \
+            {"env_vars": {"PYTHONPATH": str(rp.ROOT)}}  # local workers import the modules from here
         ray.init(address=config.address or "local", num_cpus=None if config.address else config.num_cpus or None,
                  include_dashboard=False, runtime_env=code, log_to_driver=False)
     return ray
@@ -255,7 +257,7 @@ def write_export(job: Job, result: dict, force: bool) -> None:
     import torch
 
     if job.export.exists() and not force:
-        raise FileExistsError(f"{tables.show_path(job.export)}: appeared while the run trained; not overwritten")
+        raise FileExistsError(f"{rp.show_path(job.export)}: appeared while the run trained; not overwritten")
     ckpt = torch.load(io.BytesIO(result["policy"]), map_location="cpu", weights_only=True)
     runner.export_selected(ckpt, result["log"], job.export, job.command, force)
 
@@ -281,7 +283,7 @@ def train_all(jobs: list[Job], config: SweepConfig, say: Callable[[str], None] =
 
     for job in jobs:
         if job.export.exists():
-            say(f"overwriting (tracked; `git checkout` restores it): {tables.show_path(job.export)}")
+            say(f"overwriting (tracked; `git checkout` restores it): {rp.show_path(job.export)}")
     run_tasks(train_run, groups, config, done, lambda: say(progress_line(jobs, status)))
     return status
 
@@ -307,8 +309,8 @@ def progress_line(jobs: list[Job], status: dict) -> str:
 def evaluate_all(jobs: list[Job], config: SweepConfig) -> dict:
     """Every export of ``jobs`` on every cycle as tasks, gathered into Tables 3-4 and the means (the report)."""
     _, _, results = track_dirs(config)
-    dps, dp_source = tables.dp_references(config.cycles, results, True, dp.params_for(config.preset))
-    calls = [(tables.show_path(j.export), j.export.read_bytes(), j.args.algo, j.args.seed, cycle, dps[cycle],
+    dps, dp_source = dp_results.references(config.cycles, results, True, dp_results.params_for(config.preset))
+    calls = [(rp.show_path(j.export), j.export.read_bytes(), j.args.algo, j.args.seed, cycle, dps[cycle],
               config.preset) for j in jobs if j.export.is_file() for cycle in config.cycles if cycle in dps]
     rows, problems = [], []
 
@@ -320,8 +322,8 @@ def evaluate_all(jobs: list[Job], config: SweepConfig) -> dict:
             problems.extend(result[1])
 
     run_tasks(evaluate_run, calls, config, done)
-    extra, _ = tables.baseline_rows(dps, results, config.cycles) if config.preset == "project" else ([], [])
-    return {"dp": dp_source, "problems": problems, **tables.tables34(rows + extra, dps), "rows": rows}
+    extra, _ = rp.baseline_rows(dps, results, config.cycles) if config.preset == "project" else ([], [])
+    return {"dp": dp_source, "problems": problems, **rp.tables34(rows + extra, dps), "rows": rows}
 
 
 def sweep(config: SweepConfig, overrides: dict | None = None, say: Callable[[str], None] = print) -> dict:
@@ -344,8 +346,8 @@ def format_report(report: dict) -> str:
     L = [f"Sweep ({report['track']} track): {len(report['runs'])} runs ("
          + ", ".join(f"{n} {s}" for s, n in counts.items()) + f") in {report['wall_s']:.1f} s"]
     L += [f"  {name}: {s}" for name, s in report["runs"].items() if s.startswith("failed")]
-    L += [f"  problem: {p}" for p in report.get("problems", [])]
-    return "\n".join(L + tables.format_tables34(report, report["track"]))
+    L += [f"  problem: {p}" for p in rp.get("problems", [])]
+    return "\n".join(L + rp.format_tables34(report, report["track"]))
 
 
 @cli.guard
@@ -368,9 +370,9 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--ensemble: must be >= 1, got {config.ensemble}")
     if config.num_cpus < 0:
         parser.error(f"--num-cpus: must be >= 0, got {config.num_cpus}")
-    bad = [c for c in config.cycles if c not in tables.TABLE_CYCLES]
+    bad = [c for c in config.cycles if c not in rp.TABLE_CYCLES]
     if bad:
-        parser.error(f"--cycles: {bad[0]!r} is not one of {tables.TABLE_CYCLES}")
+        parser.error(f"--cycles: {bad[0]!r} is not one of {rp.TABLE_CYCLES}")
     given = cli.explicit(argv, runner.RunArgs) - set(PER_RUN)
     overrides = {k: v for k, v in vars(cli.build(runner.RunArgs, ns)).items() if k in given}
     report = sweep(config, overrides, say=lambda line: print(line, file=sys.stderr, flush=True))
