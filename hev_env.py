@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 import cycles as cycles_mod
-from hev_model import (N_GEARS, HEVParams, check_action, decode_action, initial_gear, step_physics,
+import hev_model as hm
+from hev_model import (N_GEARS, HEVParams, decode_action, initial_gear, step_physics,
                        wheel_torque)
 
 @dataclass
@@ -223,3 +224,44 @@ class HEVEnv:
         obs, reward, cost, term, trunc, info = self.vec.step(action[None], _checked=True)
         return (obs[0], float(reward[0]), float(cost[0]), bool(term[0]), bool(trunc[0]),
                 {k: v[0] for k, v in info.items()})
+
+
+# --- The reward an agent learns from, and the action check ------------------------------------------------
+
+def check_action(action: np.ndarray, batch_shape: tuple) -> np.ndarray:
+    """Validate an action array: shape ``batch_shape + (7,)``, finite. Raises ValueError naming the problem."""
+    action = np.asarray(action, dtype=float)
+    expected = tuple(batch_shape) + (hm.ACTION_DIM,)
+    if action.shape != expected:
+        raise ValueError(f"action: expected shape {expected}, got {action.shape}")
+    if not np.all(np.isfinite(action)):
+        bad = np.argwhere(~np.isfinite(action))[0]
+        raise ValueError(f"action: NaN or infinite entry at index {tuple(int(i) for i in bad)}")
+    return action
+
+
+def soc_potential(p: HEVParams, soc: np.ndarray, value: float = hm.K_EQ, slope: float = 1.0) -> np.ndarray:
+    """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of the price
+    value * (1 - slope * (SOC - mid) / half), centred on the SOC window [soc_min, soc_max] (mid 0.6, half 0.2)."""
+    mid, half = 0.5 * (p.soc_min + p.soc_max), 0.5 * (p.soc_max - p.soc_min)
+    x = np.asarray(soc) - mid
+    return value * (x - slope * x * x / (2.0 * half))
+
+
+def soc_price_reward(p: HEVParams, reward: np.ndarray, soc_prev: np.ndarray, soc: np.ndarray, dt: float,
+                     reward_scale: float, value: float = hm.K_EQ, slope: float = 1.0) -> np.ndarray:
+    """The project's training reward: Eq. (36)'s ``reward`` less the fuel value of the SOC drawn in the step,
+    r - (Phi(SOC_prev) - Phi(SOC)) / dt * reward_scale. Our choice (decision 15, docs/decisions.md): it telescopes,
+    so an episode's sum is Eq. (36)'s plus Phi(SOC_end) - Phi(SOC_start), the SOC correction Sec. 5.3 applies after."""
+    drawn = soc_potential(p, soc_prev, value, slope) - soc_potential(p, soc, value, slope)  # [kg]
+    return reward - drawn / dt * reward_scale
+
+def training_reward(p: HEVParams, reward: np.ndarray, info: dict, dt: float, reward_scale: float,
+                    value: float = hm.K_EQ, slope: float = 1.0, p_ref: float | None = None) -> np.ndarray:
+    """The reward an agent learns from, the one home of it: Eq. (36)'s ``reward`` less the fuel value of the SOC drawn
+    (``soc_price_reward``; value 0: Eq. 36 as printed), less, with ``p_ref`` (PASAC), the penalty of Eqs. (40)-(43)."""
+    train_rew = soc_price_reward(p, reward, info["soc_prev"], info["soc"], dt, reward_scale, value, slope)
+    if p_ref is not None:  # Eq. (40): the penalty enters PASAC's reward
+        penalty = hm.penalty(p, info["soc"], info["cost_omega"], info["cost_tm"], p_ref)  # [kg/s]
+        train_rew = train_rew - penalty * reward_scale
+    return train_rew

@@ -48,10 +48,6 @@ N_DISCRETE = 6  # (shift in {down, none, up}) x (clutch in {0, 1}), Eq. (19)
 ACTION_DIM = N_DISCRETE + 1  # + engine torque, Eq. (20)
 OBS_DIM = 6  # Eq. (34)
 SOC_0 = 0.6  # [-] nominal initial SOC of evaluation and DP (Table 3 caption)
-#: Our choice: the networks' fixed physical observation scaling (obs - OBS_OFFSET) / OBS_SCALE of Eq. (34)'s
-#: [v m/s, a m/s^2, T_w Nm, SOC, i_g, clutch]: each entry's usual range maps to about [-1, 1].
-OBS_OFFSET = (0.0, 0.0, 0.0, 0.6, 2.0, 0.5)
-OBS_SCALE = (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
 #: Our choice: the fuel value of one unit of SOC [kg] for the training reward's SOC price and the model-selection
 #: score. The paper's Table 3 implies ~0.44 (PASAC-Lag seed 0: Fuel_o - Fuel_e over SOC_o - SOC_e); the same
 #: energy priced like the ECMS baseline's s0 = 1.9 is 0.45.
@@ -396,38 +392,7 @@ def encode_action(p: HEVParams, shift: np.ndarray, clutch: np.ndarray, t_e_frac:
     return action
 
 
-def check_action(action: np.ndarray, batch_shape: tuple) -> np.ndarray:
-    """Validate an action array: shape ``batch_shape + (7,)``, finite. Raises ValueError naming the problem."""
-    action = np.asarray(action, dtype=float)
-    expected = tuple(batch_shape) + (ACTION_DIM,)
-    if action.shape != expected:
-        raise ValueError(f"action: expected shape {expected}, got {action.shape}")
-    if not np.all(np.isfinite(action)):
-        bad = np.argwhere(~np.isfinite(action))[0]
-        raise ValueError(f"action: NaN or infinite entry at index {tuple(int(i) for i in bad)}")
-    return action
-
-
-# --- The SOC price of the project's reward ---------------------------------------------------------------------
-
 def initial_gear(p: HEVParams, v: np.ndarray) -> np.ndarray:
     """Our choice for a reset mid-cycle: the lowest gear that keeps omega <= omega_max at speed v."""
     omega = shaft_speed(p, v[..., None], p.gear_ratios)  # (..., 6), Eq. (28)
     return np.argmax(omega <= p.omega_max, axis=-1)
-
-
-def soc_potential(p: HEVParams, soc: np.ndarray, value: float = K_EQ, slope: float = 1.0) -> np.ndarray:
-    """Phi(SOC) [kg]: the fuel-equivalent value of the stored charge, the integral of the price
-    value * (1 - slope * (SOC - mid) / half), centred on the SOC window [soc_min, soc_max] (mid 0.6, half 0.2)."""
-    mid, half = 0.5 * (p.soc_min + p.soc_max), 0.5 * (p.soc_max - p.soc_min)
-    x = np.asarray(soc) - mid
-    return value * (x - slope * x * x / (2.0 * half))
-
-
-def soc_price_reward(p: HEVParams, reward: np.ndarray, soc_prev: np.ndarray, soc: np.ndarray, dt: float,
-                     reward_scale: float, value: float = K_EQ, slope: float = 1.0) -> np.ndarray:
-    """The project's training reward: Eq. (36)'s ``reward`` less the fuel value of the SOC drawn in the step,
-    r - (Phi(SOC_prev) - Phi(SOC)) / dt * reward_scale. Our choice (decision 15, docs/decisions.md): it telescopes,
-    so an episode's sum is Eq. (36)'s plus Phi(SOC_end) - Phi(SOC_start), the SOC correction Sec. 5.3 applies after."""
-    drawn = soc_potential(p, soc_prev, value, slope) - soc_potential(p, soc, value, slope)  # [kg]
-    return reward - drawn / dt * reward_scale

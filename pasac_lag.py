@@ -7,7 +7,7 @@ Sec. 3.2.2, Eqs. (16)-(17)  entropy-regularized actor, reparameterized  -> ``act
 Sec. 3.2.3, Eqs. (18)-(20)  composite action: 6 joint scores + torque   -> ``Actor``, ``hev_model.decode_action``
 Sec. 3.3,  Eqs. (21)-(26)   Lagrangian: cost critic, rescaled actor
                             step, multiplier step                       -> ``update`` (l.11, l.14), ``actor_loss``
-Sec. 5.1,  Eqs. (40)-(43)   PASAC baseline: penalty reward              -> ``training_reward``, ``hev_model.penalty``
+Sec. 5.1,  Eqs. (40)-(43)   PASAC baseline: penalty reward              -> ``hev_env.training_reward``, ``hev_model.penalty``
 
 Algorithm 1 (PASAC-Lag), as implemented in ``train`` (l.1-8) / ``update`` (l.9-14)
 ---------------------------------------------------------------------------------
@@ -59,7 +59,7 @@ import torch.nn.functional as F
 
 import hev_env as he
 import hev_model as hm
-from tracks import ALGOS, PRESETS, Args, args_for  # noqa: F401  (what a run learns, and the two tracks)
+from tracks import Args
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian log std (common SAC practice)
 
@@ -85,16 +85,12 @@ class Actor(nn.Module):
         h = self.net(self.normalize(obs))
         return self.mu(h), self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
 
-    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-        """a~ = tanh(mu + sigma * delta), delta ~ N(0, 1) (Eq. 17), and log pi(a~|s) (B,)."""
-        mu, log_std = self(obs)
-        return squash(mu, log_std, noise(mu.shape, generator, mu.device))
-
     @torch.no_grad()
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Deterministic action tanh(mu(s)) for evaluation; obs (N, 6) -> action (N, 7)."""
-        mu, _ = self(torch.as_tensor(obs, dtype=torch.float32, device=self.obs_scale.device))
+    def act(self, obs: np.ndarray, theta: dict | None = None) -> np.ndarray:
+        """Deterministic action tanh(mu(s)) for evaluation, of the weights ``theta`` (default: the module's own);
+        obs (N, 6) -> action (N, 7)."""
+        obs = torch.as_tensor(obs, dtype=torch.float32, device=self.obs_scale.device)
+        mu, _ = self(obs) if theta is None else torch.func.functional_call(self, theta, (obs,))
         return torch.tanh(mu).cpu().numpy().astype(np.float64)
 
 
@@ -178,12 +174,9 @@ class Agent:
         """a~ ~ pi_theta(.|s) with the noise drawn from ``gen`` (Alg. 1, l.4), and log pi(a~|s)."""
         return policy(self, self.state["actor"], obs, noise((obs.shape[0], hm.ACTION_DIM), gen, self.device))
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """Deterministic action tanh(mu(s)) for evaluation; obs (N, 6) -> action (N, 7)."""
-        obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        mu, _ = torch.func.functional_call(self.actor, self.state["actor"], (obs,))
-        return torch.tanh(mu).cpu().numpy().astype(np.float64)
+        """Deterministic action tanh(mu(s)) of the run's actor weights theta; obs (N, 6) -> action (N, 7)."""
+        return self.actor.act(obs, self.state["actor"])
 
     def gradient_step(self, obs, act, rew, cost, obs_next, gen: torch.Generator) -> dict:
         """One gradient step (Alg. 1, l.9-14) on a minibatch (s_i, a_i, r_i, c_i, s_{i+1}), the noise of a_{i+1} and
@@ -313,18 +306,6 @@ class Replay:
 
 # --- Training loop (Alg. 1, l.1-8) ----------------------------------------------------------------------------
 
-def training_reward(args: Args, rew: np.ndarray, info: dict, params: hm.HEVParams, p_ref: float,
-                    dt: float) -> np.ndarray:
-    """The reward stored in D: Eq. (36) (the env's ``rew``), less the fuel value of the SOC drawn (``soc_value``;
-    it telescopes: an episode's sum is Phi(SOC_start) - Phi(SOC_end)), less (PASAC) the penalty of Eqs. (40)-(43)."""
-    train_rew = hm.soc_price_reward(params, rew, info["soc_prev"], info["soc"], dt, args.reward_scale,
-                                    args.soc_value, args.soc_slope)
-    if args.algo == "pasac":  # Eq. (40): the penalty enters PASAC's reward
-        penalty = hm.penalty(params, info["soc"], info["cost_omega"], info["cost_tm"], p_ref)  # [kg/s]
-        train_rew = train_rew - penalty * args.reward_scale
-    return train_rew
-
-
 class DivergenceError(ValueError):
     """Training produced a non-finite weight, moment, temperature, multiplier or action."""
 
@@ -404,7 +385,9 @@ def collect(run: Training, episodes: dict, p_ref: float) -> None:
     act, infeasible = select_action(run)  # l.4
     obs_next, rew, cost, _, trunc, info = run.env.step(act)  # l.5: execute a_t, observe r_t, c_t, s_{t+1}
     # l.6: store; at the end of the cycle s_{t+1} is the true last state (bootstrapped: a time limit, not terminal)
-    train_rew = training_reward(run.args, rew, info, run.params, p_ref, run.env.cycle.dt)
+    args = run.args  # the reward D stores (hev_env.training_reward): PASAC's with the penalty of Eq. (40)
+    train_rew = he.training_reward(run.params, rew, info, run.env.cycle.dt, args.reward_scale, args.soc_value,
+                                   args.soc_slope, p_ref if args.algo == "pasac" else None)
     run.buffer.add(obs=run.obs, act=act, rew=train_rew, cost=cost, obs_next=obs_next)
     run.obs = (run.env.reset()[0] if trunc[0] else obs_next).astype(np.float32)  # l.7: all episodes end together
     for k, v in (("return", rew), ("cost", cost), ("fuel_kg", info["fuel_rate"] * run.env.cycle.dt),

@@ -8,11 +8,11 @@
 Two tracks: the project track (``checkpoints/<algo>_seed<k>.pt`` against ``results/dp_<cycle>.npz``, default
 physics, the README's training choices) and the paper track (``checkpoints/paper/``, ``results/paper/``,
 Eq. 29 and Algorithm 1 as printed). Every checkpoint is evaluated on the physics its own args say
-(``policies.load``); every table names its track. Retraining is a sweep (``sweep.py``, training only, resumable:
+(``policies.load``); every table names its track. Retraining is a sweep (``pasac_lag_hev/sweep.py``, training only, resumable:
 rerun after an interruption); overwriting a (tracked) checkpoint needs ``--force``. DP is never re-solved here
 (``python dp.py [--preset paper] --paper-cycles --force`` does; a missing DP result is solved in memory).
 
-This module is the command line and the orchestration: ``tables.py`` builds Tables 2-4, ``figures.py`` draws
+This module is the command line and the orchestration: ``pasac_lag_hev/report.py`` builds Tables 2-4 and draws
 Figs. 6-9.
 """
 from __future__ import annotations

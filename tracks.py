@@ -30,6 +30,12 @@ PRESETS = {
 }
 
 
+#: Our choice: the networks' fixed physical observation scaling (obs - OBS_OFFSET) / OBS_SCALE of Eq. (34)'s
+#: [v m/s, a m/s^2, T_w Nm, SOC, i_g, clutch]: each entry's usual range maps to about [-1, 1].
+OBS_OFFSET = (0.0, 0.0, 0.0, 0.6, 2.0, 0.5)
+OBS_SCALE = (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
+
+
 @dataclass
 class Args:
     """What a run learns: Sec. 5.1 where the paper gives it, else our choice (decision k: the k-th of
@@ -88,9 +94,9 @@ class Args:
     """Replay capacity in transitions, a FIFO (SAC's)."""
     learning_starts: int = 0
     """Uniformly random transitions before a_t ~ pi_theta (Alg. 1, l.4: 0; decision 22)."""
-    obs_scale: tuple = hm.OBS_SCALE
+    obs_scale: tuple = OBS_SCALE
     """Observation scale of v [m/s], a [m/s^2], T_w [Nm], SOC, i_g, clutch for the networks (ours)."""
-    obs_offset: tuple = hm.OBS_OFFSET
+    obs_offset: tuple = OBS_OFFSET
     """Observation offset, subtracted before scaling (ours)."""
     mix: tuple[str, ...] = cycles.MIX
     """Beyond the paper: further training traces of the cycle's length, one drawn per episode with ``cycle``

@@ -8,9 +8,9 @@ reference, fast, ...) so that a change of machine load hits both; the benchmark 
 optimum (same feasible sets, cost-to-go tables and boundary lines within 1e-12 kg, same trajectory fuel) before
 it reports any time.
 
-    python benchmarks/bench_dp.py --json            # {"seconds", "reference_seconds", "ratio", "peak_mb", ...}
-    python benchmarks/bench_dp.py --json --cycle hhddt
-    python benchmarks/bench_dp.py                   # the same as text, plus the scaling table
+    python -m benchmarks.bench_dp --json            # {"seconds", "reference_seconds", "ratio", "peak_mb", ...}
+    python -m benchmarks.bench_dp --json --cycle hhddt
+    python -m benchmarks.bench_dp                   # the same as text, plus the scaling table
 
 seconds, reference_seconds: medians over --repeats runs of wall time (cpu_seconds: of process CPU time, less
 sensitive to other processes on a shared machine); ratio = reference_seconds / seconds. peak_mb: tracemalloc
@@ -24,18 +24,16 @@ import json
 import os
 import resource
 import statistics
-import sys
 import time
 import tracemalloc
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-import cycles  # noqa: E402
-import dp  # noqa: E402
-import hev_model as hm  # noqa: E402
+import cycles
+import dp
+import hev_model as hm
 
 SCALING_SOC = (100, 200, 400, 800)
 SCALING_CYCLES = ("whvc", "hd_udds", "chtc_lt", "whvc_full", "je05", "hhddt")

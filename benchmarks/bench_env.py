@@ -10,26 +10,24 @@ environment alone, so the training loops can budget for it. Targets: scalar >= 5
 Each measurement runs whole episodes with fixed seeded random actions drawn before the clock starts, is repeated
 ``repeats`` times and reported as the median.
 
-CLI: ``python benchmarks/bench_env.py [--json] [--num-envs 1024] [--gym-num-envs 16] [--repeats 5]``.
+CLI: ``python -m benchmarks.bench_env [--json] [--num-envs 1024] [--gym-num-envs 16] [--repeats 5]``.
 """
 from __future__ import annotations
 
 import json
 import statistics
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
+import gymnasium as gym
+import numpy as np
 
-from pasac_lag_hev import cli  # noqa: E402
-import hev_env as he  # noqa: E402
-from pasac_lag_hev import hev_gym as hg  # noqa: E402
-import hev_model as hm  # noqa: E402
+from pasac_lag_hev import cli
+import hev_env as he
+from pasac_lag_hev import hev_gym as hg
+import hev_model as hm
 
 
 @dataclass

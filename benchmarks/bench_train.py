@@ -6,26 +6,24 @@ torch thread, on a filled replay buffer, through ``Agent.gradient_step`` (one ru
 compiles it; its time in the first repeat is reported apart (later repeats find the compiled graph cached) and the
 rates are timed after it. Repeated in this one process; medians.
 
-    python benchmarks/bench_train.py --json
-    python benchmarks/bench_train.py --json --device cuda    # where a GPU is
+    python -m benchmarks.bench_train --json
+    python -m benchmarks.bench_train --json --device cuda    # where a GPU is
 """
 from __future__ import annotations
 
 import argparse
 import json
 import statistics
-import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-import pasac_lag as pl  # noqa: E402
-from pasac_lag_hev import runner  # noqa: E402
+import pasac_lag as pl
+from pasac_lag_hev import runner
 
 
 def filled(args: runner.RunArgs, n: int, seed: int) -> pl.Replay:

@@ -5,7 +5,7 @@ Each case runs a real command in a scratch folder (a copy of what the commands r
 traceback) or ``other``; a case that guards a file also checks the file is unchanged (``data lost`` otherwise).
 A case says what a user should get (``clear`` or ``accepted``); the sweep counts where reality differs.
 
-    python benchmarks/fault_sweep.py [--json]     # exit 1 if any case is silent, traces back or loses data
+    python -m benchmarks.fault_sweep [--json]     # exit 1 if any case is silent, traces back or loses data
 """
 from __future__ import annotations
 
@@ -87,19 +87,19 @@ CASES = [
     ("dp", "--n-soc 1", ["dp.py", "--cycle", "tiny", "--n-soc", "1"], "clear", None),
     ("dp", "--save into a missing folder", ["dp.py", "--cycle", "tiny", "--save", "nodir/x.npz"], "clear", None),
     ("dp", "--save onto an existing file", ["dp.py", "--cycle", "tiny", "--save", "ship.pt"], "clear", "ship.pt"),
-    ("dp", "another cycle's DP result under dp_whvc.npz", ["policies.py", "--baseline", "rule", "--cycle", "whvc",
+    ("dp", "another cycle's DP result under dp_whvc.npz", ["-m", "pasac_lag_hev.policies", "--baseline", "rule", "--cycle", "whvc",
                                                           "--results-dir", "swapped"], "clear", None),
     ("dp", "a demand beyond the truck (car-like accelerations)", ["dp.py", "--cycle", "hard.csv"], "clear", None),
     ("dp", "--paper-eq29 (an alias removed: --preset paper)", ["dp.py", "--cycle", "tiny", "--paper-eq29"], "clear",
      None),
     ("dp", "cycle name in upper case", ["dp.py", "--cycle", "TINY", "--json"], "accepted", None),
     ("dp", "--charge-sustaining maybe", ["dp.py", "--cycle", "tiny", "--charge-sustaining", "maybe"], "clear", None),
-    ("evaluation", "--checkpoint missing", ["policies.py", "--checkpoint", "missing.pt", "--cycle", "whvc"], "clear",
+    ("evaluation", "--checkpoint missing", ["-m", "pasac_lag_hev.policies", "--checkpoint", "missing.pt", "--cycle", "whvc"], "clear",
      None),
-    ("evaluation", "--checkpoint a corrupt file", ["policies.py", "--checkpoint", "binary.csv", "--cycle", "whvc"],
+    ("evaluation", "--checkpoint a corrupt file", ["-m", "pasac_lag_hev.policies", "--checkpoint", "binary.csv", "--cycle", "whvc"],
      "clear", None),
-    ("evaluation", "--baseline nope", ["policies.py", "--baseline", "nope"], "clear", None),
-    ("evaluation", "--cycle nope", ["policies.py", "--baseline", "rule", "--cycle", "nope"], "clear", None),
+    ("evaluation", "--baseline nope", ["-m", "pasac_lag_hev.policies", "--baseline", "nope"], "clear", None),
+    ("evaluation", "--cycle nope", ["-m", "pasac_lag_hev.policies", "--baseline", "rule", "--cycle", "nope"], "clear", None),
     ("main job", "--no-figures with --figures DIR", ["reproduce.py", "--no-figures", "--figures", "figs"], "clear",
      None),
     ("main job", "--figure-seed -1", ["reproduce.py", "--figure-seed", "-1"], "clear", None),
@@ -110,7 +110,7 @@ CASES = [
     ("main job", "a truncated results/dp_whvc.npz", ["reproduce.py", "--no-figures", "--preset", "project",
                                                     "--results", "badresults", "--cycles", "whvc"], "accepted",
      None),
-    ("benchmarks", "mutations.py --only zzz (matches none)", ["benchmarks/mutations.py", "--only", "zzz"], "clear",
+    ("benchmarks", "mutations.py --only zzz (matches none)", ["-m", "benchmarks.mutations", "--only", "zzz"], "clear",
      None),
     ("environment", "EnvConfig(reward_scale=nan)",
      PY + ["import hev_env as he; he.EnvConfig(reward_scale=float('nan'))"], "clear", None),
@@ -144,12 +144,10 @@ CASES += [  # the issue's raw cases: each now a one-line error naming the argume
     ("environment", "options='soc0'", PY + [ENV + "he.HEVEnv().reset(options='soc0')"], "clear", None),
     ("environment", "an inverted SOC window", PY + [ENV + "hm.HEVParams(soc_min=0.8, soc_max=0.4)"], "clear", None),
     ("environment", "mass=nan", PY + [ENV + "hm.HEVParams(mass=float('nan'))"], "clear", None),
-    ("evaluation", "--callable that is not module:function", ["policies.py", "--callable", "nope", "--cycle", "tiny"],
+    ("evaluation", "--callable that is not module:function", ["-m", "pasac_lag_hev.policies", "--callable", "nope", "--cycle", "tiny"],
      "clear", None),
 ]
-CASES.append(("benchmarks", "bench_env.py --repeats 0", ["benchmarks/bench_env.py", "--repeats", "0"], "clear", None))
-CASES.append(("benchmarks", "warm_start_probe.py --seed -1", ["benchmarks/warm_start_probe.py", "--seed", "-1"],
-              "clear", None))
+CASES.append(("benchmarks", "bench_env.py --repeats 0", ["-m", "benchmarks.bench_env", "--repeats", "0"], "clear", None))
 if importlib.util.find_spec("stable_baselines3") is None:  # the install hint; with SB3 installed the run would train
     CASES.append(("examples", "sb3_sac.py without Stable-Baselines3", ["examples/sb3_sac.py", "--cycle", "tiny"],
                   "clear", None))

@@ -1,7 +1,7 @@
 """Print each module's imports of the project's other modules (the paper's at the top level, the package's in
 ``pasac_lag_hev/``; read with ``ast``, nothing is run), its floor (1 + the highest floor it imports), whether they
 form a cycle, the layering rules, and the training closure (the project's modules that ``import pasac_lag`` loads,
-measured in a fresh interpreter): ``python benchmarks/import_graph.py``; exit 1 on a cycle or a broken rule.
+measured in a fresh interpreter): ``python -m benchmarks.import_graph``; exit 1 on a cycle or a broken rule.
 Imports inside ``if __name__ == "__main__":`` are a script's entry point, not an edge (``python pasac_lag.py train``
 hands its command line to the package)."""
 import argparse

@@ -3,8 +3,8 @@
 Every mutation is applied to a fresh copy of the tracked tree in a temporary folder (the checkout is never
 touched), then the named test files run there; a mutation the tests do not notice is reported as SURVIVED.
 
-    python benchmarks/mutations.py            # the table; exit 1 if any mutation survived
-    python benchmarks/mutations.py --json
+    python -m benchmarks.mutations            # the table; exit 1 if any mutation survived
+    python -m benchmarks.mutations --json
 """
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ MUTATIONS = [
      '"updates_per_transition": 1.0,  # Alg. 1', '"updates_per_transition": 0.25,  # Alg. 1', "tests/test_pasac_lag.py::test_paper_preset_is_algorithm_1_as_printed"),
     ("validation episodes are seed 0's training episodes", "evaluation.py",
      "VALIDATION_SEED = 20_240_501", "VALIDATION_SEED = 0", "tests/test_pasac_lag.py::test_validation_episodes_are_no_training_runs_episodes"),
-    ("SOC price charged with the wrong sign", "hev_model.py",
+    ("SOC price charged with the wrong sign", "hev_env.py",
      "return reward - drawn / dt * reward_scale", "return reward + drawn / dt * reward_scale", "tests/test_pasac_lag.py::test_training_reward_charges_soc_drawn_and_pasac_penalty"),
     ("paper preset trains on the SOC price", "tracks.py",
      '"soc_value": 0.0,  # Eq. (36)', '"soc_value": 0.45,  # Eq. (36)', "tests/test_pasac_lag.py::test_paper_preset_is_algorithm_1_as_printed"),

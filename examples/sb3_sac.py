@@ -16,18 +16,16 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import gymnasium as gym  # noqa: E402
+import gymnasium as gym
 
-from pasac_lag_hev import cli  # noqa: E402
-import cycles  # noqa: E402
-from pasac_lag_hev import hev_gym as hg  # noqa: E402
-from pasac_lag_hev import policies  # noqa: E402
+from pasac_lag_hev import cli
+import cycles
+from pasac_lag_hev import hev_gym as hg
+from pasac_lag_hev import policies
 
 
 @dataclass
@@ -45,7 +43,7 @@ class Args:
     threads: int = 1
     """torch CPU threads (our choice: 1; SAC's small networks gain nothing from more on a shared CPU)."""
     save: str = ""
-    """Write the trained model to this .zip ('' = do not); ``python policies.py --sb3 FILE`` scores it again."""
+    """Write the trained model to this .zip ('' = do not); ``python -m pasac_lag_hev.policies --sb3 FILE`` scores it again."""
 
 
 def make_env(cycle: str) -> gym.Env:

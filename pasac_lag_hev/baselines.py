@@ -7,7 +7,7 @@ real-time references an engineer would ask for next: an adaptive equivalent cons
 exactly the physics of ``hev_model`` (the candidate physics of ECMS are DP's stage tables, ``dp.stage_tables``).
 A third, ``LearnedECMS``, is ECMS with the equivalence factor set, or the A-ECMS factor corrected
 (``ECMSParams.s_residual``), at every step by a learned actor (an RL-tuned ECMS); ``FactorAction`` is the Gymnasium
-env it learns on, whose action is that number (``benchmarks/ablation.py``, rl-ecms).
+env it learns on, whose action is that number (``studies/ablation.py``, rl-ecms).
 
 Paper map
 ---------

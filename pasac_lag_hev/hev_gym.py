@@ -16,7 +16,9 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 
 from pasac_lag_hev.hev_env import EnvConfig, HEVEnv, HEVVecEnv
-from pasac_lag_hev.hev_model import ACTION_DIM, K_EQ, OBS_OFFSET, OBS_SCALE, HEVParams, soc_price_reward
+from pasac_lag_hev.hev_env import training_reward
+from pasac_lag_hev.hev_model import ACTION_DIM, K_EQ, HEVParams
+from pasac_lag_hev.tracks import OBS_OFFSET, OBS_SCALE
 
 REWARDS = ("eq36", "soc_price")
 
@@ -46,13 +48,13 @@ def _reward(env, reward: np.ndarray, info: dict) -> np.ndarray:
     """Eq. (36) as the core env gives it, or with the SOC price (``GymHEVEnv`` / ``HEVVectorEnv`` ``reward=``)."""
     if env.reward == "eq36":
         return reward
-    return soc_price_reward(env.params, reward, info["soc_prev"], info["soc"], env.dt, env.config.reward_scale)
+    return training_reward(env.params, reward, info, env.dt, env.config.reward_scale)
 
 
 class GymHEVEnv(gym.Env):
     """``HEVEnv`` as a ``gymnasium.Env`` (``HEVTruck-v0``): 5-tuple step, the cost in ``info["cost"]``, float32.
     cycle: a cycle name or CSV path (replaces ``config.cycle``); reward: ``"eq36"`` (-m_f dot * reward_scale) or
-    ``"soc_price"`` (the project's training reward, ``soc_price_reward``); config, params: as for ``HEVEnv``.
+    ``"soc_price"`` (the project's training reward, ``hev_env.training_reward``); config, params: as for ``HEVEnv``.
     Picklable; ``reset(seed=s)`` makes the episode reproducible, ``reset(options={"soc0", "start"})`` fixes it."""
 
     metadata = {"render_modes": []}
@@ -194,7 +196,7 @@ class ScaleObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
 
 class SOCPriceReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """The project's training reward (``soc_price_reward``) on an ``HEVTruck-v0`` env made with ``reward="eq36"``,
+    """The project's training reward (``hev_env.training_reward``) on an ``HEVTruck-v0`` env made with ``reward="eq36"``,
     so any library trains on the objective the shipped agents were trained on."""
 
     def __init__(self, env: gym.Env, value: float = K_EQ, slope: float = 1.0):
@@ -207,8 +209,7 @@ class SOCPriceReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         base = self.env.unwrapped
-        reward = soc_price_reward(base.params, reward, info["soc_prev"], info["soc"], base.dt,
-                                  base.config.reward_scale, self.value, self.slope)
+        reward = training_reward(base.params, reward, info, base.dt, base.config.reward_scale, self.value, self.slope)
         return obs, float(reward), terminated, truncated, info
 
 

@@ -1,8 +1,8 @@
 """A policy by name, with the physics it was trained on, and the one-row evaluation command (paper Sec. 5.3).
 
-    python policies.py --checkpoint checkpoints/pasac-lag_seed0.pt --cycle whvc --json
-    python policies.py --baseline ecms --cycle hd_udds
-    python policies.py --checkpoint checkpoints/pasac-lag_seed0.pt --cycle je05 --shield
+    python -m pasac_lag_hev.policies --checkpoint checkpoints/pasac-lag_seed0.pt --cycle whvc --json
+    python -m pasac_lag_hev.policies --baseline ecms --cycle hd_udds
+    python -m pasac_lag_hev.policies --checkpoint checkpoints/pasac-lag_seed0.pt --cycle je05 --shield
 
 A module of its own because loading "a checkpoint path or 'ecms' / 'rule'" needs both algorithms and the
 evaluation: it sits above ``baselines`` and ``pasac_lag``, so ``evaluation`` imports neither.
@@ -174,7 +174,7 @@ def sb3_policy(path: str, algo: str):
     model = cls.load(path, device="cpu")
     if model.action_space.shape == (1,):
         raise ValueError(f"--sb3 {path}: its action is ECMS's equivalence factor (baselines.FactorAction), not the "
-                         "composite action: score it with python benchmarks/ablation.py evaluate")
+                         "composite action: score it with python -m studies.ablation evaluate")
     return lambda obs: model.predict(obs, deterministic=True)[0]
 
 

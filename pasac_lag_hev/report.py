@@ -528,6 +528,57 @@ def seeds_text(seeds) -> str:
     return ",".join(str(s) for s in seeds)
 
 
+# --- The ablation study's tables (studies/ablation.py) ----------------------------------------------------
+
+def ablation_table(rows: list[dict], baselines: tuple = ("ecms", "rule")) -> str:
+    """The ablation study's table (``studies/ablation.py table``) from its summary rows, as markdown."""
+    lines = ["| variant | shield | seeds | budget: transitions / gradient steps | validation score [kg] (violation "
+             "steps per episode) | WHVC gap | Table 4 gap | whvc_full + hhddt_transient gap | "
+             "violations per seed, 7 cycles (T_m/omega/SOC) | no admissible action | train s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    million = lambda x: "" if x is None else f"{x / 1e6:.2f} M"  # noqa: E731
+    for r in rows:
+        p = r["psi"]
+        budget = "" if r.get("env_steps") is None else f"{million(r['env_steps'])} / {million(r['updates'])}"
+        val = "" if r.get("val_score") is None else f"{r['val_score']:.2f} ({r['val_cost']:.2f})"
+        lines.append(f"| {r['variant']} | {'yes' if r['shield'] else 'no'} | "
+                     f"{'-' if r['variant'] in baselines else len(r['seeds'])} | {budget} | {val} | "
+                     f"{r['whvc_gap']:.2%} | {r['table4_gap']:.2%} | {r['extra_gap']:.2%} | {r['psi_per_seed']:.1f} "
+                     f"({p['tm']}/{p['omega']}/{p['soc']}) | {r['infeasible']} | "
+                     f"{'' if r['train_s'] is None else round(r['train_s'])}{'' if r['all_valid'] else ' *'} |")
+    return "\n".join(lines + ["gaps: means over seeds and cycles, SOC-corrected against DP; * some SOC correction "
+                              "invalid; violations: nominal runs, summed over cycles; validation: the micro-trip set "
+                              "(MICRO) without the shield, means over seeds"])
+
+
+def _ablation_cells(results: list[dict], variant: str, use_shield: bool) -> dict:
+    """{cycle: (mean gap over seeds, violation steps {tm, omega, soc} summed over seeds, median exec ms or None)}."""
+    rows = [x for r in results if r["variant"] == variant for x in r["rows"] if x["shield"] == use_shield]
+    out = {}
+    for c in dict.fromkeys(x["cycle"] for x in rows):
+        here = [x for x in rows if x["cycle"] == c]
+        ms = [x["exec_ms_per_step"] for x in here if x["exec_ms_per_step"] is not None]
+        out[c] = (float(np.mean([x["gap"] for x in here])),
+                  {k: sum(x["violations"][k] for x in here) for k in ("tm", "omega", "soc")},
+                  float(np.median(ms)) if ms else None)
+    return out
+
+
+def ablation_cycles(results: list[dict], order) -> str:
+    """Per variant and cycle: mean gap over seeds and violation steps T_m/omega/SOC summed over seeds."""
+    present = [v for v in order if any(r["variant"] == v for r in results)]
+    lines = ["| variant | shield | " + " | ".join(_ablation_cells(results, present[0], False)) + " | ms/step (WHVC) |", "|---|---|" + "---|" * (len(_ablation_cells(results, present[0], False)) + 1)]
+    for v in present:
+        for use_shield in (False, True):
+            cells = _ablation_cells(results, v, use_shield)
+            ms = cells["whvc"][2]
+            lines.append(f"| {v} | {'yes' if use_shield else 'no'} | " + " | ".join(
+                f"{g:.2%} ({p['tm']}/{p['omega']}/{p['soc']})" for g, p, _ in cells.values())
+                + f" | {'' if ms is None else f'{ms:.3f}'} |")
+    return "\n".join(lines + ["cells: mean gap over seeds (violation steps T_m/omega/SOC of the nominal runs, summed "
+                              "over seeds)"])
+
+
 # --- Figures 6-9 -------------------------------------------------------------------------------------------
 
 COLORS = {"dp": "black", "pasac-lag": "tab:blue", "pasac": "tab:orange"}

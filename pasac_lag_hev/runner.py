@@ -33,6 +33,7 @@ from pasac_lag_hev import files
 from pasac_lag_hev import hev_env as he
 from pasac_lag_hev import hev_model as hm
 from pasac_lag_hev import pasac_lag as pl
+from pasac_lag_hev import tracks
 from pasac_lag_hev import shield
 from pasac_lag_hev.files import CheckpointError
 
@@ -71,9 +72,9 @@ REPLAY_FLOATS = 2 * hm.OBS_DIM + hm.ACTION_DIM + 2  # float32 numbers per stored
 
 
 def args_for(preset: str = "project", **overrides) -> RunArgs:
-    """``pasac_lag.args_for`` with the run's settings too: ``args_for("paper", seed=1, run_dir="runs/s1")``."""
+    """``tracks.args_for`` with the run's settings too: ``args_for("paper", seed=1, run_dir="runs/s1")``."""
     run = {k: overrides.pop(k) for k in FREE_ON_RESUME if k in overrides}
-    return RunArgs(**asdict(pl.args_for(preset, **overrides)), **run)
+    return RunArgs(**asdict(tracks.args_for(preset, **overrides)), **run)
 
 
 def as_run_args(args: pl.Args) -> RunArgs:
@@ -84,10 +85,10 @@ def as_run_args(args: pl.Args) -> RunArgs:
 def check_args(args: pl.Args) -> None:
     """Raise ValueError naming the first setting outside its range."""
     args = as_run_args(args)
-    if args.algo not in pl.ALGOS:
-        raise ValueError(f"algo: expected one of {pl.ALGOS}, got {args.algo!r}")
-    if args.preset not in pl.PRESETS:
-        raise ValueError(f"preset: expected one of {tuple(pl.PRESETS)}, got {args.preset!r}")
+    if args.algo not in tracks.ALGOS:
+        raise ValueError(f"algo: expected one of {tracks.ALGOS}, got {args.algo!r}")
+    if args.preset not in tracks.PRESETS:
+        raise ValueError(f"preset: expected one of {tuple(tracks.PRESETS)}, got {args.preset!r}")
     train = cycles_mod.load(args.cycle).name  # CycleError (a ValueError) naming the valid cycles
     keys = {setting: {cycles_mod.load(n).name: n for n in getattr(args, setting)} for setting in ("validation", "mix")}
     for setting, named in keys.items():
@@ -546,7 +547,7 @@ def main(argv: list[str] | None = None) -> None:
     tr = sub.add_parser("train", help="train one run (or, with --seeds, several in one process)",
                         description="Train one run. Flags typed here override the preset's values; with --resume the "
                         "settings come from the run's manifest.json.")
-    cli.add_fields(tr, RunArgs, choices={"preset": tuple(pl.PRESETS), "algo": pl.ALGOS},
+    cli.add_fields(tr, RunArgs, choices={"preset": tuple(tracks.PRESETS), "algo": tracks.ALGOS},
                    groups={"the algorithm and its track (pasac_lag.Args; --preset picks the track's defaults)":
                            tuple(f.name for f in fields(pl.Args)),
                            "the run (runner.RunArgs: how it computes and keeps its files, free to change on --resume)":

@@ -122,7 +122,7 @@ class Shield:
 
     def __call__(self, obs: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, dict]:
         state = self.state(obs)
-        action = hm.check_action(action, (len(state[0]),))
+        action = he.check_action(action, (len(state[0]),))
         out, cost = action.copy(), self.predict(state, action[:, None])[0][:, 0]
         rows = np.flatnonzero(cost > 0)  # the search runs only where the actor's own action is not admissible
         if rows.size:

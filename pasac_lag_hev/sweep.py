@@ -2,12 +2,12 @@
 Tables 3-4 with the mean over seeds, its bootstrap 95 % interval and the interquartile mean (Sec. 5.2-5.4).
 
     pip install -r requirements-ray.txt                          # Ray is optional
-    python sweep.py --seeds 0 1 2 3 4 5 6 7 8 9                  # 10 seeds x both algorithms, local Ray, every core
-    python sweep.py --seeds 0 1 --num-cpus 2 --cycles whvc       # two runs at a time; evaluated on WHVC only
-    python sweep.py --seeds 3 4 5 6 7 8 9 --ensemble 4           # up to 4 runs of an algorithm per task, batched
-    python sweep.py --address auto --seeds ...                   # on a running Ray cluster (`ray start --head`)
-    python sweep.py --local --seeds ...                          # no Ray: the same tasks one after another, here
-    python sweep.py --preset paper --checkpoints sweeps/ckpt --total-episodes 64 ...   # any runner.RunArgs flag
+    python -m pasac_lag_hev.sweep --seeds 0 1 2 3 4 5 6 7 8 9                  # 10 seeds x both algorithms, local Ray, every core
+    python -m pasac_lag_hev.sweep --seeds 0 1 --num-cpus 2 --cycles whvc       # two runs at a time; evaluated on WHVC only
+    python -m pasac_lag_hev.sweep --seeds 3 4 5 6 7 8 9 --ensemble 4           # up to 4 runs of an algorithm per task, batched
+    python -m pasac_lag_hev.sweep --address auto --seeds ...                   # on a running Ray cluster (`ray start --head`)
+    python -m pasac_lag_hev.sweep --local --seeds ...                          # no Ray: the same tasks one after another, here
+    python -m pasac_lag_hev.sweep --preset paper --checkpoints sweeps/ckpt --total-episodes 64 ...   # any runner.RunArgs flag
 
 One task per run (``train_run``; per ``--ensemble`` runs, trained as one batched ensemble), then one per (policy,
 cycle) (``evaluate_run``). A task returns bytes and never writes a shared file: the driver alone writes each export
@@ -40,6 +40,7 @@ from pasac_lag_hev import dp_results
 from pasac_lag_hev import evaluation as ev
 from pasac_lag_hev import files
 from pasac_lag_hev import pasac_lag
+from pasac_lag_hev import tracks
 from pasac_lag_hev import runner
 from pasac_lag_hev import policies
 from pasac_lag_hev import report as rp
@@ -56,7 +57,7 @@ class SweepConfig:
     """What a sweep trains and evaluates, and where; every other training setting is a ``runner.RunArgs`` flag."""
 
     preset: str = "project"
-    """The track: 'project' (our defaults) or 'paper' (Alg. 1 and Eq. 29 as printed), ``pasac_lag.PRESETS``."""
+    """The track: 'project' (our defaults) or 'paper' (Alg. 1 and Eq. 29 as printed), ``tracks.PRESETS``."""
     algos: tuple = rp.ALGOS
     """Algorithms trained."""
     seeds: tuple = rp.SEEDS
@@ -114,11 +115,11 @@ def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job],
     Checked before any training: a bad setting, an export that is a folder, or one trained with other settings
     (without ``force``) is a ValueError / OSError naming it."""
     overrides = overrides or {}
-    if config.preset not in pasac_lag.PRESETS:
-        raise ValueError(f"--preset: expected one of {tuple(pasac_lag.PRESETS)}, got {config.preset!r}")
-    bad = [a for a in config.algos if a not in pasac_lag.ALGOS]
+    if config.preset not in tracks.PRESETS:
+        raise ValueError(f"--preset: expected one of {tuple(tracks.PRESETS)}, got {config.preset!r}")
+    bad = [a for a in config.algos if a not in tracks.ALGOS]
     if bad:
-        raise ValueError(f"--algos: expected some of {pasac_lag.ALGOS}, got {bad[0]!r}")
+        raise ValueError(f"--algos: expected some of {tracks.ALGOS}, got {bad[0]!r}")
     if set(overrides) & set(PER_RUN):
         raise ValueError(f"settings: {sorted(set(overrides) & set(PER_RUN))} are set per run by the sweep")
     checkpoints, runs, _ = track_dirs(config)

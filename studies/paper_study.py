@@ -29,22 +29,24 @@ lam-episode-cost  lam_on_episode_cost = True  departure: lam <- max(0, lam + 0.0
                                               a round, as OmniSafe's Lagrangian steps it (its lambda_lr 0.035)
 ================  ==========================  =====================================================================
 
-    python studies/paper_study.py train --arm reward-kg --seed 0   # one run (resumes its folder), then its export
-    python studies/paper_study.py list                             # the arms and where each run stands
+    python -m studies.paper_study train --arm reward-kg --seed 0   # one run (resumes its folder), then its export
+    python -m studies.paper_study list                             # the arms and where each run stands
 
 A run lives in ``runs/paper_study/<arm>_seed<k>/`` (resumable: rerun the same command) and is exported with its log
 to ``checkpoints/history/paper_study/<arm>_seed<k>.pt``, stamped with the command that trains it."""
 from __future__ import annotations
 
 import argparse
-import sys
+import math
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import numpy as np
 
-from pasac_lag_hev import files  # noqa: E402
-from pasac_lag_hev import runner  # noqa: E402
+import cycles
+import evaluation as ev
+from pasac_lag_hev import dp_results, files, policies, report, runner
+
+ROOT = Path(__file__).resolve().parents[1]
 
 ARMS = {
     "gamma0.95": {"gamma": 0.95},
@@ -62,6 +64,10 @@ DEPARTURES = ("qc-clip", "lam-episode-cost")
 SEEDS = (0, 1)
 RUNS = ROOT / "runs" / "paper_study"
 EXPORTS = ROOT / "checkpoints" / "history" / "paper_study"
+CONTROL = ROOT / "checkpoints" / "paper"  # the shipped paper track: seeds 0 and 1 of PASAC-Lag are the control
+SCORES = ROOT / "results" / "paper_study.json"
+FIGURE = ROOT / "figures" / "paper_study.png"
+TABLE4 = cycles.PAPER_CYCLES[1:]
 
 
 def run_args(arm: str, seed: int) -> runner.RunArgs:
@@ -78,8 +84,83 @@ def train(arm: str, seed: int) -> Path:
     resume = (Path(args.run_dir) / "state.pt").exists()
     result = runner.train(args, resume=resume)
     runner.export_selected(files.load_checkpoint(result["selected"]), (Path(args.run_dir) / "log.csv").read_text(),
-                           export, f"python studies/paper_study.py train --arm {arm} --seed {seed}")
+                           export, f"python -m studies.paper_study train --arm {arm} --seed {seed}")
     return export
+
+
+def score_run(arm: str, seed: int, policy: Path, dps: dict) -> dict:
+    """One run on Tables 3-4 (``policies.evaluate_checkpoints``, as ``reproduce.py`` scores the paper track) and its
+    log: lambda's peak and end, the mean Q_phi(a_i) of rounds 51-150, the wall time."""
+    rows, _, problems = policies.evaluate_checkpoints({("pasac-lag", seed): policy}, dps, cycles.PAPER_CYCLES,
+                                                       time_cycles=(), keep_trajectories=(), track="paper")
+    if problems:
+        raise ValueError(f"{files.show_path(policy)}: {'; '.join(problems)}")
+    by = {r["cycle"]: r for r in rows}
+    log = report.read_log(policy.with_name(policy.stem + "_log.csv"))
+    args = files.load_checkpoint(policy)["args"]
+    trace = report.multiplier_trace(log, args["lam_lr"], args["cost_limit"])
+    late = trace["qc_buffer"][50:150]
+    return {"arm": arm, "setting": ARMS.get(arm, {}), "seed": seed, "policy": files.show_path(policy),
+            "whvc_gap": by["whvc"]["gap"], "whvc_psi": by["whvc"]["psi"], "whvc_valid": by["whvc"]["valid"],
+            "whvc_soc_end": by["whvc"]["soc_o"],
+            "table4_gap": {c: by[c]["gap"] for c in TABLE4},
+            "table4_mean_gap": float(np.mean([by[c]["gap"] for c in TABLE4])),
+            "violations_per_cycle": {k: float(np.mean([by[c]["violations"][k] for c in TABLE4]))
+                                     for k in ("tm", "omega", "soc")},
+            "lam_peak": float(np.max(trace["lam"])), "lam_end": float(trace["lam"][-1]),
+            "qc_buffer_rounds_51_150": float(np.nanmean(late)) if np.isfinite(late).any() else math.nan,
+            "wall_s": float(log["wall_s"][-1])}
+
+
+def score(force: bool = False) -> list[dict]:
+    """Every exported run and the control seeds on Tables 3-4 of the paper track -> results/paper_study.json."""
+    if SCORES.exists() and not force:
+        raise FileExistsError(f"{files.show_path(SCORES)} exists; pass --force to replace it")
+    dps, _ = dp_results.references(cycles.PAPER_CYCLES, dp_results.results_dir("paper"),
+                                   params=dp_results.params_for("paper"))
+    runs = [("control", s, CONTROL / f"pasac-lag_seed{s}.pt") for s in SEEDS]
+    runs += [(a, s, EXPORTS / f"{a}_seed{s}.pt") for a in ARMS for s in SEEDS if (EXPORTS / f"{a}_seed{s}.pt").is_file()]
+    rows = [score_run(arm, seed, path, dps) for arm, seed, path in runs]
+    files.write_json(SCORES, {"runs": [ev.jsonable(r) for r in rows]})
+    return rows
+
+
+def format_rows(rows: list[dict]) -> str:
+    lines = ["| arm | seed | WHVC gap | WHVC psi | end SOC | Table 4 gap | T_m / omega / SOC per cycle | lam peak / end "
+             "| mean Q_phi(a_i), rounds 51-150 | train h |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        v = r["violations_per_cycle"]
+        lines.append(f"| {r['arm']} | {r['seed']} | {r['whvc_gap']:.2%} | {r['whvc_psi']} | {r['whvc_soc_end']:.3f} | "
+                     f"{r['table4_mean_gap']:.2%} | {v['tm']:.1f} / {v['omega']:.1f} / {v['soc']:.1f} | "
+                     f"{r['lam_peak']:.1f} / {r['lam_end']:.2f} | {r['qc_buffer_rounds_51_150']:.3f} | "
+                     f"{r['wall_s'] / 3600:.2f} |")
+    return "\n".join(lines + ["paper: WHVC 11.11 % (seeds 9.19-12.62 %), Table 4 5.96 %, 6.2 / 0 / 11.0 violation steps "
+                              "per cycle"])
+
+
+def figure(rows: list[dict], force: bool = False) -> Path:
+    """Per arm: WHVC gap (Table 3) against Table 4's violation steps per cycle, the seeds as points; the paper's
+    point and the control marked."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    if FIGURE.exists() and not force:
+        raise FileExistsError(f"{files.show_path(FIGURE)} exists; pass --force to replace it")
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for k, arm in enumerate(dict.fromkeys(r["arm"] for r in rows)):
+        here = [r for r in rows if r["arm"] == arm]
+        x = [100 * r["whvc_gap"] for r in here]
+        y = [sum(r["violations_per_cycle"].values()) for r in here]
+        style = dict(marker="s", color="black", s=60) if arm == "control" else dict(marker="o", color=f"C{k % 10}")
+        ax.scatter(x, y, label=arm, **style)
+    ax.scatter([11.11], [6.2 + 0 + 11.0], marker="*", s=200, color="red", label="paper")
+    ax.set(xlabel="WHVC gap to DP [%] (Table 3)", ylabel="violation steps per cycle, Table 4 (T_m + omega + SOC)",
+           yscale="symlog", title="Algorithm 1 as printed, one silent choice changed per arm")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    FIGURE.parent.mkdir(exist_ok=True)
+    files.atomic_write(FIGURE, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    return FIGURE
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -89,9 +170,16 @@ def main(argv: list[str] | None = None) -> None:
     tr.add_argument("--arm", required=True, choices=tuple(ARMS))
     tr.add_argument("--seed", type=int, required=True, choices=SEEDS)
     sub.add_parser("list", help="the arms and where each run stands")
+    for name, what in (("score", "score every exported run and the control -> results/paper_study.json"),
+                       ("figure", "figures/paper_study.png from results/paper_study.json")):
+        sub.add_parser(name, help=what).add_argument("--force", action="store_true", help="replace the file")
     ns = parser.parse_args(argv)
     if ns.command == "train":
         print(train(ns.arm, ns.seed))
+    elif ns.command == "score":
+        print(format_rows(score(ns.force)))
+    elif ns.command == "figure":
+        print(figure(files.read_json(SCORES)["runs"], ns.force))
     else:
         for arm, setting in ARMS.items():
             for seed in SEEDS:

@@ -20,6 +20,7 @@ from gymnasium.vector import AutoresetMode
 import hev_env as he
 from pasac_lag_hev import hev_gym as hg
 import hev_model as hm
+import tracks
 
 REPO = Path(__file__).resolve().parents[1]
 P = hm.HEVParams()
@@ -91,9 +92,9 @@ def phi_by_hand(soc):
 
 
 def test_soc_price_by_hand_and_wrapper_equals_kwarg():
-    np.testing.assert_allclose(hm.soc_potential(P, np.array([0.4, 0.6, 0.8])), [-0.135, 0.0, 0.045], atol=1e-15)
+    np.testing.assert_allclose(he.soc_potential(P, np.array([0.4, 0.6, 0.8])), [-0.135, 0.0, 0.045], atol=1e-15)
     h = 1e-6  # the price is the derivative: 0.9 kg at SOC_min, 0.45 at the centre, 0 at SOC_max
-    price = (hm.soc_potential(P, np.array([0.4, 0.6, 0.8]) + h) - hm.soc_potential(P, np.array([0.4, 0.6, 0.8]))) / h
+    price = (he.soc_potential(P, np.array([0.4, 0.6, 0.8]) + h) - he.soc_potential(P, np.array([0.4, 0.6, 0.8]))) / h
     np.testing.assert_allclose(price, [0.9, 0.45, 0.0], atol=1e-5)
     plain = gym.make("HEVTruck-v0", cycle="tiny")
     priced = gym.make("HEVTruck-v0", cycle="tiny", reward="soc_price")
@@ -116,7 +117,7 @@ def test_soc_price_by_hand_and_wrapper_equals_kwarg():
 
 
 def test_scale_observation_constants_and_space():
-    assert hm.OBS_OFFSET == (0.0, 0.0, 0.0, 0.6, 2.0, 0.5) and hm.OBS_SCALE == (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
+    assert tracks.OBS_OFFSET == (0.0, 0.0, 0.0, 0.6, 2.0, 0.5) and tracks.OBS_SCALE == (15.0, 1.0, 2000.0, 0.2, 3.0, 1.0)
     env = hg.ScaleObservation(gym.make("HEVTruck-v0"))
     raw, _ = env.unwrapped.reset(seed=1, options={"start": 100, "soc0": 0.7})
     scaled, _ = env.reset(seed=1, options={"start": 100, "soc0": 0.7})
@@ -214,15 +215,14 @@ def test_sb3_checker_passes_without_warnings():
 
 def test_sb3_sac_example_runs_and_is_evaluated():
     _sb3()
-    sys.path.insert(0, str(REPO / "examples"))
-    import sb3_sac
+    from examples import sb3_sac
 
     args = sb3_sac.Args(cycle="tiny", total_timesteps=300, learning_starts=200)
     row = sb3_sac.run(args)
     assert row["cycle"] == "tiny" and row["algo"] == "sb3-sac"
     assert set(row["violations"]) == {"tm", "omega", "soc"} and len(row["fit_fuel_kg"]) == 7
     assert np.isfinite(row["gap"]) and row["fuel_dp_kg"] > 0  # DP solved in memory: tiny has no result file
-    out = subprocess.run([sys.executable, str(REPO / "examples" / "sb3_sac.py"), "--total-timesteps", "0"],
+    out = subprocess.run([sys.executable, "-m", "examples.sb3_sac", "--total-timesteps", "0"], cwd=REPO,
                          capture_output=True, text=True)
     assert out.returncode == 2 and "total_timesteps must be >= 1, got 0" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
@@ -234,13 +234,12 @@ def test_an_sb3_model_file_is_scored_through_the_cli(tmp_path):
     _sb3()
     from stable_baselines3 import SAC
 
-    sys.path.insert(0, str(REPO / "examples"))
-    import sb3_sac
+    from examples import sb3_sac
 
     model = SAC("MlpPolicy", sb3_sac.make_env("tiny"), learning_starts=100, seed=0, verbose=0)
     model.learn(total_timesteps=200)
     model.save(tmp_path / "sac.zip")
-    out = subprocess.run([sys.executable, str(REPO / "policies.py"), "--sb3", str(tmp_path / "sac.zip"), "--cycle",
+    out = subprocess.run([sys.executable, "-m", "pasac_lag_hev.policies", "--sb3", str(tmp_path / "sac.zip"), "--cycle",
                           "tiny", "--results-dir", str(tmp_path), "--json", "--allow-invalid"], capture_output=True,
                          text=True, cwd=REPO)
     assert out.returncode == 0, out.stderr

@@ -18,6 +18,7 @@ from pasac_lag_hev import files
 import hev_env as he
 import hev_model as hm
 import pasac_lag as pl
+import tracks
 from pasac_lag_hev import policies
 from pasac_lag_hev import runner
 
@@ -50,10 +51,16 @@ def test_squashed_log_prob_matches_torch_tanh_transform():
     torch.testing.assert_close(got, expected, rtol=1e-7, atol=1e-7)
 
 
+def sample(actor: pl.Actor, obs: torch.Tensor, gen: torch.Generator):
+    """a~ = tanh(mu + sigma delta) of an nn.Module actor's own weights (the oracle's sampler), and log pi(a~|s)."""
+    mu, log_std = actor(obs)
+    return pl.squash(mu, log_std, pl.noise(mu.shape, gen, mu.device))
+
+
 def test_actor_sample_is_reparameterized_and_bounded():
     actor = pl.Actor(6, 7, 16, pl.Args().obs_offset, pl.Args().obs_scale)
     obs = torch.randn(32, 6)
-    a, logp = actor.sample(obs, torch.Generator().manual_seed(1))
+    a, logp = sample(actor, obs, torch.Generator().manual_seed(1))
     assert a.shape == (32, 7) and logp.shape == (32,)
     assert torch.all(a.abs() < 1)
     a.sum().backward()  # gradient flows through the sample (Eq. 17)
@@ -255,19 +262,20 @@ def test_select_best_ships_the_best_round(tmp_path):
 
 
 def test_training_reward_charges_soc_drawn_and_pasac_penalty():
+    assert tracks.Args().reward_scale == 1000.0  # grams: the scale below
     params = hm.HEVParams()
     info = {"soc_prev": np.array([0.60, 0.60]), "soc": np.array([0.59, 0.61]),
             "cost_omega": np.array([0.0, 1.0]), "cost_tm": np.array([0.0, 0.0]), "cost_soc": np.array([0.0, 0.0])}
     rew = np.array([-2.0, -3.0])  # Eq. (36) scaled: grams of fuel in 1 s
-    paper = pl.training_reward(pl.Args(soc_value=0.0), rew, info, params, 1e-3, 1.0)
+    paper = he.training_reward(params, rew, info, 1.0, 1000.0, value=0.0)
     np.testing.assert_array_equal(paper, rew)  # soc_value = 0 is Eq. (36) as printed
-    shaped = pl.training_reward(pl.Args(soc_value=0.45, soc_slope=0.0), rew, info, params, 1e-3, 1.0)
+    shaped = he.training_reward(params, rew, info, 1.0, 1000.0, 0.45, 0.0)
     # 0.01 SOC drawn costs 0.45 kg * 0.01 = 4.5 g; 0.01 SOC gained earns 4.5 g
     np.testing.assert_allclose(shaped, [-2.0 - 4.5, -3.0 + 4.5])
     # with the A-ECMS-like slope the price is 0.45 * (1 - (SOC - 0.6) / 0.2): Phi(0.59) = 0.45 * (-0.01 - 1e-4 / 0.4)
-    sloped = pl.training_reward(pl.Args(soc_value=0.45, soc_slope=1.0), rew, info, params, 1e-3, 1.0)
+    sloped = he.training_reward(params, rew, info, 1.0, 1000.0, 0.45, 1.0)
     np.testing.assert_allclose(sloped, [-2.0 - 4.6125, -3.0 + 4.3875])
-    pasac = pl.training_reward(pl.Args(algo="pasac", soc_value=0.45, soc_slope=0.0), rew, info, params, 1e-3, 1.0)
+    pasac = he.training_reward(params, rew, info, 1.0, 1000.0, 0.45, 0.0, p_ref=1e-3)
     np.testing.assert_allclose(pasac, [-6.5, 1.5 - 10.0])  # Eq. (41): 10 * p_ref = 0.01 kg/s = 10 g
 
 
@@ -396,7 +404,7 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
     alpha_opt = torch.optim.Adam([log_alpha], lr=args.lr)
     x = lambda s, a: torch.cat([actor.normalize(s), a], -1)
     with torch.no_grad():  # l.9: y = r + gamma (min_j Q_wj-(s', a') - alpha log pi(a'|s')); l.11: c + gamma Q_phi-(s', a')
-        a_next, logp_next = actor.sample(obs_next, gen)
+        a_next, logp_next = sample(actor, obs_next, gen)
         q_next = [_q(w_target, m, x(obs_next, a_next)) for m in range(members)]
         y = rew + 0.9 * (torch.min(q_next[0], q_next[1]) - alpha * logp_next)
         y_c = cost + 0.9 * q_next[2] if lag else None
@@ -404,7 +412,7 @@ def test_one_update_is_algorithm_1_lines_9_to_14(algo, lam_on_policy):
     loss = ((q[0] - y) ** 2).mean() + ((q[1] - y) ** 2).mean() + (((q[2] - y_c) ** 2).mean() if lag else 0.0)
     loss.backward()
     critic_opt.step()
-    a_new, logp = actor.sample(obs, gen)  # l.12: ascent on min Q - alpha log pi - lam (Q_phi - eps), / (1 + lam)
+    a_new, logp = sample(actor, obs, gen)  # l.12: ascent on min Q - alpha log pi - lam (Q_phi - eps), / (1 + lam)
     frozen = {k: v.detach() for k, v in w.items()}
     q_new = [_q(frozen, m, x(obs, a_new)) for m in range(members)]
     objective = torch.min(q_new[0], q_new[1]) - alpha * logp - (lam * (q_new[2] - 0.1) if lag else 0.0)
@@ -510,7 +518,7 @@ def test_shielded_training_stores_only_admissible_actions(tmp_path):
 
 
 def test_paper_preset_is_algorithm_1_as_printed():
-    paper, project = pl.args_for("paper", seed=2), pl.args_for()
+    paper, project = tracks.args_for("paper", seed=2), tracks.args_for()
     assert (paper.soc_value, paper.lam_on_policy, paper.learning_starts, paper.select_best, paper.loss_on_regen,
             paper.preset, paper.seed) == (0.0, False, 0, False, False, "paper", 2)
     assert paper.total_episodes == 3000 == math.ceil(paper.total_episodes / paper.num_envs) * paper.num_envs
@@ -520,13 +528,13 @@ def test_paper_preset_is_algorithm_1_as_printed():
         hm.K_EQ, True, True, True)
     assert runner.run_dir_of(paper) == Path("runs/paper/pasac-lag_whvc_seed2")
     with pytest.raises(ValueError, match="preset"):
-        pl.args_for("papr")
+        tracks.args_for("papr")
     # the project track's micro-trip protocol (decisions 22, 23a-23c); the paper trains and validates on WHVC alone
     assert paper.mix == paper.validation == ()
     assert (project.total_episodes, project.updates_per_transition, project.learning_starts) == (1024, 1.0, 0)
     assert project.mix == cycles.MIX and project.validation == cycles.VALIDATION and "whvc" not in cycles.MIX
-    assert pl.args_for(cycle="tiny").mix == pl.args_for(cycle="tiny").validation == ()  # another cycle: itself alone
-    assert pl.args_for(cycle="tiny", mix=("x",)).mix == ("x",) and pl.args_for(cycle="WHVC").mix == cycles.MIX
+    assert tracks.args_for(cycle="tiny").mix == tracks.args_for(cycle="tiny").validation == ()  # another cycle: itself alone
+    assert tracks.args_for(cycle="tiny", mix=("x",)).mix == ("x",) and tracks.args_for(cycle="WHVC").mix == cycles.MIX
 
 
 def test_a_name_list_flag_alone_is_the_empty_list():

@@ -1,15 +1,13 @@
-"""benchmarks/road_test.py: the road target per seed, per-cycle means, and rows kept by the policy file's digest."""
+"""studies/road_test.py: the road target per seed, per-cycle means, and rows kept by the policy file's digest."""
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from pasac_lag_hev import files  # noqa: E402
-import road_test  # noqa: E402
+from pasac_lag_hev import files
+from studies import road_test
 
 
 def _rows(gap, psi=0, valid=True, on_gap=None):

@@ -1,11 +1,9 @@
 import csv
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import validation_sweep as vs  # noqa: E402
+from studies import validation_sweep as vs
 
 FIELDS = ("episode", "env_steps", "val_fuel_kg", "val_cost", "val_score")
 

@@ -2,9 +2,9 @@
 and the violation steps per constraint, per cycle the mean over seeds with its bootstrap 95 % interval, and how many
 seeds meet the road targets (no violation step and at most ``GAP_MAX`` above DP on every cycle, shield off).
 
-    python benchmarks/road_test.py                                  # checkpoints/: both algorithms, seeds 0-9
-    python benchmarks/road_test.py --checkpoints checkpoints/schedule_1in8/paper --seeds 0 1 2
-    python benchmarks/road_test.py --json results/road_test.json    # also the rows (refuses to overwrite)
+    python -m studies.road_test                                  # checkpoints/: both algorithms, seeds 0-9
+    python -m studies.road_test --checkpoints checkpoints/schedule_1in8/paper --seeds 0 1 2
+    python -m studies.road_test --json results/road_test.json    # also the rows (refuses to overwrite)
 
 Each policy's rows are kept in runs/road_test/<algo>_seed<k>_<digest>.json, named by the digest of the policy file
 they scored: a rerun scores only what is new, and a changed policy is never read under its old rows. DP is on the
@@ -21,16 +21,15 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-import cycles  # noqa: E402
-import dp  # noqa: E402
-from pasac_lag_hev import dp_results  # noqa: E402
-import evaluation as ev  # noqa: E402
-from pasac_lag_hev import files  # noqa: E402
-from pasac_lag_hev import policies  # noqa: E402
-from pasac_lag_hev import shield  # noqa: E402
-from pasac_lag_hev import report  # noqa: E402
+import cycles
+import dp
+from pasac_lag_hev import dp_results
+import evaluation as ev
+from pasac_lag_hev import files
+from pasac_lag_hev import policies
+from pasac_lag_hev import shield
+from pasac_lag_hev import report
 
 CYCLES = cycles.PAPER_CYCLES + ("whvc_full", "hhddt_transient")
 CONSTRAINTS = ("tm", "omega", "soc")

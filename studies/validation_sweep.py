@@ -2,7 +2,7 @@
 the score ``select_best`` ranks rounds by) of each seed's run, read from the runs' ``log.csv``, and the mean over
 seeds. No reported run (Table 3's nominal run, its correction runs, a Table 4 cycle) enters.
 
-    python benchmarks/validation_sweep.py "default=checkpoints/ablation/pasac-lag_seed?_log.csv" \\
+    python -m studies.validation_sweep "default=checkpoints/ablation/pasac-lag_seed?_log.csv" \\
         "warm-up 0=runs/vsweep/warm0_seed?/log.csv" --episodes 512
 
 A setting is ``LABEL=GLOB[@N]``, one log per seed; ``@N`` (or ``--episodes N`` for all) scores each run on its first
@@ -17,16 +17,14 @@ import csv
 import glob
 import json
 import statistics
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pasac_lag_hev import cli  # noqa: E402
-import evaluation  # noqa: E402
-from pasac_lag_hev import files  # noqa: E402
-import hev_model as hm  # noqa: E402
-from pasac_lag_hev import policies  # noqa: E402
+from pasac_lag_hev import cli
+import evaluation
+from pasac_lag_hev import files
+import hev_model as hm
+from pasac_lag_hev import policies
 
 RESCORE_SEED = evaluation.VALIDATION_SEED + 10_000  # fresh episodes: env i of a reset draws seed + i; no training run uses it
 

@@ -10,7 +10,7 @@ gradient step per 8 transitions) with ONE project setting switched on; ``paper``
     soc     --soc-value 0.45            lamon   --lam-on-policy true
     gamma   --gamma 0.5                 warm    --learning-starts 10000
 
-    python benchmarks/departures.py [--runs runs/dep]     # evaluates every run found: WHVC and Table 4 cycles
+    python -m studies.departures [--runs runs/dep]     # evaluates every run found: WHVC and Table 4 cycles
 
 The gap is SOC-corrected against DP on the same physics (Eq. 29 as printed: results/paper/); the violations are
 those of each nominal run. Nothing here chooses anything: the project's defaults were chosen on validation
@@ -18,19 +18,17 @@ episodes (README, "The two tracks").
 """
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from pasac_lag_hev import cli  # noqa: E402
-import cycles as cycles_mod  # noqa: E402
-import dp  # noqa: E402
-from pasac_lag_hev import dp_results  # noqa: E402
-import evaluation as ev  # noqa: E402
-from pasac_lag_hev import files  # noqa: E402
-from pasac_lag_hev import policies  # noqa: E402
+from pasac_lag_hev import cli
+import cycles as cycles_mod
+import dp
+from pasac_lag_hev import dp_results
+import evaluation as ev
+from pasac_lag_hev import files
+from pasac_lag_hev import policies
 
 RUNS = {"paper": "", "soc": "--soc-value 0.45", "gamma": "--gamma 0.5", "lamon": "--lam-on-policy true",
         "warm": "--learning-starts 10000", "select": "--select-best true"}

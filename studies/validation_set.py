@@ -1,4 +1,4 @@
-"""The project track's validation set beside the cycles it must not touch: ``python benchmarks/validation_set.py``.
+"""The project track's validation set beside the cycles it must not touch: ``python -m studies.validation_set``.
 
 1. Coverage: speed and acceleration ranges (max, 99th / 1st percentiles) of the training cycle, of the validation
    micro-trip cycles (``cycles.micro_trips``), of the mix's further training cycles and, for comparison only, of
@@ -9,18 +9,16 @@
    here reads a reported cycle's result; the reported cycles enter part 1 only, as the ranges the validation set must cover."""
 import argparse
 import json
-import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-import cycles  # noqa: E402
-import evaluation  # noqa: E402
-import hev_model as hm  # noqa: E402
-from pasac_lag_hev import policies  # noqa: E402
+import cycles
+import evaluation
+import hev_model as hm
+from pasac_lag_hev import policies
 
 MICRO = tuple(c for c in cycles.VALIDATION if c.startswith(cycles.MICRO))  # micro0-7, seeds fixed in advance
 MIX = cycles.MIX  # the mix's training cycles (decision 23b): not MICRO's

@@ -1,12 +1,11 @@
-"""benchmarks/ablation.py's table: means over seeds and cycles, violations summed, nothing dropped."""
-import sys
+"""studies/ablation.py's table: means over seeds and cycles, violations summed, nothing dropped."""
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-import ablation  # noqa: E402
+import hev_env as he
+from pasac_lag_hev import report
+from studies import ablation
 
 
 def _run(variant, seed, gap, tm=0, valid=True, wall=100.0, val=None):
@@ -35,7 +34,7 @@ def test_summary_means_and_sums():
 
 
 def test_table_marks_invalid_corrections():
-    table = ablation.format_table(ablation.summary([_run("sac", 0, 0.1, valid=False)]))
+    table = report.ablation_table(ablation.summary([_run("sac", 0, 0.1, valid=False)]))
     assert "| sac | no | 1 | 0.92 M / 0.12 M |  | 10.00% |" in table and table.splitlines()[2].endswith(" * |")
 
 
@@ -158,7 +157,7 @@ def test_the_sb3_envs_train_on_the_project_reward_and_the_rl_ecms_one_on_the_mix
     traces = {env.reset(seed=k)[1]["trace"] for k in range(40)}
     assert len(traces) > 5  # episodes drive WHVC and the mix's cycles
     _, reward, *_, info = env.step(np.array([0.5], dtype=np.float32))
-    price = ablation.hm.soc_price_reward(ablation.hm.HEVParams(), -info["fuel_rate"] * rl.reward_scale,
+    price = he.soc_price_reward(ablation.hm.HEVParams(), -info["fuel_rate"] * rl.reward_scale,
                                          info["soc_prev"], info["soc"], 1.0, rl.reward_scale, rl.soc_value,
                                          rl.soc_slope)
     assert reward == pytest.approx(price) and reward != pytest.approx(-info["fuel_rate"] * rl.reward_scale)

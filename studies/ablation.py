@@ -39,11 +39,11 @@ hhddt_transient), by ``evaluation.evaluate`` against DP on the same physics, and
 (its score, ``evaluation.validate``; the baselines' too, for comparison); the table gives each variant's budget (transitions and gradient
 steps) from its checkpoints.
 
-    python benchmarks/ablation.py train --variant sac [--seeds 0 1 2]   # a finished run is skipped
-    python benchmarks/ablation.py train --variant pasac-lag+mix        # the seeds in one process; resumes
-    python benchmarks/ablation.py evaluate                          # every trained run -> runs/ablation/eval/
+    python -m studies.ablation train --variant sac [--seeds 0 1 2]   # a finished run is skipped
+    python -m studies.ablation train --variant pasac-lag+mix        # the seeds in one process; resumes
+    python -m studies.ablation evaluate                          # every trained run -> runs/ablation/eval/
                                                                     # (unchanged trained ones: results/ablation.json)
-    python benchmarks/ablation.py table [--json results/ablation.json]
+    python -m studies.ablation table [--json results/ablation.json]
 
 Stable-Baselines3 (``pip install -r requirements-sb3.txt``) is needed for the ``sac`` and ``rl-ecms`` variants only. An
 interrupted SB3 run starts again from its first step (SB3 keeps no resumable state of our vector env); its folder is
@@ -63,23 +63,22 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from pasac_lag_hev import baselines  # noqa: E402
-from pasac_lag_hev import cli  # noqa: E402
-import cycles as cycles_mod  # noqa: E402
-import dp  # noqa: E402
-from pasac_lag_hev import dp_results  # noqa: E402
-from pasac_lag_hev import files  # noqa: E402
-import evaluation as ev  # noqa: E402
-import hev_env  # noqa: E402
-from pasac_lag_hev import hev_gym as hg  # noqa: E402
-import hev_model as hm  # noqa: E402
-from pasac_lag_hev import policies  # noqa: E402
-import road_test  # noqa: E402  (benchmarks/, beside this file)
-from pasac_lag_hev import runner  # noqa: E402
-from pasac_lag_hev import sweep  # noqa: E402
-from pasac_lag_hev import report  # noqa: E402
+from pasac_lag_hev import baselines
+from pasac_lag_hev import cli
+import cycles as cycles_mod
+import dp
+from pasac_lag_hev import dp_results
+from pasac_lag_hev import files
+import evaluation as ev
+import hev_env
+from pasac_lag_hev import hev_gym as hg
+import hev_model as hm
+from pasac_lag_hev import policies
+from studies import road_test
+from pasac_lag_hev import runner
+from pasac_lag_hev import sweep
+from pasac_lag_hev import report
 
 SEEDS = (0, 1, 2)
 CYCLES = road_test.CYCLES
@@ -142,7 +141,7 @@ def train(variant: str, seeds) -> None:
             train_sac(s, run_dir(s), policy_file(variant, s), variant)
         return
     jobs = [sweep.Job(runner.args_for("project", seed=s, run_dir=str(run_dir(s)), threads=1, **TRAINED[variant]),
-                      policy_file(variant, s), f"python benchmarks/ablation.py train --variant {variant} --seeds {s}")
+                      policy_file(variant, s), f"python -m studies.ablation train --variant {variant} --seeds {s}")
             for s in todo]
     for job, result in zip(jobs, sweep.train_run(*jobs) if jobs else ()):
         sweep.write_export(job, result, force=False)
@@ -217,7 +216,7 @@ def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overr
                 "env_steps": model.num_timesteps, "settings": ev.jsonable(settings),
                 **({"ecms": dataclasses.asdict(LEARNED_ECMS[variant])} if factor else {}),
                 "policy_digest": files.digest((run_dir / "best.zip").read_bytes()),
-                "command": f"python benchmarks/ablation.py train --variant {variant} --seeds {seed}"}
+                "command": f"python -m studies.ablation train --variant {variant} --seeds {seed}"}
         files.write_json(run_dir / "meta.json", meta)
         if out.exists():
             raise FileExistsError(f"{report.show_path(out)}: appeared while the run trained; not overwritten")
@@ -356,54 +355,6 @@ def summary(results: list[dict]) -> list[dict]:
     return out
 
 
-def format_table(rows: list[dict]) -> str:
-    lines = ["| variant | shield | seeds | budget: transitions / gradient steps | validation score [kg] (violation "
-             "steps per episode) | WHVC gap | Table 4 gap | whvc_full + hhddt_transient gap | "
-             "violations per seed, 7 cycles (T_m/omega/SOC) | no admissible action | train s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    million = lambda x: "" if x is None else f"{x / 1e6:.2f} M"  # noqa: E731
-    for r in rows:
-        p = r["psi"]
-        budget = "" if r.get("env_steps") is None else f"{million(r['env_steps'])} / {million(r['updates'])}"
-        val = "" if r.get("val_score") is None else f"{r['val_score']:.2f} ({r['val_cost']:.2f})"
-        lines.append(f"| {r['variant']} | {'yes' if r['shield'] else 'no'} | "
-                     f"{'-' if r['variant'] in BASELINES else len(r['seeds'])} | {budget} | {val} | "
-                     f"{r['whvc_gap']:.2%} | {r['table4_gap']:.2%} | {r['extra_gap']:.2%} | {r['psi_per_seed']:.1f} "
-                     f"({p['tm']}/{p['omega']}/{p['soc']}) | {r['infeasible']} | "
-                     f"{'' if r['train_s'] is None else round(r['train_s'])}{'' if r['all_valid'] else ' *'} |")
-    return "\n".join(lines + ["gaps: means over seeds and cycles, SOC-corrected against DP; * some SOC correction "
-                              "invalid; violations: nominal runs, summed over cycles; validation: the micro-trip set "
-                              "(MICRO) without the shield, means over seeds"])
-
-
-def per_cycle(results: list[dict], variant: str, use_shield: bool) -> dict:
-    """{cycle: (mean gap over seeds, violation steps {tm, omega, soc} summed over seeds, median exec ms or None)}."""
-    rows = [x for r in results if r["variant"] == variant for x in r["rows"] if x["shield"] == use_shield]
-    out = {}
-    for c in CYCLES:
-        here = [x for x in rows if x["cycle"] == c]
-        ms = [x["exec_ms_per_step"] for x in here if x["exec_ms_per_step"] is not None]
-        out[c] = (float(np.mean([x["gap"] for x in here])),
-                  {k: sum(x["violations"][k] for x in here) for k in ("tm", "omega", "soc")},
-                  float(np.median(ms)) if ms else None)
-    return out
-
-
-def format_cycles(results: list[dict]) -> str:
-    """Per variant and cycle: mean gap over seeds and violation steps T_m/omega/SOC summed over seeds."""
-    present = [v for v in BASELINES + VARIANTS if any(r["variant"] == v for r in results)]
-    lines = ["| variant | shield | " + " | ".join(CYCLES) + " | ms/step (WHVC) |", "|---|---|" + "---|" * (len(CYCLES) + 1)]
-    for v in present:
-        for use_shield in (False, True):
-            cells = per_cycle(results, v, use_shield)
-            ms = cells["whvc"][2]
-            lines.append(f"| {v} | {'yes' if use_shield else 'no'} | " + " | ".join(
-                f"{g:.2%} ({p['tm']}/{p['omega']}/{p['soc']})" for g, p, _ in cells.values())
-                + f" | {'' if ms is None else f'{ms:.3f}'} |")
-    return "\n".join(lines + ["cells: mean gap over seeds (violation steps T_m/omega/SOC of the nominal runs, summed "
-                              "over seeds)"])
-
-
 @cli.guard
 def main(argv: list[str] | None = None) -> None:
     parser = cli.Parser(description=__doc__.splitlines()[0])
@@ -424,8 +375,8 @@ def main(argv: list[str] | None = None) -> None:
     else:
         results = gather()
         rows = summary(results)
-        print(format_table(rows))
-        print(format_cycles(results))
+        print(report.ablation_table(rows, BASELINES))
+        print(report.ablation_cycles(results, [v for v in BASELINES + VARIANTS]))
         if ns.json:
             path = Path(ns.json)
             if path.exists() and not ns.force:
