@@ -25,13 +25,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pasac_lag_hev import cli
 import dp
-from pasac_lag_hev import dp_results
 import evaluation as ev
-from pasac_lag_hev import policies
-from pasac_lag_hev import sweep
-from pasac_lag_hev import report as tb
+from pasac_lag_hev import cli, dp_results, policies, sweep, report as tb
 from pasac_lag_hev.report import (ALGOS, CHECKPOINTS, LABELS, RESULTS, ROOT, SEEDS, TABLE_CYCLES, find_logs, show_path,
                                   write_figures)
 

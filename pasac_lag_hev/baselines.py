@@ -41,10 +41,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from pasac_lag_hev import cycles as cycles_mod
-from pasac_lag_hev import dp as dp_mod
-from pasac_lag_hev import hev_env as he
-from pasac_lag_hev import hev_model as hm
+from pasac_lag_hev import cycles as cycles_mod, dp as dp_mod, hev_env as he, hev_model as hm
 
 #: the baselines by name (``make``)
 NAMES = ("ecms", "rule")

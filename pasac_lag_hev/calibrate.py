@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from pasac_lag_hev import baselines, cli, dp_results, evaluation, files
-from pasac_lag_hev import cycles as cycles_mod
-from pasac_lag_hev import hev_model as hm
+from pasac_lag_hev import cycles as cycles_mod, hev_model as hm
 
 @dataclass(frozen=True)
 class CalibrationGrid:

@@ -16,9 +16,7 @@ import numpy as np
 
 import pasac_lag_hev
 from pasac_lag_hev import cli, dp, files
-from pasac_lag_hev import cycles as cycles_mod
-from pasac_lag_hev import hev_env as he
-from pasac_lag_hev import hev_model as hm
+from pasac_lag_hev import cycles as cycles_mod, hev_env as he, hev_model as hm
 
 #: Where each track's DP results live: this project's physics, and Eq. (29) as printed.
 RESULTS = {"project": pasac_lag_hev.ROOT / "results",

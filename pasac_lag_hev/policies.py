@@ -29,16 +29,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from pasac_lag_hev import baselines
-from pasac_lag_hev import cli
-from pasac_lag_hev import cycles as cycles_mod
-from pasac_lag_hev import dp_results
-from pasac_lag_hev import evaluation as ev
-from pasac_lag_hev import files
-from pasac_lag_hev import hev_gym as hg
-from pasac_lag_hev import hev_model as hm
-from pasac_lag_hev import pasac_lag
-from pasac_lag_hev import shield
+from pasac_lag_hev import (baselines, cli, cycles as cycles_mod, dp_results, evaluation as ev, files, hev_gym as hg,
+                           hev_model as hm, pasac_lag, shield)
 
 TRACKS = ("project", "paper")
 

@@ -37,12 +37,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import pasac_lag_hev
-from pasac_lag_hev import baselines
-from pasac_lag_hev import cycles as cycles_mod
-from pasac_lag_hev import dp
-from pasac_lag_hev import dp_results
-from pasac_lag_hev import evaluation as ev
-from pasac_lag_hev import files
+from pasac_lag_hev import baselines, cycles as cycles_mod, dp, dp_results, evaluation as ev, files
 from pasac_lag_hev.files import show_path
 from pasac_lag_hev import hev_model as hm
 

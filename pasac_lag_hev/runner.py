@@ -26,15 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pasac_lag_hev import cli
-from pasac_lag_hev import cycles as cycles_mod
-from pasac_lag_hev import evaluation as ev
-from pasac_lag_hev import files
-from pasac_lag_hev import hev_env as he
-from pasac_lag_hev import hev_model as hm
-from pasac_lag_hev import pasac_lag as pl
-from pasac_lag_hev import tracks
-from pasac_lag_hev import shield
+from pasac_lag_hev import (cli, cycles as cycles_mod, evaluation as ev, files, hev_env as he, hev_model as hm,
+                           pasac_lag as pl, tracks, shield)
 from pasac_lag_hev.files import CheckpointError
 
 

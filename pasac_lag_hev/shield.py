@@ -43,8 +43,7 @@ from typing import Callable
 
 import numpy as np
 
-from pasac_lag_hev import hev_env as he
-from pasac_lag_hev import hev_model as hm
+from pasac_lag_hev import hev_env as he, hev_model as hm
 
 
 @dataclass(frozen=True)

@@ -34,16 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-from pasac_lag_hev import cli
-from pasac_lag_hev import dp
-from pasac_lag_hev import dp_results
-from pasac_lag_hev import evaluation as ev
-from pasac_lag_hev import files
-from pasac_lag_hev import pasac_lag
-from pasac_lag_hev import tracks
-from pasac_lag_hev import runner
-from pasac_lag_hev import policies
-from pasac_lag_hev import report as rp
+from pasac_lag_hev import (cli, dp, dp_results, evaluation as ev, files, pasac_lag, tracks, runner, policies,
+                           report as rp)
 
 RUNS = rp.ROOT / "runs"
 PER_RUN = ("preset", "algo", "seed", "run_dir", "progress")  # set by the sweep for each run, not by a flag
