@@ -271,8 +271,9 @@ def update(agent: Agent, state: dict, obs, act, rew, cost, obs_next, delta_next,
     # the buffer's a_i as printed (lam_on_policy=False), or (our choice) at the current policy's a~_i: the buffer's
     # actions measure old behaviour, and with eps = 0 they keep lam rising while the buffer remembers violations.
     qc_buffer = q_values(agent, w, obs, act)[2].mean() if lagrangian else torch.zeros_like(lam)  # phi after l.11
-    if lagrangian:
+    if lagrangian and not cfg.lam_episode_lr:  # a departure steps lam on episodes instead (``train``)
         qc = qc_pi.mean() if cfg.lam_on_policy else qc_buffer
+        qc = qc.clamp(min=0.0) if cfg.qc_clip else qc  # a departure: c >= 0, so Q_phi >= 0
         lam = torch.clamp(lam - cfg.lam_lr * (cfg.cost_limit - qc), min=0.0)
 
     new = {"actor": theta, "critics": w, "critics_target": w_target, "log_alpha": log_alpha, "lam": lam,
@@ -371,6 +372,9 @@ def train(args: Args, run: Training | None = None, on_round=None, until: int | N
                 run.agent.state, logs = run.agent.step(run.agent.state, *minibatch(run))
                 qc_sum += torch.stack([logs["qc_buffer"], logs["qc_policy"]])
         run.round += 1
+        if args.lam_episode_lr and run.agent.lagrangian:  # a departure (OmniSafe): lam on the measured episode cost
+            excess = float(episodes["cost"].mean()) - args.cost_limit * run.env.cursor.n_steps
+            run.agent.state["lam"] = torch.clamp(run.agent.state["lam"] + args.lam_episode_lr * excess, min=0.0)
         if on_round is not None:
             on_round(run, episodes, (qc_sum / (run.updates - updates)).tolist() if run.updates > updates
                      else [math.nan] * 2)

@@ -83,6 +83,11 @@ class Args:
     """Multiplier step size eta of Eq. (26) (decision 19)."""
     lam_on_policy: bool = True
     """Ours (decision 19): l.14 evaluates Q_phi at the policy's a~_i; False = at the buffer's a_i, as printed."""
+    qc_clip: bool = False
+    """A departure (studies/paper_study.py): l.14 reads max(Q_phi, 0), since c >= 0 makes Q_phi >= 0; False = l.14."""
+    lam_episode_lr: float = 0.0
+    """A departure (studies/paper_study.py, OmniSafe's Lagrangian): > 0 steps lam <- max(0, lam + lam_episode_lr
+    (mean episode cost - eps x steps)) once a round on the measured cost, in place of l.14; 0 = l.14."""
     reward_scale: float = 1000.0
     """Reward = -(fuel rate [kg/s]) * reward_scale: grams per 1 s step (decision 15)."""
     soc_value: float = hm.K_EQ

@@ -59,7 +59,7 @@ SHAPE_FIELDS = ("algo", "num_envs", "hidden", "buffer_size")  # they fix the sav
 # they say which run it is: never change, even when asked
 IDENTITY_FIELDS = ("seed", "cycle", "preset")
 # added later: how runs saved before them trained
-BEFORE_SETTING = {"shield": False, "validation": (), "mix": ()}
+BEFORE_SETTING = {"shield": False, "validation": (), "mix": (), "qc_clip": False, "lam_episode_lr": 0.0}
 RUN_FILES = ("manifest.json", "state.pt", "log.csv")
 REPLAY_FLOATS = 2 * hm.OBS_DIM + hm.ACTION_DIM + 2  # float32 numbers per stored transition (s, a, r, c, s')
 
@@ -108,7 +108,8 @@ def check_args(args: pl.Args) -> None:
         "threads": (1, 256, "[]"), "hidden": (0, 4096, "[]"), "learning_starts": (0, inf, "[)"),
         "updates_per_transition": (0, 64, "(]"), "lr": (0, 1, "(]"), "gamma": (0, 1, "()"), "tau": (0, 1, "(]"),
         "alpha_init": (0, 100, "(]"), "target_entropy": (-100, 100, "[]"), "cost_limit": (0, 1e6, "[]"),
-        "lam_init": (0, 1e6, "[]"), "lam_lr": (0, 10, "[]"), "reward_scale": (0, 1e6, "(]"),
+        "lam_init": (0, 1e6, "[]"), "lam_lr": (0, 10, "[]"), "lam_episode_lr": (0, 10, "[]"),
+        "reward_scale": (0, 1e6, "(]"),
         "soc_value": (0, 100, "[]"), "soc_slope": (0, 1, "[]")}
     for name, (low, high, b) in ranges.items():
         v = getattr(args, name)
@@ -401,6 +402,8 @@ def check_ensemble(runs_args: list[pl.Args], resume: bool) -> list[Path]:
             k = differ[0]
             raise ValueError(f"{k}: the runs of one ensemble differ only in seed and run_dir, got "
                              f"{getattr(runs_args[0], k)!r} and {getattr(other, k)!r}")
+    if len(runs_args) > 1 and runs_args[0].lam_episode_lr:
+        raise ValueError("lam_episode_lr: train such a run alone (the lockstep steps lam per gradient step only)")
     dirs = [run_dir_of(args) for args in runs_args]
     if len({d.resolve() for d in dirs}) < len(dirs):
         raise ValueError(f"run_dir: the runs of one ensemble need a folder each, got {[str(d) for d in dirs]}")

@@ -25,7 +25,7 @@ lam-lr-x10        lam_lr = 1e-3               the multiplier's step eta of Eq. (
 lam-lr-x0.1       lam_lr = 1e-5               a tenth of it
 qc-clip           qc_clip = True              departure: Q_phi >= 0 where l.14 reads it (c >= 0, so a negative
                                               Q_phi is estimation error, and l.14 turns it into a falling lam)
-lam-episode-cost  lam_on_episode_cost = True  departure: lam <- max(0, lam + 0.035 (mean episode cost - eps)) once
+lam-episode-cost  lam_episode_lr = 0.035      departure: lam <- max(0, lam + 0.035 (mean episode cost - eps)) once
                                               a round, as OmniSafe's Lagrangian steps it (its lambda_lr 0.035)
 ================  ==========================  =====================================================================
 
@@ -58,7 +58,7 @@ ARMS = {
     "lam-lr-x10": {"lam_lr": 1e-3},
     "lam-lr-x0.1": {"lam_lr": 1e-5},
     "qc-clip": {"qc_clip": True},
-    "lam-episode-cost": {"lam_on_episode_cost": True},
+    "lam-episode-cost": {"lam_episode_lr": 0.035},
 }
 DEPARTURES = ("qc-clip", "lam-episode-cost")
 SEEDS = (0, 1)

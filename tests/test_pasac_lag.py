@@ -653,3 +653,31 @@ def test_cli_fills_a_seed_template_from_seed_and_refuses_partial_rounds(tmp_path
         runner.main(["train", "--cycle", "tiny", "--num-envs", "3", "--total-episodes", "4", "--run-dir",
                  str(tmp_path / "odd")])
     assert exit_info.value.code == 2 and "must be a multiple of num_envs" in capsys.readouterr().err
+
+
+def test_qc_clip_reads_q_phi_at_zero_where_it_is_negative():
+    """The departure ``qc_clip``: l.14 reads max(Q_phi, 0); a negative Q_phi (estimation error: c >= 0) then leaves
+    lam where it is, where Alg. 1 as printed lowers it."""
+    batch = filled_buffer(cost=0.0).sample(64, torch.Generator().manual_seed(3))
+    lams = {}
+    for clip in (False, True):
+        torch.manual_seed(0)
+        agent = pl.Agent(pl.Args(batch_size=64, lam_on_policy=False, lam_lr=0.1, qc_clip=clip))
+        agent.state["lam"] = torch.tensor(1.0)
+        agent.state["critics"]["biases.2"][2] -= 5.0  # Q_phi about -5 everywhere
+        lams[clip] = float(agent.step(agent.state, *batch, torch.zeros(64, 7), torch.zeros(64, 7))[0]["lam"])
+    assert lams[True] == 1.0 and lams[False] < 0.6
+
+
+def test_lam_episode_lr_steps_lam_once_a_round_on_the_measured_cost(tmp_path):
+    """The departure ``lam_episode_lr``: l.14 off; after each round lam <- max(0, lam + rate (mean episode cost -
+    eps x steps)), the round's episodes as logged."""
+    args = tiny_args(tmp_path, total_episodes=16, lam_episode_lr=0.01, cost_limit=0.01)
+    seen = []
+    run = pl.train(args, on_round=lambda tr, episodes, qc: seen.append((float(tr.agent.state["lam"]),
+                                                                        float(episodes["cost"].mean()))))
+    steps, lam = run.env.cursor.n_steps, 0.0
+    for got, cost in seen:
+        lam = max(0.0, lam + 0.01 * (cost - 0.01 * steps))
+        assert got == pytest.approx(lam, rel=1e-6)
+    assert seen[-1][0] > 0
