@@ -71,6 +71,53 @@ def _option(options: dict, key: str, n: int, kind: type) -> np.ndarray:
     return np.broadcast_to(v, (n,))
 
 
+def _reset_options(options: dict | None, n: int, n_steps: int) -> dict:
+    """``reset``'s options checked: {"soc0": (n,) in [0, 1], "start": (n,) in [0, n_steps)} where given; a bad one is
+    a ValueError naming it."""
+    options = {} if options is None else options
+    if not isinstance(options, dict):
+        raise ValueError(f"options: expected a dict; valid keys: {', '.join(RESET_OPTIONS)}, got {options!r}")
+    if set(options) - set(RESET_OPTIONS):
+        raise ValueError(f"options: unknown key(s) {sorted(set(options) - set(RESET_OPTIONS))}; valid keys: "
+                         f"{', '.join(RESET_OPTIONS)}")
+    fixed = {k: _option(options, k, n, kind) for k, kind in (("soc0", float), ("start", int)) if k in options}
+    if "soc0" in fixed and not np.all((fixed["soc0"] >= 0.0) & (fixed["soc0"] <= 1.0)):
+        raise ValueError(f"options['soc0'] must lie in [0, 1], got {options['soc0']}")
+    if "start" in fixed and not np.all((fixed["start"] >= 0) & (fixed["start"] < n_steps)):
+        raise ValueError(f"options['start'] must lie in [0, {n_steps}), got {options['start']}")
+    return fixed
+
+
+def _seeds(seed, n: int) -> list:
+    """``reset``'s seed as n non-negative integers (an int: seed + i for env i; or a list of n)."""
+    is_seed = lambda s: isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0  # noqa: E731
+    seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(n)] \
+        if is_seed(seed) else None
+    if seeds is not None and len(seeds) != n:
+        raise ValueError(f"seed: expected {n} seeds, got {len(seeds)}")
+    if seeds is None or not all(map(is_seed, seeds)):
+        raise ValueError(f"seed: expected a non-negative integer or a list of {n}, got {seed!r}")
+    return seeds
+
+
+def _check_snapshot(state: dict, n: int, n_steps: int, n_traces: int) -> np.ndarray:
+    """``restore``'s state checked, entry by entry (a state no episode can be in is a ValueError naming the entry);
+    returns its trace indices (absent: a snapshot taken before ``mix`` existed, all 0)."""
+    for k, low, high in (("start", 0, n_steps - 1), ("gear", 0, N_GEARS - 1), ("clutch", 0, 1), ("soc", 0.0, 1.0)):
+        v = np.asarray(state[k])
+        if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v < low) or np.any(v > high):
+            raise ValueError(f"restore: state[{k!r}] must be {n} values in [{low}, {high}], got {state[k]!r}")
+    if not 0 <= int(state["t"]) < n_steps:
+        raise ValueError(f"restore: state['t'] must lie in [0, {n_steps}), got {state['t']!r}")
+    trace = np.asarray(state.get("trace", np.zeros(n)))
+    if trace.shape != (n,) or np.any(trace < 0) or np.any(trace >= n_traces):
+        raise ValueError(f"restore: state['trace'] must be {n} trace indices in [0, {n_traces}), got "
+                         f"{state.get('trace')!r}")
+    if "rngs" in state and len(state["rngs"]) != n:
+        raise ValueError(f"restore: state['rngs'] must hold {n} generator states, got {len(state['rngs'])}")
+    return trace.astype(np.intp)
+
+
 class HEVVecEnv:
     """N independent episodes in lockstep on numpy arrays (same physics calls as the scalar env).
     ``step`` returns ``(obs, reward, cost, terminated, truncated, info)`` with leading dimension N. All episodes
@@ -107,36 +154,16 @@ class HEVVecEnv:
     def reset(self, seed: int | list | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         """Start N episodes. ``seed``: int (env i gets seed + i) or a list of N seeds.
         ``options``: ``{"soc0": float or (N,), "start": int or (N,)}`` fixes the initial SOC and start index."""
-        options = {} if options is None else options
-        if not isinstance(options, dict):
-            raise ValueError(f"options: expected a dict; valid keys: {', '.join(RESET_OPTIONS)}, got {options!r}")
-        if set(options) - set(RESET_OPTIONS):
-            bad = sorted(set(options) - set(RESET_OPTIONS)) if isinstance(options, dict) else options
-            raise ValueError(f"options: unknown key(s) {bad}; valid keys: {', '.join(RESET_OPTIONS)}")
-        n = self.num_envs
+        n, p, c = self.num_envs, self.params, self.cursor
+        fixed = _reset_options(options, n, c.n_steps)
         if seed is not None:
-            is_seed = lambda s: isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0  # noqa: E731
-            seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(n)] \
-                if is_seed(seed) else None
-            if seeds is not None and len(seeds) != n:
-                raise ValueError(f"seed: expected {n} seeds, got {len(seeds)}")
-            if seeds is None or not all(map(is_seed, seeds)):
-                raise ValueError(f"seed: expected a non-negative integer or a list of {n}, got {seed!r}")
-            self._rngs = [np.random.default_rng(s) for s in seeds]
-        p, c = self.params, self.cursor
+            self._rngs = [np.random.default_rng(s) for s in _seeds(seed, n)]
         soc0, start, trace = np.full(n, p.soc0), np.zeros(n, dtype=np.intp), np.zeros(n, dtype=np.intp)
         for i, rng in enumerate(self._rngs if self.config.random_reset else ()):  # the draws of N scalar envs
             soc0[i], start[i] = rng.uniform(p.soc_min, p.soc_max), rng.integers(0, c.n_steps)
             if self.config.mix:
                 trace[i] = rng.integers(0, len(self._v))
-        if "soc0" in options:
-            soc0[:] = _option(options, "soc0", n, float)
-            if not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
-                raise ValueError(f"options['soc0'] must lie in [0, 1], got {options['soc0']}")
-        if "start" in options:
-            start[:] = _option(options, "start", n, int)
-            if not np.all((start >= 0) & (start < c.n_steps)):
-                raise ValueError(f"options['start'] must lie in [0, {c.n_steps}), got {options['start']}")
+        soc0[:], start[:] = fixed.get("soc0", soc0), fixed.get("start", start)
         self.start, self.t, self.idx, self.soc, self.trace = start, 0, start.copy(), soc0, trace
         self.gear, self.clutch = initial_gear(p, self._v[trace, start]), np.zeros(n, dtype=np.intp)
         self._needs_reset = False
@@ -153,27 +180,12 @@ class HEVVecEnv:
     def restore(self, state: dict) -> np.ndarray:
         """Continue from a ``snapshot`` (``rngs`` optional: without it the generators are left as they are); returns
         the observation. A state that no episode can be in is a ValueError naming the entry."""
-        n, c = self.num_envs, self.cursor
-        for k, low, high in (("start", 0, c.n_steps - 1), ("gear", 0, N_GEARS - 1), ("clutch", 0, 1),
-                             ("soc", 0.0, 1.0)):
-            v = np.asarray(state[k])
-            if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any(v < low) or np.any(v > high):
-                raise ValueError(f"restore: state[{k!r}] must be {n} values in [{low}, {high}], got {state[k]!r}")
-        if not 0 <= int(state["t"]) < c.n_steps:
-            raise ValueError(f"restore: state['t'] must lie in [0, {c.n_steps}), got {state['t']!r}")
+        trace = _check_snapshot(state, self.num_envs, self.cursor.n_steps, len(self._v))
         self.start, self.gear, self.clutch = (np.asarray(state[k], dtype=np.intp) for k in ("start", "gear", "clutch"))
-        self.t, self.soc = int(state["t"]), np.asarray(state["soc"], dtype=float)
-        trace = np.asarray(state.get("trace", np.zeros(n)))  # absent: a snapshot taken before ``mix`` existed
-        if trace.shape != (n,) or np.any(trace < 0) or np.any(trace >= len(self._v)):
-            raise ValueError(f"restore: state['trace'] must be {n} trace indices in [0, {len(self._v)}), got "
-                             f"{state['trace']!r}")
-        self.trace = trace.astype(np.intp)
+        self.t, self.soc, self.trace = int(state["t"]), np.asarray(state["soc"], dtype=float), trace
         self.idx = (self.start + self.t) % self.cursor.n_steps
-        if "rngs" in state:
-            if len(state["rngs"]) != n:
-                raise ValueError(f"restore: state['rngs'] must hold {n} generator states, got {len(state['rngs'])}")
-            for r, s in zip(self._rngs, state["rngs"]):
-                r.bit_generator.state = s
+        for r, g in zip(self._rngs, state.get("rngs", ())):
+            r.bit_generator.state = g
         self._needs_reset = False
         return self.observation()
 
@@ -255,6 +267,7 @@ def soc_price_reward(p: HEVParams, reward: np.ndarray, soc_prev: np.ndarray, soc
     so an episode's sum is Eq. (36)'s plus Phi(SOC_end) - Phi(SOC_start), the SOC correction Sec. 5.3 applies after."""
     drawn = soc_potential(p, soc_prev, value, slope) - soc_potential(p, soc, value, slope)  # [kg]
     return reward - drawn / dt * reward_scale
+
 
 def training_reward(p: HEVParams, reward: np.ndarray, info: dict, dt: float, reward_scale: float,
                     value: float = hm.K_EQ, slope: float = 1.0, p_ref: float | None = None) -> np.ndarray:
