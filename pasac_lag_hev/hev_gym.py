@@ -5,8 +5,8 @@
 ``gymnasium.make("hev_gym:HEVTruck-v0")``) registers ``HEVTruck-v0`` (``gymnasium.make`` and ``make_vec``) and
 ``HEVTruckSafe-v0`` (the 6-tuple step; Gymnasium's env checker and ``TimeLimit`` expect 5-tuples, so it is
 registered with the checker off and without ``max_episode_steps``: episodes truncate at the cycle's end anyway).
-Wrappers: ``ScaleObservation`` (the trainer's fixed observation scaling), ``SOCPriceReward`` (the project's training
-reward), ``EpisodeCost`` (an episode's cost, violations per constraint and fuel in ``info``)."""
+The project's training reward is ``reward="soc_price"`` (``hev_env.training_reward``). Wrappers:
+``ScaleObservation`` (the trainer's fixed observation scaling), ``EpisodeCost`` (an episode's cost, violations per constraint and fuel in ``info``)."""
 from __future__ import annotations
 
 import dataclasses
@@ -17,7 +17,7 @@ from gymnasium.vector import AutoresetMode
 
 from pasac_lag_hev.hev_env import EnvConfig, HEVEnv, HEVVecEnv
 from pasac_lag_hev.hev_env import training_reward
-from pasac_lag_hev.hev_model import ACTION_DIM, K_EQ, HEVParams
+from pasac_lag_hev.hev_model import ACTION_DIM, HEVParams
 from pasac_lag_hev.tracks import OBS_OFFSET, OBS_SCALE
 
 REWARDS = ("eq36", "soc_price")
@@ -193,24 +193,6 @@ class ScaleObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
     def observation(self, obs):
         return scale_observation(obs)
-
-
-class SOCPriceReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """The project's training reward (``hev_env.training_reward``) on an ``HEVTruck-v0`` env made with ``reward="eq36"``,
-    so any library trains on the objective the shipped agents were trained on."""
-
-    def __init__(self, env: gym.Env, value: float = K_EQ, slope: float = 1.0):
-        gym.utils.RecordConstructorArgs.__init__(self, value=value, slope=slope)
-        gym.Wrapper.__init__(self, env)
-        if env.unwrapped.reward != "eq36":
-            raise ValueError(f"SOCPriceReward: the env already uses reward={env.unwrapped.reward!r}; use 'eq36'")
-        self.value, self.slope = value, slope
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        base = self.env.unwrapped
-        reward = training_reward(base.params, reward, info, base.dt, base.config.reward_scale, self.value, self.slope)
-        return obs, float(reward), terminated, truncated, info
 
 
 class EpisodeCost(gym.Wrapper, gym.utils.RecordConstructorArgs):

@@ -151,10 +151,13 @@ def sb3_env(a: runner.RunArgs, variant: str):
     """One env of an SB3 variant: ``HEVTruck-v0`` on ``a``'s cycle and mix with the project's training reward (the SOC
     price) and the trainer's observation scaling; a ``LEARNED_ECMS`` variant acts on ECMS's factor
     (``FactorAction``)."""
-    env = hg.GymHEVEnv(reward="eq36", config=hev_env.EnvConfig(cycle=a.cycle, reward_scale=a.reward_scale,
-                                                               mix=tuple(a.mix)))
+    if (a.soc_value, a.soc_slope) != (hm.K_EQ, 1.0):  # the price reward="soc_price" charges
+        raise ValueError(f"{variant}: soc_value {a.soc_value} and soc_slope {a.soc_slope}: the SB3 variants learn on "
+                         f"reward='soc_price' ({hm.K_EQ}, 1.0)")
+    env = hg.GymHEVEnv(reward="soc_price", config=hev_env.EnvConfig(cycle=a.cycle, reward_scale=a.reward_scale,
+                                                                    mix=tuple(a.mix)))
     env = baselines.FactorAction(env, LEARNED_ECMS[variant]) if variant in LEARNED_ECMS else env
-    return hg.ScaleObservation(hg.SOCPriceReward(env, a.soc_value, a.soc_slope))
+    return hg.ScaleObservation(env)
 
 
 def train_sac(seed: int, run_dir: Path, out: Path, variant: str = "sac", **overrides) -> None:

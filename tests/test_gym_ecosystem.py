@@ -91,29 +91,25 @@ def phi_by_hand(soc):
     return 0.45 * (x - x * x / 0.4)
 
 
-def test_soc_price_by_hand_and_wrapper_equals_kwarg():
+def test_soc_price_by_hand_equals_the_kwarg():
     np.testing.assert_allclose(he.soc_potential(P, np.array([0.4, 0.6, 0.8])), [-0.135, 0.0, 0.045], atol=1e-15)
     h = 1e-6  # the price is the derivative: 0.9 kg at SOC_min, 0.45 at the centre, 0 at SOC_max
     price = (he.soc_potential(P, np.array([0.4, 0.6, 0.8]) + h) - he.soc_potential(P, np.array([0.4, 0.6, 0.8]))) / h
     np.testing.assert_allclose(price, [0.9, 0.45, 0.0], atol=1e-5)
     plain = gym.make("HEVTruck-v0", cycle="tiny")
     priced = gym.make("HEVTruck-v0", cycle="tiny", reward="soc_price")
-    wrapped = hg.SOCPriceReward(gym.make("HEVTruck-v0", cycle="tiny"))
-    for e in (plain, priced, wrapped):
+    for e in (plain, priced):
         e.reset(seed=5)
     total_plain = total_priced = 0.0
     for a in random_actions(41, seed=2):
         _, r, *_, info = plain.step(a)
         _, r_priced, *_, _ = priced.step(a)
-        _, r_wrapped, *_, _ = wrapped.step(a)
         by_hand = r - (phi_by_hand(info["soc_prev"]) - phi_by_hand(info["soc"])) * 1000.0
-        np.testing.assert_allclose([r_priced, r_wrapped], by_hand, rtol=1e-12)
+        np.testing.assert_allclose(r_priced, by_hand, rtol=1e-12)
         total_plain, total_priced = total_plain + r, total_priced + r_priced
         soc_start = info["soc_prev"] if total_plain == r else soc_start
     # telescoping: the episode adds Phi(SOC_end) - Phi(SOC_start)
     np.testing.assert_allclose(total_priced - total_plain, (phi_by_hand(info["soc"]) - phi_by_hand(soc_start)) * 1e3)
-    with pytest.raises(ValueError, match="already uses reward='soc_price'"):
-        hg.SOCPriceReward(priced)
 
 
 def test_scale_observation_constants_and_space():
@@ -263,7 +259,7 @@ def test_wrapped_envs_pass_the_env_checker_and_remake_from_their_spec():
     """The wrappers record their constructor arguments: Gymnasium's checker passes on each wrapped env, and
     ``gymnasium.make(env.spec)`` rebuilds the same stack, which then steps the same episode."""
     stacks = [hg.ScaleObservation(gym.make("HEVTruck-v0", cycle="tiny")),
-              hg.SOCPriceReward(gym.make("HEVTruck-v0", cycle="tiny"), value=0.3, slope=0.5),
+              hg.EpisodeCost(gym.make("HEVTruck-v0", cycle="tiny", reward="soc_price")),
               hg.ScaleObservation(hg.EpisodeCost(gym.make("HEVTruck-v0", cycle="tiny")))]
     for env in stacks:
         with warnings.catch_warnings():
@@ -276,7 +272,7 @@ def test_wrapped_envs_pass_the_env_checker_and_remake_from_their_spec():
         np.testing.assert_array_equal(a, b)
         for action in random_actions(5, seed=4):
             np.testing.assert_array_equal(env.step(action)[0], again.step(action)[0])
-    assert gym.make(stacks[1].spec).value == 0.3
+    assert gym.make(stacks[1].spec).unwrapped.reward == "soc_price"
 
 
 def _layers(env):
