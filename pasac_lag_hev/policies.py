@@ -99,7 +99,8 @@ def score(policy, cycle: str = "whvc", observations: str = "raw", params: hm.HEV
     scale = hg.scale_observation if observations == "scaled" else (lambda obs: obs)
     params = params or hm.HEVParams()
     actor = ev.rl_policy(lambda obs: np.asarray(policy(scale(obs)), dtype=np.float64))
-    return ev.evaluate(actor, cycle, dp_results.references((cycle,), results_dir, params=params)[0][cycle], algo=algo, seed=seed, params=params)
+    dp_result = dp_results.references((cycle,), results_dir, params=params)[0][cycle]
+    return ev.evaluate(actor, cycle, dp_result, algo=algo, seed=seed, params=params)
 
 
 def evaluate_checkpoints(found: dict, dps: dict, cycle_names=cycles_mod.PAPER_CYCLES, time_cycles=("whvc",),
@@ -213,8 +214,8 @@ def main(argv: list[str] | None = None) -> None:
     except files.CheckpointError as exc:
         parser.error(f"--checkpoint {args.checkpoint}: {exc}")
     # a folder named by --results-dir must hold the cycle's DP (else one line, cli.guard); the default: solved if absent
-    dp_result = dp_results.load_dp(args.cycle, args.results_dir) if args.results_dir else dp_results.references((args.cycle,), None, params=
-                                                                                               loaded.params)
+    dp_result = dp_results.load_dp(args.cycle, args.results_dir) if args.results_dir else \
+        dp_results.references((args.cycle,), None, params=loaded.params)[0][args.cycle]
     policy = shield.shielded(loaded.policy, loaded.params) if args.shield else loaded.policy
     row = ev.evaluate(policy, args.cycle, dp_result, algo=loaded.algo, seed=loaded.seed, params=loaded.params)
     # the first env is the 7-run batch (the timing copy repeats its nominal run 0): its run 0's counts

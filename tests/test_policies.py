@@ -49,6 +49,14 @@ def test_checkpoint_track_and_physics_come_from_its_file(checkpoint, tmp_path):
         policies.load(tmp_path / "mixed.pt")
 
 
+def test_cli_without_results_dir_takes_the_tracks_dp_or_solves_it(capsys):
+    """``pasac-lag-score --baseline rule --cycle tiny``: no --results-dir, so DP comes from the track's folder or is
+    solved in memory (tiny has no file: solved), the same DP ``policies.score`` uses."""
+    policies.main(["--baseline", "rule", "--cycle", "tiny", "--json", "--allow-invalid"])
+    row = json.loads(capsys.readouterr().out)
+    assert row["cycle"] == "tiny" and row["fuel_dp_kg"] == pytest.approx(dp.solve(dp.DPArgs(cycle="tiny")).fuel_kg)
+
+
 def test_cli_prints_the_row_as_json(tmp_path, capsys, checkpoint):
     dp_results.save(dp.solve(dp.DPArgs(cycle="tiny")), tmp_path / "dp_tiny.npz")
     policies.main(["--baseline", "ecms", "--cycle", "tiny", "--results-dir", str(tmp_path), "--json",
