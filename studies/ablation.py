@@ -67,7 +67,6 @@ ROOT = Path(__file__).resolve().parents[1]
 from pasac_lag_hev import baselines
 from pasac_lag_hev import cli
 import cycles as cycles_mod
-import dp
 from pasac_lag_hev import dp_results
 from pasac_lag_hev import files
 import evaluation as ev
@@ -276,15 +275,6 @@ def policy_digest(variant: str, seed) -> str | None:
     return None if path is None else files.digest(path.read_bytes()) if path.is_file() else "missing"
 
 
-def dp_reference(cycle: str):
-    """DP on the project's physics: results/dp_<cycle>.npz, solved and saved first where missing."""
-    path = dp_results.dp_path(cycle)
-    if not path.is_file():
-        print(f"solving DP for {cycle} -> {path.relative_to(ROOT)}", file=sys.stderr)
-        dp_results.save(dp.solve(dp.DPArgs(cycle=cycle)), path)
-    return dp_results.load_dp(cycle)
-
-
 def evaluate_all(shipped: Path = SHIPPED_TABLE) -> None:
     """Evaluate every trained run (and the baselines), without and with the shield, on the seven cycles; one JSON per
     policy in runs/ablation/eval/ (existing ones are kept, so an interrupted evaluation resumes). A trained run of
@@ -298,7 +288,7 @@ def evaluate_all(shipped: Path = SHIPPED_TABLE) -> None:
         if r["variant"] in VARIANTS and not path.is_file() and \
                 r.get("policy_digest") == policy_digest(r["variant"], r["seed"]):
             files.atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(r)))
-    dps = {c: dp_reference(c) for c in CYCLES}
+    dps = dp_results.references(CYCLES)[0]  # the shipped DP of each cycle, or solved in memory
     jobs = [(b, None) for b in BASELINES] + [(v, s) for v in VARIANTS for s in SEEDS]
     for variant, seed in jobs:
         path = path_of(variant, seed)

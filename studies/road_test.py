@@ -8,7 +8,7 @@ seeds meet the road targets (no violation step and at most ``GAP_MAX`` above DP 
 
 Each policy's rows are kept in runs/road_test/<algo>_seed<k>_<digest>.json, named by the digest of the policy file
 they scored: a rerun scores only what is new, and a changed policy is never read under its old rows. DP is on the
-policy's own physics (``report.dp_references``: results/, or results/paper for the paper track; solved in memory
+policy's own physics (``dp_results.references``: results/, or results/paper for the paper track; solved in memory
 where missing). The seven cycles are reported ones: nothing here selects or tunes anything."""
 from __future__ import annotations
 

@@ -72,7 +72,7 @@ def test_evaluate_takes_the_shipped_tables_runs_whose_policy_is_unchanged(tmp_pa
     table = tmp_path / "ablation.json"
     table.write_text(ablation.json.dumps({"summary": [], "runs": shipped}))
     scored = []
-    monkeypatch.setattr(ablation, "dp_reference", lambda cycle: None)
+    monkeypatch.setattr(ablation.dp_results, "references", lambda cycles: ({c: None for c in cycles}, {}))
     monkeypatch.setattr(ablation, "load", lambda variant, seed: (None, {}))
     monkeypatch.setattr(ablation.ev, "validate", lambda *a, **k: {"score": 1.0, "cost": 0.0})
     monkeypatch.setattr(ablation.road_test, "seven_cycles",
