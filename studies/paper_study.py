@@ -103,7 +103,7 @@ def score_run(arm: str, seed: int, policy: Path, dps: dict) -> dict:
     return {"arm": arm, "setting": ARMS.get(arm, {}), "seed": seed, "policy": files.show_path(policy),
             "whvc_gap": by["whvc"]["gap"], "whvc_psi": by["whvc"]["psi"], "whvc_valid": by["whvc"]["valid"],
             "whvc_soc_end": by["whvc"]["soc_o"],
-            "table4_gap": {c: by[c]["gap"] for c in TABLE4},
+            "table4_gap": {c: by[c]["gap"] for c in TABLE4}, "table4_valid": {c: by[c]["valid"] for c in TABLE4},
             "table4_mean_gap": float(np.mean([by[c]["gap"] for c in TABLE4])),
             "violations_per_cycle": {k: float(np.mean([by[c]["violations"][k] for c in TABLE4]))
                                      for k in ("tm", "omega", "soc")},
@@ -131,11 +131,11 @@ def format_rows(rows: list[dict]) -> str:
     for r in rows:
         v = r["violations_per_cycle"]
         lines.append(f"| {r['arm']} | {r['seed']} | {r['whvc_gap']:.2%} | {r['whvc_psi']} | {r['whvc_soc_end']:.3f} | "
-                     f"{r['table4_mean_gap']:.2%} | {v['tm']:.1f} / {v['omega']:.1f} / {v['soc']:.1f} | "
+                     f"{r['table4_mean_gap']:.2%}{'' if all(r['table4_valid'].values()) else ' !'} | {v['tm']:.1f} / {v['omega']:.1f} / {v['soc']:.1f} | "
                      f"{r['lam_peak']:.1f} / {r['lam_end']:.2f} | {r['qc_buffer_rounds_51_150']:.3f} | "
                      f"{r['wall_s'] / 3600:.2f} |")
     return "\n".join(lines + ["paper: WHVC 11.11 % (seeds 9.19-12.62 %), Table 4 5.96 %, 6.2 / 0 / 11.0 violation steps "
-                              "per cycle"])
+                              "per cycle; !: a Table 4 row with an invalid SOC correction (evaluation.correction_validity)"])
 
 
 def figure(rows: list[dict], force: bool = False) -> Path:
