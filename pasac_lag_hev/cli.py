@@ -137,3 +137,6 @@ def cycles_main(argv: list[str] | None = None) -> None:
     for name, s in stats.items():
         print(f"{name:<16}{s['samples']:>8}{s['duration_s']:>9.0f}{s['distance_km']:>11.3f}"
               f"{s['mean_kmh']:>13.2f}{s['max_kmh']:>12.2f}{s['idle_share']:>7.1%}")
+    print(f"cycles.load also takes {cycles.SYNTHETIC!r} (a 42-sample synthetic cycle for tests), "
+          f"'{cycles.MICRO}<k>' (generated micro-trip cycles, k >= 0: the project's validation and mix) and a path to a "
+          "time_s,speed_kmh CSV")

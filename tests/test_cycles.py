@@ -187,6 +187,7 @@ def test_cli_table_main(capsys):
     for name in cycles.CYCLES:
         assert name in out
     assert "21.28" in out  # WHVC urban mean [km/h]
+    assert "'tiny'" in out and "'micro<k>'" in out  # every name load takes is named
 
 
 # ---------------------------------------------------------------------------------------------------------

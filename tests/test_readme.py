@@ -11,4 +11,4 @@ def test_the_readme_loop_on_the_agent_and_replay_runs_and_scores():
     assert "agent.gradient_step(" in block and "policies.score(" in block
     out = subprocess.run([sys.executable, "-c", block], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert float(out.stdout.split()[-1]) > -1.0  # the printed gap: a number
+    assert out.stdout.split()[0] in ("True", "False") and float(out.stdout.split()[-1]) > -1.0  # validity, gap
