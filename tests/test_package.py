@@ -42,7 +42,7 @@ def pins(path: Path) -> set[str]:
 
 def test_the_package_pins_what_the_requirements_files_pin():
     project = PYPROJECT["project"]
-    test_tools = {"pytest", "nbval", "ipykernel", "nbclient", "nbformat", "nbconvert"}
+    test_tools = {"pytest", "nbval", "ipykernel", "nbclient", "nbformat", "nbconvert", "jupyterlab"}
     assert set(project["dependencies"]) == {d for d in pins(ROOT / "requirements.txt")
                                             if d.split("==")[0] not in test_tools}
     for extra in ("sb3", "ray"):
