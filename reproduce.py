@@ -63,6 +63,8 @@ class ReproduceConfig:
     """Add the stored ECMS / rule-based rows (not in the paper) to Tables 3 and 4."""
     dpi: int = 100
     """Resolution of the written figures [dots per inch]."""
+    force: bool = False
+    """Replace a figure file that the new figure would change (else it is kept and listed as skipped)."""
     threads: int = 1
     """torch threads for the policy forward passes (one: the small actor is fastest single-threaded)."""
     track: str = "project"
@@ -155,7 +157,7 @@ def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)
     if config.figures is not None:
         report["figures"], report["figure_seed"], report["figures_skipped"] = write_figures(
             config.figures, logs, rows, trajs, dps, config.figure_seed, config.smooth_episodes, config.dpi,
-            suffix="_paper" if config.track == "paper" else "")
+            suffix="_paper" if config.track == "paper" else "", force=config.force)
     report["wall_s"] = time.perf_counter() - t0
     report["trajectories"] = trajs
     return report
@@ -216,7 +218,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--preset", choices=policies.TRACKS, default=None,
                         help="the track: 'paper' (Eq. 29 and Algorithm 1 as printed) or 'project'; --retrain "
                              "defaults to project, the tables to both")
-    parser.add_argument("--force", action="store_true", help="let --retrain overwrite the shipped checkpoints")
+    parser.add_argument("--force", action="store_true", help="let --retrain overwrite the shipped checkpoints, and the "
+                        "tables replace a figure in --figures that they would change")
     parser.add_argument("--parallel", type=int, default=2, help="with --retrain: runs at a time on a local Ray (>= 1; "
                         "without Ray the runs train one after another)")
     parser.add_argument("--json", action="store_true", help="print the tables of both tracks as JSON")
@@ -258,7 +261,8 @@ def main(argv: list[str] | None = None) -> None:
         sub = "paper" if track == "paper" else ""
         reports[track] = reproduce(ReproduceConfig(
             checkpoints=ns.checkpoints / sub, results=ns.results / sub, figures=figures,
-            figure_seed=ns.figure_seed, cycles=tuple(ns.cycles), baselines=track == "project", track=track))
+            figure_seed=ns.figure_seed, cycles=tuple(ns.cycles), baselines=track == "project", track=track,
+            force=ns.force))
     print(to_json(reports) if ns.json else "\n\n".join(format_report(r) for r in reports.values()))
 
 

@@ -28,6 +28,7 @@ unreadable input is listed and skipped; a missing DP result is solved in memory 
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import json
 import math
@@ -752,18 +753,25 @@ def plot_fig9(traj, dp_result, label: str):
 
 
 def write_figures(out_dir: Path, logs: dict, rows: list[dict], trajs: dict, dps: dict, seed: int = 0,
-                  window: int = 50, dpi: int = 100, suffix: str = "") -> tuple[dict, dict, list[str]]:
+                  window: int = 50, dpi: int = 100, suffix: str = "", force: bool = False
+                  ) -> tuple[dict, dict, list[str]]:
     """Write Figs. 6-9 as PNG into out_dir (file names end in ``suffix``: '_paper' for the paper track)
-    -> ({figure: path}, {algo: seed shown}, [figures skipped, why])."""
+    -> ({figure: path}, {algo: seed shown}, [figures skipped, why]). A file there that the new figure would change
+    (drawn from other checkpoints, say) is kept and listed unless ``force``; an equal one is left untouched."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written, skipped = {}, []
     seeds = figure_seeds(trajs, seed)
 
     def save(name, fig):
-        path = out_dir / f"{name}{suffix}.png"
-        files.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+        path, buf = out_dir / f"{name}{suffix}.png", io.BytesIO()
+        fig.savefig(buf, dpi=dpi, format="png")
         plt.close(fig)
+        if path.is_file() and path.read_bytes() != buf.getvalue() and not force:
+            skipped.append(f"{name}: {show_path(path)} exists and would change; kept (--force replaces it)")
+            return
+        if not path.is_file() or path.read_bytes() != buf.getvalue():
+            files.atomic_write(path, lambda tmp: Path(tmp).write_bytes(buf.getvalue()))
         written[name.split("_")[0]] = show_path(path)
 
     if logs:

@@ -376,3 +376,20 @@ def test_paper_track_evaluates_each_checkpoint_on_its_physics(shipped, tmp_path)
     # the project track's DP file is on the other physics: the paper track never uses it
     dps, source = dp_results.references(("whvc",), shipped.results, params=paper_physics, solve_missing=False)
     assert dps == {} and "loss_on_regen=True" in source["whvc"]
+
+
+def test_a_figure_the_tables_would_change_is_kept_without_force(shipped, tmp_path):
+    """A tracked figure drawn from other checkpoints is never replaced silently: without ``force`` the file stays
+    and is listed as skipped; with it, it is replaced; an equal one is left as it is."""
+    config = rp.ReproduceConfig(checkpoints=shipped.ckpt, results=shipped.results, figures=tmp_path,
+                                cycles=("whvc",), solve_missing_dp=False)
+    first = rp.reproduce(config)
+    path = tmp_path / "fig7_soc_whvc.png"
+    drawn = path.read_bytes()
+    assert rp.reproduce(config)["figures_skipped"] == first["figures_skipped"] and path.read_bytes() == drawn
+    path.write_bytes(b"another track's figure")
+    kept = rp.reproduce(config)
+    assert path.read_bytes() == b"another track's figure"
+    assert any("fig7_soc_whvc: " in s and "would change; kept" in s for s in kept["figures_skipped"])
+    rp.reproduce(dataclasses.replace(config, force=True))
+    assert path.read_bytes() == drawn
