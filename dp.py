@@ -15,36 +15,7 @@ SOC -> soc [-]; i_g -> gear (index 0..5 inside, 1..6 in ``DPResult.gear`` like t
 {-1, 0, +1}; rho -> clutch {0, 1}; T_e,d -> t_e [Nm]; m_f dot -> fuel_rate [kg/s]; J_k -> cost_to_go [kg];
 N -> n_steps (control intervals); dt -> dt [s].
 
-The problem as DP sees it
--------------------------
-State x_k = (SOC_k, g_{k-1}): the battery charge and the gear engaged during the previous interval. The gear is
-a state because a shift moves it by at most one step (Eq. 35: zeta in {down, none, up}); the previous clutch
-state is not, because no physics depends on it. Input at step k: (zeta_k, rho_k, T_e,k), giving the new gear
-g_k = clip(g_{k-1} + zeta_k, 0, 5) used during interval k. The Bellman recursion is
-
-    J_N(SOC, g)     = 0 if SOC_final,min <= SOC <= SOC_max else +inf             (final-SOC constraint)
-    Q_k(SOC, g)     = min_{rho, T_e} [ m_f(k, g, rho, T_e) * dt + J_{k+1}(SOC'(SOC, P_b(k, g, rho, T_e)), g) ]
-    J_k(SOC, g_prev) = min_{g in {g_prev - 1, g_prev, g_prev + 1} and 0..5} Q_k(SOC, g)
-
-with +inf for every (rho, T_e) that the environment would count as a violation (I(omega), I(T_m) incl.
-battery over-power, I(SOC) of SOC') or that exceeds T_e,max. Splitting the minimisation into Q_k (per new
-gear) and the 3-way min over the shift is exact and makes the shift cost nothing.
-
-J_k lives on the SOC grid nodes. Plain interpolation next to an infeasible node either calls the whole cell
-infeasible (the feasible region shrinks by a cell per stage: with 100 SOC points WHVC's start becomes
-"infeasible") or extrapolates (plans run into dead ends). So, like the DPM toolbox the paper used (Sundstrom et
-al.), we carry the boundary lines: the exact lowest and highest feasible SOC per (k, g_prev), found by inverting
-Eq. (31) for each gear's least and largest P_b (the ends grow with P_b), and J there; J_{k+1}(., g) is the
-piecewise-linear function through (lo, J(lo)), the nodes inside (lo, hi) and (hi, J(hi)), infeasible outside
-[lo, hi] (``_knots``).
-
-Cost: fuel, battery power P_b and the drivetrain limits do not depend on SOC (Eqs. 27-30): ``stage_tables``
-calls ``hev_model.drivetrain`` once on a (step, gear, input) grid, and ``stage_candidates`` drops inputs over a
-drivetrain limit or repeating the P_b of a cheaper input in the same gear (about 310 of 702 per WHVC step remain).
-Per stage, SOC' of every input at the 400 nodes takes four array passes (``soc_next_nodes``: Eq. 31 with its
-SOC-only factors computed once per solve, ``Nodes``), at the 12 boundary points ``hev_model.battery`` itself; per
-new gear one ``np.interp`` of J_{k+1} and a min over about 60 inputs. The interpolation takes most of the time
-(WHVC: 111 M input x node pairs). Only fuel is a stage cost.
+How the recursion, its state and the boundary lines work, and where the time goes: docs/dp.md.
 
 Its result files, the two tracks' folders, ``replay`` and the command line (``python dp.py ...``) are in
 ``pasac_lag_hev/dp_results.py``.
