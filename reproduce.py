@@ -5,7 +5,7 @@
     python reproduce.py --retrain [--preset paper]     # retrain the 3 seeds x {PASAC, PASAC-Lag} of a track
     python reproduce.py --retrain-missing              # train only the runs whose checkpoint is missing
 
-Two tracks: the project track (``checkpoints/<algo>_seed<k>.pt`` against ``results/dp_<cycle>.npz``, default
+Two tracks: the project track (``checkpoints/project/<algo>_seed<k>.pt`` against ``results/dp_<cycle>.npz``, default
 physics, the README's training choices) and the paper track (``checkpoints/paper/``, ``results/paper/``,
 Eq. 29 and Algorithm 1 as printed). Every checkpoint is evaluated on the physics its own args say
 (``policies.load``); every table names its track. Retraining is a sweep (``pasac_lag_hev/sweep.py``, training only, resumable:
@@ -28,12 +28,12 @@ from pathlib import Path
 import dp
 import evaluation as ev
 from pasac_lag_hev import cli, dp_results, policies, sweep, report as tb
-from pasac_lag_hev.report import (ALGOS, CHECKPOINTS, LABELS, RESULTS, ROOT, SEEDS, TABLE_CYCLES, find_logs, show_path,
+from pasac_lag_hev.report import (ALGOS, CHECKPOINT_ROOT, CHECKPOINTS, LABELS, RESULTS, ROOT, SEEDS, TABLE_CYCLES, find_logs, show_path,
                                   write_figures)
 
 FIGURES = ROOT / "figures"
 TRACK_NOTES = {
-    "project": "Project track: checkpoints/<algo>_seed<k>.pt against results/dp_<cycle>.npz, default physics "
+    "project": "Project track: checkpoints/project/<algo>_seed<k>.pt against results/dp_<cycle>.npz, default physics "
                "(Eq. 29 with losses in the direction of power flow), the README's training choices",
     "paper": "Paper track: checkpoints/paper/<algo>_seed<k>.pt against results/paper/dp_<cycle>.npz, Eq. 29 as "
              "printed (HEVParams(loss_on_regen=False)), Algorithm 1 as printed (pasac_lag.py train --preset paper)"}
@@ -74,7 +74,7 @@ class ReproduceConfig:
 # --- Retraining ---------------------------------------------------------------------------------------------
 
 def retrain_plan(track: str = "project", missing_only: bool = False, force: bool = False,
-                 checkpoints: Path = CHECKPOINTS, runs: Path = sweep.RUNS, parallel: int = 2) -> list[sweep.Job]:
+                 checkpoints: Path = CHECKPOINT_ROOT, runs: Path = sweep.RUNS, parallel: int = 2) -> list[sweep.Job]:
     """The runs of ``--retrain`` (every run of the track) or ``--retrain-missing`` (runs without a checkpoint);
     overwriting an existing (tracked) checkpoint needs ``force``, without it a ValueError names the files."""
     config = retrain_config(track, force, checkpoints, runs, parallel)
@@ -87,7 +87,7 @@ def retrain_plan(track: str = "project", missing_only: bool = False, force: bool
     return todo
 
 
-def retrain_config(track: str, force: bool, checkpoints: Path = CHECKPOINTS, runs: Path = sweep.RUNS,
+def retrain_config(track: str, force: bool, checkpoints: Path = CHECKPOINT_ROOT, runs: Path = sweep.RUNS,
                    parallel: int = 2) -> sweep.SweepConfig:
     """The sweep of a track's 3 seeds x 2 algorithms, training only: on Ray (``parallel`` runs at a time) when it
     is installed, else one after another in this process."""
@@ -99,7 +99,7 @@ def retrain_config(track: str, force: bool, checkpoints: Path = CHECKPOINTS, run
 
 
 def train_all(parallel: int = 2, track: str = "project", missing_only: bool = True, force: bool = False,
-              checkpoints: Path = CHECKPOINTS, runs: Path = sweep.RUNS) -> dict:
+              checkpoints: Path = CHECKPOINT_ROOT, runs: Path = sweep.RUNS) -> dict:
     """Train ``retrain_plan`` with ``sweep.train_all``: resumable, each export written as its run ends.
     -> {run name: status}; a failed run is a SystemExit naming it once the others are done."""
     config = retrain_config(track, force, checkpoints, runs, parallel)
@@ -225,8 +225,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", action="store_true", help="print the tables of both tracks as JSON")
     parser.add_argument("--figures", type=Path, default=FIGURES, metavar="DIR", help="where Figs. 6-9 go")
     parser.add_argument("--no-figures", action="store_true", help="do not write figures")
-    parser.add_argument("--checkpoints", type=Path, default=CHECKPOINTS, metavar="DIR",
-                        help="folder of <algo>_seed<k>.pt and <algo>_seed<k>_log.csv (the paper track's: DIR/paper)")
+    parser.add_argument("--checkpoints", type=Path, default=CHECKPOINT_ROOT, metavar="DIR",
+                        help="folder of the tracks' folders DIR/project and DIR/paper, each of <algo>_seed<k>.pt and "
+                             "<algo>_seed<k>_log.csv")
     parser.add_argument("--results", type=Path, default=RESULTS, metavar="DIR",
                         help="folder of dp_<cycle>.npz and baselines_<cycle>.json (the paper track's: DIR/paper)")
     parser.add_argument("--figure-seed", type=int, default=0, help="seed shown in Figs. 7-9")
@@ -260,7 +261,7 @@ def main(argv: list[str] | None = None) -> None:
     for track in (ns.preset,) if ns.preset else policies.TRACKS:
         sub = "paper" if track == "paper" else ""
         reports[track] = reproduce(ReproduceConfig(
-            checkpoints=ns.checkpoints / sub, results=ns.results / sub, figures=figures,
+            checkpoints=ns.checkpoints / track, results=ns.results / sub, figures=figures,
             figure_seed=ns.figure_seed, cycles=tuple(ns.cycles), baselines=track == "project", track=track,
             force=ns.force))
     print(to_json(reports) if ns.json else "\n\n".join(format_report(r) for r in reports.values()))

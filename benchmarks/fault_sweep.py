@@ -106,7 +106,7 @@ CASES = [
     ("main job", "--parallel 0", ["reproduce.py", "--retrain", "--parallel", "0"], "clear", None),
     ("main job", "--figures is a file", ["reproduce.py", "--figures", "ship.pt"], "clear", "ship.pt"),
     ("main job", "--retrain onto shipped checkpoints", ["reproduce.py", "--retrain"], "clear",
-     "checkpoints/pasac-lag_seed0.pt"),
+     "checkpoints/project/pasac-lag_seed0.pt"),
     ("main job", "a truncated results/dp_whvc.npz", ["reproduce.py", "--no-figures", "--preset", "project",
                                                     "--results", "badresults", "--cycles", "whvc"], "accepted",
      None),

@@ -1,8 +1,8 @@
 """A policy by name, with the physics it was trained on, and the one-row evaluation command (paper Sec. 5.3).
 
-    python -m pasac_lag_hev.policies --checkpoint checkpoints/pasac-lag_seed0.pt --cycle whvc --json
+    python -m pasac_lag_hev.policies --checkpoint checkpoints/project/pasac-lag_seed0.pt --cycle whvc --json
     python -m pasac_lag_hev.policies --baseline ecms --cycle hd_udds
-    python -m pasac_lag_hev.policies --checkpoint checkpoints/pasac-lag_seed0.pt --cycle je05 --shield
+    python -m pasac_lag_hev.policies --checkpoint checkpoints/project/pasac-lag_seed0.pt --cycle je05 --shield
 
 A module of its own because loading "a checkpoint path or 'ecms' / 'rule'" needs both algorithms and the
 evaluation: it sits above ``baselines`` and ``pasac_lag``, so ``evaluation`` imports neither.

@@ -45,7 +45,8 @@ from pasac_lag_hev import hev_model as hm
 ROOT = pasac_lag_hev.ROOT
 SEEDS = (0, 1, 2)
 ALGOS = ("pasac-lag", "pasac")
-CHECKPOINTS = ROOT / "checkpoints"
+CHECKPOINT_ROOT = ROOT / "checkpoints"  #: project/ and paper/ (one folder a track), history/ (studies and variants)
+CHECKPOINTS = CHECKPOINT_ROOT / "project"
 RESULTS = dp_results.results_dir("project")
 GENERALIZATION_CYCLES = ("hd_udds", "chtc_lt", "je05", "hhddt")  # Table 4, Sec. 5.4
 TABLE_CYCLES = cycles_mod.PAPER_CYCLES  # ("whvc",) + GENERALIZATION_CYCLES
@@ -134,12 +135,12 @@ def _mean(rows, key: str) -> float:
 # --- Inputs: shipped checkpoints, their training logs, DP results, stored baseline runs ---------------------
 
 def checkpoint_path(algo: str, seed: int, checkpoints: Path = CHECKPOINTS) -> Path:
-    """checkpoints/<algo>_seed<k>.pt"""
+    """checkpoints/<track>/<algo>_seed<k>.pt"""
     return Path(checkpoints) / f"{algo}_seed{seed}.pt"
 
 
 def log_path(algo: str, seed: int, checkpoints: Path = CHECKPOINTS) -> Path:
-    """checkpoints/<algo>_seed<k>_log.csv, the training log exported beside the policy."""
+    """checkpoints/<track>/<algo>_seed<k>_log.csv, the training log exported beside the policy."""
     return Path(checkpoints) / f"{algo}_seed{seed}_log.csv"
 
 

@@ -11,7 +11,7 @@ Tables 3-4 with the mean over seeds, its bootstrap 95 % interval and the interqu
 
 One task per run (``train_run``; per ``--ensemble`` runs, trained as one batched ensemble), then one per (policy,
 cycle) (``evaluate_run``). A task returns bytes and never writes a shared file: the driver alone writes each export
-(``<checkpoints>/<algo>_seed<k>.pt`` and its ``_log.csv``, atomically, the log first) as its run ends. Resumable:
+(``<checkpoints>/<track>/<algo>_seed<k>.pt`` and its ``_log.csv``, atomically, the log first) as its run ends. Resumable:
 rerun the same command and a run whose export exists is skipped (its settings checked), a finished run folder is
 exported without training, a ``state.pt`` is resumed, and a folder killed before its first checkpoint is set aside
 (``<run_dir>.unfinished-<k>``), never deleted. A failed run is reported and the others go on; an export is
@@ -54,8 +54,8 @@ class SweepConfig:
     """Algorithms trained."""
     seeds: tuple = rp.SEEDS
     """Seeds trained per algorithm (Sec. 5.2: three; ten give the bootstrap interval something to resample)."""
-    checkpoints: Path = rp.CHECKPOINTS
-    """Export folder of <algo>_seed<k>.pt and <algo>_seed<k>_log.csv (the paper track's: DIR/paper)."""
+    checkpoints: Path = rp.CHECKPOINT_ROOT
+    """Exports <algo>_seed<k>.pt and <algo>_seed<k>_log.csv go to DIR/<track> (DIR/project, DIR/paper)."""
     runs: Path = RUNS
     """Run folders (log, state.pt): <algo>_<cycle>_seed<k> (the paper track's: DIR/paper/<algo>_seed<k>)."""
     results: Path = rp.RESULTS
@@ -96,9 +96,11 @@ class Job(NamedTuple):
 # --- The plan: which runs to train, which are done ----------------------------------------------------------
 
 def track_dirs(config: SweepConfig) -> tuple[Path, Path, Path]:
-    """(checkpoints, runs, results) of the config's track, absolute: the paper track's in a ``paper`` subfolder."""
+    """(checkpoints, runs, results) of the config's track, absolute: checkpoints in a folder named after the track,
+    runs and results of the paper track in a ``paper`` subfolder."""
     sub = "paper" if config.preset == "paper" else ""
-    return tuple(Path(d).resolve() / sub for d in (config.checkpoints, config.runs, config.results))
+    runs, results = (Path(d).resolve() / sub for d in (config.runs, config.results))
+    return Path(config.checkpoints).resolve() / config.preset, runs, results
 
 
 def plan(config: SweepConfig, overrides: dict | None = None) -> tuple[list[Job], list[Job]]:

@@ -8,7 +8,7 @@ others take the project defaults of that time (no warm-up, 1/8; ``PROTOCOL``), a
 rl-ecms ones at 256, ``RL_ECMS``), and are selected on the micro-trip validation set (``MICRO``: WHVC and micro0-7,
 decision 23a). Table 3's nominal run, its correction runs and the other cycles are only reported.
 
-    pasac-lag           Alg. 1 with the project's departures: checkpoints/ablation/pasac-lag_seed<k>.pt
+    pasac-lag           Alg. 1 with the project's departures: checkpoints/history/ablation/pasac-lag_seed<k>.pt
     pasac               the penalty (Eq. 40) instead of the Lagrangian (128 x 128, Sec. 5.1): .../pasac_seed<k>.pt
     sac                 plain SAC of Stable-Baselines3 on the same 7-dim box and reward: no cost critic, no
                         multiplier, no penalty (the cost is never seen); its own implementation of everything else
@@ -83,7 +83,7 @@ SEEDS = (0, 1, 2)
 CYCLES = road_test.CYCLES
 BASELINES = ("ecms", "rule")
 RUNS = ROOT / "runs" / "ablation"
-SHIPPED = ROOT / "checkpoints" / "ablation"
+SHIPPED = ROOT / "checkpoints" / "history" / "ablation"
 SHIPPED_TABLE = ROOT / "results" / "ablation.json"  # the table as shipped: its runs and their digests
 # the project track's budget when the first four variants were trained
 BUDGET = {"total_episodes": 1024, "learning_starts": 10_000, "updates_per_transition": 0.125}

@@ -3,7 +3,7 @@ and the violation steps per constraint, per cycle the mean over seeds with its b
 seeds meet the road targets (no violation step and at most ``GAP_MAX`` above DP on every cycle, shield off).
 
     python -m studies.road_test                                  # checkpoints/: both algorithms, seeds 0-9
-    python -m studies.road_test --checkpoints checkpoints/schedule_1in8/paper --seeds 0 1 2
+    python -m studies.road_test --checkpoints checkpoints/history/schedule_1in8/paper --seeds 0 1 2
     python -m studies.road_test --json results/road_test.json    # also the rows (refuses to overwrite)
 
 Each policy's rows are kept in runs/road_test/<algo>_seed<k>_<digest>.json, named by the digest of the policy file
@@ -137,7 +137,7 @@ def format_report(results: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoints", type=Path, default=ROOT / "checkpoints", help="folder of <algo>_seed<k>.pt")
+    parser.add_argument("--checkpoints", type=Path, default=report.CHECKPOINTS, help="folder of <algo>_seed<k>.pt")
     parser.add_argument("--algos", nargs="+", default=["pasac-lag", "pasac"], choices=["pasac-lag", "pasac"])
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     parser.add_argument("--json", type=Path, default=None, help="also write every policy's rows here")

@@ -44,11 +44,11 @@ def test_rows_are_kept_by_digest_and_a_misnamed_policy_is_refused(tmp_path, monk
     monkeypatch.setattr(road_test.dp_results, "references", lambda *a, **k: ({}, {}))
     folder, cache = tmp_path / "ckpt", tmp_path / "cache"
     folder.mkdir()
-    shutil.copy(ROOT / "checkpoints" / "pasac-lag_seed0.pt", folder / "pasac-lag_seed0.pt")
+    shutil.copy(ROOT / "checkpoints" / "project" / "pasac-lag_seed0.pt", folder / "pasac-lag_seed0.pt")
     first = road_test.score_folder(folder, ["pasac-lag"], [0, 1], cache)
     digest = files.digest((folder / "pasac-lag_seed0.pt").read_bytes())
     assert [p.name for p in cache.iterdir()] == [f"pasac-lag_seed0_{digest}.json"]
     assert road_test.score_folder(folder, ["pasac-lag"], [0, 1], cache) == first and calls == [("pasac-lag", 0)]
-    shutil.copy(ROOT / "checkpoints" / "pasac-lag_seed1.pt", folder / "pasac-lag_seed0.pt")  # another policy
+    shutil.copy(ROOT / "checkpoints" / "project" / "pasac-lag_seed1.pt", folder / "pasac-lag_seed0.pt")  # another policy
     with pytest.raises(files.CheckpointError, match="seed 1, not what its name says"):
         road_test.score_folder(folder, ["pasac-lag"], [0], cache)

@@ -3,8 +3,8 @@
 1. Coverage: speed and acceleration ranges (max, 99th / 1st percentiles) of the training cycle, of the validation
    micro-trip cycles (``cycles.micro_trips``), of the mix's further training cycles and, for comparison only, of
    the reported cycles.
-2. Each shipped project-track policy (``checkpoints/<algo>_seed<k>.pt``, or ``--checkpoints``, e.g.
-   ``checkpoints/whvc_only``) scored by ``evaluation.validate`` on the training cycle's own validation episodes
+2. Each shipped project-track policy (``checkpoints/project/<algo>_seed<k>.pt``, or ``--checkpoints``, e.g.
+   ``checkpoints/history/whvc_only``) scored by ``evaluation.validate`` on the training cycle's own validation episodes
    (rotations of WHVC urban) and on the micro-trip cycles: violation steps per episode and the score [kg]. Nothing
    here reads a reported cycle's result; the reported cycles enter part 1 only, as the ranges the validation set must cover."""
 import argparse
@@ -37,7 +37,7 @@ def coverage(names) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoints", type=Path, default=ROOT / "checkpoints", help="folder of the policies")
+    parser.add_argument("--checkpoints", type=Path, default=ROOT / "checkpoints" / "project", help="folder of the policies")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), help="seeds to score")
     parser.add_argument("--algos", nargs="+", default=["pasac-lag", "pasac"], help="algorithms to score")
     parser.add_argument("--json", action="store_true", help="print JSON instead of the tables")

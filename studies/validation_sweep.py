@@ -2,7 +2,7 @@
 the score ``select_best`` ranks rounds by) of each seed's run, read from the runs' ``log.csv``, and the mean over
 seeds. No reported run (Table 3's nominal run, its correction runs, a Table 4 cycle) enters.
 
-    python -m studies.validation_sweep "default=checkpoints/ablation/pasac-lag_seed?_log.csv" \\
+    python -m studies.validation_sweep "default=checkpoints/history/ablation/pasac-lag_seed?_log.csv" \\
         "warm-up 0=runs/vsweep/warm0_seed?/log.csv" --episodes 512
 
 A setting is ``LABEL=GLOB[@N]``, one log per seed; ``@N`` (or ``--episodes N`` for all) scores each run on its first

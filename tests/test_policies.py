@@ -116,7 +116,7 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
     assert "not a readable torch checkpoint" in error(["--checkpoint", str(tmp_path / "junk.pt"), "--cycle", "tiny"])
     assert "invalid choice" in error(["--baseline", "mpc"])
     if importlib.util.find_spec("stable_baselines3") is not None:  # optional: the learned ECMS's model
-        factor = str(Path(__file__).resolve().parents[1] / "checkpoints" / "ablation" / "rl-ecms_seed0.zip")
+        factor = str(Path(__file__).resolve().parents[1] / "checkpoints" / "history" / "ablation" / "rl-ecms_seed0.zip")
         assert "its action is ECMS's equivalence factor" in error(["--sb3", factor, "--cycle", "tiny"])
 
 

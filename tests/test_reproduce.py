@@ -26,8 +26,8 @@ def shipped(tmp_path_factory):
     """A checkpoints folder holding one tiny PASAC-Lag policy (seed 0) with its log, and a results folder with a
     coarse WHVC DP and the stored baselines. ~4 s."""
     root = tmp_path_factory.mktemp("shipped")
-    ckpt, results = root / "checkpoints", root / "results"
-    ckpt.mkdir()
+    ckpt, results = root / "checkpoints" / "project", root / "results"
+    ckpt.mkdir(parents=True)
     results.mkdir()
     out = runner.train(runner.args_for(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100,
                                          run_dir=str(root / "run"), progress=False))
@@ -226,7 +226,7 @@ def test_seed_band_is_mean_and_std_over_seeds():
 
 
 def test_cli_json_without_figures(shipped, capsys):
-    rp.main(["--json", "--no-figures", "--checkpoints", str(shipped.ckpt), "--results", str(shipped.results),
+    rp.main(["--json", "--no-figures", "--checkpoints", str(shipped.ckpt.parent), "--results", str(shipped.results),
              "--cycles", "whvc"])
     parsed = json.loads(capsys.readouterr().out)
     assert len(parsed["project"]["checkpoints"]["missing"]) == 5
@@ -259,9 +259,9 @@ def test_retrain_retrains_everything_only_with_force_and_missing_only_otherwise(
     import torch
 
     ckpt, runs = tmp_path / "checkpoints", tmp_path / "runs"
-    (ckpt / "paper").mkdir(parents=True)
+    (ckpt / "project").mkdir(parents=True)
     torch.save({"args": dataclasses.asdict(runner.args_for("project", algo="pasac", seed=1)), "actor": {}},
-               ckpt / "pasac_seed1.pt")  # a shipped checkpoint of the project's settings
+               ckpt / "project" / "pasac_seed1.pt")  # a shipped checkpoint of the project's settings
     with pytest.raises(ValueError, match=r"overwrite 1 tracked checkpoint.*pasac_seed1.pt.*--force"):
         rp.retrain_plan("project", checkpoints=ckpt, runs=runs)
     every = rp.retrain_plan("project", force=True, checkpoints=ckpt, runs=runs)
@@ -290,7 +290,7 @@ def test_retrain_missing_trains_through_the_sweep_and_is_resumable(tmp_path, mon
         dataclasses.replace(c, seeds=(0,), algos=("pasac",)),
         dict(cycle="tiny", total_episodes=8, num_envs=8, learning_starts=100, batch_size=64)))
     status = rp.train_all(track="project", missing_only=True, checkpoints=ckpt, runs=tmp_path / "runs")
-    assert status == {"pasac_seed0": "trained"} and (ckpt / "pasac_seed0.pt").is_file()
+    assert status == {"pasac_seed0": "trained"} and (ckpt / "project" / "pasac_seed0.pt").is_file()
     assert rp.train_all(track="project", missing_only=True, checkpoints=ckpt, runs=tmp_path / "runs") == {}
     out = capsys.readouterr().out
     assert "Ray is not installed: training 1 run(s) one after another" in out and "nothing to train" in out

@@ -49,7 +49,7 @@ def test_ray_sweep_of_two_workers_on_the_tiny_cycle(tmp_path):
     jobs = [j for j in sweep.plan(config(tmp_path / "here"), TINY)[0] if j.args.algo == "pasac"]
     for job, result in zip(jobs, sweep.train_run(*jobs)):
         sweep.write_export(job, result, force=False)
-        assert same_weights(job.export, tmp_path / "ckpt" / f"{job.name}.pt"), job.name
+        assert same_weights(job.export, tmp_path / "ckpt" / "project" / f"{job.name}.pt"), job.name
     text = sweep.format_report(report)
     assert "4 runs (4 trained)" in text and "over 2 seed(s): Gap 95 % CI" in text
 
@@ -58,12 +58,12 @@ def test_finished_runs_are_skipped_and_exports_carry_log_and_command(tmp_path):
     cfg = config(tmp_path, evaluate=False, algos=("pasac",))
     first = sweep.sweep(cfg, TINY, say=lambda line: None)
     assert first["runs"] == {"pasac_seed0": "trained", "pasac_seed1": "trained"}
-    export = tmp_path / "ckpt" / "pasac_seed1.pt"
+    export = tmp_path / "ckpt" / "project" / "pasac_seed1.pt"
     meta = files.load_checkpoint(export)["meta"]
     assert meta["command"].startswith("python pasac_lag.py train --preset project --algo pasac --seed 1 --run-dir")
     assert "--total-episodes 16" in meta["command"]
-    assert len(tb.read_log(tb.log_path("pasac", 1, tmp_path / "ckpt"))["episode"]) == 16
-    assert meta["log_digest"] == files.digest(tb.log_path("pasac", 1, tmp_path / "ckpt").read_bytes())  # its own log
+    assert len(tb.read_log(tb.log_path("pasac", 1, tmp_path / "ckpt" / "project"))["episode"]) == 16
+    assert meta["log_digest"] == files.digest(tb.log_path("pasac", 1, tmp_path / "ckpt" / "project").read_bytes())  # its own log
     before = export.read_bytes()
     again = sweep.sweep(cfg, TINY, say=lambda line: None)
     assert set(again["runs"].values()) == {"skipped: export exists"} and export.read_bytes() == before
@@ -95,7 +95,7 @@ def test_an_interrupted_run_is_resumed_exactly(tmp_path):
     assert sweep.sweep(cfg, TINY, say=lambda line: None)["runs"] == {"pasac-lag_seed0": "resumed"}
     whole = config(tmp_path / "whole", evaluate=False, algos=("pasac-lag",), seeds=(0,))
     sweep.sweep(whole, TINY, say=lambda line: None)
-    assert same_weights(job.export, tmp_path / "whole" / "ckpt" / "pasac-lag_seed0.pt")
+    assert same_weights(job.export, tmp_path / "whole" / "ckpt" / "project" / "pasac-lag_seed0.pt")
 
 
 def test_runs_trained_as_ensembles_in_a_task_equal_runs_trained_alone(tmp_path, monkeypatch):
@@ -109,8 +109,8 @@ def test_runs_trained_as_ensembles_in_a_task_equal_runs_trained_alone(tmp_path, 
     report = sweep.sweep(cfg, TINY, say=lambda line: None)
     assert report["runs"] == {"pasac-lag_seed0": "resumed", "pasac-lag_seed1": "resumed", "pasac-lag_seed2": "trained"}
     for job in todo:
-        assert same_weights(job.export, tmp_path / "alone" / "ckpt" / job.export.name), job.name
-        ours, theirs = tb.read_log(job.log), tb.read_log(tmp_path / "alone" / "ckpt" / job.log.name)
+        assert same_weights(job.export, tmp_path / "alone" / "ckpt" / "project" / job.export.name), job.name
+        ours, theirs = tb.read_log(job.log), tb.read_log(tmp_path / "alone" / "ckpt" / "project" / job.log.name)
         assert all((ours[k] == theirs[k]).all() for k in ours if k != "wall_s"), job.name
 
 
@@ -130,16 +130,16 @@ def test_force_and_a_failed_run_that_does_not_stop_the_others(tmp_path):
     cfg = config(tmp_path, evaluate=False, algos=("pasac",))
     sweep.sweep(cfg, TINY, say=lambda line: None)
     shutil.rmtree(tmp_path / "runs" / "pasac_tiny_seed1")
-    kept = (tmp_path / "ckpt" / "pasac_seed0.pt").read_bytes()
+    kept = (tmp_path / "ckpt" / "project" / "pasac_seed0.pt").read_bytes()
     # seed 0's folder holds a finished 16-episode run: 24 episodes resume it, which pasac_lag refuses (a changed
     # setting); seed 1, its folder gone, trains anew and --force overwrites its export
     report = sweep.sweep(dataclasses.replace(cfg, force=True), {**TINY, "total_episodes": 24},
                          say=lambda line: None)
     assert report["runs"]["pasac_seed0"].startswith("failed: CheckpointError") and "total_episodes" in \
         report["runs"]["pasac_seed0"]
-    assert (tmp_path / "ckpt" / "pasac_seed0.pt").read_bytes() == kept
+    assert (tmp_path / "ckpt" / "project" / "pasac_seed0.pt").read_bytes() == kept
     assert report["runs"]["pasac_seed1"] == "trained"
-    assert len(tb.read_log(tb.log_path("pasac", 1, tmp_path / "ckpt"))["episode"]) == 24
+    assert len(tb.read_log(tb.log_path("pasac", 1, tmp_path / "ckpt" / "project"))["episode"]) == 24
 
 
 def test_without_ray_the_cli_says_how_to_install_it(tmp_path, capsys, monkeypatch):
