@@ -1,6 +1,7 @@
 """Reproduce the paper's Tables 2-4 and Figures 6-9 for both tracks from the shipped results, or retrain them.
 
     python reproduce.py                                # evaluate both tracks, print Tables 2-4, write figures/
+                                                       # (Figs. 6-9 of each track, headline.png of both)
     python reproduce.py --json                         # the same as JSON, both tracks
     python reproduce.py --retrain [--preset paper]     # retrain the 3 seeds x {PASAC, PASAC-Lag} of a track
     python reproduce.py --retrain-missing              # train only the runs whose checkpoint is missing
@@ -203,7 +204,7 @@ def to_json(report: dict) -> str:
     def strip(r):
         return {k: v for k, v in r.items() if k != "trajectories"}
 
-    both = set(report) <= set(policies.TRACKS)
+    both = set(report) <= {*policies.TRACKS, "headline"}
     return json.dumps(ev.jsonable({k: strip(v) for k, v in report.items()} if both else strip(report)), indent=1)
 
 
@@ -264,7 +265,16 @@ def main(argv: list[str] | None = None) -> None:
             checkpoints=ns.checkpoints / track, results=ns.results / sub, figures=figures,
             figure_seed=ns.figure_seed, cycles=tuple(ns.cycles), baselines=track == "project", track=track,
             force=ns.force))
-    print(to_json(reports) if ns.json else "\n\n".join(format_report(r) for r in reports.values()))
+    text = [format_report(r) for r in reports.values()]
+    h = tb.headline(reports) if set(reports) == set(policies.TRACKS) else {}
+    if h:  # the README's headline: both tracks beside the paper, its two tables and its figure
+        skipped = []
+        path = figures and tb.save_figure(tb.plot_headline(h), figures / "headline.png", 100, ns.force, skipped)
+        reports["headline"] = {"tables": h, "figure": path, "figures_skipped": skipped}
+        text.append("\n".join(["Both tracks beside the paper (the README's tables; cells: gap to DP (psi), '!' not "
+                               "a valid SOC correction; * not in the paper)", tb.format_headline(h)]
+                              + [f"Figure: {path}"] * bool(path) + [f"Figure skipped: {s}" for s in skipped]))
+    print(to_json(reports) if ns.json else "\n\n".join(text))
 
 
 if __name__ == "__main__":

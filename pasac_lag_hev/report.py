@@ -753,6 +753,22 @@ def plot_fig9(traj, dp_result, label: str):
     return fig
 
 
+def save_figure(fig, path: Path, dpi: int, force: bool, skipped: list[str]) -> str | None:
+    """Write ``fig`` as PNG to ``path`` (atomically) and return the path shown; a file there that the figure would
+    change is kept unless ``force``: then None, and ``skipped`` says so. An equal file is left untouched."""
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    plt.close(fig)
+    if path.is_file() and path.read_bytes() != buf.getvalue():
+        if not force:
+            skipped.append(f"{path.stem}: {show_path(path)} exists and would change; kept (--force replaces it)")
+            return None
+    if not path.is_file() or path.read_bytes() != buf.getvalue():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        files.atomic_write(path, lambda tmp: Path(tmp).write_bytes(buf.getvalue()))
+    return show_path(path)
+
+
 def write_figures(out_dir: Path, logs: dict, rows: list[dict], trajs: dict, dps: dict, seed: int = 0,
                   window: int = 50, dpi: int = 100, suffix: str = "", force: bool = False
                   ) -> tuple[dict, dict, list[str]]:
@@ -765,15 +781,9 @@ def write_figures(out_dir: Path, logs: dict, rows: list[dict], trajs: dict, dps:
     seeds = figure_seeds(trajs, seed)
 
     def save(name, fig):
-        path, buf = out_dir / f"{name}{suffix}.png", io.BytesIO()
-        fig.savefig(buf, dpi=dpi, format="png")
-        plt.close(fig)
-        if path.is_file() and path.read_bytes() != buf.getvalue() and not force:
-            skipped.append(f"{name}: {show_path(path)} exists and would change; kept (--force replaces it)")
-            return
-        if not path.is_file() or path.read_bytes() != buf.getvalue():
-            files.atomic_write(path, lambda tmp: Path(tmp).write_bytes(buf.getvalue()))
-        written[name.split("_")[0]] = show_path(path)
+        path = save_figure(fig, out_dir / f"{name}{suffix}.png", dpi, force, skipped)
+        if path:
+            written[name.split("_")[0]] = path
 
     if logs:
         save("fig6_training", plot_fig6(logs, window, selected_episodes(logs, rows)))
@@ -800,3 +810,86 @@ if __name__ == "__main__":  # a library module: no command of its own
 
 if __name__ == "__main__":  # a library module: no command of its own
     print(__doc__.split("\n\n")[0] + "\nA library module, no command: docs/commands.md lists the commands.")
+
+
+# --- The README's headline: both tracks on Tables 3-4, beside the paper ---------------------------------------
+
+#: The methods of the headline, in order: (label, track whose report holds it, algo); track None = the paper.
+HEADLINE = (("PASAC-Lag, paper", None, "pasac-lag"), ("PASAC-Lag, paper track", "paper", "pasac-lag"),
+            ("PASAC-Lag, project track", "project", "pasac-lag"), ("PASAC, paper", None, "pasac"),
+            ("PASAC, paper track", "paper", "pasac"), ("PASAC, project track", "project", "pasac"),
+            ("ECMS*", "project", "ecms"), ("Rule-based*", "project", "rule"))
+
+
+def headline(reports: dict) -> dict:
+    """{cycle: {label: {"gap", "psi", "flag"}}} over Tables 3-4 from ``reproduce``'s reports of both tracks: the
+    seed mean of each algorithm (one row for a baseline), the paper's Table 3 mean over seeds 0-2 and its Table 4
+    row; psi = the three violation counts summed (a mean over seeds). A method a report lacks is left out."""
+    out = {}
+    for name in TABLE_CYCLES:
+        cells = {}
+        for label, track, algo in HEADLINE:
+            if track is None:
+                paper = _paper_mean3(algo, SEEDS) if name == "whvc" else PAPER_TABLE4[name][algo]
+                psi = paper["psi"] if name == "whvc" else sum(paper["violations"].values())
+                cells[label] = {"gap": paper["gap"], "psi": psi, "flag": None}
+                continue
+            report = reports.get(track, {})
+            table = report.get("table3", []) if name == "whvc" else report.get("table4", {}).get(name, [])
+            row = next((r for r in table if r["strategy"] == algo and r["seed"] in ("mean", None)), None)
+            if row:
+                cells[label] = {"gap": row["gap"], "psi": row["psi"], "flag": row["flag"]}
+        if len(cells) > 2:
+            out[name] = cells
+    return out
+
+
+def _cell(c: dict | None) -> str:
+    return "-" if c is None else f"{c['gap']:.2%}{'!' if c['flag'] else ''} ({_num(round(c['psi'], 1))})"
+
+
+def format_headline(h: dict) -> str:
+    """The README's two tables (markdown), one row per method: Table 3 (WHVC urban) and Table 4 (its cycles and
+    their mean), each cell 'gap to DP (psi)', '!' where the SOC correction is not valid."""
+    names = [n for n in GENERALIZATION_CYCLES if n in h]
+    L = ["| Table 3 | whvc: gap (psi) |", "|---|---|"]
+    L += [f"| {label} | {_cell(h['whvc'].get(label))} |" for label, _, _ in HEADLINE if "whvc" in h]
+    L += ["", "| Table 4 | " + " | ".join(names + ["mean"]) + " |", "|---" * (len(names) + 2) + "|"]
+    for label, _, _ in HEADLINE:
+        cells = [h[n].get(label) for n in names]
+        mean = None if None in cells or not cells else {
+            "gap": _mean(cells, "gap"), "psi": _mean(cells, "psi"), "flag": any(c["flag"] for c in cells)}
+        L.append(f"| {label} | " + " | ".join(_cell(c) for c in cells + [mean]) + " |")
+    return "\n".join(L)
+
+
+def plot_headline(h: dict):
+    """The gap to DP of every method on Tables 3-4's cycles, both tracks beside the paper's numbers; the number
+    over a bar is its violations psi (a mean over seeds) where not zero, '!' an invalid SOC correction."""
+    labels = [label for label, _, _ in HEADLINE]
+    names = list(h)
+    colors = {"PASAC-Lag": "tab:red", "PASAC": "tab:blue", "ECMS*": "tab:green", "Rule-based*": "tab:gray"}
+    width = 0.8 / len(labels)
+    fig, ax = plt.subplots(figsize=(11, 4.6))
+    for i, label in enumerate(labels):
+        algo, _, track = label.partition(", ")
+        x = [j + (i - (len(labels) - 1) / 2) * width for j, n in enumerate(names) if label in h[n]]
+        cells = [h[n][label] for n in names if label in h[n]]
+        style = {"paper": dict(fill=False, hatch="///"), "paper track": dict(alpha=0.55), "project track": {},
+                 "": {}}[track]
+        ax.bar(x, [100 * c["gap"] for c in cells], width, color=colors[algo], edgecolor=colors[algo], label=label,
+               **style)
+        for xi, c in zip(x, cells):
+            mark = ("!" if c["flag"] else "") + (_num(round(c["psi"], 1)) if c["psi"] else "")
+            if mark:
+                ax.text(xi, 100 * max(c["gap"], 0) + 0.2, mark, ha="center", va="bottom", fontsize=6, rotation=90)
+    ax.set_xticks(range(len(names)), [n.upper().replace("_", "-") for n in names])
+    ax.set(ylabel="fuel gap to DP after SOC correction [%]",
+           title="Gap to DP on Tables 3-4: both tracks beside the paper (hatched); over a bar: violations psi, "
+                 "'!' = SOC correction not valid; * not in the paper")
+    ax.title.set_fontsize(10)
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_ylim(top=ax.get_ylim()[1] * 1.2)  # room for the violation counts
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.1))
+    fig.tight_layout()
+    return fig
