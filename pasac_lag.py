@@ -32,7 +32,7 @@ Two tracks (``tracks.py``: ``Args``, ``PRESETS``, ``args_for``): paper = Alg. 1 
 defaults, each departure named in its field's docstring and in docs/decisions.md. Where the paper is silent, both:
 gamma (paper 0.99), the projection max(0, .) of lam, the log-std clamp [-5, 2], a FIFO D of 10^6 transitions (a
 paper run stores 2.7 M), alpha tuned towards a target entropy of -7 at the critics' learning rate
-(docs/overview.md, "The two tracks").
+(docs/paper_track.md, "The two tracks").
 
 Symbols (paper -> code)
 -----------------------

@@ -208,6 +208,13 @@ def to_json(report: dict) -> str:
     return json.dumps(ev.jsonable({k: strip(v) for k, v in report.items()} if both else strip(report)), indent=1)
 
 
+def track_folder(checkpoints: Path, track: str, preset: str | None) -> Path:
+    """A track's policies: checkpoints/<track>; where that is missing and ``preset`` names the track, the folder
+    itself (``--preset project --checkpoints checkpoints/history/whvc_only``)."""
+    folder = checkpoints / track
+    return checkpoints if preset == track and not folder.is_dir() else folder
+
+
 @cli.guard
 def main(argv: list[str] | None = None) -> None:
     parser = cli.Parser(description=__doc__.splitlines()[0])
@@ -228,7 +235,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-figures", action="store_true", help="do not write figures")
     parser.add_argument("--checkpoints", type=Path, default=CHECKPOINT_ROOT, metavar="DIR",
                         help="folder of the tracks' folders DIR/project and DIR/paper, each of <algo>_seed<k>.pt and "
-                             "<algo>_seed<k>_log.csv")
+                             "<algo>_seed<k>_log.csv; with --preset, DIR itself when it has no such folder")
     parser.add_argument("--results", type=Path, default=RESULTS, metavar="DIR",
                         help="folder of dp_<cycle>.npz and baselines_<cycle>.json (the paper track's: DIR/paper)")
     parser.add_argument("--figure-seed", type=int, default=0, help="seed shown in Figs. 7-9")
@@ -262,7 +269,7 @@ def main(argv: list[str] | None = None) -> None:
     for track in (ns.preset,) if ns.preset else policies.TRACKS:
         sub = "paper" if track == "paper" else ""
         reports[track] = reproduce(ReproduceConfig(
-            checkpoints=ns.checkpoints / track, results=ns.results / sub, figures=figures,
+            checkpoints=track_folder(ns.checkpoints, track, ns.preset), results=ns.results / sub, figures=figures,
             figure_seed=ns.figure_seed, cycles=tuple(ns.cycles), baselines=track == "project", track=track,
             force=ns.force))
     text = [format_report(r) for r in reports.values()]

@@ -1,4 +1,4 @@
-"""What a PASAC / PASAC-Lag run learns, and the two tracks (docs/overview.md, "The two tracks"; docs/tracks.md).
+"""What a PASAC / PASAC-Lag run learns, and the two tracks (docs/paper_track.md, "The two tracks").
 
 ``Args`` holds every setting of Algorithm 1 (``pasac_lag.py``): the paper's value where Sec. 5.1 gives one, else our
 choice, each named in its docstring and in docs/decisions.md. ``PRESETS`` makes the two tracks: "paper" is Alg. 1,

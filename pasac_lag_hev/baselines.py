@@ -207,7 +207,8 @@ class FactorAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 @dataclass(frozen=True)
 class RuleParams:
     """Thresholds of the rule-based electric-assist strategy (our choice throughout: no rule set in the paper).
-    Hand-set from the maps and looked at on WHVC only (docs/decisions.md lists the settings tried)."""
+    Hand-set from the maps and looked at on WHVC only (the settings tried: docs/project_track.md, "ECMS, the
+    RL-tuned ECMS and the rule-based controller")."""
 
     omega_up: float = 160.0
     """Upshift above this shaft speed [rad/s] (our choice: near the engine's best-BSFC speed of 150 rad/s, and

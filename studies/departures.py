@@ -14,7 +14,7 @@ gradient step per 8 transitions) with ONE project setting switched on; ``paper``
 
 The gap is SOC-corrected against DP on the same physics (Eq. 29 as printed: results/paper/); the violations are
 those of each nominal run. Nothing here chooses anything: the project's defaults were chosen on validation
-episodes (docs/overview.md, "The two tracks").
+episodes (docs/paper_track.md, "The two tracks").
 """
 from __future__ import annotations
 

@@ -77,7 +77,7 @@ def test_a_full_buffer_holds_the_last_transitions_in_order_and_samples_every_one
 
 
 def test_the_silent_choices_hold_the_values_the_readme_names():
-    """docs/overview.md, "The two tracks": where the paper is silent, both tracks take gamma 0.99 (the paper track), the log-std
+    """docs/paper_track.md, "The two tracks": where the paper is silent, both tracks take gamma 0.99 (the paper track), the log-std
     clamp [-5, 2], a FIFO D of 10^6 transitions, alpha tuned towards -dim(A) = -7 from 0.1 at the critics' rate;
     Sec. 5.1 gives lr 3e-4, batch 256, tau 0.005 and 3000 episodes."""
     assert (pl.LOG_STD_MIN, pl.LOG_STD_MAX) == (-5.0, 2.0)
