@@ -243,6 +243,29 @@ def test_boundary_soc_extreme_inputs_equal_all_inputs(monkeypatch):
     assert bound > 0
 
 
+def test_fast_boundary_path_on_a_map_where_fuel_does_not_fall_with_battery_power():
+    # the fast path inverts only the first and last candidate of each gear's block, so the block must be sorted
+    # by P_b, not by anything that happens to follow P_b: on the shipped maps fuel falls with P_b in every gear,
+    # so an order by fuel would agree there. Here fuel is drawn at random over the feasible inputs (a map without
+    # that property), and the fast lines must still equal the inversion of every input, on stages whose lines bind
+    args = dp.DPArgs(n_steps=120)
+    tables = dp.stage_tables(P, dp._prefix(cycles.load("whvc"), args.n_steps), args.te_step)
+    rng = np.random.default_rng(0)
+    tables = tables._replace(fuel=np.where(tables.feasible, rng.uniform(1e-4, 2e-3, tables.fuel.shape), tables.fuel))
+    cand = [dp.stage_candidates(tables, k) for k in range(args.n_steps)]
+    for c in cand:  # each gear's block strictly increasing in P_b: sorted, one (the cheapest) per (gear, P_b)
+        assert np.all((np.diff(c.p_batt) > 0) | (np.diff(c.gear) != 0))
+    ctg = dp.backward(tables, args, P, cand)
+    p_safe = dp.nodes_for(P, dp.soc_grid(P, args.n_soc), tables.dt).p_safe
+    bound = 0
+    for k in range(0, args.n_steps - 1, 3):
+        fast = dp._boundary_soc(P, cand[k], ctg.at(k + 1), tables.dt, p_safe)
+        full = dp._boundary_soc(P, cand[k], ctg.at(k + 1), tables.dt)
+        np.testing.assert_allclose(fast, full, rtol=0.0, atol=1e-15)
+        bound += int(np.sum((full[0] > P.soc_min) & np.isfinite(full[0])))
+    assert bound > 0
+
+
 def test_boundary_lines_ignore_inputs_that_cannot_reach():
     # J_{k+1} feasible only on [0.600, 0.601]: an input discharging 0.008 per second cannot get there from
     # anywhere in the window [0.595, 0.605]; it must not widen [lo, hi], which come from the charging input alone
