@@ -139,6 +139,10 @@ def reproduce(config: ReproduceConfig | None = None, keep_trajectories=("whvc",)
     rows, trajs, problems = policies.evaluate_checkpoints(found, dps, config.cycles, keep_trajectories=keep,
                                                     track=config.track)
     extra, missing_baselines = tb.baseline_rows(dps, config.results, config.cycles) if config.baselines else ([], [])
+    accepted = {(r["algo"], r["seed"]) for r in rows} if dps else set(logs)  # a refused checkpoint's log is left out
+    missing_logs += [f"{show_path(tb.log_path(*key, config.checkpoints))}: its checkpoint was refused; left out"
+                     for key in sorted(set(logs) - accepted)]
+    logs = {key: log for key, log in logs.items() if key in accepted}
     report = {
         "track": config.track,
         "checkpoints": {"found": [show_path(p) for p in found.values()], "missing": missing, "problems": problems,

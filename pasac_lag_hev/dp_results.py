@@ -97,6 +97,19 @@ def check_dp(res, cycle_name: str, what: str, solve: str = "") -> None:
     if not (math.isfinite(res.fuel_kg) and res.fuel_kg > 0 and math.isfinite(res.soc_final) and
             0 <= res.soc_final <= 1):
         raise ValueError(f"{what}: fuel {res.fuel_kg!r} kg and final SOC {res.soc_final!r} are no DP optimum{hint}")
+    # the reference of Sec. 5.3: the whole cycle from SOC_0 0.6 under the paper's final-SOC bound, its total fuel
+    # its own trajectory's (a coarser grid is allowed and named by ``references``)
+    want = dp.DPArgs(cycle=cycle.name)
+    solved = {**{k: getattr(want, k) for k in ("soc0", "soc_final_min", "charge_sustaining")},
+              **{k: v for k, v in dict(res.args).items() if k in ("soc0", "soc_final_min", "charge_sustaining")}}
+    for key, value in solved.items():
+        if value != getattr(want, key):
+            raise ValueError(f"{what}: solved with {key}={value!r}, the reference needs {getattr(want, key)!r}{hint}")
+    if len(res.gear) != cycle.n_steps:
+        raise ValueError(f"{what}: solved on {len(res.gear)} of the cycle's {cycle.n_steps} steps (a prefix){hint}")
+    if not math.isclose(float(np.sum(res.fuel_rate)) * cycle.dt, res.fuel_kg, rel_tol=1e-9):
+        raise ValueError(f"{what}: fuel_kg {res.fuel_kg!r} differs from its trajectory's "
+                         f"{float(np.sum(res.fuel_rate)) * cycle.dt!r} kg (edited){hint}")
 
 def references(cycle_names, results: str | Path | None = None, solve_missing: bool = True,
                params: hm.HEVParams | None = None) -> tuple[dict, dict]:
@@ -111,7 +124,11 @@ def references(cycle_names, results: str | Path | None = None, solve_missing: bo
         path = dp_path(name, results)
         try:
             out[name] = load_dp(name, results)
-            source[name] = files.show_path(path)
+            grid = (out[name].n_soc, out[name].te_step)
+            default = (dp.DPArgs().n_soc, dp.DPArgs().te_step)
+            source[name] = files.show_path(path) + ("" if grid == default else
+                                                   f" (grid n_soc {grid[0]}, te_step {grid[1]:g}; default {default[0]}, "
+                                                   f"{default[1]:g})")
             if out[name].loss_on_regen != params.loss_on_regen:
                 raise ValueError(f"{files.show_path(path)} solved with loss_on_regen={out.pop(name).loss_on_regen}")
         except (FileNotFoundError, ValueError) as exc:

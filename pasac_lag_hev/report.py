@@ -228,6 +228,10 @@ def baseline_rows(dps: dict, results: Path = RESULTS, cycle_names=TABLE_CYCLES) 
         except (ValueError, UnicodeDecodeError) as exc:
             missing.append(f"{show_path(path)}: not valid JSON ({exc}); skipped")
             continue
+        if not isinstance(stored, dict) or stored.get("cycle") != name:  # another cycle's runs under this name
+            recorded = stored.get("cycle") if isinstance(stored, dict) else None
+            missing.append(f"{show_path(path)}: records cycle {recorded!r}, not {name!r}; skipped")
+            continue
         for algo in BASELINES:
             try:
                 r = dict(stored[algo])  # our choice: reuse the stored runs (ECMS is slow to re-run), re-correct them

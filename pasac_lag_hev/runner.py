@@ -119,6 +119,10 @@ def check_args(args: pl.Args) -> None:
     if args.total_episodes % args.num_envs:
         raise ValueError(f"total_episodes: must be a multiple of num_envs (episodes run in rounds of num_envs), "
                          f"got {args.total_episodes} with num_envs {args.num_envs}")
+    transitions = args.total_episodes * cycles_mod.load(args.cycle).n_steps  # every mixed trace has its length
+    if args.learning_starts >= transitions:
+        raise ValueError(f"learning_starts: {args.learning_starts} is not below the run's {transitions} transitions "
+                         "(total_episodes x the cycle's steps): the run would make no gradient step")
     for name in ("obs_scale", "obs_offset"):
         v = np.asarray(getattr(args, name), dtype=float)
         if v.shape != (hm.OBS_DIM,) or not np.all(np.isfinite(v)) or (name == "obs_scale" and np.any(v <= 0)):

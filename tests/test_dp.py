@@ -13,6 +13,7 @@ Which comparisons are exact, and why:
   function of SOC (finitely many inputs) that interpolation smears over a grid cell, so DP may lose a little,
   never gain: its trajectory is one of the enumerated feasible sequences (exhaustive <= DP).
 """
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -442,6 +443,24 @@ def test_corrupt_result_file_names_it(tmp_path):
     path.write_bytes(path.read_bytes()[:200])  # truncated
     with pytest.raises(ValueError, match="dp_tiny.npz: not a DP result"):
         dp_results.load(path)
+
+
+def test_a_reference_is_the_whole_cycle_from_soc_0_6_with_its_own_trajectorys_fuel(tmp_path):
+    # a prefix, another start SOC, another final-SOC bound, or a total edited away from its fuel rates has the
+    # right shape and the wrong meaning: each is refused by name; the whole cycle passes, and a coarse grid is named
+    coarse = {"cycle": "tiny", "n_soc": 41, "te_step": 25.0}
+    whole = dp.solve(dp.DPArgs(**coarse), P)
+    wrong = {"of the cycle's": dp.solve(dp.DPArgs(**coarse, n_steps=20), P),
+             "soc0=0.75": dp.solve(dp.DPArgs(**coarse, soc0=0.75), P),
+             "soc_final_min=0.5": dp.solve(dp.DPArgs(**coarse, soc_final_min=0.5), P),
+             "differs from its trajectory": dataclasses.replace(whole, fuel_kg=whole.fuel_kg * 0.9)}
+    dp_results.save(whole, tmp_path / "dp_tiny.npz")
+    assert dp_results.load_dp("tiny", tmp_path).fuel_kg == whole.fuel_kg
+    assert "grid n_soc 41, te_step 25" in dp_results.references(["tiny"], tmp_path)[1]["tiny"]
+    for why, res in wrong.items():
+        dp_results.save(res, tmp_path / "dp_tiny.npz")
+        with pytest.raises(ValueError, match=why):
+            dp_results.load_dp("tiny", tmp_path)
 
 
 def test_tracks():

@@ -333,6 +333,7 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys):
     common = ["train", "--cycle", "tiny", "--total-episodes", "8", "--num-envs", "8", "--run-dir", str(run_dir)]
     for extra, needle in ((["--tau", "3"], "tau: must lie in (0, 1]"),
                           (["--select-best", "maybe"], "--select-best"),
+                          (["--learning-starts", "328"], "learning_starts: 328 is not below the run's 328 transitions"),
                           (["--export", str(export)], "exists; pass --force")):
         with pytest.raises(SystemExit) as exit_info:
             runner.main(common + extra)
@@ -500,7 +501,7 @@ def test_validation_episodes_are_no_training_runs_episodes():
 
 
 def test_time_limit_transitions_store_the_true_last_state(tmp_path):
-    runner.train(tiny_args(tmp_path, total_episodes=16, learning_starts=10_000))
+    runner.train(tiny_args(tmp_path, total_episodes=16, learning_starts=600))  # 656 transitions: few updates
     buf = torch.load(tmp_path / "run" / "state.pt", weights_only=True)["buffer"]
     # SOC moves by well under 0.02 per 1 s step; a reset observation stored as s_{t+1} would jump up to 0.4
     assert float((buf["obs_next"][:, 3] - buf["obs"][:, 3]).abs().max()) < 0.02
@@ -551,7 +552,7 @@ def test_a_name_list_flag_alone_is_the_empty_list():
 def test_resume_of_a_run_saved_before_the_mix_and_validation_keeps_them_empty(tmp_path):
     """A manifest without ``mix`` / ``validation`` (written before they existed) resumes as that run trained: on the
     training cycle alone (``runner.BEFORE_SETTING``), not on today's defaults; asking for today's is a change."""
-    args = tiny_args(tmp_path, cycle="whvc", total_episodes=32, num_envs=16, learning_starts=10**6)
+    args = tiny_args(tmp_path, cycle="whvc", total_episodes=32, num_envs=16, learning_starts=20_000)  # none in round 1
     runner.train(args, max_rounds=1)
     manifest = tmp_path / "run" / "manifest.json"
     saved = json.loads(manifest.read_text())

@@ -344,6 +344,9 @@ def test_invalid_baselines_file_is_named_and_skipped(tmp_path):
     assert [(r["cycle"], r["algo"]) for r in rows] == [("hd_udds", "ecms")]
     assert any("baselines_whvc.json: not valid JSON" in m for m in missing)
     assert any("baselines_hd_udds.json: invalid 'rule' entry" in m and "fit_dsoc" in m for m in missing)
+    (tmp_path / "baselines_whvc.json").write_text((tb.RESULTS / "baselines_hhddt.json").read_text())  # HHDDT's runs
+    rows, missing = tb.baseline_rows({"whvc": ref}, tmp_path, ("whvc",))
+    assert rows == [] and any("baselines_whvc.json: records cycle 'hhddt', not 'whvc'" in m for m in missing)
 
 
 def test_checkpoint_of_another_track_is_skipped(shipped):
@@ -365,9 +368,14 @@ def test_paper_track_evaluates_each_checkpoint_on_its_physics(shipped, tmp_path)
     torch.save(state, ckpt / "pasac-lag_seed0.pt")
     paper_physics = tb.hm.HEVParams(loss_on_regen=False)
     dp_results.save(dp.solve(dp.DPArgs(cycle="whvc", n_soc=41, te_step=25.0), paper_physics), results / "dp_whvc.npz")
+    shutil.copy(shipped.ckpt / "pasac-lag_seed0.pt", ckpt / "pasac_seed0.pt")  # refused: holds another algorithm
+    shutil.copy(shipped.ckpt / "pasac-lag_seed0_log.csv", ckpt / "pasac_seed0_log.csv")  # its own log beside it
     report = rp.reproduce(rp.ReproduceConfig(checkpoints=ckpt, results=results, figures=None, cycles=("whvc",),
                                              baselines=False, track="paper"))
-    assert report["checkpoints"]["problems"] == [] and [r["algo"] for r in report["rows"]] == ["pasac-lag"]
+    assert "holds algo='pasac-lag'" in report["checkpoints"]["problems"][0]
+    assert [r["algo"] for r in report["rows"]] == ["pasac-lag"]
+    assert report["logs"]["found"] == [] and "its checkpoint was refused" in report["logs"]["missing"][-1]
+    assert report["table2"][2]["train_h"] is None  # the refused run's log feeds neither Table 2 nor Fig. 6
     direct = ev.evaluate(ev.rl_policy(policies.load_policy(ckpt / "pasac-lag_seed0.pt")[0]), "whvc",
                          dp_results.load(results / "dp_whvc.npz"), params=paper_physics, time_policy=False)
     assert report["rows"][0]["fuel_o_kg"] == pytest.approx(direct["fuel_o_kg"], rel=1e-12)
