@@ -203,6 +203,9 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("checkpoint", "sb3"):
         if getattr(args, name) is not None and not Path(getattr(args, name)).is_file():
             parser.error(f"--{name} {getattr(args, name)}: file not found")
+    if args.shield and (args.callable or args.sb3):
+        parser.error("--shield: applies to --checkpoint and --baseline; wrap your policy in "
+                     "shield.shielded(policy, params) to score it behind the safety layer")
     if args.callable or args.sb3:
         fn = importable(args.callable) if args.callable else sb3_policy(args.sb3, args.sb3_algo)
         row = score(fn, args.cycle, args.observations or ("raw" if args.callable else "scaled"),

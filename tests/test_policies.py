@@ -153,7 +153,8 @@ def test_cli_scores_an_importable_callable_and_exits_1_on_an_invalid_row(tmp_pat
     assert json.loads(capsys.readouterr().out)["fit_fuel_kg"] == row["fit_fuel_kg"]
     for bad, says in ((["--callable", "mine"], "expected module:function"),
                       (["--callable", "mine:nothing"], "AttributeError"),
-                      (["--callable", "nowhere:coast"], "ModuleNotFoundError")):
+                      (["--callable", "nowhere:coast"], "ModuleNotFoundError"),
+                      (["--callable", "mine:coast", "--shield"], "--shield: applies to --checkpoint")):
         with pytest.raises(SystemExit) as exc:
             policies.main(bad + ["--cycle", "tiny"])
         err = capsys.readouterr().err
