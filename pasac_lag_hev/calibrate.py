@@ -1,5 +1,6 @@
 """ECMS calibrated on WHVC (the generalization cycles stay unseen), and that grid scored on the validation episodes:
-``python -m pasac_lag_hev.calibrate calibrate`` (``pasac-lag-baselines calibrate``), ``... validate``."""
+``python -m pasac_lag_hev.calibrate calibrate`` (``pasac-lag-baselines calibrate``), ``... validate``; ``... record``
+writes the ECMS and rule-based rows of Tables 3-4 (``results/baselines_<cycle>.json``, read by ``reproduce.py``)."""
 from __future__ import annotations
 
 import json
@@ -83,9 +84,14 @@ def main(argv: list[str] | None = None) -> None:
     cal.add_argument("--out", default="results/baselines_ecms_calibration.json", help="JSON written here")
     val = sub.add_parser("validate", help="the same grid scored on the project track's validation episodes")
     val.add_argument("--out", default="results/baselines_ecms_validation.json", help="JSON written here")
-    for p in (cal, val):
-        p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    rec = sub.add_parser("record", help="the ECMS and rule-based rows of each cycle into results/baselines_<cycle>.json")
+    rec.add_argument("--cycles", nargs="+", default=list(cycles_mod.PAPER_CYCLES), help="cycles (default: Tables 3-4)")
+    rec.add_argument("--results-dir", default="results", help="folder of dp_<cycle>.npz; the files are written here")
+    for p in (cal, val, rec):
+        p.add_argument("--force", action="store_true", help="overwrite the output file(s) if they exist")
     args = parser.parse_args(argv)
+    if args.cmd == "record":
+        return record_rows(args.cycles, Path(args.results_dir), args.force, parser)
     out = Path(args.out)
     if out.is_dir() or (out.exists() and not args.force):
         parser.error(f"--out {out}: {'is a folder' if out.is_dir() else 'exists; add --force to overwrite it'}")
@@ -111,6 +117,22 @@ def main(argv: list[str] | None = None) -> None:
     print(f"best: s0={best.s0} k_p={best.k_p} ({time.perf_counter() - t0:.0f} s)")
     out.parent.mkdir(parents=True, exist_ok=True)
     files.atomic_write(out, lambda tmp: Path(tmp).write_text(json.dumps(evaluation.jsonable(record), indent=2) + "\n"))
+
+
+def record_rows(cycle_names, results: Path, force: bool, parser) -> None:
+    """ECMS and the rule-based strategy (default settings) on each cycle's Table 3 runs against its DP, written as
+    results/baselines_<cycle>.json (every target checked before the first run; atomic)."""
+    outs = {name: results / f"baselines_{cycles_mod.load(name).name}.json" for name in cycle_names}
+    for out in outs.values():
+        if out.is_dir() or (out.exists() and not force):
+            parser.error(f"{out}: {'is a folder' if out.is_dir() else 'exists; add --force to overwrite it'}")
+    for name, out in outs.items():
+        dp_result = dp_results.load_dp(name, results)
+        rows = {algo: evaluation.evaluate(baselines.make(algo), name, dp_result, algo=algo) for algo in baselines.NAMES}
+        data = {"cycle": cycles_mod.load(name).name, "dp": {"fuel_kg": dp_result.fuel_kg, "soc_final": dp_result.soc_final},
+                **rows, "ecms_params": asdict(baselines.ECMSParams()), "rule_params": asdict(baselines.RuleParams())}
+        files.atomic_write(out, lambda tmp: Path(tmp).write_text(json.dumps(evaluation.jsonable(data), indent=2) + "\n"))
+        print("wrote", files.show_path(out), " ".join(f"{a} gap {r['gap']:+.2%}" for a, r in rows.items()))
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from pasac_lag_hev import baselines, calibrate
+import dp
 import evaluation as ev
 import hev_env as he
 import hev_model as hm
@@ -217,3 +218,19 @@ def test_cli_never_overwrites_a_result_without_force(tmp_path, capsys, cmd):
         calibrate.main([cmd, "--out", str(out)])
     assert stop.value.code == 2 and "exists; add --force" in capsys.readouterr().err
     assert out.read_text() == "{}"
+
+
+def test_record_writes_the_rows_reproduce_tables_and_never_over_a_file_without_force(tmp_path, capsys):
+    from pasac_lag_hev import dp_results, report
+
+    dp_result = dp.solve(dp.DPArgs(cycle="tiny", n_soc=41, te_step=25.0))
+    dp_results.save(dp_result, tmp_path / "dp_tiny.npz")
+    calibrate.main(["record", "--cycles", "tiny", "--results-dir", str(tmp_path)])
+    rows, missing = report.baseline_rows({"tiny": dp_result}, tmp_path, ("tiny",))
+    assert missing == [] and [r["algo"] for r in rows] == list(baselines.NAMES)
+    assert rows[0]["fuel_o_kg"] == pytest.approx(ev.evaluate(baselines.make("ecms"), "tiny", dp_result)["fuel_o_kg"])
+    kept = (tmp_path / "baselines_tiny.json").read_bytes()
+    with pytest.raises(SystemExit) as exc:
+        calibrate.main(["record", "--cycles", "tiny", "--results-dir", str(tmp_path)])
+    assert exc.value.code == 2 and "exists; add --force" in capsys.readouterr().err
+    assert (tmp_path / "baselines_tiny.json").read_bytes() == kept
