@@ -214,11 +214,15 @@ def open_run(args: RunArgs, resume: bool, allow_changes: tuple[str, ...]) -> Run
         raise CheckpointError(f"{run_dir}: warm-started ({manifest['args']['warm_start']!r}), which this version "
                               "no longer does; resume it at commit 8f19506")
     changes = check_resume(asdict(args), manifest["args"], allow_changes, run_dir)
+    # every setting state.pt was trained with must be the manifest's (a state.pt of another run, or a hand-edited
+    # manifest, is refused by name), or the old value of a change recorded at the checkpoint's round
     saved = {**BEFORE_SETTING, **manifest["args"]}  # a setting the manifest predates: as the run trained
-    for k in IDENTITY_FIELDS + SHAPE_FIELDS:  # a state.pt copied in from another run is not this run's
-        if k in ckpt["args"] and ckpt["args"][k] != saved.get(k):
-            raise CheckpointError(f"{state_path}: the state of another run ({k} {ckpt['args'][k]!r}; the run's "
-                                  f"manifest.json says {saved.get(k)!r})")
+    pending = {k: v[0] for c in manifest["changes"] if c.get("round") == ckpt["round"] for k, v in c.items()
+               if k != "round"}
+    for k, v in changed_settings(ckpt["args"], saved).items():
+        if not (k in pending and changed_settings({k: v[1]}, {k: pending[k]}) == {}):
+            raise CheckpointError(f"{state_path}: trained with {k} {v[1]!r}, the run's manifest.json says {v[0]!r} "
+                                  "(the state of another run, or an edited manifest); resume the run it belongs to")
     digest = cycles_mod.load(args.cycle).digest
     if ckpt.get("cycle_digest", digest) != digest:
         raise CheckpointError(f"{state_path}: trained on a {args.cycle} trace with digest {ckpt['cycle_digest']}, "

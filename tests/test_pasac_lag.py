@@ -295,9 +295,20 @@ def test_resume_refuses_changed_settings_and_finished_runs(tmp_path):
     runner.train(other, max_rounds=1)
     state, mine = tmp_path / "run" / "state.pt", (tmp_path / "run" / "state.pt").read_bytes()
     state.write_bytes((tmp_path / "other" / "run" / "state.pt").read_bytes())  # another seed's state copied in
-    with pytest.raises(files.CheckpointError, match="the state of another run .seed 3; the run's manifest.json says 0"):
+    with pytest.raises(files.CheckpointError, match="trained with seed 3, the run's manifest.json says 0"):
+        runner.train(tiny_args(tmp_path, total_episodes=16), resume=True)
+    same = tiny_args(tmp_path / "same", total_episodes=16, gamma=0.9)  # same seed, cycle, algorithm; gamma 0.9
+    runner.train(same, max_rounds=1)
+    state.write_bytes((tmp_path / "same" / "run" / "state.pt").read_bytes())
+    with pytest.raises(files.CheckpointError, match="trained with gamma 0.9, the run's manifest.json says 0.5"):
         runner.train(tiny_args(tmp_path, total_episodes=16), resume=True)
     state.write_bytes(mine)
+    manifest = tmp_path / "run" / "manifest.json"
+    kept = manifest.read_text()
+    manifest.write_text(kept.replace('"lr": 0.0003', '"lr": 0.001'))  # a hand-edited manifest
+    with pytest.raises(files.CheckpointError, match="trained with lr 0.0003, the run's manifest.json says 0.001"):
+        runner.train(tiny_args(tmp_path, total_episodes=16, lr=1e-3), resume=True)
+    manifest.write_text(kept)
     with pytest.raises(files.CheckpointError, match="8 episodes are done"):
         runner.train(tiny_args(tmp_path, total_episodes=8), resume=True, allow_changes=("total_episodes",))
     runner.train(tiny_args(tmp_path, total_episodes=16, gamma=0.9), resume=True, allow_changes=("gamma",))
