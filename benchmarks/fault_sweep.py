@@ -115,7 +115,7 @@ CASES = [
     ("environment", "EnvConfig(reward_scale=nan)",
      PY + ["import hev_env as he; he.EnvConfig(reward_scale=float('nan'))"], "clear", None),
     ("environment", "make_vec(num_envs=10**9)",
-     PY + ["import gymnasium, hev_gym; gymnasium.make_vec('HEVTruck-v0', num_envs=10**9)"], "clear", None),
+     PY + ["import gymnasium, pasac_lag_hev; gymnasium.make_vec('HEVTruck-v0', num_envs=10**9)"], "clear", None),
     ("environment", "HEVParams(mass=-5000)", PY + ["import hev_model as hm; hm.HEVParams(mass=-5000)"], "clear", None),
     ("environment", "reset(seed=True)", PY + ["import hev_env as he; he.HEVEnv().reset(seed=True)"], "clear", None),
     ("environment", "reset(options={'start': 2.7})",
@@ -145,6 +145,22 @@ CASES += [  # the issue's raw cases: each now a one-line error naming the argume
     ("environment", "an inverted SOC window", PY + [ENV + "hm.HEVParams(soc_min=0.8, soc_max=0.4)"], "clear", None),
     ("environment", "mass=nan", PY + [ENV + "hm.HEVParams(mass=float('nan'))"], "clear", None),
     ("evaluation", "--callable that is not module:function", ["-m", "pasac_lag_hev.policies", "--callable", "nope", "--cycle", "tiny"],
+     "clear", None),
+]
+CASES += [  # files of the right shape and the wrong meaning, and settings that would train nothing
+    ("resume", "a state.pt of another run (same seed, gamma 0.9)", TINY_TRAIN + ["--run-dir", "swap", "--total-episodes",
+                                                                             "16", "--resume"], "clear", "swap/log.csv"),
+    ("resume", "a hand-edited manifest.json (lr)", TINY_TRAIN + ["--run-dir", "edited", "--total-episodes", "16",
+                                                                 "--resume"], "clear", "edited/log.csv"),
+    ("settings", "--learning-starts beyond every transition", TINY_TRAIN + ["--learning-starts", "328", "--run-dir",
+                                                                            "r1"], "clear", None),
+    ("evaluation", "--callable with --shield", ["-m", "pasac_lag_hev.policies", "--callable", "mine:coast", "--cycle",
+                                                "tiny", "--shield"], "clear", None),
+    ("evaluation", "a DP solved on a prefix as the reference", ["-m", "pasac_lag_hev.policies", "--baseline", "rule",
+                                                                "--cycle", "tiny", "--results-dir", "prefix"], "clear",
+     None),
+    ("evaluation", "a DP solved from SOC 0.75 as the reference", ["-m", "pasac_lag_hev.policies", "--baseline", "rule",
+                                                                  "--cycle", "tiny", "--results-dir", "soc75"],
      "clear", None),
 ]
 CASES.append(("benchmarks", "bench_env.py --repeats 0", ["-m", "benchmarks.bench_env", "--repeats", "0"], "clear", None))
@@ -183,11 +199,24 @@ def _prepare(tmp: Path) -> None:
                            ("cut", ["--total-episodes", "16"])):
         cmd = [sys.executable, *TINY_TRAIN, "--run-dir", run_dir, *extra]
         if run_dir in ("half", "cut"):  # interrupted after one of two rounds: train(..., max_rounds=1)
-            cmd = PY + [f"import runner; runner.train(runner.args_for(cycle='tiny', total_episodes=16, "
+            cmd = PY + [f"from pasac_lag_hev import runner; runner.train(runner.args_for(cycle='tiny', total_episodes=16, "
                         f"num_envs=8, learning_starts=100, batch_size=32, progress=False, run_dir='{run_dir}'), "
                         "max_rounds=1)"]
         subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, check=True)
     (tmp / "corrupt" / "state.pt").write_bytes(b"garbage")
+    for run_dir, gamma in (("swap", 0.5), ("other_gamma", 0.9), ("edited", 0.5)):  # each interrupted after a round
+        subprocess.run(PY + [f"from pasac_lag_hev import runner; runner.train(runner.args_for(cycle='tiny', "
+                             f"total_episodes=16, num_envs=8, learning_starts=100, batch_size=32, progress=False, "
+                             f"gamma={gamma}, run_dir='{run_dir}'), max_rounds=1)"], cwd=tmp, env=env,
+                       capture_output=True, check=True)
+    shutil.copy2(tmp / "other_gamma" / "state.pt", tmp / "swap" / "state.pt")  # same seed, cycle, algo; gamma 0.9
+    manifest = tmp / "edited" / "manifest.json"
+    manifest.write_text(manifest.read_text().replace('"lr": 0.0003', '"lr": 0.001'))
+    (tmp / "mine.py").write_text("import numpy as np\n\ndef coast(obs):\n    return np.zeros((len(obs), 7))\n")
+    for folder, extra in (("prefix", ["--n-steps", "20"]), ("soc75", ["--soc0", "0.75"])):
+        (tmp / folder).mkdir()
+        subprocess.run([sys.executable, "dp.py", "--cycle", "tiny", *extra, "--save", f"{folder}/dp_tiny.npz"],
+                       cwd=tmp, env=env, capture_output=True, check=True)
     log = tmp / "cut" / "log.csv"
     log.write_text(log.read_text()[:300])  # cut mid-row
 
