@@ -693,3 +693,16 @@ def test_lam_episode_lr_steps_lam_once_a_round_on_the_measured_cost(tmp_path):
         lam = max(0.0, lam + 0.01 * (cost - 0.01 * steps))
         assert got == pytest.approx(lam, rel=1e-6)
     assert seen[-1][0] > 0
+
+
+def test_a_resume_keeps_the_fraction_of_a_gradient_step_owed(tmp_path):
+    """3 envs at half a step per transition owe 1.5 steps a lockstep step, so a round of tiny's 41 steps ends owing
+    half a step; the resumed run must pay it, as the uninterrupted run does (the same updates, the same weights)."""
+    kw = dict(num_envs=3, total_episodes=6, updates_per_transition=0.5, learning_starts=0)
+    whole = runner.train(tiny_args(tmp_path / "whole", **kw))
+    cut = tiny_args(tmp_path / "cut", **kw)
+    runner.train(cut, max_rounds=1)
+    resumed = runner.train(cut, resume=True)
+    assert int(resumed["log"][-1]["updates"]) == int(whole["log"][-1]["updates"]) == 123  # 2 x 41 x 1.5
+    mine, theirs = (torch.load(out["policy"], weights_only=True)["actor"] for out in (resumed, whole))
+    assert all(torch.equal(mine[k], theirs[k]) for k in theirs)
