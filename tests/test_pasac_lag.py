@@ -277,6 +277,10 @@ def test_training_reward_charges_soc_drawn_and_pasac_penalty():
     np.testing.assert_allclose(sloped, [-2.0 - 4.6125, -3.0 + 4.3875])
     pasac = he.training_reward(params, rew, info, 1.0, 1000.0, 0.45, 0.0, p_ref=1e-3)
     np.testing.assert_allclose(pasac, [-6.5, 1.5 - 10.0])  # Eq. (41): 10 * p_ref = 0.01 kg/s = 10 g
+    # Eq. (42) prices the SOC the step ends at: 0.41 -> 0.39 pays 10 p_ref |0.39 - 0.4| / 0.4 = 0.25 g, 0.39 -> 0.41 none
+    info = {**info, "soc_prev": np.array([0.41, 0.39]), "soc": np.array([0.39, 0.41]), "cost_omega": np.zeros(2)}
+    out = he.training_reward(params, rew, info, 1.0, 1000.0, 0.0, p_ref=1e-3)
+    np.testing.assert_allclose(out, [-2.0 - 0.25, -3.0])
 
 
 def test_resume_refuses_changed_settings_and_finished_runs(tmp_path):
