@@ -396,12 +396,6 @@ def _stage(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt
     return Stage(j[:, :n_soc], lo, hi, j_lo, j_hi)
 
 
-def _boundary_lines(params: hm.HEVParams, c: Candidates, nxt: Stage, grid: np.ndarray, dt: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(lo, hi, j_lo, j_hi) of stage k per previous gear (``_boundary_soc``, J there by ``_stage``)."""
-    return _stage(params, c, nxt, grid, dt)[1:]
-
-
 def backward(tables: StageTables, args: DPArgs, params: hm.HEVParams,
              candidates: list[Candidates] | None = None) -> CostToGo:
     """Backward pass: cost-to-go J_k(SOC, g_prev) [kg] for k = N..0 on the SOC grid plus boundary lines."""

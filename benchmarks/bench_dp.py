@@ -138,7 +138,7 @@ def reference_backward(args: dp.DPArgs, params: hm.HEVParams) -> dp.CostToGo:
         g_idx, u_idx = np.nonzero(feas)
         gears, starts = np.unique(g_idx, return_index=True)
         cand = dp.Candidates(g_idx, u_idx, d.fuel_rate[0][feas] * cur.dt, d.p_batt[0][feas], gears, starts)
-        ctg.lo[k], ctg.hi[k], ctg.j_lo[k], ctg.j_hi[k] = dp._boundary_lines(p, cand, nxt, grid, cur.dt)
+        ctg.lo[k], ctg.hi[k], ctg.j_lo[k], ctg.j_hi[k] = dp._stage(p, cand, nxt, grid, cur.dt)[1:]
     return ctg
 
 

@@ -100,9 +100,8 @@ def check_dp(res, cycle_name: str, what: str, solve: str = "") -> None:
     # the reference of Sec. 5.3: the whole cycle from SOC_0 0.6 under the paper's final-SOC bound, its total fuel
     # its own trajectory's (a coarser grid is allowed and named by ``references``)
     want = dp.DPArgs(cycle=cycle.name)
-    solved = {**{k: getattr(want, k) for k in ("soc0", "soc_final_min", "charge_sustaining")},
-              **{k: v for k, v in dict(res.args).items() if k in ("soc0", "soc_final_min", "charge_sustaining")}}
-    for key, value in solved.items():
+    for key in ("soc0", "soc_final_min", "charge_sustaining"):
+        value = dict(res.args).get(key, getattr(want, key))
         if value != getattr(want, key):
             raise ValueError(f"{what}: solved with {key}={value!r}, the reference needs {getattr(want, key)!r}{hint}")
     if len(res.gear) != cycle.n_steps:

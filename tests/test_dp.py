@@ -277,7 +277,7 @@ def test_boundary_lines_ignore_inputs_that_cannot_reach():
     p_batt = np.array([80e3, -5e3])  # [W] discharging 0.008 SOC/s, charging
     cand = dp.Candidates(np.array([0, 0]), np.array([1, 2]), np.array([1e-3, 2e-3]), p_batt, np.array([0]),
                          np.array([0]))
-    lo, hi, j_lo, j_hi = dp._boundary_lines(p, cand, nxt, grid, 1.0)
+    lo, hi, j_lo, j_hi = dp._stage(p, cand, nxt, grid, 1.0)[1:]  # the boundary lines and J there
     soc_lo, _, _ = hm.battery(p, lo[0], p_batt[1], 1.0)
     soc_hi, _, _ = hm.battery(p, hi[0], p_batt[1], 1.0)
     assert 0.6 <= soc_lo < 0.6 + 1e-12 and 0.601 - 1e-12 < soc_hi <= 0.601
